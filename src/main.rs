@@ -1,0 +1,39 @@
+//! The `tgraph` command line. Each subcommand lives in `src/cli/<name>.rs`.
+use clap::{Parser, Subcommand};
+
+mod cli;
+
+#[derive(Parser)]
+#[command(
+    name = "tgraph",
+    version,
+    about = "Train and check the T-Graph head on any wgpu adapter"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Pairwise optical-axis statistics of a camera rig and the representation it suits.
+    RigStats(cli::rig_stats::Args),
+    /// Sample sparse-view sequences from a rig and write T-Graph targets (safetensors).
+    Targets(cli::targets::Args),
+    /// RelPose++ metrics of predicted vs ground-truth poses, per number of views.
+    Metrics(cli::metrics::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::RigStats(a) => cli::rig_stats::run(a),
+        Command::Targets(a) => cli::targets::run(a),
+        Command::Metrics(a) => cli::metrics::run(a),
+    };
+    if let Err(e) = result {
+        // One clear line, the cause chain joined; no backtrace.
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
