@@ -5,3 +5,9 @@ pub mod geometry;
 
 pub use batch::{BatchLayout, Repr};
 pub use error::{Error, Result};
+pub mod gpu;
+pub mod ops;
+pub mod tensor;
+
+pub use gpu::Engine;
+pub use tensor::Tensor;

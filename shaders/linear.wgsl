@@ -1,0 +1,92 @@
+// Dense layers: C (+)= A·B (+ bias) over strided views, so that one kernel serves
+//   forward  Y  = X Wᵀ + b   (B = Wᵀ: b_rs = 1, b_cs = ldw)
+//   backward dX = dY W        (B = W:  b_rs = ldw, b_cs = 1)
+//            dW = dYᵀ X       (A = dYᵀ: a_rs = 1, a_cs = ldy)
+// Views into a flat parameter buffer are element offsets plus strides, so the factorised
+// first layer can use the two halves [W_a | W_b] of embed_feature.weight in place.
+// Each invocation owns a 4×4 tile of C: 16 FMAs per 8 loads, no workgroup memory (barriers
+// are expensive on CPU Vulkan implementations).
+
+struct Gemm {
+    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias
+    a_off: u32, a_rs: u32, a_cs: u32, bias_off: u32,
+    b_off: u32, b_rs: u32, b_cs: u32, _p1: u32,
+    c_off: u32, c_rs: u32, _p2: u32, _p3: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Gemm;
+@group(0) @binding(1) var<storage, read> a: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> c: array<f32>;
+
+@compute @workgroup_size(8, 8)
+fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n0 = gid.x * 4u;
+    let m0 = gid.y * 4u;
+    if (m0 >= p.m || n0 >= p.n) {
+        return;
+    }
+    // Clamp instead of branching: rows/columns past the edge compute garbage that is never stored.
+    var ar: vec4<u32>;
+    var bc: vec4<u32>;
+    for (var i = 0u; i < 4u; i++) {
+        ar[i] = p.a_off + min(m0 + i, p.m - 1u) * p.a_rs;
+        bc[i] = p.b_off + min(n0 + i, p.n - 1u) * p.b_cs;
+    }
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
+    for (var kk = 0u; kk < p.k; kk++) {
+        let ak = kk * p.a_cs;
+        let bk = kk * p.b_rs;
+        let bv = vec4<f32>(b[bc.x + bk], b[bc.y + bk], b[bc.z + bk], b[bc.w + bk]);
+        acc0 += a[ar.x + ak] * bv;
+        acc1 += a[ar.y + ak] * bv;
+        acc2 += a[ar.z + ak] * bv;
+        acc3 += a[ar.w + ak] * bv;
+    }
+    var bv = vec4<f32>(0.0);
+    if ((p.flags & 2u) != 0u) {
+        for (var j = 0u; j < 4u; j++) {
+            bv[j] = bias[p.bias_off + min(n0 + j, p.n - 1u)];
+        }
+    }
+    let accs = array<vec4<f32>, 4>(acc0 + bv, acc1 + bv, acc2 + bv, acc3 + bv);
+    for (var i = 0u; i < 4u; i++) {
+        let m = m0 + i;
+        if (m >= p.m) {
+            break;
+        }
+        for (var j = 0u; j < 4u; j++) {
+            let n = n0 + j;
+            if (n < p.n) {
+                let idx = p.c_off + m * p.c_rs + n;
+                var v = accs[i][j];
+                if ((p.flags & 1u) != 0u) {
+                    v += c[idx];
+                }
+                c[idx] = v;
+            }
+        }
+    }
+}
+
+// db[n] (+)= Σ_m dY[m, n] with dY read through the A view (a_off, a_rs) and db written at
+// c_off: one invocation per column, rows summed in order, so the result is deterministic.
+@compute @workgroup_size(64)
+fn col_sum(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let n = gid.x;
+    if (n >= p.n) {
+        return;
+    }
+    var s = 0.0;
+    for (var m = 0u; m < p.m; m++) {
+        s += a[p.a_off + m * p.a_rs + n];
+    }
+    if ((p.flags & 1u) != 0u) {
+        s += c[p.c_off + n];
+    }
+    c[p.c_off + n] = s;
+}

@@ -1,0 +1,505 @@
+//! Recording a batch of GPU work that is submitted once: dispatches, copies, clears and
+//! readbacks are collected first, then encoded into one command encoder at `submit`.
+//! Collecting first lets every dispatch's parameters live in one uniform buffer that is
+//! written with a single `write_buffer` right before the single `submit`.
+use crate::error::{Error, Result};
+use crate::gpu::context::Engine;
+use crate::gpu::kernels::Kernel;
+use crate::gpu::pool::GpuBuffer;
+use std::sync::{Arc, Mutex};
+
+/// A buffer range bound to one storage binding.
+#[derive(Clone)]
+pub struct Binding {
+    pub buf: Arc<GpuBuffer>,
+    pub offset: u64,
+    pub size: u64,
+}
+
+impl Binding {
+    pub fn whole(buf: &Arc<GpuBuffer>) -> Self {
+        Binding {
+            buf: buf.clone(),
+            offset: 0,
+            size: buf.size(),
+        }
+    }
+}
+
+enum Pending {
+    Dispatch {
+        pipeline: Arc<wgpu::ComputePipeline>,
+        label: String,
+        params: Option<(u64, u64)>,
+        bindings: Vec<Binding>,
+        groups: [u32; 3],
+    },
+    Copy {
+        src: Binding,
+        dst: Binding,
+    },
+    Clear {
+        dst: Binding,
+    },
+}
+
+/// Handle of a readback registered with [`Commands::readback`].
+#[derive(Clone, Copy, Debug)]
+pub struct ReadbackId(usize);
+
+/// Work being recorded for one submission.
+pub struct Commands {
+    engine: Engine,
+    label: &'static str,
+    ops: Vec<Pending>,
+    params: Vec<u8>,
+    readbacks: Vec<(Binding, Arc<GpuBuffer>)>,
+    profile: bool,
+}
+
+/// Per-dispatch GPU time, when the submission was profiled.
+#[derive(Clone, Debug)]
+pub struct DispatchTime {
+    pub label: String,
+    pub ms: f64,
+}
+
+/// The result of [`Commands::submit`]: readbacks can be mapped from it.
+pub struct Submitted {
+    engine: Engine,
+    staging: Vec<Arc<GpuBuffer>>,
+    sizes: Vec<u64>,
+    timings: Option<(Arc<GpuBuffer>, Vec<String>)>,
+}
+
+/// The uniform buffer that holds every dispatch's parameters, reused across submissions.
+/// queue.write_buffer is ordered after all earlier submissions, so reuse is safe as long
+/// as the write and the submit that reads it happen under one lock.
+#[derive(Default)]
+pub(crate) struct ParamArena {
+    buf: Mutex<Option<Arc<GpuBuffer>>>,
+}
+
+const MAX_GROUPS: u32 = 65535;
+
+impl Engine {
+    /// Starts recording work for one submission.
+    pub fn commands(&self, label: &'static str) -> Commands {
+        Commands {
+            engine: self.clone(),
+            label,
+            ops: Vec::new(),
+            params: Vec::new(),
+            readbacks: Vec::new(),
+            profile: false,
+        }
+    }
+
+    /// A pooled storage buffer of `bytes` bytes.
+    pub fn storage(&self, bytes: u64) -> Result<Arc<GpuBuffer>> {
+        self.buffer(
+            bytes,
+            wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+        )
+    }
+
+    pub(crate) fn buffer(&self, bytes: u64, usage: wgpu::BufferUsages) -> Result<Arc<GpuBuffer>> {
+        if usage.contains(wgpu::BufferUsages::STORAGE) && bytes > self.max_binding() {
+            return Err(Error::TooLarge {
+                what: "storage buffer".into(),
+                bytes,
+                limit: self.max_binding(),
+            });
+        }
+        let max = self.limits().max_buffer_size;
+        self.scoped("create buffer", || {
+            self.inner.pool.get(self.device(), bytes, usage, max)
+        })?
+    }
+
+    /// Uploads `data` into a pooled storage buffer.
+    pub fn upload<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Arc<GpuBuffer>> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        let buf = self.storage(bytes.len() as u64)?;
+        self.write(&buf, 0, data)?;
+        Ok(buf)
+    }
+
+    /// Writes `data` at byte `offset` of `buf` (ordered before the next submission).
+    pub fn write<T: bytemuck::Pod>(&self, buf: &GpuBuffer, offset: u64, data: &[T]) -> Result<()> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        if bytes.is_empty() {
+            return Ok(());
+        }
+        if offset + bytes.len() as u64 > buf.raw().size() {
+            return Err(Error::InvalidInput(format!(
+                "write of {} bytes at offset {offset} overflows a {}-byte buffer",
+                bytes.len(),
+                buf.raw().size()
+            )));
+        }
+        // write_buffer needs a multiple of 4 bytes; every tgraph element is 4 bytes wide.
+        self.scoped("write buffer", || {
+            self.queue().write_buffer(buf.raw(), offset, bytes)
+        })
+    }
+
+    /// Copies a buffer range back to the host (one submission, then a blocking map).
+    pub fn read_f32(&self, buf: &Arc<GpuBuffer>, offset: u64, count: usize) -> Result<Vec<f32>> {
+        let mut c = self.commands("read back");
+        let id = c.readback(&Binding {
+            buf: buf.clone(),
+            offset,
+            size: (count * 4) as u64,
+        })?;
+        let done = c.submit()?;
+        done.read_f32(id)
+    }
+}
+
+impl Commands {
+    /// Time every dispatch with GPU timestamps (one compute pass per dispatch).
+    pub fn profile(&mut self, on: bool) {
+        self.profile = on && self.engine.has_timestamps();
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    /// Records one dispatch of `kernel` with `params` at binding 0 and `bindings` at 1, 2, ….
+    /// `groups` beyond the per-dimension limit are an error (kernels tile large work in 2-D).
+    pub fn dispatch<P: bytemuck::Pod>(
+        &mut self,
+        kernel: Kernel,
+        params: &P,
+        bindings: &[Binding],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        if groups.iter().any(|&g| g == 0) {
+            return Ok(());
+        }
+        if groups.iter().any(|&g| g > MAX_GROUPS) {
+            return Err(Error::TooLarge {
+                what: format!(
+                    "dispatch of {}::{} ({groups:?} workgroups)",
+                    kernel.family, kernel.entry
+                ),
+                bytes: *groups.iter().max().unwrap_or(&0) as u64,
+                limit: MAX_GROUPS as u64,
+            });
+        }
+        for b in bindings {
+            if b.size > self.engine.max_binding() {
+                return Err(Error::TooLarge {
+                    what: format!("a binding of {}::{}", kernel.family, kernel.entry),
+                    bytes: b.size,
+                    limit: self.engine.max_binding(),
+                });
+            }
+        }
+        let pipeline = self.engine.pipeline(kernel)?;
+        let align = self
+            .engine
+            .limits()
+            .min_uniform_buffer_offset_alignment
+            .max(16) as usize;
+        let bytes: &[u8] = bytemuck::bytes_of(params);
+        let params = if bytes.is_empty() {
+            None
+        } else {
+            let off = self.params.len().div_ceil(align) * align;
+            self.params.resize(off, 0);
+            self.params.extend_from_slice(bytes);
+            // Uniform bindings must be a multiple of 16 bytes.
+            let padded = bytes.len().div_ceil(16) * 16;
+            self.params.resize(off + padded, 0);
+            Some((off as u64, padded as u64))
+        };
+        self.ops.push(Pending::Dispatch {
+            pipeline,
+            label: format!("{}::{}", kernel.family, kernel.entry),
+            params,
+            bindings: bindings.to_vec(),
+            groups,
+        });
+        Ok(())
+    }
+
+    /// Records a buffer-to-buffer copy (sizes in bytes, multiples of 4).
+    pub fn copy(&mut self, src: Binding, dst: Binding) {
+        self.ops.push(Pending::Copy { src, dst });
+    }
+
+    /// Records zeroing a range.
+    pub fn clear(&mut self, dst: Binding) {
+        self.ops.push(Pending::Clear { dst });
+    }
+
+    /// Registers a copy of `src` into a host-visible buffer, read after `submit`.
+    pub fn readback(&mut self, src: &Binding) -> Result<ReadbackId> {
+        let staging = self.engine.buffer(
+            src.size.max(4),
+            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        )?;
+        self.readbacks.push((src.clone(), staging));
+        Ok(ReadbackId(self.readbacks.len() - 1))
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn num_dispatches(&self) -> usize {
+        self.ops
+            .iter()
+            .filter(|o| matches!(o, Pending::Dispatch { .. }))
+            .count()
+    }
+
+    /// Encodes everything into one command encoder and submits it once.
+    pub fn submit(self) -> Result<Submitted> {
+        let engine = self.engine.clone();
+        let arena_lock = engine
+            .inner
+            .params_arena
+            .buf
+            .lock()
+            .map_err(|_| Error::Validation {
+                op: self.label.into(),
+                msg: "parameter arena lock poisoned".into(),
+            })?;
+        let mut arena_slot = arena_lock;
+        let arena = if self.params.is_empty() {
+            None
+        } else {
+            let need = self.params.len() as u64;
+            let fits = arena_slot
+                .as_ref()
+                .map(|a| a.size() >= need)
+                .unwrap_or(false);
+            if !fits {
+                // Grow geometrically so a few warm-up steps settle the size for good.
+                let size = need.next_power_of_two().max(4096);
+                *arena_slot = Some(engine.buffer(
+                    size,
+                    wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                )?);
+            }
+            let a = arena_slot.as_ref().cloned();
+            if let Some(a) = &a {
+                engine.write(a, 0, &self.params)?;
+            }
+            a
+        };
+        let n_dispatch = self.num_dispatches();
+        let timing = if self.profile && n_dispatch > 0 {
+            let qs = engine.scoped("create query set", || {
+                engine.device().create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some("tgraph timestamps"),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: (2 * n_dispatch) as u32,
+                })
+            })?;
+            let resolve = engine.buffer(
+                (16 * n_dispatch) as u64,
+                wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            )?;
+            let staging = engine.buffer(
+                (16 * n_dispatch) as u64,
+                wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            )?;
+            Some((qs, resolve, staging))
+        } else {
+            None
+        };
+
+        let label = self.label;
+        let ops = self.ops;
+        let readbacks = self.readbacks;
+        let mut labels = Vec::new();
+        engine.scoped(label, || {
+            let device = engine.device();
+            let mut enc = device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+            let mut i = 0;
+            let mut q = 0u32;
+            while i < ops.len() {
+                match &ops[i] {
+                    Pending::Copy { src, dst } => {
+                        enc.copy_buffer_to_buffer(
+                            src.buf.raw(),
+                            src.offset,
+                            dst.buf.raw(),
+                            dst.offset,
+                            src.size,
+                        );
+                        i += 1;
+                    }
+                    Pending::Clear { dst } => {
+                        enc.clear_buffer(dst.buf.raw(), dst.offset, Some(dst.size));
+                        i += 1;
+                    }
+                    Pending::Dispatch { .. } => {
+                        // A run of dispatches shares one pass unless each is timed on its own.
+                        let mut j = i;
+                        while j < ops.len() && matches!(ops[j], Pending::Dispatch { .. }) {
+                            j += 1;
+                            if timing.is_some() {
+                                break;
+                            }
+                        }
+                        let tw =
+                            timing
+                                .as_ref()
+                                .map(|(qs, _, _)| wgpu::ComputePassTimestampWrites {
+                                    query_set: qs,
+                                    beginning_of_pass_write_index: Some(q),
+                                    end_of_pass_write_index: Some(q + 1),
+                                });
+                        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                            label: Some(label),
+                            timestamp_writes: tw,
+                        });
+                        for op in &ops[i..j] {
+                            if let Pending::Dispatch {
+                                pipeline,
+                                label,
+                                params,
+                                bindings,
+                                groups,
+                            } = op
+                            {
+                                let layout = pipeline.get_bind_group_layout(0);
+                                let mut entries = Vec::with_capacity(bindings.len() + 1);
+                                if let (Some((off, size)), Some(a)) = (params, &arena) {
+                                    entries.push(wgpu::BindGroupEntry {
+                                        binding: 0,
+                                        resource: wgpu::BindingResource::Buffer(
+                                            wgpu::BufferBinding {
+                                                buffer: a.raw(),
+                                                offset: *off,
+                                                size: wgpu::BufferSize::new(*size),
+                                            },
+                                        ),
+                                    });
+                                }
+                                for (k, b) in bindings.iter().enumerate() {
+                                    entries.push(wgpu::BindGroupEntry {
+                                        binding: k as u32 + 1,
+                                        resource: wgpu::BindingResource::Buffer(
+                                            wgpu::BufferBinding {
+                                                buffer: b.buf.raw(),
+                                                offset: b.offset,
+                                                size: wgpu::BufferSize::new(b.size.max(4)),
+                                            },
+                                        ),
+                                    });
+                                }
+                                let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                                    label: Some(label),
+                                    layout: &layout,
+                                    entries: &entries,
+                                });
+                                pass.set_pipeline(pipeline);
+                                pass.set_bind_group(0, &bg, &[]);
+                                pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
+                                labels.push(label.clone());
+                            }
+                        }
+                        drop(pass);
+                        if timing.is_some() {
+                            q += 2;
+                        }
+                        i = j;
+                    }
+                }
+            }
+            for (src, staging) in &readbacks {
+                enc.copy_buffer_to_buffer(src.buf.raw(), src.offset, staging.raw(), 0, src.size);
+            }
+            if let Some((qs, resolve, staging)) = &timing {
+                enc.resolve_query_set(qs, 0..q, resolve.raw(), 0);
+                enc.copy_buffer_to_buffer(resolve.raw(), 0, staging.raw(), 0, (8 * q) as u64);
+            }
+            engine.queue().submit(Some(enc.finish()));
+        })?;
+        engine.inner.pool.count_submission();
+        drop(arena_slot);
+        Ok(Submitted {
+            engine,
+            sizes: readbacks.iter().map(|(b, _)| b.size).collect(),
+            staging: readbacks.into_iter().map(|(_, s)| s).collect(),
+            timings: timing.map(|(_, _, staging)| (staging, labels)),
+        })
+    }
+}
+
+impl Submitted {
+    /// Waits for the submission and returns a registered readback as f32s.
+    pub fn read_f32(&self, id: ReadbackId) -> Result<Vec<f32>> {
+        let bytes = self.read_bytes(id.0)?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    /// Waits for the submission and returns a registered readback as u32s.
+    pub fn read_u32(&self, id: ReadbackId) -> Result<Vec<u32>> {
+        let bytes = self.read_bytes(id.0)?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    fn read_bytes(&self, k: usize) -> Result<Vec<u8>> {
+        let staging = self
+            .staging
+            .get(k)
+            .ok_or_else(|| Error::Readback(format!("no readback #{k} in this submission")))?;
+        map_read(&self.engine, staging, self.sizes[k])
+    }
+
+    /// Blocks until the GPU has finished this submission.
+    pub fn wait(&self) -> Result<()> {
+        self.engine.wait()
+    }
+
+    /// GPU time of each dispatch (profiled submissions on adapters with timestamps).
+    pub fn timings(&self) -> Result<Option<Vec<DispatchTime>>> {
+        let Some((staging, labels)) = &self.timings else {
+            return Ok(None);
+        };
+        let bytes = map_read(&self.engine, staging, (16 * labels.len()) as u64)?;
+        let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&bytes);
+        let period = self.engine.queue().get_timestamp_period() as f64;
+        Ok(Some(
+            labels
+                .iter()
+                .enumerate()
+                .map(|(k, l)| DispatchTime {
+                    label: l.clone(),
+                    ms: ticks[2 * k + 1].saturating_sub(ticks[2 * k]) as f64 * period * 1e-6,
+                })
+                .collect(),
+        ))
+    }
+}
+
+fn map_read(engine: &Engine, staging: &GpuBuffer, size: u64) -> Result<Vec<u8>> {
+    let size = size.max(4);
+    let slice = staging.raw().slice(0..size);
+    let (tx, rx) = std::sync::mpsc::channel();
+    engine.scoped("map readback", || {
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        })
+    })?;
+    engine.wait()?;
+    rx.recv()
+        .map_err(|_| Error::Readback("map callback never ran".into()))?
+        .map_err(|e| Error::Readback(e.to_string()))?;
+    let out = {
+        let view = slice
+            .get_mapped_range()
+            .map_err(|e| Error::Readback(e.to_string()))?;
+        view.to_vec()
+    };
+    staging.raw().unmap();
+    Ok(out)
+}

@@ -1,0 +1,389 @@
+//! Adapter choice, device creation and the error scopes that turn wgpu's validation and
+//! out-of-memory errors into `Result`s. The only place that creates wgpu devices.
+use crate::error::{Error, Result};
+use crate::gpu::kernels::KernelCache;
+use crate::gpu::pool::BufferPool;
+use std::sync::{Arc, Mutex};
+
+/// How to get a Vulkan adapter on a machine without a GPU; shown whenever none is found.
+pub const LAVAPIPE_HINT: &str = "On Debian/Ubuntu install Mesa's software Vulkan driver \
+(lavapipe): `sudo apt-get install -y mesa-vulkan-drivers libvulkan1`. \
+On other systems install a Vulkan, Metal, DX12 or OpenGL driver for your GPU.";
+
+/// What `tgraph adapters` prints about one adapter.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AdapterReport {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+    pub max_storage_binding: u64,
+    pub max_buffer_size: u64,
+    pub max_workgroup_memory: u32,
+    pub max_invocations_per_workgroup: u32,
+    pub subgroup_min_size: u32,
+    pub subgroup_max_size: u32,
+    pub timestamps: bool,
+    pub shader_f16: bool,
+}
+
+impl AdapterReport {
+    fn new(info: &wgpu::AdapterInfo, limits: &wgpu::Limits, features: wgpu::Features) -> Self {
+        AdapterReport {
+            name: info.name.clone(),
+            backend: format!("{:?}", info.backend),
+            device_type: format!("{:?}", info.device_type),
+            driver: info.driver.clone(),
+            driver_info: info.driver_info.clone(),
+            max_storage_binding: limits.max_storage_buffer_binding_size as u64,
+            max_buffer_size: limits.max_buffer_size,
+            max_workgroup_memory: limits.max_compute_workgroup_storage_size,
+            max_invocations_per_workgroup: limits.max_compute_invocations_per_workgroup,
+            subgroup_min_size: info.subgroup_min_size,
+            subgroup_max_size: info.subgroup_max_size,
+            timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            shader_f16: features.contains(wgpu::Features::SHADER_F16),
+        }
+    }
+
+    /// `name (backend)`, the form used to pick an adapter and in error messages.
+    pub fn label(&self) -> String {
+        format!("{} ({})", self.name, self.backend)
+    }
+}
+
+fn instance() -> wgpu::Instance {
+    // Honours WGPU_BACKEND (and wgpu's debug/validation variables) like every wgpu program.
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+fn all_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+    let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
+    pollster::block_on(instance.enumerate_adapters(backends))
+}
+
+/// Every adapter wgpu can see (after WGPU_BACKEND filtering).
+pub fn list_adapters() -> Vec<AdapterReport> {
+    let inst = instance();
+    all_adapters(&inst)
+        .iter()
+        .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()))
+        .collect()
+}
+
+fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let ty = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 3,
+        wgpu::DeviceType::Other => 4,
+    };
+    // Vulkan first: it is where lavapipe's compute path is mature.
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan => 0,
+        wgpu::Backend::Metal => 1,
+        wgpu::Backend::Dx12 => 2,
+        wgpu::Backend::Gl => 3,
+        _ => 4,
+    };
+    (ty, backend)
+}
+
+/// Which adapter to open.
+#[derive(Clone, Debug, Default)]
+pub enum AdapterChoice {
+    /// `WGPU_ADAPTER_NAME` if set, else the best adapter (discrete > integrated > CPU, Vulkan first).
+    #[default]
+    FromEnv,
+    /// The first adapter whose name or `name (backend)` label contains this (case-insensitive).
+    Named(String),
+    /// The n-th adapter of [`list_adapters`].
+    Index(usize),
+}
+
+/// Optional tweaks for opening an engine.
+#[derive(Clone, Debug, Default)]
+pub struct EngineOptions {
+    pub adapter: AdapterChoice,
+    /// Pretend the adapter's max storage binding is this small (bytes); tests chunking.
+    pub max_binding_override: Option<u64>,
+}
+
+pub(crate) struct Inner {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub report: AdapterReport,
+    pub features: wgpu::Features,
+    pub limits: wgpu::Limits,
+    pub max_binding: u64,
+    pub kernels: KernelCache,
+    pub pool: BufferPool,
+    pub params_arena: crate::gpu::commands::ParamArena,
+    /// Set by the device-lost callback; every later call fails with `DeviceLost`.
+    pub lost: Arc<Mutex<Option<String>>>,
+    /// Errors no scope caught (only for devices the engine created itself).
+    pub uncaptured: Arc<Mutex<Option<String>>>,
+}
+
+/// A wgpu device and queue with tgraph's pipelines and buffer pool. Cheap to clone.
+#[derive(Clone)]
+pub struct Engine {
+    pub(crate) inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("adapter", &self.inner.report.label())
+            .finish()
+    }
+}
+
+impl Engine {
+    /// Opens the adapter named by `WGPU_ADAPTER_NAME` (substring match) or the best one.
+    pub fn new() -> Result<Engine> {
+        Self::with_options(EngineOptions::default())
+    }
+
+    /// Opens the first adapter whose name contains `name` (case-insensitive).
+    pub fn with_adapter_name(name: &str) -> Result<Engine> {
+        Self::with_options(EngineOptions {
+            adapter: AdapterChoice::Named(name.to_string()),
+            ..Default::default()
+        })
+    }
+
+    pub fn with_options(opts: EngineOptions) -> Result<Engine> {
+        let inst = instance();
+        let adapters = all_adapters(&inst);
+        if adapters.is_empty() {
+            return Err(Error::NoAdapter {
+                hint: LAVAPIPE_HINT.to_string(),
+            });
+        }
+        let labels: Vec<String> = adapters
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                format!("{} ({:?})", i.name, i.backend)
+            })
+            .collect();
+        let wanted = match &opts.adapter {
+            AdapterChoice::Named(n) => Some(n.clone()),
+            AdapterChoice::FromEnv => std::env::var("WGPU_ADAPTER_NAME").ok(),
+            AdapterChoice::Index(_) => None,
+        };
+        let adapter = if let AdapterChoice::Index(k) = opts.adapter {
+            adapters.get(k).ok_or_else(|| Error::AdapterNotFound {
+                requested: format!("#{k}"),
+                available: labels.clone(),
+            })?
+        } else if let Some(name) = wanted {
+            let needle = name.to_lowercase();
+            let pos = labels
+                .iter()
+                .position(|l| l.to_lowercase().contains(&needle));
+            match pos {
+                Some(p) => &adapters[p],
+                None => {
+                    return Err(Error::AdapterNotFound {
+                        requested: name,
+                        available: labels,
+                    })
+                }
+            }
+        } else {
+            adapters
+                .iter()
+                .min_by_key(|a| rank(&a.get_info()))
+                .ok_or_else(|| Error::NoAdapter {
+                    hint: LAVAPIPE_HINT.to_string(),
+                })?
+        };
+        Self::open(adapter, opts.max_binding_override)
+    }
+
+    fn open(adapter: &wgpu::Adapter, max_binding_override: Option<u64>) -> Result<Engine> {
+        let info = adapter.get_info();
+        let wanted = wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
+            | wgpu::Features::SUBGROUP;
+        let features = adapter.features() & wanted;
+        // Ask for everything the adapter offers: the defaults cap storage bindings at 128 MiB
+        // and workgroup memory at 16 KiB, far below what real GPUs have.
+        let limits = adapter.limits();
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("tgraph"),
+            required_features: features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc)).map_err(|e| {
+            Error::RequestDevice {
+                adapter: info.name.clone(),
+                msg: e.to_string(),
+            }
+        })?;
+        let uncaptured = Arc::new(Mutex::new(None));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut slot) = sink.lock() {
+                slot.get_or_insert_with(|| e.to_string());
+            }
+        }));
+        Self::assemble(
+            device,
+            queue,
+            info,
+            features,
+            limits,
+            uncaptured,
+            max_binding_override,
+        )
+    }
+
+    /// Wraps a device the host already owns, so that tgraph shares its buffers.
+    ///
+    /// tgraph does not install an uncaptured-error handler on a host's device; all of its
+    /// own work runs inside error scopes, so its errors still come back as `Result`s.
+    /// Timestamp queries and subgroups are used only if the host enabled those features.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue) -> Result<Engine> {
+        let info = device.adapter_info();
+        let features = device.features();
+        let limits = device.limits();
+        Self::assemble(
+            device,
+            queue,
+            info,
+            features,
+            limits,
+            Arc::new(Mutex::new(None)),
+            None,
+        )
+    }
+
+    fn assemble(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        info: wgpu::AdapterInfo,
+        features: wgpu::Features,
+        limits: wgpu::Limits,
+        uncaptured: Arc<Mutex<Option<String>>>,
+        max_binding_override: Option<u64>,
+    ) -> Result<Engine> {
+        let lost = Arc::new(Mutex::new(None));
+        let sink = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            if let Ok(mut slot) = sink.lock() {
+                slot.get_or_insert_with(|| format!("{reason:?}: {msg}"));
+            }
+        });
+        let report = AdapterReport::new(&info, &limits, features);
+        let mut max_binding =
+            (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        if let Some(cap) = max_binding_override {
+            max_binding = max_binding.min(cap);
+        }
+        Ok(Engine {
+            inner: Arc::new(Inner {
+                device,
+                queue,
+                report,
+                features,
+                limits,
+                max_binding,
+                kernels: KernelCache::default(),
+                pool: BufferPool::default(),
+                params_arena: Default::default(),
+                lost,
+                uncaptured,
+            }),
+        })
+    }
+
+    pub fn device(&self) -> &wgpu::Device {
+        &self.inner.device
+    }
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.inner.queue
+    }
+    pub fn adapter(&self) -> &AdapterReport {
+        &self.inner.report
+    }
+    pub fn limits(&self) -> &wgpu::Limits {
+        &self.inner.limits
+    }
+    pub fn features(&self) -> wgpu::Features {
+        self.inner.features
+    }
+    /// Largest buffer binding (bytes) the engine will use; batches beyond it are chunked.
+    pub fn max_binding(&self) -> u64 {
+        self.inner.max_binding
+    }
+    /// Whether GPU timestamp queries can time passes.
+    pub fn has_timestamps(&self) -> bool {
+        self.inner
+            .features
+            .contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+    /// Number of GPU buffers created so far (a warmed-up step adds none).
+    pub fn buffers_created(&self) -> u64 {
+        self.inner.pool.created()
+    }
+    /// Number of queue submissions made so far.
+    pub fn submissions(&self) -> u64 {
+        self.inner.pool.submissions()
+    }
+
+    /// Fails if the device was lost or an uncaught error was recorded.
+    pub(crate) fn check_alive(&self) -> Result<()> {
+        if let Some(msg) = self.inner.lost.lock().ok().and_then(|s| s.clone()) {
+            return Err(Error::DeviceLost { msg });
+        }
+        if let Some(msg) = self.inner.uncaptured.lock().ok().and_then(|mut s| s.take()) {
+            return Err(Error::Validation {
+                op: "earlier GPU work".into(),
+                msg,
+            });
+        }
+        Ok(())
+    }
+
+    /// Runs `f` inside out-of-memory and validation error scopes and turns what they catch
+    /// into an `Error` naming `op`. wgpu would otherwise panic or report asynchronously.
+    pub(crate) fn scoped<T>(&self, op: &str, f: impl FnOnce() -> T) -> Result<T> {
+        self.check_alive()?;
+        let device = &self.inner.device;
+        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let val = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let val_err = pollster::block_on(val.pop());
+        let oom_err = pollster::block_on(oom.pop());
+        if let Some(e) = oom_err {
+            return Err(Error::OutOfMemory {
+                op: op.to_string(),
+                msg: e.to_string(),
+            });
+        }
+        if let Some(e) = val_err {
+            return Err(Error::Validation {
+                op: op.to_string(),
+                msg: e.to_string(),
+            });
+        }
+        self.check_alive()?;
+        Ok(out)
+    }
+
+    /// Blocks until all submitted work is done.
+    pub(crate) fn wait(&self) -> Result<()> {
+        self.inner
+            .device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Readback(format!("waiting for the GPU: {e}")))?;
+        self.check_alive()
+    }
+}

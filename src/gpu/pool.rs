@@ -1,0 +1,154 @@
+//! A buffer pool: buffers go back to a free list when their last user drops them, so a
+//! training step that repeats the shapes of an earlier one creates no new GPU buffers.
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+#[derive(Default)]
+struct Shared {
+    free: Mutex<HashMap<(u64, u32), Vec<wgpu::Buffer>>>,
+    created: AtomicU64,
+    submissions: AtomicU64,
+}
+
+#[derive(Default)]
+pub(crate) struct BufferPool {
+    shared: Arc<Shared>,
+}
+
+/// Rounds a request up to a size class: multiples of 256 B up to 4 KiB, then eighths of the
+/// next power of two, so reuse works across nearby sizes while wasting at most 12.5 %.
+fn size_class(bytes: u64) -> u64 {
+    let bytes = bytes.max(16);
+    if bytes <= 4096 {
+        return bytes.div_ceil(256) * 256;
+    }
+    let step = bytes.next_power_of_two() / 8;
+    bytes.div_ceil(step) * step
+}
+
+/// A GPU buffer owned by tgraph (returned to the pool on drop) or lent by the host.
+pub struct GpuBuffer {
+    raw: Option<wgpu::Buffer>,
+    /// Bytes the user asked for; bindings cover exactly this much.
+    size: u64,
+    home: Option<(Arc<Shared>, (u64, u32))>,
+}
+
+impl GpuBuffer {
+    pub fn raw(&self) -> &wgpu::Buffer {
+        // `raw` is only taken in `drop`.
+        self.raw.as_ref().expect("buffer used after drop")
+    }
+    pub fn size(&self) -> u64 {
+        self.size
+    }
+    /// Bindings of this buffer cover `bytes` (≤ the real size).
+    pub(crate) fn set_size(&mut self, bytes: u64) {
+        self.size = bytes;
+    }
+    /// Wraps a host-owned buffer; tgraph never returns it to its pool.
+    pub fn external(buffer: wgpu::Buffer) -> Self {
+        let size = buffer.size();
+        GpuBuffer {
+            raw: Some(buffer),
+            size,
+            home: None,
+        }
+    }
+}
+
+impl Drop for GpuBuffer {
+    fn drop(&mut self) {
+        if let (Some(raw), Some((shared, key))) = (self.raw.take(), self.home.take()) {
+            if let Ok(mut free) = shared.free.lock() {
+                free.entry(key).or_default().push(raw);
+            }
+        }
+    }
+}
+
+impl std::fmt::Debug for GpuBuffer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "GpuBuffer({} B)", self.size)
+    }
+}
+
+impl BufferPool {
+    /// A buffer of at least `bytes` bytes (contents undefined when reused).
+    pub fn get(
+        &self,
+        device: &wgpu::Device,
+        bytes: u64,
+        usage: wgpu::BufferUsages,
+        max_buffer: u64,
+    ) -> Result<Arc<GpuBuffer>> {
+        let bytes = bytes.max(4).div_ceil(4) * 4;
+        let mut class = size_class(bytes);
+        if class > max_buffer {
+            if bytes > max_buffer {
+                return Err(Error::TooLarge {
+                    what: "buffer".into(),
+                    bytes,
+                    limit: max_buffer,
+                });
+            }
+            class = bytes;
+        }
+        let key = (class, usage.bits());
+        let reused = self
+            .shared
+            .free
+            .lock()
+            .ok()
+            .and_then(|mut f| f.get_mut(&key).and_then(|v| v.pop()));
+        let raw = match reused {
+            Some(b) => b,
+            None => {
+                self.shared.created.fetch_add(1, Ordering::Relaxed);
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("tgraph"),
+                    size: class,
+                    usage,
+                    mapped_at_creation: false,
+                })
+            }
+        };
+        Ok(Arc::new(GpuBuffer {
+            raw: Some(raw),
+            size: bytes,
+            home: Some((self.shared.clone(), key)),
+        }))
+    }
+
+    pub fn created(&self) -> u64 {
+        self.shared.created.load(Ordering::Relaxed)
+    }
+    pub fn submissions(&self) -> u64 {
+        self.shared.submissions.load(Ordering::Relaxed)
+    }
+    pub fn count_submission(&self) {
+        self.shared.submissions.fetch_add(1, Ordering::Relaxed);
+    }
+    /// Drops every free buffer (after an error, or to give memory back).
+    pub fn trim(&self) {
+        if let Ok(mut f) = self.shared.free.lock() {
+            f.clear();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::size_class;
+    #[test]
+    fn size_classes_bound_the_waste() {
+        assert_eq!(size_class(1), 256);
+        assert_eq!(size_class(4096), 4096);
+        for b in [4097u64, 5000, 70_000, 1 << 20, (1 << 20) + 1, 123_456_789] {
+            let c = size_class(b);
+            assert!(c >= b && (c as f64) <= b as f64 * 1.126, "{b} -> {c}");
+        }
+    }
+}

@@ -1,0 +1,198 @@
+//! The masked L1 loss of SPEC §4 with the paper's per-sequence k scaling, its gradient
+//! `sign(pred − target)·mask·scale` (sign(0) = 0), and a fixed-order reduction
+//! (`shaders/l1_loss.wgsl`).
+use super::u32_of;
+use crate::batch::{BatchLayout, Repr};
+use crate::error::{Error, Result};
+use crate::gpu::kernels::Kernel;
+use crate::gpu::{grid_1d, Binding, Commands};
+use std::fmt;
+use std::str::FromStr;
+
+const BACKWARD: Kernel = Kernel::new("l1_loss", "l1_backward");
+const PARTIAL: Kernel = Kernel::new("l1_loss", "l1_partial");
+const TOTAL: Kernel = Kernel::new("l1_loss", "l1_total");
+
+/// How per-element errors become the loss (SPEC §4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Reduction {
+    /// `(1/B) Σ_s k_s · Σ |·| / (3 r_s)`: the official code's mean for uniform n.
+    #[default]
+    Mean,
+    /// `Σ_s k_s · Σ |·|`: the paper's equation.
+    Sum,
+}
+
+impl Reduction {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reduction::Mean => "mean",
+            Reduction::Sum => "sum",
+        }
+    }
+}
+
+impl fmt::Display for Reduction {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Reduction {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "mean" => Ok(Reduction::Mean),
+            "sum" => Ok(Reduction::Sum),
+            o => Err(Error::InvalidInput(format!(
+                "unknown reduction {o:?} (expected \"mean\" or \"sum\")"
+            ))),
+        }
+    }
+}
+
+/// Per-sequence multipliers of the T-Graph loss: `k_s / (3 r_s B)` (mean) or `k_s` (sum),
+/// with `k_s = n_s / r_s`.
+pub fn tgraph_scales(layout: &BatchLayout, repr: Repr, reduction: Reduction) -> Vec<f64> {
+    let b = layout.num_sequences() as f64;
+    (0..layout.num_sequences())
+        .map(|s| {
+            let k = layout.k(s, repr);
+            let r = (crate::batch::num_pairs(layout.n(s)) * repr.rows_per_pair()) as f64;
+            match reduction {
+                Reduction::Mean => k / (3.0 * r * b),
+                Reduction::Sum => k,
+            }
+        })
+        .collect()
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct L1Params {
+    rows: u32,
+    b: u32,
+    flags: u32,
+    z_offset: f32,
+    grad_weight: f32,
+    row_base: u32,
+    _p1: u32,
+    _p2: u32,
+}
+
+/// Where the loss finds its rows: a u32 buffer whose entries `row_base..=row_base+B` are
+/// the row offsets, and the per-sequence scales (f32, `[B]`).
+pub struct LossRows<'a> {
+    pub offs: &'a Binding,
+    pub row_base: usize,
+    pub sequences: usize,
+    pub rows: usize,
+    pub scale: &'a Binding,
+}
+
+/// The tensors of one loss evaluation: `pred`, `target` `[rows, 3]`, `mask` `[rows]`.
+pub struct LossInputs<'a> {
+    pub pred: &'a Binding,
+    pub target: &'a Binding,
+    pub mask: &'a Binding,
+    /// Added to the z component of every prediction (1 for pair-t: the + e3 of SPEC §3).
+    pub z_offset: f32,
+}
+
+fn params(rows: &LossRows, z_offset: f32, grad_weight: f32) -> Result<L1Params> {
+    Ok(L1Params {
+        rows: u32_of("loss rows", rows.rows)?,
+        b: u32_of("sequences", rows.sequences)?,
+        flags: 0,
+        z_offset,
+        grad_weight,
+        row_base: u32_of("offset", rows.row_base)?,
+        _p1: 0,
+        _p2: 0,
+    })
+}
+
+/// `dpred = grad_weight · scale_s · mask · sign(pred + z − target)`.
+pub fn backward(
+    cmds: &mut Commands,
+    rows: &LossRows,
+    x: &LossInputs,
+    grad_weight: f32,
+    dpred: &Binding,
+    partial: &Binding,
+) -> Result<()> {
+    let p = params(rows, x.z_offset, grad_weight)?;
+    let b = [
+        rows.offs.clone(),
+        x.pred.clone(),
+        x.target.clone(),
+        x.mask.clone(),
+        rows.scale.clone(),
+        dpred.clone(),
+        partial.clone(),
+    ];
+    cmds.dispatch(BACKWARD, &p, &b, grid_1d(3 * rows.rows, 256))
+}
+
+/// `loss[0] = Σ_s scale_s Σ |pred + z − target|·mask`, via `partial[s]` (`[B]`).
+pub fn forward(
+    cmds: &mut Commands,
+    rows: &LossRows,
+    x: &LossInputs,
+    partial: &Binding,
+    loss: &Binding,
+) -> Result<()> {
+    if rows.sequences > 65_535 {
+        return Err(Error::TooLarge {
+            what: "sequences in one loss".into(),
+            bytes: rows.sequences as u64,
+            limit: 65_535,
+        });
+    }
+    let p = params(rows, x.z_offset, 1.0)?;
+    let b = [
+        rows.offs.clone(),
+        x.pred.clone(),
+        x.target.clone(),
+        x.mask.clone(),
+        rows.scale.clone(),
+        loss.clone(),
+        partial.clone(),
+    ];
+    cmds.dispatch(PARTIAL, &p, &b, [rows.sequences as u32, 1, 1])?;
+    cmds.dispatch(TOTAL, &p, &b, [1, 1, 1])
+}
+
+pub mod cpu {
+    /// Loss and gradient in f64: rows of sequence s are `row_offsets[s]..row_offsets[s+1]`.
+    pub fn loss_and_grad(
+        pred: &[f64],
+        target: &[f64],
+        mask: &[f64],
+        row_offsets: &[usize],
+        scale: &[f64],
+        z_offset: f64,
+    ) -> (f64, Vec<f64>) {
+        let mut loss = 0.0;
+        let mut grad = vec![0.0; pred.len()];
+        for s in 0..scale.len() {
+            for r in row_offsets[s]..row_offsets[s + 1] {
+                for x in 0..3 {
+                    let e = 3 * r + x;
+                    let z = if x == 2 { z_offset } else { 0.0 };
+                    let d = pred[e] + z - target[e];
+                    loss += scale[s] * d.abs() * mask[r];
+                    let sign = if d > 0.0 {
+                        1.0
+                    } else if d < 0.0 {
+                        -1.0
+                    } else {
+                        0.0
+                    };
+                    grad[e] = scale[s] * mask[r] * sign;
+                }
+            }
+        }
+        (loss, grad)
+    }
+}

@@ -1,0 +1,246 @@
+//! Pair rows of a ragged batch (SPEC §1 order) computed on the GPU from the CSR offsets,
+//! the factorised first layer's gather-add (SPEC §3), and their deterministic backward
+//! scatters (`shaders/pair_gather.wgsl`).
+use super::u32_of;
+use crate::batch::{BatchLayout, Repr};
+use crate::error::Result;
+use crate::gpu::kernels::Kernel;
+use crate::gpu::pool::GpuBuffer;
+use crate::gpu::{Binding, Commands, Engine};
+use std::sync::Arc;
+
+const GATHER: Kernel = Kernel::new("pair_gather", "gather");
+const GATHER_ADD: Kernel = Kernel::new("pair_gather", "gather_add");
+const SCATTER: Kernel = Kernel::new("pair_gather", "scatter");
+const SCATTER_SPLIT: Kernel = Kernel::new("pair_gather", "scatter_split");
+
+/// Which rows a batch expands to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PairMode {
+    /// One row (i, j) per unordered pair.
+    RelativeT,
+    /// Rows (i, j) and (j, i) per unordered pair.
+    PairT,
+    /// Rows (0, k) for k = 1..n: the first camera against each other camera.
+    Anchor,
+}
+
+impl PairMode {
+    fn code(self) -> u32 {
+        match self {
+            PairMode::RelativeT => 0,
+            PairMode::PairT => 1,
+            PairMode::Anchor => 2,
+        }
+    }
+    /// Row count of sequence with `n` cameras.
+    pub fn rows(self, n: usize) -> usize {
+        match self {
+            PairMode::RelativeT => crate::batch::num_pairs(n),
+            PairMode::PairT => 2 * crate::batch::num_pairs(n),
+            PairMode::Anchor => n - 1,
+        }
+    }
+}
+
+impl From<Repr> for PairMode {
+    fn from(r: Repr) -> Self {
+        match r {
+            Repr::PairT => PairMode::PairT,
+            Repr::RelativeT => PairMode::RelativeT,
+        }
+    }
+}
+
+/// The batch's offsets on the GPU: `[cam_off[0..=B], row_off[0..=B]]` as u32.
+#[derive(Clone, Debug)]
+pub struct PairIndex {
+    pub mode: PairMode,
+    pub sequences: usize,
+    pub cameras: usize,
+    pub rows: usize,
+    pub row_offsets: Vec<usize>,
+    pub(crate) offs: Arc<GpuBuffer>,
+}
+
+impl PairIndex {
+    pub fn new(engine: &Engine, layout: &BatchLayout, mode: PairMode) -> Result<PairIndex> {
+        let mut row_offsets = vec![0usize];
+        for s in 0..layout.num_sequences() {
+            let last = row_offsets[s];
+            row_offsets.push(last + mode.rows(layout.n(s)));
+        }
+        let mut offs: Vec<u32> = Vec::with_capacity(2 * row_offsets.len());
+        for &o in layout.offsets() {
+            offs.push(u32_of("camera offset", o)?);
+        }
+        for &o in &row_offsets {
+            offs.push(u32_of("row offset", o)?);
+        }
+        Ok(PairIndex {
+            mode,
+            sequences: layout.num_sequences(),
+            cameras: layout.num_cameras(),
+            rows: row_offsets[row_offsets.len() - 1],
+            row_offsets,
+            offs: engine.upload(&offs)?,
+        })
+    }
+
+    /// The offsets buffer, for other kernels that need the row offsets.
+    pub fn offsets_binding(&self) -> Binding {
+        Binding::whole(&self.offs)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PairParams {
+    b: u32,
+    mode: u32,
+    rows: u32,
+    cams: u32,
+    width: u32,
+    out_cols: u32,
+    src_rs: u32,
+    bias_off: u32,
+}
+
+fn params(
+    ix: &PairIndex,
+    width: usize,
+    out_cols: usize,
+    src_rs: usize,
+    bias_off: usize,
+) -> Result<PairParams> {
+    Ok(PairParams {
+        b: u32_of("sequences", ix.sequences)?,
+        mode: ix.mode.code(),
+        rows: u32_of("rows", ix.rows)?,
+        cams: u32_of("cameras", ix.cameras)?,
+        width: u32_of("width", width)?,
+        out_cols: u32_of("columns", out_cols)?,
+        src_rs: u32_of("stride", src_rs)?,
+        bias_off: u32_of("offset", bias_off)?,
+    })
+}
+
+fn grid(cols: usize, rows: usize) -> [u32; 3] {
+    [cols.div_ceil(64) as u32, rows.div_ceil(4) as u32, 1]
+}
+
+/// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [rows, 2d]`.
+pub fn gather(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    f: &Binding,
+    d: usize,
+    out: &Binding,
+) -> Result<()> {
+    let p = params(ix, d, 2 * d, d, 0)?;
+    cmds.dispatch(
+        GATHER,
+        &p,
+        &[ix.offsets_binding(), f.clone(), f.clone(), out.clone()],
+        grid(2 * d, ix.rows),
+    )
+}
+
+/// Backward of [`gather`]: `df[c] = Σ_{a=c} dx[r, :d] + Σ_{b=c} dx[r, d:]`, written (not added).
+pub fn gather_backward(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    dx: &Binding,
+    d: usize,
+    df: &Binding,
+) -> Result<()> {
+    let p = params(ix, d, d, 2 * d, 0)?;
+    cmds.dispatch(
+        SCATTER,
+        &p,
+        &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
+        grid(d, ix.cameras),
+    )
+}
+
+/// Factorised first layer: `out[r] = ab[a, :h] + ab[b, h:] + bias` for `ab: [cams, 2h]`.
+pub fn gather_add(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    ab: &Binding,
+    h: usize,
+    bias: &Binding,
+    bias_off: usize,
+    out: &Binding,
+) -> Result<()> {
+    let p = params(ix, h, h, 2 * h, bias_off)?;
+    cmds.dispatch(
+        GATHER_ADD,
+        &p,
+        &[ix.offsets_binding(), ab.clone(), bias.clone(), out.clone()],
+        grid(h, ix.rows),
+    )
+}
+
+/// Backward of [`gather_add`] (without the bias): `dab[c, :h] = Σ_{a=c} de[r]`,
+/// `dab[c, h:] = Σ_{b=c} de[r]`, written (not added).
+pub fn gather_add_backward(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    de: &Binding,
+    h: usize,
+    dab: &Binding,
+) -> Result<()> {
+    let p = params(ix, h, 2 * h, h, 0)?;
+    cmds.dispatch(
+        SCATTER_SPLIT,
+        &p,
+        &[ix.offsets_binding(), de.clone(), de.clone(), dab.clone()],
+        grid(2 * h, ix.cameras),
+    )
+}
+
+pub mod cpu {
+    use super::PairMode;
+    use crate::batch::{pairs, BatchLayout};
+
+    /// Global (a, b) cameras of every row, in SPEC order.
+    pub fn row_cameras(layout: &BatchLayout, mode: PairMode) -> Vec<(usize, usize)> {
+        let mut rows = Vec::new();
+        for s in 0..layout.num_sequences() {
+            let o = layout.offsets()[s];
+            let n = layout.n(s);
+            if mode == PairMode::Anchor {
+                rows.extend((1..n).map(|k| (o, o + k)));
+                continue;
+            }
+            for (i, j) in pairs(n) {
+                rows.push((o + i, o + j));
+                if mode == PairMode::PairT {
+                    rows.push((o + j, o + i));
+                }
+            }
+        }
+        rows
+    }
+
+    pub fn gather(rows: &[(usize, usize)], f: &[f64], d: usize) -> Vec<f64> {
+        let mut out = Vec::with_capacity(rows.len() * 2 * d);
+        for &(a, b) in rows {
+            out.extend_from_slice(&f[a * d..(a + 1) * d]);
+            out.extend_from_slice(&f[b * d..(b + 1) * d]);
+        }
+        out
+    }
+
+    pub fn gather_backward(rows: &[(usize, usize)], dx: &[f64], d: usize, cams: usize) -> Vec<f64> {
+        let mut df = vec![0.0; cams * d];
+        for (r, &(a, b)) in rows.iter().enumerate() {
+            for k in 0..d {
+                df[a * d + k] += dx[r * 2 * d + k];
+                df[b * d + k] += dx[r * 2 * d + d + k];
+            }
+        }
+        df
+    }
+}

@@ -1,0 +1,93 @@
+//! A GPU matrix: a pooled (or host-lent) buffer holding `rows × cols` f32s, row-major.
+use crate::error::{Error, Result};
+use crate::gpu::commands::Binding;
+use crate::gpu::pool::GpuBuffer;
+use crate::gpu::Engine;
+use std::sync::Arc;
+
+#[derive(Clone, Debug)]
+pub struct Tensor {
+    pub(crate) buf: Arc<GpuBuffer>,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl Tensor {
+    /// An uninitialised `rows × cols` tensor from the engine's pool.
+    pub fn empty(engine: &Engine, rows: usize, cols: usize) -> Result<Tensor> {
+        let bytes = (rows * cols * 4) as u64;
+        Ok(Tensor {
+            buf: engine.storage(bytes)?,
+            rows,
+            cols,
+        })
+    }
+
+    /// Uploads a host matrix, checking its length.
+    pub fn from_host(engine: &Engine, data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
+        if data.len() != rows * cols {
+            return Err(Error::shape(
+                "tensor data",
+                format!("{rows}×{cols} = {}", rows * cols),
+                data.len(),
+            ));
+        }
+        let t = Tensor::empty(engine, rows, cols)?;
+        engine.write(&t.buf, 0, data)?;
+        Ok(t)
+    }
+
+    /// Views a host-owned buffer (STORAGE usage) as a tensor without copying it.
+    pub fn from_buffer(buffer: &wgpu::Buffer, rows: usize, cols: usize) -> Result<Tensor> {
+        let need = (rows * cols * 4) as u64;
+        if buffer.size() < need {
+            return Err(Error::shape(
+                "buffer bytes",
+                format!("≥ {need}"),
+                buffer.size(),
+            ));
+        }
+        if !buffer.usage().contains(wgpu::BufferUsages::STORAGE) {
+            return Err(Error::InvalidInput(
+                "the buffer needs wgpu::BufferUsages::STORAGE".into(),
+            ));
+        }
+        let mut g = GpuBuffer::external(buffer.clone());
+        g.set_size(need);
+        Ok(Tensor {
+            buf: Arc::new(g),
+            rows,
+            cols,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.rows * self.cols
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn bytes(&self) -> u64 {
+        (self.len() * 4) as u64
+    }
+    /// The whole tensor as a binding.
+    pub fn binding(&self) -> Binding {
+        Binding {
+            buf: self.buf.clone(),
+            offset: 0,
+            size: self.bytes().max(4),
+        }
+    }
+    /// The pooled buffer, for building views.
+    pub fn buf_arc(&self) -> std::sync::Arc<GpuBuffer> {
+        self.buf.clone()
+    }
+    /// The underlying wgpu buffer (e.g. for a host to consume a gradient without a copy).
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buf.raw()
+    }
+    /// Reads the tensor back to the host (blocks).
+    pub fn to_host(&self, engine: &Engine) -> Result<Vec<f32>> {
+        engine.read_f32(&self.buf, 0, self.len())
+    }
+}

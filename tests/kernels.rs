@@ -1,0 +1,388 @@
+//! Every kernel against an f64 CPU reference, on random inputs and awkward shapes.
+mod common;
+use common::*;
+use tgraph::batch::BatchLayout;
+use tgraph::gpu::kernels::SHADERS;
+use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
+use tgraph::ops::{activation, adamw, l1_loss, linear, View};
+use tgraph::Tensor;
+
+#[test]
+fn every_shader_validates_with_naga() {
+    for fam in SHADERS {
+        let module = naga::front::wgsl::parse_str(fam.source)
+            .unwrap_or_else(|e| panic!("{}.wgsl: {}", fam.name, e.emit_to_string(fam.source)));
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::all(),
+        )
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{}.wgsl: {e:?}", fam.name));
+        assert!(
+            !module.entry_points.is_empty(),
+            "{} has no entry point",
+            fam.name
+        );
+        for ep in &module.entry_points {
+            // Every entry point must compile into a pipeline on the test adapter.
+            let name: &'static str = Box::leak(ep.name.clone().into_boxed_str());
+            engine()
+                .compile(tgraph::gpu::kernels::Kernel::new(fam.name, name))
+                .unwrap_or_else(|e| panic!("{}::{}: {e}", fam.name, ep.name));
+        }
+    }
+}
+
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (3, 5, 17),
+    (17, 129, 5),
+    (129, 3, 33),
+    (5, 17, 3),
+    (64, 64, 64),
+    (33, 4, 8),
+];
+
+#[test]
+fn linear_forward_and_backward_match_cpu() {
+    let e = engine();
+    let mut r = rng(1);
+    for &(rows, inp, out) in SHAPES {
+        let (x32, x) = rand_vec(&mut r, rows * inp);
+        let (w32, w) = rand_vec(&mut r, out * inp);
+        let (b32, b) = rand_vec(&mut r, out);
+        let (dy32, dy) = rand_vec(&mut r, rows * out);
+        // Parameters live in one flat buffer, as in the head: [pad | W | b].
+        let pad = 3;
+        let mut flat = vec![0.5f32; pad];
+        flat.extend(&w32);
+        flat.extend(&b32);
+        let params = e.upload(&flat).unwrap();
+        let wv = linear::WeightView {
+            off: pad,
+            out,
+            inp,
+            ld: inp,
+        };
+        let b_off = pad + out * inp;
+        let xt = Tensor::from_host(e, &x32, rows, inp).unwrap();
+        let dyt = Tensor::from_host(e, &dy32, rows, out).unwrap();
+        let y = Tensor::empty(e, rows, out).unwrap();
+        let dx = Tensor::empty(e, rows, inp).unwrap();
+        // Gradient buffer pre-filled with 1s: backward_weight accumulates.
+        let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
+        let mut c = e.commands("test");
+        linear::forward(
+            &mut c,
+            &View::rows(&xt.buf_arc(), 0, inp),
+            rows,
+            &params,
+            wv,
+            b_off,
+            &View::rows(&y.buf_arc(), 0, out),
+        )
+        .unwrap();
+        linear::backward_input(
+            &mut c,
+            &View::rows(&dyt.buf_arc(), 0, out),
+            rows,
+            &params,
+            wv,
+            &View::rows(&dx.buf_arc(), 0, inp),
+            false,
+        )
+        .unwrap();
+        linear::backward_weight(
+            &mut c,
+            &View::rows(&dyt.buf_arc(), 0, out),
+            &View::rows(&xt.buf_arc(), 0, inp),
+            rows,
+            &grads,
+            wv,
+            Some(b_off),
+        )
+        .unwrap();
+        c.submit().unwrap();
+        let shape = format!("rows {rows} in {inp} out {out}");
+        assert_close(
+            &format!("forward {shape}"),
+            &y.to_host(e).unwrap(),
+            &linear::cpu::forward(&x, &w, &b, rows, inp, out),
+            1e-5,
+        );
+        assert_close(
+            &format!("dx {shape}"),
+            &dx.to_host(e).unwrap(),
+            &linear::cpu::backward_input(&dy, &w, rows, inp, out),
+            1e-5,
+        );
+        let (dw, db) = linear::cpu::backward_weight(&dy, &x, rows, inp, out);
+        let g = e.read_f32(&grads, 0, flat.len()).unwrap();
+        assert!(
+            g[..pad].iter().all(|&v| v == 1.0),
+            "padding before W was touched"
+        );
+        let dw1: Vec<f64> = dw.iter().map(|v| v + 1.0).collect();
+        let db1: Vec<f64> = db.iter().map(|v| v + 1.0).collect();
+        assert_close(&format!("dw {shape}"), &g[pad..b_off], &dw1, 1e-5);
+        assert_close(&format!("db {shape}"), &g[b_off..], &db1, 1e-5);
+    }
+}
+
+#[test]
+fn leaky_relu_and_adds_match_cpu() {
+    let e = engine();
+    let mut r = rng(2);
+    for len in [1usize, 7, 256, 1000, 70_001] {
+        let (mut x32, _) = rand_vec(&mut r, len);
+        x32[0] = 0.0; // x = 0 takes the slope branch, as in PyTorch
+        let x = to_f64(&x32);
+        let (dy32, dy) = rand_vec(&mut r, len);
+        let xt = Tensor::from_host(e, &x32, len, 1).unwrap();
+        let dyt = Tensor::from_host(e, &dy32, len, 1).unwrap();
+        let y = Tensor::empty(e, len, 1).unwrap();
+        let dx = Tensor::from_host(e, &vec![2.0; len], len, 1).unwrap();
+        let sum = Tensor::empty(e, len, 1).unwrap();
+        let slope = 0.01f32;
+        let mut c = e.commands("test");
+        activation::leaky_relu(&mut c, len, slope, &xt.binding(), &y.binding()).unwrap();
+        activation::leaky_relu_backward(
+            &mut c,
+            len,
+            slope,
+            &xt.binding(),
+            &dyt.binding(),
+            &dx.binding(),
+            true,
+        )
+        .unwrap();
+        activation::add(&mut c, len, &xt.binding(), &dyt.binding(), &sum.binding()).unwrap();
+        c.submit().unwrap();
+        let s = slope as f64;
+        assert_close(
+            "leaky_relu",
+            &y.to_host(e).unwrap(),
+            &activation::cpu::leaky_relu(&x, s),
+            1e-7,
+        );
+        let want: Vec<f64> = activation::cpu::leaky_relu_backward(&x, &dy, s)
+            .iter()
+            .map(|v| v + 2.0)
+            .collect();
+        assert_close("leaky_relu_backward", &dx.to_host(e).unwrap(), &want, 1e-7);
+        let want: Vec<f64> = x.iter().zip(&dy).map(|(a, b)| a + b).collect();
+        assert_close("add", &sum.to_host(e).unwrap(), &want, 1e-7);
+        if len == 1 {
+            assert_eq!(dx.to_host(e).unwrap()[0], 2.0 + slope * dy32[0]);
+        }
+    }
+}
+
+fn layouts() -> Vec<BatchLayout> {
+    vec![
+        BatchLayout::new(&[0, 2], 2).unwrap(),
+        BatchLayout::new(&[0, 3, 5, 9, 17], 17).unwrap(),
+        BatchLayout::uniform(5, 8).unwrap(),
+    ]
+}
+
+#[test]
+fn pair_gather_and_scatter_match_cpu() {
+    let e = engine();
+    let mut r = rng(3);
+    for layout in layouts() {
+        for mode in [PairMode::RelativeT, PairMode::PairT, PairMode::Anchor] {
+            let d = 5;
+            let cams = layout.num_cameras();
+            let ix = PairIndex::new(e, &layout, mode).unwrap();
+            let rows = pair_gather::cpu::row_cameras(&layout, mode);
+            assert_eq!(ix.rows, rows.len());
+            let (f32s, f) = rand_vec(&mut r, cams * d);
+            let (dx32, dx) = rand_vec(&mut r, rows.len() * 2 * d);
+            let ft = Tensor::from_host(e, &f32s, cams, d).unwrap();
+            let dxt = Tensor::from_host(e, &dx32, rows.len(), 2 * d).unwrap();
+            let out = Tensor::empty(e, rows.len(), 2 * d).unwrap();
+            let df = Tensor::empty(e, cams, d).unwrap();
+            let mut c = e.commands("test");
+            pair_gather::gather(&mut c, &ix, &ft.binding(), d, &out.binding()).unwrap();
+            pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &df.binding()).unwrap();
+            c.submit().unwrap();
+            let what = format!("{mode:?} {:?}", layout.offsets());
+            // A gather is exact.
+            assert_close(
+                &format!("gather {what}"),
+                &out.to_host(e).unwrap(),
+                &pair_gather::cpu::gather(&rows, &f, d),
+                0.0,
+            );
+            assert_close(
+                &format!("scatter {what}"),
+                &df.to_host(e).unwrap(),
+                &pair_gather::cpu::gather_backward(&rows, &dx, d, cams),
+                1e-6,
+            );
+
+            // Factorised: ab = [A | B] per camera, out = A[a] + B[b] + bias.
+            let h = 3;
+            let (ab32, ab) = rand_vec(&mut r, cams * 2 * h);
+            let (bias32, bias) = rand_vec(&mut r, h + 2);
+            let (de32, de) = rand_vec(&mut r, rows.len() * h);
+            let abt = Tensor::from_host(e, &ab32, cams, 2 * h).unwrap();
+            let biast = Tensor::from_host(e, &bias32, h + 2, 1).unwrap();
+            let det = Tensor::from_host(e, &de32, rows.len(), h).unwrap();
+            let emb = Tensor::empty(e, rows.len(), h).unwrap();
+            let dab = Tensor::empty(e, cams, 2 * h).unwrap();
+            let mut c = e.commands("test");
+            pair_gather::gather_add(
+                &mut c,
+                &ix,
+                &abt.binding(),
+                h,
+                &biast.binding(),
+                2,
+                &emb.binding(),
+            )
+            .unwrap();
+            pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding())
+                .unwrap();
+            c.submit().unwrap();
+            let mut want = vec![0.0; rows.len() * h];
+            let mut want_dab = vec![0.0; cams * 2 * h];
+            for (k, &(a, b)) in rows.iter().enumerate() {
+                for j in 0..h {
+                    want[k * h + j] = ab[a * 2 * h + j] + ab[b * 2 * h + h + j] + bias[2 + j];
+                    want_dab[a * 2 * h + j] += de[k * h + j];
+                    want_dab[b * 2 * h + h + j] += de[k * h + j];
+                }
+            }
+            assert_close(
+                &format!("gather_add {what}"),
+                &emb.to_host(e).unwrap(),
+                &want,
+                1e-6,
+            );
+            assert_close(
+                &format!("gather_add_backward {what}"),
+                &dab.to_host(e).unwrap(),
+                &want_dab,
+                1e-6,
+            );
+        }
+    }
+}
+
+#[test]
+fn l1_loss_matches_cpu() {
+    let e = engine();
+    let mut r = rng(4);
+    for layout in layouts() {
+        for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
+            for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
+                let ix = PairIndex::new(e, &layout, repr.into()).unwrap();
+                let rows = ix.rows;
+                let (p32, _) = rand_vec(&mut r, rows * 3);
+                let (mut t32, _) = rand_vec(&mut r, rows * 3);
+                let z = if repr == tgraph::Repr::PairT {
+                    1.0f32
+                } else {
+                    0.0
+                };
+                // Some exact ties: sign(0) = 0 must give a zero gradient.
+                t32[0] = p32[0];
+                t32[2] = p32[2] + z;
+                let mask32: Vec<f32> = (0..rows)
+                    .map(|k| if k % 4 == 3 { 0.0 } else { 1.0 })
+                    .collect();
+                let scale = l1_loss::tgraph_scales(&layout, repr, red);
+                let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
+                let pt = Tensor::from_host(e, &p32, rows, 3).unwrap();
+                let tt = Tensor::from_host(e, &t32, rows, 3).unwrap();
+                let mt = Tensor::from_host(e, &mask32, rows, 1).unwrap();
+                let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
+                let grad = Tensor::empty(e, rows, 3).unwrap();
+                let partial = Tensor::empty(e, scale.len(), 1).unwrap();
+                let loss = Tensor::empty(e, 1, 1).unwrap();
+                let lr = l1_loss::LossRows {
+                    offs: &ix.offsets_binding(),
+                    row_base: layout.num_sequences() + 1,
+                    sequences: layout.num_sequences(),
+                    rows,
+                    scale: &st.binding(),
+                };
+                let li = l1_loss::LossInputs {
+                    pred: &pt.binding(),
+                    target: &tt.binding(),
+                    mask: &mt.binding(),
+                    z_offset: z,
+                };
+                let mut c = e.commands("test");
+                l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
+                l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding())
+                    .unwrap();
+                c.submit().unwrap();
+                let scale_f: Vec<f64> = scale32.iter().map(|&v| v as f64).collect();
+                let (want_loss, want_grad) = l1_loss::cpu::loss_and_grad(
+                    &to_f64(&p32),
+                    &to_f64(&t32),
+                    &to_f64(&mask32),
+                    &ix.row_offsets,
+                    &scale_f,
+                    z as f64,
+                );
+                let what = format!("{repr} {red} {:?}", layout.offsets());
+                assert_close(
+                    &format!("loss {what}"),
+                    &loss.to_host(e).unwrap(),
+                    &[want_loss],
+                    1e-6,
+                );
+                let g = grad.to_host(e).unwrap();
+                let want_grad: Vec<f64> = want_grad.iter().map(|v| 0.5 * v).collect();
+                assert_close(&format!("grad {what}"), &g, &want_grad, 1e-6);
+                assert_eq!(g[0], 0.0, "sign(0) must be 0");
+                assert_eq!(g[2], 0.0, "sign(0) must be 0 after the + e3 offset");
+            }
+        }
+    }
+}
+
+#[test]
+fn adamw_matches_the_f32_mirror_and_the_formula() {
+    let e = engine();
+    let mut r = rng(5);
+    let len = 1000;
+    let cfg = adamw::AdamWConfig {
+        lr: 1e-2,
+        weight_decay: 0.1,
+        ..Default::default()
+    };
+    let (th32, th) = rand_vec(&mut r, len);
+    let theta = Tensor::from_host(e, &th32, len, 1).unwrap();
+    let m = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
+    let v = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
+    let (mut cth, mut cm, mut cv) = (th32.clone(), vec![0.0f32; len], vec![0.0f32; len]);
+    let (mut dth, mut dm, mut dv) = (th.clone(), vec![0.0f64; len], vec![0.0f64; len]);
+    for t in 1..=5u64 {
+        let (g32, g) = rand_vec(&mut r, len);
+        let gt = Tensor::from_host(e, &g32, len, 1).unwrap();
+        let mut c = e.commands("test");
+        adamw::step(
+            &mut c,
+            &cfg,
+            t,
+            len,
+            &theta.binding(),
+            &gt.binding(),
+            &m.binding(),
+            &v.binding(),
+        )
+        .unwrap();
+        c.submit().unwrap();
+        adamw::cpu::step_f32(&cfg, t, &mut cth, &g32, &mut cm, &mut cv);
+        adamw::cpu::step_f64(&cfg, t, &mut dth, &g, &mut dm, &mut dv);
+    }
+    let got = theta.to_host(e).unwrap();
+    assert_close("adamw vs f32 mirror", &got, &to_f64(&cth), 1e-6);
+    assert_close("adamw vs f64 formula", &got, &dth, 1e-5);
+    assert_close("exp_avg_sq", &v.to_host(e).unwrap(), &dv, 1e-5);
+}
