@@ -1,0 +1,184 @@
+"""Times one T-Graph training step in PyTorch on the CPU (the baseline of tgraph's README ratio).
+
+The step is what tgraph runs: forward of the head on every pair row of a batch, the L1 loss
+(``mean`` reduction, SPEC §4), backward including the gradient with respect to the features
+(they require grad, as when the head sits on a backbone), and one ``torch.optim.AdamW`` step
+on all parameters. fp32, official sizes D = 2096, H1 = 1024, H2 = 512, uniform n.
+
+Two forward paths:
+
+* naive: pair rows ``x = [F[a] ; F[b]]`` built with ``index_select`` + ``cat``, then the MLP;
+* factorised (SPEC §3): with ``embed_feature.weight = [W_a | W_b]``, ``A = F W_a^T`` and
+  ``Bm = F W_b^T`` once per camera, pair row ``e = A[a] + Bm[b] + bias``, then the rest of
+  the MLP (autograd turns the gathers into scatter-adds).
+
+pair-t has two rows per pair (both orientations, ``+ e3``), relative-t one.
+
+FLOP count of one step (every matmul of the forward, of dX and of dW, 2·M·N·K each, so
+3 × the forward matmuls; elementwise work, gathers, the loss and AdamW are not counted).
+With C = B·n cameras, P = n(n-1)/2, R = B·P (relative-t) or 2·B·P (pair-t) rows:
+
+    rest       = 6 · R · (H1·H1 + H1·H2 + 2·H2·H2 + H2·3)
+    naive      = 6 · R · (2D)·H1 + rest
+    factorised = 6 · 2 · C · D·H1 + rest          (the two per-camera projections)
+
+Efficiency = FLOP / time / sgemm peak, the peak measured in the same run as the best of a few
+2048×2048×2048 fp32 matmuls on the same threads.
+
+Usage::
+
+    python benches/pytorch_step.py [--threads 2] [--json OUT.json] [--quick]
+
+``--quick`` runs only (B, n) = (22, 8) pair-t, both paths, with fewer repetitions.
+Requirements: a CPU build of PyTorch >= 2.0 with the ``safetensors`` and ``numpy`` packages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from typing import Dict, List
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "scripts"))
+
+from tgraph_reference import TGraphHead, row_indices, row_weights  # noqa: E402
+
+D, H1, H2 = 2096, 1024, 512
+SHAPES = [(22, 8), (22, 4), (8, 8)]
+
+
+def step_flop(repr_: str, b: int, n: int, factorized: bool, d: int = D, h1: int = H1, h2: int = H2) -> int:
+    """Matmul FLOP of one step (forward + dX + dW), as in the module docstring."""
+    pairs = b * n * (n - 1) // 2
+    rows = pairs * (2 if repr_ == "pair-t" else 1)
+    rest = 6 * rows * (h1 * h1 + h1 * h2 + 2 * h2 * h2 + h2 * 3)
+    first = 6 * 2 * (b * n) * d * h1 if factorized else 6 * rows * (2 * d) * h1
+    return first + rest
+
+
+def sgemm_peak(size: int, repeats: int) -> float:
+    """Best GFLOP/s of size×size×size fp32 matmuls."""
+    x = torch.randn(size, size)
+    y = torch.randn(size, size)
+    torch.mm(x, y)  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(x, y)
+        best = min(best, time.perf_counter() - t0)
+    return 2.0 * size ** 3 / best / 1e9
+
+
+def make_optimizer(params, impl: str) -> torch.optim.AdamW:
+    kwargs = {}
+    if impl == "foreach":
+        kwargs["foreach"] = True
+    elif impl == "fused":
+        kwargs["fused"] = True
+    elif impl == "loop":
+        kwargs["foreach"] = False
+    return torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01, **kwargs)
+
+
+def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: int,
+              adamw: str) -> Dict[str, object]:
+    torch.manual_seed(0)
+    head = TGraphHead(D, H1, H2)
+    offsets = [s * n for s in range(b + 1)]
+    ia, ib = row_indices(offsets, repr_)
+    rows = ia.numel()
+    features = torch.randn(b * n, D).requires_grad_(True)
+    targets = torch.rand(rows, 3) * 2 - 1
+    mask = torch.ones(rows)
+    weights = (row_weights(offsets, repr_, "mean") * mask).unsqueeze(1)  # k_s / (3 r_s B) per row
+    e3 = torch.tensor([0.0, 0.0, 1.0]) if repr_ == "pair-t" else None
+    opt = make_optimizer(head.parameters(), adamw)
+    emb = head.embed_feature
+
+    def step() -> float:
+        opt.zero_grad(set_to_none=True)
+        features.grad = None
+        if factorized:
+            proj_a = features @ emb.weight[:, :D].t()
+            proj_b = features @ emb.weight[:, D:].t()
+            e = proj_a.index_select(0, ia) + proj_b.index_select(0, ib) + emb.bias
+            pred = head.forward_from_embedding(e)
+        else:
+            x = torch.cat([features.index_select(0, ia), features.index_select(0, ib)], dim=1)
+            pred = head(x)
+        if e3 is not None:
+            pred = pred + e3
+        loss = ((pred - targets).abs() * weights).sum()
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    losses = [step() for _ in range(warmup)]
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        losses.append(step())
+        times.append(time.perf_counter() - t0)
+    ms = statistics.median(times) * 1e3
+    flop = step_flop(repr_, b, n, factorized)
+    return {"repr": repr_, "B": b, "n": n, "factorized": factorized, "ms": ms,
+            "gflops": flop / (ms * 1e-3) / 1e9, "rows": rows, "gflop_per_step": flop / 1e9,
+            "ms_min": min(times) * 1e3, "losses": losses}
+
+
+def main(argv: List[str] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (2)")
+    parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--quick", action="store_true", help="only (22, 8) pair-t, both paths, fewer repetitions")
+    parser.add_argument("--warmup", type=int, help="warm-up steps (3)")
+    parser.add_argument("--iters", type=int, help="timed steps (15; 5 with --quick)")
+    parser.add_argument("--adamw", choices=("default", "loop", "foreach", "fused"), default="default",
+                        help="torch AdamW implementation (default: what torch picks on the CPU)")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    warmup = args.warmup if args.warmup is not None else 3
+    iters = args.iters if args.iters is not None else (5 if args.quick else 15)
+    if warmup < 1 or iters < 1:
+        parser.error("--warmup and --iters must be at least 1")
+
+    peak = sgemm_peak(2048, 3 if args.quick else 5)
+    print(f"torch {torch.__version__}, {args.threads} threads, sgemm peak {peak:.1f} GFLOP/s "
+          f"(2048^3 fp32), AdamW {args.adamw}; warm-up {warmup}, median of {iters}")
+    configs = ([("pair-t", 22, 8)] if args.quick
+               else [(r, b, n) for r in ("pair-t", "relative-t") for b, n in SHAPES])
+    results = []
+    print(f"{'repr':10} {'B':>3} {'n':>2} {'path':10} {'rows':>5} {'GFLOP':>7} {'ms':>9} {'GFLOP/s':>8} {'eff':>6}")
+    for repr_, b, n in configs:
+        pair = []
+        for factorized in (False, True):
+            r = bench_one(repr_, b, n, factorized, warmup, iters, args.adamw)
+            r["efficiency"] = r["gflops"] / peak
+            pair.append(r.pop("losses"))
+            results.append(r)
+            print(f"{repr_:10} {b:3} {n:2} {'factorised' if factorized else 'naive':10} {r['rows']:5} "
+                  f"{r['gflop_per_step']:7.2f} {r['ms']:9.2f} {r['gflops']:8.1f} {r['efficiency']:6.1%}")
+        # Same seed, same batch: both paths must train identically (up to float32 rounding).
+        gap = max(abs(x - y) / abs(y) for x, y in zip(*pair))
+        if gap > 1e-4:
+            print(f"error: naive and factorised losses differ by {gap:.2e} relative", file=sys.stderr)
+            return 1
+    report = {"torch": torch.__version__, "threads": args.threads, "sgemm_peak_gflops": peak,
+              "adamw": args.adamw, "warmup": warmup, "iters": iters, "steps": results}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+            f.write("\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
