@@ -23,7 +23,7 @@ With C = B·n cameras, P = n(n-1)/2, R = B·P (relative-t) or 2·B·P (pair-t) r
     factorised = 6 · 2 · C · D·H1 + rest          (the two per-camera projections)
 
 Efficiency = FLOP / time / sgemm peak, the peak measured in the same run as the best of a few
-2048×2048×2048 fp32 matmuls on the same threads.
+2048×2048×2048 fp32 matmuls on the same threads (before and after the steps, the better kept).
 
 Usage::
 
@@ -149,28 +149,38 @@ def main(argv: List[str] = None) -> int:
     if warmup < 1 or iters < 1:
         parser.error("--warmup and --iters must be at least 1")
 
-    peak = sgemm_peak(2048, 3 if args.quick else 5)
-    print(f"torch {torch.__version__}, {args.threads} threads, sgemm peak {peak:.1f} GFLOP/s "
+    peak_reps = 3 if args.quick else 5
+    peak_before = sgemm_peak(2048, peak_reps)
+    print(f"torch {torch.__version__}, {args.threads} threads, sgemm {peak_before:.1f} GFLOP/s "
           f"(2048^3 fp32), AdamW {args.adamw}; warm-up {warmup}, median of {iters}")
     configs = ([("pair-t", 22, 8)] if args.quick
                else [(r, b, n) for r in ("pair-t", "relative-t") for b, n in SHAPES])
     results = []
-    print(f"{'repr':10} {'B':>3} {'n':>2} {'path':10} {'rows':>5} {'GFLOP':>7} {'ms':>9} {'GFLOP/s':>8} {'eff':>6}")
+    print(f"{'repr':10} {'B':>3} {'n':>2} {'path':10} {'rows':>5} {'GFLOP':>7} {'ms':>9} {'GFLOP/s':>8}")
     for repr_, b, n in configs:
         pair = []
         for factorized in (False, True):
             r = bench_one(repr_, b, n, factorized, warmup, iters, args.adamw)
-            r["efficiency"] = r["gflops"] / peak
             pair.append(r.pop("losses"))
             results.append(r)
             print(f"{repr_:10} {b:3} {n:2} {'factorised' if factorized else 'naive':10} {r['rows']:5} "
-                  f"{r['gflop_per_step']:7.2f} {r['ms']:9.2f} {r['gflops']:8.1f} {r['efficiency']:6.1%}")
+                  f"{r['gflop_per_step']:7.2f} {r['ms']:9.2f} {r['gflops']:8.1f}")
         # Same seed, same batch: both paths must train identically (up to float32 rounding).
         gap = max(abs(x - y) / abs(y) for x, y in zip(*pair))
         if gap > 1e-4:
             print(f"error: naive and factorised losses differ by {gap:.2e} relative", file=sys.stderr)
             return 1
+    # The peak is measured before and after the steps and the better one kept, so that a
+    # moment of contention on a shared machine does not deflate it.
+    peak_after = sgemm_peak(2048, peak_reps)
+    peak = max(peak_before, peak_after)
+    print(f"sgemm peak {peak:.1f} GFLOP/s (before {peak_before:.1f}, after {peak_after:.1f}); efficiency:")
+    for r in results:
+        r["efficiency"] = r["gflops"] / peak
+        print(f"  {r['repr']:10} {r['B']:3} {r['n']:2} {'factorised' if r['factorized'] else 'naive':10} "
+              f"{r['efficiency']:6.1%}")
     report = {"torch": torch.__version__, "threads": args.threads, "sgemm_peak_gflops": peak,
+              "sgemm_samples_gflops": [peak_before, peak_after],
               "adamw": args.adamw, "warmup": warmup, "iters": iters, "steps": results}
     if args.json:
         with open(args.json, "w") as f:
