@@ -6,11 +6,13 @@ use std::fmt;
 use std::str::FromStr;
 
 /// Which pairwise translation the head regresses (SPEC §2–§3).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Repr {
     /// Two rows per pair: the optical-axes meeting point in camera i's and j's frames.
+    #[serde(rename = "pair-t")]
     PairT,
     /// One row per pair: t_ij with x_cj = R_ij x_ci + t_ij.
+    #[serde(rename = "relative-t")]
     RelativeT,
 }
 
@@ -76,10 +78,7 @@ impl BatchLayout {
             )));
         }
         if offsets[0] != 0 {
-            return Err(Error::InvalidInput(format!(
-                "offsets must start at 0, got {}",
-                offsets[0]
-            )));
+            return Err(Error::InvalidInput(format!("offsets must start at 0, got {}", offsets[0])));
         }
         for (s, w) in offsets.windows(2).enumerate() {
             if w[1] <= w[0] {
@@ -104,9 +103,7 @@ impl BatchLayout {
                 "offsets end at {last} but there are {num_cameras} camera rows"
             )));
         }
-        Ok(BatchLayout {
-            offsets: offsets.to_vec(),
-        })
+        Ok(BatchLayout { offsets: offsets.to_vec() })
     }
 
     /// Same as [`BatchLayout::new`] for offsets stored as i64 (the safetensors layout).
@@ -114,9 +111,7 @@ impl BatchLayout {
         let mut v = Vec::with_capacity(offsets.len());
         for (k, &o) in offsets.iter().enumerate() {
             if o < 0 {
-                return Err(Error::InvalidInput(format!(
-                    "offsets[{k}] = {o} is negative"
-                )));
+                return Err(Error::InvalidInput(format!("offsets[{k}] = {o} is negative")));
             }
             v.push(o as usize);
         }
@@ -148,9 +143,7 @@ impl BatchLayout {
     }
     /// Total unordered pairs Σ C(n_s, 2).
     pub fn num_pairs(&self) -> usize {
-        (0..self.num_sequences())
-            .map(|s| num_pairs(self.n(s)))
-            .sum()
+        (0..self.num_sequences()).map(|s| num_pairs(self.n(s))).sum()
     }
     /// Total loss rows R for a representation.
     pub fn num_rows(&self, repr: Repr) -> usize {
@@ -210,10 +203,7 @@ mod tests {
         let l = BatchLayout::new(&[0, 3, 5], 5).unwrap();
         assert_eq!(l.num_pairs(), 4);
         assert_eq!(l.row_offsets(Repr::PairT), vec![0, 6, 8]);
-        assert_eq!(
-            l.row_cameras(Repr::PairT)[..4],
-            [(0, 1), (1, 0), (0, 2), (2, 0)]
-        );
+        assert_eq!(l.row_cameras(Repr::PairT)[..4], [(0, 1), (1, 0), (0, 2), (2, 0)]);
         assert_eq!(l.row_cameras(Repr::RelativeT)[3], (3, 4));
     }
 }

@@ -9,10 +9,7 @@ pub enum Error {
     #[error("no GPU adapter found. {hint}")]
     NoAdapter { hint: String },
     #[error("no adapter matches {requested:?}; available: {}", available.join(", "))]
-    AdapterNotFound {
-        requested: String,
-        available: Vec<String>,
-    },
+    AdapterNotFound { requested: String, available: Vec<String> },
     #[error("could not create a device on {adapter}: {msg}")]
     RequestDevice { adapter: String, msg: String },
     #[error("wgpu validation error in {op}: {msg}")]
@@ -24,51 +21,28 @@ pub enum Error {
     #[error("GPU readback failed: {0}")]
     Readback(String),
     #[error("{what} needs {bytes} bytes in one binding but the adapter allows {limit}")]
-    TooLarge {
-        what: String,
-        bytes: u64,
-        limit: u64,
-    },
+    TooLarge { what: String, bytes: u64, limit: u64 },
 
     // ---- input --------------------------------------------------------------------------
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("shape mismatch for {what}: expected {expected}, got {got}")]
-    Shape {
-        what: String,
-        expected: String,
-        got: String,
-    },
+    Shape { what: String, expected: String, got: String },
     #[error("{what}: non-finite value {value} at index {index}")]
-    NonFinite {
-        what: String,
-        index: usize,
-        value: f64,
-    },
+    NonFinite { what: String, index: usize, value: f64 },
     #[error("non-finite values first produced by {op} (output {tensor}) during {phase}")]
-    Anomaly {
-        op: String,
-        tensor: String,
-        phase: String,
-    },
+    Anomaly { op: String, tensor: String, phase: String },
 
     // ---- files --------------------------------------------------------------------------
+    // The cause is in the message (not also a `source()`), so `{:#}` does not repeat it.
     #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{}: {msg}", path.display())]
     Safetensors { path: PathBuf, msg: String },
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error("{}:{line}: {msg}", path.display())]
-    Parse {
-        path: PathBuf,
-        line: usize,
-        msg: String,
-    },
+    Parse { path: PathBuf, line: usize, msg: String },
     #[error("metadata key {key:?}: {msg}")]
     Metadata { key: String, msg: String },
 
@@ -76,27 +50,16 @@ pub enum Error {
     #[error("geometry: {0}")]
     Geometry(String),
     #[error("rotation of camera {index} is not orthonormal (|RᵀR − I| = {deviation:.2e}, tolerance {tolerance:.0e})")]
-    NotOrthonormal {
-        index: usize,
-        deviation: f64,
-        tolerance: f64,
-    },
+    NotOrthonormal { index: usize, deviation: f64, tolerance: f64 },
     #[error("sequence {sequence}: all cameras coincide (max target norm {max_norm:.3e} < 1e-12); targets cannot be normalised")]
     CoincidentCameras { sequence: usize, max_norm: f64 },
 }
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io {
-            path: path.into(),
-            source,
-        }
+        Error::Io { path: path.into(), source }
     }
     pub fn shape(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> Self {
-        Error::Shape {
-            what: what.into(),
-            expected: expected.to_string(),
-            got: got.to_string(),
-        }
+        Error::Shape { what: what.into(), expected: expected.to_string(), got: got.to_string() }
     }
 }

@@ -4,11 +4,7 @@ use clap::{Parser, Subcommand};
 mod cli;
 
 #[derive(Parser)]
-#[command(
-    name = "tgraph",
-    version,
-    about = "Train and check the T-Graph head on any wgpu adapter"
-)]
+#[command(name = "tgraph", version, about = "Train and check the T-Graph head on any wgpu adapter")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -16,21 +16,18 @@ impl Tensor {
     /// An uninitialised `rows × cols` tensor from the engine's pool.
     pub fn empty(engine: &Engine, rows: usize, cols: usize) -> Result<Tensor> {
         let bytes = (rows * cols * 4) as u64;
-        Ok(Tensor {
-            buf: engine.storage(bytes)?,
-            rows,
-            cols,
-        })
+        Ok(Tensor { buf: engine.storage(bytes)?, rows, cols })
+    }
+
+    /// Wraps a pooled buffer holding `rows × cols` elements.
+    pub fn from_pooled(buf: Arc<GpuBuffer>, rows: usize, cols: usize) -> Tensor {
+        Tensor { buf, rows, cols }
     }
 
     /// Uploads a host matrix, checking its length.
     pub fn from_host(engine: &Engine, data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
         if data.len() != rows * cols {
-            return Err(Error::shape(
-                "tensor data",
-                format!("{rows}×{cols} = {}", rows * cols),
-                data.len(),
-            ));
+            return Err(Error::shape("tensor data", format!("{rows}×{cols} = {}", rows * cols), data.len()));
         }
         let t = Tensor::empty(engine, rows, cols)?;
         engine.write(&t.buf, 0, data)?;
@@ -41,24 +38,14 @@ impl Tensor {
     pub fn from_buffer(buffer: &wgpu::Buffer, rows: usize, cols: usize) -> Result<Tensor> {
         let need = (rows * cols * 4) as u64;
         if buffer.size() < need {
-            return Err(Error::shape(
-                "buffer bytes",
-                format!("≥ {need}"),
-                buffer.size(),
-            ));
+            return Err(Error::shape("buffer bytes", format!("≥ {need}"), buffer.size()));
         }
         if !buffer.usage().contains(wgpu::BufferUsages::STORAGE) {
-            return Err(Error::InvalidInput(
-                "the buffer needs wgpu::BufferUsages::STORAGE".into(),
-            ));
+            return Err(Error::InvalidInput("the buffer needs wgpu::BufferUsages::STORAGE".into()));
         }
         let mut g = GpuBuffer::external(buffer.clone());
         g.set_size(need);
-        Ok(Tensor {
-            buf: Arc::new(g),
-            rows,
-            cols,
-        })
+        Ok(Tensor { buf: Arc::new(g), rows, cols })
     }
 
     pub fn len(&self) -> usize {
@@ -72,11 +59,7 @@ impl Tensor {
     }
     /// The whole tensor as a binding.
     pub fn binding(&self) -> Binding {
-        Binding {
-            buf: self.buf.clone(),
-            offset: 0,
-            size: self.bytes().max(4),
-        }
+        Binding { buf: self.buf.clone(), offset: 0, size: self.bytes().max(4) }
     }
     /// The pooled buffer, for building views.
     pub fn buf_arc(&self) -> std::sync::Arc<GpuBuffer> {

@@ -12,17 +12,10 @@ fn every_shader_validates_with_naga() {
     for fam in SHADERS {
         let module = naga::front::wgsl::parse_str(fam.source)
             .unwrap_or_else(|e| panic!("{}.wgsl: {}", fam.name, e.emit_to_string(fam.source)));
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::all(),
-        )
-        .validate(&module)
-        .unwrap_or_else(|e| panic!("{}.wgsl: {e:?}", fam.name));
-        assert!(
-            !module.entry_points.is_empty(),
-            "{} has no entry point",
-            fam.name
-        );
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}.wgsl: {e:?}", fam.name));
+        assert!(!module.entry_points.is_empty(), "{} has no entry point", fam.name);
         for ep in &module.entry_points {
             // Every entry point must compile into a pipeline on the test adapter.
             let name: &'static str = Box::leak(ep.name.clone().into_boxed_str());
@@ -33,15 +26,8 @@ fn every_shader_validates_with_naga() {
     }
 }
 
-const SHAPES: &[(usize, usize, usize)] = &[
-    (1, 1, 1),
-    (3, 5, 17),
-    (17, 129, 5),
-    (129, 3, 33),
-    (5, 17, 3),
-    (64, 64, 64),
-    (33, 4, 8),
-];
+const SHAPES: &[(usize, usize, usize)] =
+    &[(1, 1, 1), (3, 5, 17), (17, 129, 5), (129, 3, 33), (5, 17, 3), (64, 64, 64), (33, 4, 8)];
 
 #[test]
 fn linear_forward_and_backward_match_cpu() {
@@ -58,12 +44,7 @@ fn linear_forward_and_backward_match_cpu() {
         flat.extend(&w32);
         flat.extend(&b32);
         let params = e.upload(&flat).unwrap();
-        let wv = linear::WeightView {
-            off: pad,
-            out,
-            inp,
-            ld: inp,
-        };
+        let wv = linear::WeightView { off: pad, out, inp, ld: inp };
         let b_off = pad + out * inp;
         let xt = Tensor::from_host(e, &x32, rows, inp).unwrap();
         let dyt = Tensor::from_host(e, &dy32, rows, out).unwrap();
@@ -118,10 +99,7 @@ fn linear_forward_and_backward_match_cpu() {
         );
         let (dw, db) = linear::cpu::backward_weight(&dy, &x, rows, inp, out);
         let g = e.read_f32(&grads, 0, flat.len()).unwrap();
-        assert!(
-            g[..pad].iter().all(|&v| v == 1.0),
-            "padding before W was touched"
-        );
+        assert!(g[..pad].iter().all(|&v| v == 1.0), "padding before W was touched");
         let dw1: Vec<f64> = dw.iter().map(|v| v + 1.0).collect();
         let db1: Vec<f64> = db.iter().map(|v| v + 1.0).collect();
         assert_close(&format!("dw {shape}"), &g[pad..b_off], &dw1, 1e-5);
@@ -159,16 +137,9 @@ fn leaky_relu_and_adds_match_cpu() {
         activation::add(&mut c, len, &xt.binding(), &dyt.binding(), &sum.binding()).unwrap();
         c.submit().unwrap();
         let s = slope as f64;
-        assert_close(
-            "leaky_relu",
-            &y.to_host(e).unwrap(),
-            &activation::cpu::leaky_relu(&x, s),
-            1e-7,
-        );
-        let want: Vec<f64> = activation::cpu::leaky_relu_backward(&x, &dy, s)
-            .iter()
-            .map(|v| v + 2.0)
-            .collect();
+        assert_close("leaky_relu", &y.to_host(e).unwrap(), &activation::cpu::leaky_relu(&x, s), 1e-7);
+        let want: Vec<f64> =
+            activation::cpu::leaky_relu_backward(&x, &dy, s).iter().map(|v| v + 2.0).collect();
         assert_close("leaky_relu_backward", &dx.to_host(e).unwrap(), &want, 1e-7);
         let want: Vec<f64> = x.iter().zip(&dy).map(|(a, b)| a + b).collect();
         assert_close("add", &sum.to_host(e).unwrap(), &want, 1e-7);
@@ -233,18 +204,9 @@ fn pair_gather_and_scatter_match_cpu() {
             let emb = Tensor::empty(e, rows.len(), h).unwrap();
             let dab = Tensor::empty(e, cams, 2 * h).unwrap();
             let mut c = e.commands("test");
-            pair_gather::gather_add(
-                &mut c,
-                &ix,
-                &abt.binding(),
-                h,
-                &biast.binding(),
-                2,
-                &emb.binding(),
-            )
-            .unwrap();
-            pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding())
+            pair_gather::gather_add(&mut c, &ix, &abt.binding(), h, &biast.binding(), 2, &emb.binding())
                 .unwrap();
+            pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
             c.submit().unwrap();
             let mut want = vec![0.0; rows.len() * h];
             let mut want_dab = vec![0.0; cams * 2 * h];
@@ -255,18 +217,8 @@ fn pair_gather_and_scatter_match_cpu() {
                     want_dab[b * 2 * h + h + j] += de[k * h + j];
                 }
             }
-            assert_close(
-                &format!("gather_add {what}"),
-                &emb.to_host(e).unwrap(),
-                &want,
-                1e-6,
-            );
-            assert_close(
-                &format!("gather_add_backward {what}"),
-                &dab.to_host(e).unwrap(),
-                &want_dab,
-                1e-6,
-            );
+            assert_close(&format!("gather_add {what}"), &emb.to_host(e).unwrap(), &want, 1e-6);
+            assert_close(&format!("gather_add_backward {what}"), &dab.to_host(e).unwrap(), &want_dab, 1e-6);
         }
     }
 }
@@ -282,17 +234,11 @@ fn l1_loss_matches_cpu() {
                 let rows = ix.rows;
                 let (p32, _) = rand_vec(&mut r, rows * 3);
                 let (mut t32, _) = rand_vec(&mut r, rows * 3);
-                let z = if repr == tgraph::Repr::PairT {
-                    1.0f32
-                } else {
-                    0.0
-                };
+                let z = if repr == tgraph::Repr::PairT { 1.0f32 } else { 0.0 };
                 // Some exact ties: sign(0) = 0 must give a zero gradient.
                 t32[0] = p32[0];
                 t32[2] = p32[2] + z;
-                let mask32: Vec<f32> = (0..rows)
-                    .map(|k| if k % 4 == 3 { 0.0 } else { 1.0 })
-                    .collect();
+                let mask32: Vec<f32> = (0..rows).map(|k| if k % 4 == 3 { 0.0 } else { 1.0 }).collect();
                 let scale = l1_loss::tgraph_scales(&layout, repr, red);
                 let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
                 let pt = Tensor::from_host(e, &p32, rows, 3).unwrap();
@@ -317,8 +263,7 @@ fn l1_loss_matches_cpu() {
                 };
                 let mut c = e.commands("test");
                 l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-                l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding())
-                    .unwrap();
+                l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding()).unwrap();
                 c.submit().unwrap();
                 let scale_f: Vec<f64> = scale32.iter().map(|&v| v as f64).collect();
                 let (want_loss, want_grad) = l1_loss::cpu::loss_and_grad(
@@ -330,12 +275,7 @@ fn l1_loss_matches_cpu() {
                     z as f64,
                 );
                 let what = format!("{repr} {red} {:?}", layout.offsets());
-                assert_close(
-                    &format!("loss {what}"),
-                    &loss.to_host(e).unwrap(),
-                    &[want_loss],
-                    1e-6,
-                );
+                assert_close(&format!("loss {what}"), &loss.to_host(e).unwrap(), &[want_loss], 1e-6);
                 let g = grad.to_host(e).unwrap();
                 let want_grad: Vec<f64> = want_grad.iter().map(|v| 0.5 * v).collect();
                 assert_close(&format!("grad {what}"), &g, &want_grad, 1e-6);
@@ -346,38 +286,54 @@ fn l1_loss_matches_cpu() {
     }
 }
 
+fn adamw_buffers(e: &tgraph::Engine, cfg: &adamw::AdamWConfig) -> (Tensor, Tensor) {
+    let state = e.upload(&[0u32, 0u32]).unwrap();
+    let table = adamw::table(cfg, 16);
+    (Tensor::from_pooled(state, 2, 1), Tensor::from_host(e, &table, table.len(), 1).unwrap())
+}
+
+fn run_adamw(
+    e: &tgraph::Engine,
+    cfg: &adamw::AdamWConfig,
+    ts: [&Tensor; 4],
+    g: &Tensor,
+    opt: &(Tensor, Tensor),
+) {
+    let mut c = e.commands("test");
+    let ab =
+        adamw::AdamWBuffers { state: &opt.0.binding(), table: &opt.1.binding(), table_len: opt.1.rows / 2 };
+    adamw::step(
+        &mut c,
+        cfg,
+        ts[0].rows,
+        &ts[0].binding(),
+        &g.binding(),
+        &ts[1].binding(),
+        &ts[2].binding(),
+        &ab,
+    )
+    .unwrap();
+    c.submit().unwrap();
+    let _ = ts[3];
+}
+
 #[test]
 fn adamw_matches_the_f32_mirror_and_the_formula() {
     let e = engine();
     let mut r = rng(5);
     let len = 1000;
-    let cfg = adamw::AdamWConfig {
-        lr: 1e-2,
-        weight_decay: 0.1,
-        ..Default::default()
-    };
+    let cfg = adamw::AdamWConfig { lr: 1e-2, weight_decay: 0.1, ..Default::default() };
     let (th32, th) = rand_vec(&mut r, len);
     let theta = Tensor::from_host(e, &th32, len, 1).unwrap();
     let m = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
     let v = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
+    let opt = adamw_buffers(e, &cfg);
     let (mut cth, mut cm, mut cv) = (th32.clone(), vec![0.0f32; len], vec![0.0f32; len]);
     let (mut dth, mut dm, mut dv) = (th.clone(), vec![0.0f64; len], vec![0.0f64; len]);
     for t in 1..=5u64 {
         let (g32, g) = rand_vec(&mut r, len);
         let gt = Tensor::from_host(e, &g32, len, 1).unwrap();
-        let mut c = e.commands("test");
-        adamw::step(
-            &mut c,
-            &cfg,
-            t,
-            len,
-            &theta.binding(),
-            &gt.binding(),
-            &m.binding(),
-            &v.binding(),
-        )
-        .unwrap();
-        c.submit().unwrap();
+        run_adamw(e, &cfg, [&theta, &m, &v, &gt], &gt, &opt);
         adamw::cpu::step_f32(&cfg, t, &mut cth, &g32, &mut cm, &mut cv);
         adamw::cpu::step_f64(&cfg, t, &mut dth, &g, &mut dm, &mut dv);
     }
@@ -385,4 +341,41 @@ fn adamw_matches_the_f32_mirror_and_the_formula() {
     assert_close("adamw vs f32 mirror", &got, &to_f64(&cth), 1e-6);
     assert_close("adamw vs f64 formula", &got, &dth, 1e-5);
     assert_close("exp_avg_sq", &v.to_host(e).unwrap(), &dv, 1e-5);
+    let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+    assert_eq!(state, vec![5, 0]);
+}
+
+#[test]
+fn adamw_refuses_a_step_with_non_finite_gradients() {
+    let e = engine();
+    let mut r = rng(6);
+    let len = 300;
+    let cfg = adamw::AdamWConfig::default();
+    let (th32, _) = rand_vec(&mut r, len);
+    let theta = Tensor::from_host(e, &th32, len, 1).unwrap();
+    let m = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
+    let v = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
+    let opt = adamw_buffers(e, &cfg);
+    let (g32, _) = rand_vec(&mut r, len);
+    let g = Tensor::from_host(e, &g32, len, 1).unwrap();
+    run_adamw(e, &cfg, [&theta, &m, &v, &g], &g, &opt);
+    let before = (theta.to_host(e).unwrap(), m.to_host(e).unwrap(), v.to_host(e).unwrap());
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut gb = g32.clone();
+        gb[len - 1] = bad;
+        let gbt = Tensor::from_host(e, &gb, len, 1).unwrap();
+        run_adamw(e, &cfg, [&theta, &m, &v, &gbt], &gbt, &opt);
+        let after = (theta.to_host(e).unwrap(), m.to_host(e).unwrap(), v.to_host(e).unwrap());
+        assert_eq!(before, after, "a step with a {bad} gradient changed the state");
+        let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+        assert_eq!(state, vec![1, 1], "refused step must not count, and must be flagged");
+    }
+    // The next good step is step 2, with step-2 bias corrections.
+    run_adamw(e, &cfg, [&theta, &m, &v, &g], &g, &opt);
+    let (mut cth, mut cm, mut cv) = (th32.clone(), vec![0.0f32; len], vec![0.0f32; len]);
+    adamw::cpu::step_f32(&cfg, 1, &mut cth, &g32, &mut cm, &mut cv);
+    adamw::cpu::step_f32(&cfg, 2, &mut cth, &g32, &mut cm, &mut cv);
+    assert_close("theta after refused steps", &theta.to_host(e).unwrap(), &to_f64(&cth), 1e-6);
+    let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+    assert_eq!(state, vec![2, 0]);
 }

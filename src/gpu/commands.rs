@@ -18,11 +18,7 @@ pub struct Binding {
 
 impl Binding {
     pub fn whole(buf: &Arc<GpuBuffer>) -> Self {
-        Binding {
-            buf: buf.clone(),
-            offset: 0,
-            size: buf.size(),
-        }
+        Binding { buf: buf.clone(), offset: 0, size: buf.size() }
     }
 }
 
@@ -99,24 +95,16 @@ impl Engine {
     pub fn storage(&self, bytes: u64) -> Result<Arc<GpuBuffer>> {
         self.buffer(
             bytes,
-            wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
         )
     }
 
     pub(crate) fn buffer(&self, bytes: u64, usage: wgpu::BufferUsages) -> Result<Arc<GpuBuffer>> {
         if usage.contains(wgpu::BufferUsages::STORAGE) && bytes > self.max_binding() {
-            return Err(Error::TooLarge {
-                what: "storage buffer".into(),
-                bytes,
-                limit: self.max_binding(),
-            });
+            return Err(Error::TooLarge { what: "storage buffer".into(), bytes, limit: self.max_binding() });
         }
         let max = self.limits().max_buffer_size;
-        self.scoped("create buffer", || {
-            self.inner.pool.get(self.device(), bytes, usage, max)
-        })?
+        self.scoped("create buffer", || self.inner.pool.get(self.device(), bytes, usage, max))?
     }
 
     /// Uploads `data` into a pooled storage buffer.
@@ -141,21 +129,31 @@ impl Engine {
             )));
         }
         // write_buffer needs a multiple of 4 bytes; every tgraph element is 4 bytes wide.
-        self.scoped("write buffer", || {
-            self.queue().write_buffer(buf.raw(), offset, bytes)
-        })
+        self.scoped("write buffer", || self.queue().write_buffer(buf.raw(), offset, bytes))
     }
 
-    /// Copies a buffer range back to the host (one submission, then a blocking map).
-    pub fn read_f32(&self, buf: &Arc<GpuBuffer>, offset: u64, count: usize) -> Result<Vec<f32>> {
+    /// Copies `count` f32s from element `offset` of `buf` back to the host (one submission,
+    /// then a blocking map).
+    pub fn read_f32(&self, buf: &Arc<GpuBuffer>, offset: usize, count: usize) -> Result<Vec<f32>> {
+        self.read::<f32>(buf, offset, count)
+    }
+
+    /// Like [`Engine::read_f32`] for any plain element type.
+    pub fn read<T: bytemuck::Pod>(
+        &self,
+        buf: &Arc<GpuBuffer>,
+        offset: usize,
+        count: usize,
+    ) -> Result<Vec<T>> {
+        let size = std::mem::size_of::<T>();
         let mut c = self.commands("read back");
         let id = c.readback(&Binding {
             buf: buf.clone(),
-            offset,
-            size: (count * 4) as u64,
+            offset: (offset * size) as u64,
+            size: (count * size) as u64,
         })?;
         let done = c.submit()?;
-        done.read_f32(id)
+        Ok(bytemuck::pod_collect_to_vec(&done.read_bytes(id.0)?))
     }
 }
 
@@ -183,10 +181,7 @@ impl Commands {
         }
         if groups.iter().any(|&g| g > MAX_GROUPS) {
             return Err(Error::TooLarge {
-                what: format!(
-                    "dispatch of {}::{} ({groups:?} workgroups)",
-                    kernel.family, kernel.entry
-                ),
+                what: format!("dispatch of {}::{} ({groups:?} workgroups)", kernel.family, kernel.entry),
                 bytes: *groups.iter().max().unwrap_or(&0) as u64,
                 limit: MAX_GROUPS as u64,
             });
@@ -201,11 +196,7 @@ impl Commands {
             }
         }
         let pipeline = self.engine.pipeline(kernel)?;
-        let align = self
-            .engine
-            .limits()
-            .min_uniform_buffer_offset_alignment
-            .max(16) as usize;
+        let align = self.engine.limits().min_uniform_buffer_offset_alignment.max(16) as usize;
         let bytes: &[u8] = bytemuck::bytes_of(params);
         let params = if bytes.is_empty() {
             None
@@ -240,50 +231,36 @@ impl Commands {
 
     /// Registers a copy of `src` into a host-visible buffer, read after `submit`.
     pub fn readback(&mut self, src: &Binding) -> Result<ReadbackId> {
-        let staging = self.engine.buffer(
-            src.size.max(4),
-            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        )?;
+        let staging = self
+            .engine
+            .buffer(src.size.max(4), wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST)?;
         self.readbacks.push((src.clone(), staging));
         Ok(ReadbackId(self.readbacks.len() - 1))
     }
 
     /// Number of dispatches recorded so far.
     pub fn num_dispatches(&self) -> usize {
-        self.ops
-            .iter()
-            .filter(|o| matches!(o, Pending::Dispatch { .. }))
-            .count()
+        self.ops.iter().filter(|o| matches!(o, Pending::Dispatch { .. })).count()
     }
 
     /// Encodes everything into one command encoder and submits it once.
     pub fn submit(self) -> Result<Submitted> {
         let engine = self.engine.clone();
-        let arena_lock = engine
-            .inner
-            .params_arena
-            .buf
-            .lock()
-            .map_err(|_| Error::Validation {
-                op: self.label.into(),
-                msg: "parameter arena lock poisoned".into(),
-            })?;
+        let arena_lock = engine.inner.params_arena.buf.lock().map_err(|_| Error::Validation {
+            op: self.label.into(),
+            msg: "parameter arena lock poisoned".into(),
+        })?;
         let mut arena_slot = arena_lock;
         let arena = if self.params.is_empty() {
             None
         } else {
             let need = self.params.len() as u64;
-            let fits = arena_slot
-                .as_ref()
-                .map(|a| a.size() >= need)
-                .unwrap_or(false);
+            let fits = arena_slot.as_ref().map(|a| a.size() >= need).unwrap_or(false);
             if !fits {
                 // Grow geometrically so a few warm-up steps settle the size for good.
                 let size = need.next_power_of_two().max(4096);
-                *arena_slot = Some(engine.buffer(
-                    size,
-                    wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                )?);
+                *arena_slot =
+                    Some(engine.buffer(size, wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST)?);
             }
             let a = arena_slot.as_ref().cloned();
             if let Some(a) = &a {
@@ -319,8 +296,8 @@ impl Commands {
         let mut labels = Vec::new();
         engine.scoped(label, || {
             let device = engine.device();
-            let mut enc = device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+            let mut enc =
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
             let mut i = 0;
             let mut q = 0u32;
             while i < ops.len() {
@@ -348,51 +325,37 @@ impl Commands {
                                 break;
                             }
                         }
-                        let tw =
-                            timing
-                                .as_ref()
-                                .map(|(qs, _, _)| wgpu::ComputePassTimestampWrites {
-                                    query_set: qs,
-                                    beginning_of_pass_write_index: Some(q),
-                                    end_of_pass_write_index: Some(q + 1),
-                                });
+                        let tw = timing.as_ref().map(|(qs, _, _)| wgpu::ComputePassTimestampWrites {
+                            query_set: qs,
+                            beginning_of_pass_write_index: Some(q),
+                            end_of_pass_write_index: Some(q + 1),
+                        });
                         let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                             label: Some(label),
                             timestamp_writes: tw,
                         });
                         for op in &ops[i..j] {
-                            if let Pending::Dispatch {
-                                pipeline,
-                                label,
-                                params,
-                                bindings,
-                                groups,
-                            } = op
-                            {
+                            if let Pending::Dispatch { pipeline, label, params, bindings, groups } = op {
                                 let layout = pipeline.get_bind_group_layout(0);
                                 let mut entries = Vec::with_capacity(bindings.len() + 1);
                                 if let (Some((off, size)), Some(a)) = (params, &arena) {
                                     entries.push(wgpu::BindGroupEntry {
                                         binding: 0,
-                                        resource: wgpu::BindingResource::Buffer(
-                                            wgpu::BufferBinding {
-                                                buffer: a.raw(),
-                                                offset: *off,
-                                                size: wgpu::BufferSize::new(*size),
-                                            },
-                                        ),
+                                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                            buffer: a.raw(),
+                                            offset: *off,
+                                            size: wgpu::BufferSize::new(*size),
+                                        }),
                                     });
                                 }
                                 for (k, b) in bindings.iter().enumerate() {
                                     entries.push(wgpu::BindGroupEntry {
                                         binding: k as u32 + 1,
-                                        resource: wgpu::BindingResource::Buffer(
-                                            wgpu::BufferBinding {
-                                                buffer: b.buf.raw(),
-                                                offset: b.offset,
-                                                size: wgpu::BufferSize::new(b.size.max(4)),
-                                            },
-                                        ),
+                                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                                            buffer: b.buf.raw(),
+                                            offset: b.offset,
+                                            size: wgpu::BufferSize::new(b.size.max(4)),
+                                        }),
                                     });
                                 }
                                 let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -437,12 +400,6 @@ impl Commands {
 impl Submitted {
     /// Waits for the submission and returns a registered readback as f32s.
     pub fn read_f32(&self, id: ReadbackId) -> Result<Vec<f32>> {
-        let bytes = self.read_bytes(id.0)?;
-        Ok(bytemuck::pod_collect_to_vec(&bytes))
-    }
-
-    /// Waits for the submission and returns a registered readback as u32s.
-    pub fn read_u32(&self, id: ReadbackId) -> Result<Vec<u32>> {
         let bytes = self.read_bytes(id.0)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }
@@ -495,9 +452,7 @@ fn map_read(engine: &Engine, staging: &GpuBuffer, size: u64) -> Result<Vec<u8>> 
         .map_err(|_| Error::Readback("map callback never ran".into()))?
         .map_err(|e| Error::Readback(e.to_string()))?;
     let out = {
-        let view = slice
-            .get_mapped_range()
-            .map_err(|e| Error::Readback(e.to_string()))?;
+        let view = slice.get_mapped_range().map_err(|e| Error::Readback(e.to_string()))?;
         view.to_vec()
     };
     staging.raw().unmap();

@@ -66,10 +66,7 @@ fn all_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
 /// Every adapter wgpu can see (after WGPU_BACKEND filtering).
 pub fn list_adapters() -> Vec<AdapterReport> {
     let inst = instance();
-    all_adapters(&inst)
-        .iter()
-        .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()))
-        .collect()
+    all_adapters(&inst).iter().map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features())).collect()
 }
 
 fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
@@ -135,9 +132,7 @@ pub struct Engine {
 
 impl std::fmt::Debug for Engine {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Engine")
-            .field("adapter", &self.inner.report.label())
-            .finish()
+        f.debug_struct("Engine").field("adapter", &self.inner.report.label()).finish()
     }
 }
 
@@ -159,9 +154,7 @@ impl Engine {
         let inst = instance();
         let adapters = all_adapters(&inst);
         if adapters.is_empty() {
-            return Err(Error::NoAdapter {
-                hint: LAVAPIPE_HINT.to_string(),
-            });
+            return Err(Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() });
         }
         let labels: Vec<String> = adapters
             .iter()
@@ -182,25 +175,16 @@ impl Engine {
             })?
         } else if let Some(name) = wanted {
             let needle = name.to_lowercase();
-            let pos = labels
-                .iter()
-                .position(|l| l.to_lowercase().contains(&needle));
+            let pos = labels.iter().position(|l| l.to_lowercase().contains(&needle));
             match pos {
                 Some(p) => &adapters[p],
-                None => {
-                    return Err(Error::AdapterNotFound {
-                        requested: name,
-                        available: labels,
-                    })
-                }
+                None => return Err(Error::AdapterNotFound { requested: name, available: labels }),
             }
         } else {
             adapters
                 .iter()
                 .min_by_key(|a| rank(&a.get_info()))
-                .ok_or_else(|| Error::NoAdapter {
-                    hint: LAVAPIPE_HINT.to_string(),
-                })?
+                .ok_or_else(|| Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() })?
         };
         Self::open(adapter, opts.max_binding_override)
     }
@@ -221,12 +205,8 @@ impl Engine {
             required_limits: limits.clone(),
             ..Default::default()
         };
-        let (device, queue) = pollster::block_on(adapter.request_device(&desc)).map_err(|e| {
-            Error::RequestDevice {
-                adapter: info.name.clone(),
-                msg: e.to_string(),
-            }
-        })?;
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|e| Error::RequestDevice { adapter: info.name.clone(), msg: e.to_string() })?;
         let uncaptured = Arc::new(Mutex::new(None));
         let sink = uncaptured.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -234,15 +214,7 @@ impl Engine {
                 slot.get_or_insert_with(|| e.to_string());
             }
         }));
-        Self::assemble(
-            device,
-            queue,
-            info,
-            features,
-            limits,
-            uncaptured,
-            max_binding_override,
-        )
+        Self::assemble(device, queue, info, features, limits, uncaptured, max_binding_override)
     }
 
     /// Wraps a device the host already owns, so that tgraph shares its buffers.
@@ -254,15 +226,7 @@ impl Engine {
         let info = device.adapter_info();
         let features = device.features();
         let limits = device.limits();
-        Self::assemble(
-            device,
-            queue,
-            info,
-            features,
-            limits,
-            Arc::new(Mutex::new(None)),
-            None,
-        )
+        Self::assemble(device, queue, info, features, limits, Arc::new(Mutex::new(None)), None)
     }
 
     fn assemble(
@@ -282,8 +246,7 @@ impl Engine {
             }
         });
         let report = AdapterReport::new(&info, &limits, features);
-        let mut max_binding =
-            (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let mut max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
         if let Some(cap) = max_binding_override {
             max_binding = max_binding.min(cap);
         }
@@ -325,9 +288,7 @@ impl Engine {
     }
     /// Whether GPU timestamp queries can time passes.
     pub fn has_timestamps(&self) -> bool {
-        self.inner
-            .features
-            .contains(wgpu::Features::TIMESTAMP_QUERY)
+        self.inner.features.contains(wgpu::Features::TIMESTAMP_QUERY)
     }
     /// Number of GPU buffers created so far (a warmed-up step adds none).
     pub fn buffers_created(&self) -> u64 {
@@ -344,10 +305,7 @@ impl Engine {
             return Err(Error::DeviceLost { msg });
         }
         if let Some(msg) = self.inner.uncaptured.lock().ok().and_then(|mut s| s.take()) {
-            return Err(Error::Validation {
-                op: "earlier GPU work".into(),
-                msg,
-            });
+            return Err(Error::Validation { op: "earlier GPU work".into(), msg });
         }
         Ok(())
     }
@@ -363,16 +321,10 @@ impl Engine {
         let val_err = pollster::block_on(val.pop());
         let oom_err = pollster::block_on(oom.pop());
         if let Some(e) = oom_err {
-            return Err(Error::OutOfMemory {
-                op: op.to_string(),
-                msg: e.to_string(),
-            });
+            return Err(Error::OutOfMemory { op: op.to_string(), msg: e.to_string() });
         }
         if let Some(e) = val_err {
-            return Err(Error::Validation {
-                op: op.to_string(),
-                msg: e.to_string(),
-            });
+            return Err(Error::Validation { op: op.to_string(), msg: e.to_string() });
         }
         self.check_alive()?;
         Ok(out)

@@ -25,11 +25,7 @@ pub struct Family {
 
 /// Every kernel family, by file name.
 pub const SHADERS: &[Family] = &[
-    Family {
-        name: "linear",
-        source: include_str!("../../shaders/linear.wgsl"),
-        layout: &[U, R, R, R, W],
-    },
+    Family { name: "linear", source: include_str!("../../shaders/linear.wgsl"), layout: &[U, R, R, R, W] },
     Family {
         name: "activation",
         source: include_str!("../../shaders/activation.wgsl"),
@@ -48,13 +44,9 @@ pub const SHADERS: &[Family] = &[
     Family {
         name: "adamw",
         source: include_str!("../../shaders/adamw.wgsl"),
-        layout: &[U, W, R, W, W],
+        layout: &[U, W, R, W, W, W, R],
     },
-    Family {
-        name: "peak",
-        source: include_str!("../../shaders/peak.wgsl"),
-        layout: &[U, R, W],
-    },
+    Family { name: "peak", source: include_str!("../../shaders/peak.wgsl"), layout: &[U, R, W] },
 ];
 
 /// One entry point of one shader family.
@@ -120,10 +112,10 @@ impl Engine {
         })?;
         let device = self.device();
         let (module, layout) = {
-            let mut modules = cache.modules.lock().map_err(|_| crate::Error::Validation {
-                op: label.clone(),
-                msg: "poisoned".into(),
-            })?;
+            let mut modules = cache
+                .modules
+                .lock()
+                .map_err(|_| crate::Error::Validation { op: label.clone(), msg: "poisoned".into() })?;
             match modules.get(k.family) {
                 Some(m) => m.clone(),
                 None => {
@@ -132,17 +124,15 @@ impl Engine {
                             label: Some(k.family),
                             source: wgpu::ShaderSource::Wgsl(fam.source.into()),
                         });
-                        let bgl =
-                            device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                                label: Some(k.family),
-                                entries: &layout_entries(fam.layout),
-                            });
-                        let layout =
-                            device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                                label: Some(k.family),
-                                bind_group_layouts: &[Some(&bgl)],
-                                immediate_size: 0,
-                            });
+                        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                            label: Some(k.family),
+                            entries: &layout_entries(fam.layout),
+                        });
+                        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                            label: Some(k.family),
+                            bind_group_layouts: &[Some(&bgl)],
+                            immediate_size: 0,
+                        });
                         (module, layout)
                     })?;
                     modules.insert(k.family, m.clone());

@@ -51,11 +51,7 @@ impl GpuBuffer {
     /// Wraps a host-owned buffer; tgraph never returns it to its pool.
     pub fn external(buffer: wgpu::Buffer) -> Self {
         let size = buffer.size();
-        GpuBuffer {
-            raw: Some(buffer),
-            size,
-            home: None,
-        }
+        GpuBuffer { raw: Some(buffer), size, home: None }
     }
 }
 
@@ -88,21 +84,12 @@ impl BufferPool {
         let mut class = size_class(bytes);
         if class > max_buffer {
             if bytes > max_buffer {
-                return Err(Error::TooLarge {
-                    what: "buffer".into(),
-                    bytes,
-                    limit: max_buffer,
-                });
+                return Err(Error::TooLarge { what: "buffer".into(), bytes, limit: max_buffer });
             }
             class = bytes;
         }
         let key = (class, usage.bits());
-        let reused = self
-            .shared
-            .free
-            .lock()
-            .ok()
-            .and_then(|mut f| f.get_mut(&key).and_then(|v| v.pop()));
+        let reused = self.shared.free.lock().ok().and_then(|mut f| f.get_mut(&key).and_then(|v| v.pop()));
         let raw = match reused {
             Some(b) => b,
             None => {
@@ -115,11 +102,7 @@ impl BufferPool {
                 })
             }
         };
-        Ok(Arc::new(GpuBuffer {
-            raw: Some(raw),
-            size: bytes,
-            home: Some((self.shared.clone(), key)),
-        }))
+        Ok(Arc::new(GpuBuffer { raw: Some(raw), size: bytes, home: Some((self.shared.clone(), key)) }))
     }
 
     pub fn created(&self) -> u64 {

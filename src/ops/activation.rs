@@ -29,28 +29,12 @@ fn run(
     y: &Binding,
     out: &Binding,
 ) -> Result<()> {
-    let params = EltParams {
-        len: u32_of("elements", len)?,
-        flags: acc as u32,
-        slope,
-        _p0: 0,
-    };
-    cmds.dispatch(
-        k,
-        &params,
-        &[x.clone(), y.clone(), out.clone()],
-        grid_1d(len, 256),
-    )
+    let params = EltParams { len: u32_of("elements", len)?, flags: acc as u32, slope, _p0: 0 };
+    cmds.dispatch(k, &params, &[x.clone(), y.clone(), out.clone()], grid_1d(len, 256))
 }
 
 /// `out = x > 0 ? x : slope·x`.
-pub fn leaky_relu(
-    cmds: &mut Commands,
-    len: usize,
-    slope: f32,
-    x: &Binding,
-    out: &Binding,
-) -> Result<()> {
+pub fn leaky_relu(cmds: &mut Commands, len: usize, slope: f32, x: &Binding, out: &Binding) -> Result<()> {
     run(cmds, LEAKY_RELU, len, slope, false, x, x, out)
 }
 
@@ -85,14 +69,9 @@ pub fn accumulate(
 
 pub mod cpu {
     pub fn leaky_relu(x: &[f64], slope: f64) -> Vec<f64> {
-        x.iter()
-            .map(|&v| if v > 0.0 { v } else { slope * v })
-            .collect()
+        x.iter().map(|&v| if v > 0.0 { v } else { slope * v }).collect()
     }
     pub fn leaky_relu_backward(x: &[f64], dy: &[f64], slope: f64) -> Vec<f64> {
-        x.iter()
-            .zip(dy)
-            .map(|(&v, &g)| if v > 0.0 { g } else { slope * g })
-            .collect()
+        x.iter().zip(dy).map(|(&v, &g)| if v > 0.0 { g } else { slope * g }).collect()
     }
 }

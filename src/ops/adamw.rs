@@ -19,95 +19,103 @@ pub struct AdamWConfig {
 
 impl Default for AdamWConfig {
     fn default() -> Self {
-        AdamWConfig {
-            lr: 1e-3,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.01,
-        }
+        AdamWConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.01 }
     }
 }
+
+const CHECK_FINITE: Kernel = Kernel::new("adamw", "check_finite");
+const COMMIT: Kernel = Kernel::new("adamw", "commit");
+const RESET_FLAG: Kernel = Kernel::new("adamw", "reset_flag");
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct AdamWParams {
     len: u32,
-    _p0: u32,
+    table_len: u32,
     _p1: u32,
     _p2: u32,
     decay: f32,
     w1: f32,
     beta2: f32,
     w2: f32,
-    step_size: f32,
-    bc2_sqrt: f32,
     eps: f32,
     _p3: u32,
+    _p4: u32,
+    _p5: u32,
 }
 
-/// The scalars of step `t` (1-based), computed in f64 and rounded once, as PyTorch does.
-fn scalars(c: &AdamWConfig, t: u64) -> (f32, f32, f32, f32, f32, f32, f32) {
+/// The scalars of step `t` (1-based) that PyTorch computes in f64 and rounds once:
+/// `(step_size, √(1 − β2^t))`.
+pub fn step_scalars(c: &AdamWConfig, t: u64) -> (f32, f32) {
     let bc1 = 1.0 - c.beta1.powi(t as i32);
     let bc2 = 1.0 - c.beta2.powi(t as i32);
-    (
-        (1.0 - c.lr * c.weight_decay) as f32,
-        (1.0 - c.beta1) as f32,
-        c.beta2 as f32,
-        (1.0 - c.beta2) as f32,
-        (c.lr / bc1) as f32,
-        bc2.sqrt() as f32,
-        c.eps as f32,
-    )
+    ((c.lr / bc1) as f32, bc2.sqrt() as f32)
 }
 
-/// One AdamW step `t` (1-based) over `len` parameters.
+/// The per-step scalar table for steps `1..=steps`, laid out as the kernel reads it.
+pub fn table(c: &AdamWConfig, steps: u64) -> Vec<f32> {
+    (1..=steps)
+        .flat_map(|t| {
+            let (a, b) = step_scalars(c, t);
+            [a, b]
+        })
+        .collect()
+}
+
+/// The GPU side of the optimizer: `state = [steps applied, non-finite flag]` (u32) and the
+/// scalar table for steps `1..=table_len`.
+pub struct AdamWBuffers<'a> {
+    pub state: &'a Binding,
+    pub table: &'a Binding,
+    pub table_len: usize,
+}
+
+/// Records one guarded AdamW step over `len` parameters: reset the flag, flag non-finite
+/// gradients, step (skipped when flagged), count the step if it was applied.
 #[allow(clippy::too_many_arguments)]
 pub fn step(
     cmds: &mut Commands,
     cfg: &AdamWConfig,
-    t: u64,
     len: usize,
     theta: &Binding,
     grad: &Binding,
     m: &Binding,
     v: &Binding,
+    opt: &AdamWBuffers,
 ) -> Result<()> {
-    let (decay, w1, beta2, w2, step_size, bc2_sqrt, eps) = scalars(cfg, t);
     let p = AdamWParams {
         len: u32_of("parameters", len)?,
-        _p0: 0,
+        table_len: u32_of("steps", opt.table_len)?,
         _p1: 0,
         _p2: 0,
-        decay,
-        w1,
-        beta2,
-        w2,
-        step_size,
-        bc2_sqrt,
-        eps,
+        decay: (1.0 - cfg.lr * cfg.weight_decay) as f32,
+        w1: (1.0 - cfg.beta1) as f32,
+        beta2: cfg.beta2 as f32,
+        w2: (1.0 - cfg.beta2) as f32,
+        eps: cfg.eps as f32,
         _p3: 0,
+        _p4: 0,
+        _p5: 0,
     };
-    cmds.dispatch(
-        ADAMW,
-        &p,
-        &[theta.clone(), grad.clone(), m.clone(), v.clone()],
-        grid_1d(len, 256),
-    )
+    let b = [theta.clone(), grad.clone(), m.clone(), v.clone(), opt.state.clone(), opt.table.clone()];
+    cmds.dispatch(RESET_FLAG, &p, &b, [1, 1, 1])?;
+    cmds.dispatch(CHECK_FINITE, &p, &b, grid_1d(len, 256))?;
+    cmds.dispatch(ADAMW, &p, &b, grid_1d(len, 256))?;
+    cmds.dispatch(COMMIT, &p, &b, [1, 1, 1])
 }
 
 pub mod cpu {
     use super::AdamWConfig;
     /// The same step in f32, operation by operation (what the kernel computes).
-    pub fn step_f32(
-        cfg: &AdamWConfig,
-        t: u64,
-        theta: &mut [f32],
-        g: &[f32],
-        m: &mut [f32],
-        v: &mut [f32],
-    ) {
-        let (decay, w1, beta2, w2, step_size, bc2_sqrt, eps) = super::scalars(cfg, t);
+    pub fn step_f32(cfg: &AdamWConfig, t: u64, theta: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let (decay, w1, beta2, w2, eps) = (
+            (1.0 - cfg.lr * cfg.weight_decay) as f32,
+            (1.0 - cfg.beta1) as f32,
+            cfg.beta2 as f32,
+            (1.0 - cfg.beta2) as f32,
+            cfg.eps as f32,
+        );
+        let (step_size, bc2_sqrt) = super::step_scalars(cfg, t);
         for i in 0..theta.len() {
             let th = theta[i] * decay;
             m[i] += w1 * (g[i] - m[i]);
@@ -117,14 +125,7 @@ pub mod cpu {
         }
     }
     /// The textbook formula of SPEC §5 in f64.
-    pub fn step_f64(
-        cfg: &AdamWConfig,
-        t: u64,
-        theta: &mut [f64],
-        g: &[f64],
-        m: &mut [f64],
-        v: &mut [f64],
-    ) {
+    pub fn step_f64(cfg: &AdamWConfig, t: u64, theta: &mut [f64], g: &[f64], m: &mut [f64], v: &mut [f64]) {
         let bc1 = 1.0 - cfg.beta1.powi(t as i32);
         let bc2 = 1.0 - cfg.beta2.powi(t as i32);
         for i in 0..theta.len() {

@@ -14,7 +14,8 @@ const PARTIAL: Kernel = Kernel::new("l1_loss", "l1_partial");
 const TOTAL: Kernel = Kernel::new("l1_loss", "l1_total");
 
 /// How per-element errors become the loss (SPEC §4).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Reduction {
     /// `(1/B) Σ_s k_s · Σ |·| / (3 r_s)`: the official code's mean for uniform n.
     #[default]
@@ -44,9 +45,7 @@ impl FromStr for Reduction {
         match s {
             "mean" => Ok(Reduction::Mean),
             "sum" => Ok(Reduction::Sum),
-            o => Err(Error::InvalidInput(format!(
-                "unknown reduction {o:?} (expected \"mean\" or \"sum\")"
-            ))),
+            o => Err(Error::InvalidInput(format!("unknown reduction {o:?} (expected \"mean\" or \"sum\")"))),
         }
     }
 }

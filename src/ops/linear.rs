@@ -105,23 +105,8 @@ pub fn forward(
     bias_off: usize,
     y: &View,
 ) -> Result<()> {
-    let wt = View {
-        buf: params.clone(),
-        off: w.off,
-        rs: 1,
-        cs: w.ld,
-    };
-    gemm(
-        cmds,
-        rows,
-        w.out,
-        w.inp,
-        x,
-        &wt,
-        y,
-        Some((params, bias_off)),
-        false,
-    )
+    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
+    gemm(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false)
 }
 
 /// `dX (+)= dY W` for `dy: [rows, w.out]`, `dx: [rows, w.inp]`.
@@ -134,12 +119,7 @@ pub fn backward_input(
     dx: &View,
     accumulate: bool,
 ) -> Result<()> {
-    let wv = View {
-        buf: params.clone(),
-        off: w.off,
-        rs: w.ld,
-        cs: 1,
-    };
+    let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
     gemm(cmds, rows, w.inp, w.out, dy, &wv, dx, None, accumulate)
 }
 
@@ -154,18 +134,8 @@ pub fn backward_weight(
     w: WeightView,
     bias_off: Option<usize>,
 ) -> Result<()> {
-    let dyt = View {
-        buf: dy.buf.clone(),
-        off: dy.off,
-        rs: dy.cs,
-        cs: dy.rs,
-    };
-    let dw = View {
-        buf: grads.clone(),
-        off: w.off,
-        rs: w.ld,
-        cs: 1,
-    };
+    let dyt = View { buf: dy.buf.clone(), off: dy.off, rs: dy.cs, cs: dy.rs };
+    let dw = View { buf: grads.clone(), off: w.off, rs: w.ld, cs: 1 };
     gemm(cmds, w.out, w.inp, rows, &dyt, x, &dw, None, true)?;
     if let Some(b) = bias_off {
         col_sum(cmds, dy, rows, w.out, grads, b, true)?;
@@ -205,12 +175,7 @@ pub fn col_sum(
     cmds.dispatch(
         COL_SUM,
         &params,
-        &[
-            whole(&src.buf),
-            whole(&src.buf),
-            whole(&src.buf),
-            whole(dst),
-        ],
+        &[whole(&src.buf), whole(&src.buf), whole(&src.buf), whole(dst)],
         [cols.div_ceil(64) as u32, 1, 1],
     )
 }
@@ -218,14 +183,7 @@ pub fn col_sum(
 /// f64 references on row-major host matrices.
 pub mod cpu {
     /// `y[m, n] = Σ_k x[m, k] w[n, k] + b[n]`.
-    pub fn forward(
-        x: &[f64],
-        w: &[f64],
-        b: &[f64],
-        rows: usize,
-        inp: usize,
-        out: usize,
-    ) -> Vec<f64> {
+    pub fn forward(x: &[f64], w: &[f64], b: &[f64], rows: usize, inp: usize, out: usize) -> Vec<f64> {
         let mut y = vec![0.0; rows * out];
         for m in 0..rows {
             for n in 0..out {

@@ -21,21 +21,11 @@ pub struct View {
 impl View {
     /// A dense row-major matrix with `cols` columns starting at element `off`.
     pub fn rows(buf: &Arc<GpuBuffer>, off: usize, cols: usize) -> View {
-        View {
-            buf: buf.clone(),
-            off,
-            rs: cols,
-            cs: 1,
-        }
+        View { buf: buf.clone(), off, rs: cols, cs: 1 }
     }
     /// The transpose of a dense row-major matrix with `cols` columns.
     pub fn cols(buf: &Arc<GpuBuffer>, off: usize, cols: usize) -> View {
-        View {
-            buf: buf.clone(),
-            off,
-            rs: 1,
-            cs: cols,
-        }
+        View { buf: buf.clone(), off, rs: 1, cs: cols }
     }
 }
 

@@ -130,13 +130,7 @@ fn grid(cols: usize, rows: usize) -> [u32; 3] {
 }
 
 /// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [rows, 2d]`.
-pub fn gather(
-    cmds: &mut Commands,
-    ix: &PairIndex,
-    f: &Binding,
-    d: usize,
-    out: &Binding,
-) -> Result<()> {
+pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &Binding) -> Result<()> {
     let p = params(ix, d, 2 * d, d, 0)?;
     cmds.dispatch(
         GATHER,

@@ -1,0 +1,497 @@
+//! The T-Graph head (SPEC §3): a shared 6-layer MLP on pairs of camera features regressing
+//! pairwise translations, trained with the L1 loss of SPEC §4 and AdamW (SPEC §5).
+//!
+//! ```text
+//! e = embed(x)                     # Linear(2D, H1), x = [f_a ; f_b]  (factorised by default)
+//! h = L2(lrelu(L1(lrelu(e))))      # block1
+//! h = h + L4(lrelu(L3(lrelu(h))))  # block2 (residual)
+//! y = L5(lrelu(h))                 # decode: Linear(H2, 3)
+//! ```
+use crate::batch::{BatchLayout, Repr};
+use crate::error::{Error, Result};
+use crate::gpu::{Commands, Engine};
+use crate::ops::adamw::AdamWConfig;
+use crate::ops::l1_loss::{self, Reduction};
+use crate::ops::pair_gather::PairIndex;
+use crate::params::{linear_tensors, ParamSet};
+use crate::tape::{LossSpec, Tape, Var};
+use crate::tensor::Tensor;
+use rand::SeedableRng;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// The official module names, in order (a checkpoint must load into the PyTorch module).
+pub const LAYER_NAMES: [&str; 6] =
+    ["embed_feature", "block1.1", "block1.3", "block2.1", "block2.3", "decode.1"];
+
+/// Everything that defines a head and its training.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HeadConfig {
+    /// Per-camera feature dim D (official 2096 = 2048 ResNet-50 + 48 crop encoding).
+    pub feature_dim: usize,
+    /// H1 (official 1024).
+    pub hidden1: usize,
+    /// H2 (official 512).
+    pub hidden2: usize,
+    pub repr: Repr,
+    pub reduction: Reduction,
+    /// λ in `L_full = L_ori + λ·L_T-Graph`: scales the gradients the head produces.
+    pub loss_weight: f64,
+    pub negative_slope: f64,
+    pub adamw: AdamWConfig,
+    /// Seed of the PyTorch-style uniform initialisation.
+    pub seed: u64,
+    /// Compute the first layer per camera and gather (SPEC §3); `false` builds the 2P pair
+    /// rows explicitly (the naive path, for checks and benchmarks). Results agree.
+    pub factorized: bool,
+}
+
+impl HeadConfig {
+    /// The official sizes (D = 2096, H1 = 1024, H2 = 512) and defaults.
+    pub fn official(repr: Repr) -> Self {
+        Self::new(2096, 1024, 512, repr)
+    }
+
+    pub fn new(feature_dim: usize, hidden1: usize, hidden2: usize, repr: Repr) -> Self {
+        HeadConfig {
+            feature_dim,
+            hidden1,
+            hidden2,
+            repr,
+            reduction: Reduction::Mean,
+            loss_weight: 1.0,
+            negative_slope: 0.01,
+            adamw: AdamWConfig::default(),
+            seed: 0,
+            factorized: true,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if self.feature_dim == 0 || self.hidden1 == 0 || self.hidden2 == 0 {
+            return Err(Error::InvalidInput(format!(
+                "head sizes must be positive (D = {}, H1 = {}, H2 = {})",
+                self.feature_dim, self.hidden1, self.hidden2
+            )));
+        }
+        let finite = [
+            self.loss_weight,
+            self.negative_slope,
+            self.adamw.lr,
+            self.adamw.beta1,
+            self.adamw.beta2,
+            self.adamw.eps,
+            self.adamw.weight_decay,
+        ];
+        if finite.iter().any(|v| !v.is_finite()) {
+            return Err(Error::InvalidInput(format!("non-finite hyper-parameter in {self:?}")));
+        }
+        if !(0.0..1.0).contains(&self.adamw.beta1) || !(0.0..1.0).contains(&self.adamw.beta2) {
+            return Err(Error::InvalidInput("AdamW betas must lie in [0, 1)".into()));
+        }
+        Ok(())
+    }
+
+    /// `(name, inp, out)` of the six linear layers.
+    pub fn layers(&self) -> [(&'static str, usize, usize); 6] {
+        let (d, h1, h2) = (self.feature_dim, self.hidden1, self.hidden2);
+        [
+            (LAYER_NAMES[0], 2 * d, h1),
+            (LAYER_NAMES[1], h1, h1),
+            (LAYER_NAMES[2], h1, h2),
+            (LAYER_NAMES[3], h2, h2),
+            (LAYER_NAMES[4], h2, h2),
+            (LAYER_NAMES[5], h2, 3),
+        ]
+    }
+
+    /// Parameter count (6 394 883 at the official sizes).
+    pub fn num_params(&self) -> usize {
+        self.layers().iter().map(|(_, i, o)| i * o + o).sum()
+    }
+}
+
+/// Features of a batch: a host matrix or a buffer on the engine's device (`[N, D]` f32).
+#[derive(Clone, Copy)]
+pub enum Features<'a> {
+    Host(&'a [f32]),
+    Device(&'a wgpu::Buffer),
+}
+
+/// Where dL/dfeatures should go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum FeatureGrad {
+    /// Not needed (the features are not trained).
+    #[default]
+    None,
+    /// Read back into `StepOutput::grad_features`.
+    Host,
+    /// Left on the GPU in `StepOutput::grad_tensor`, for the host to consume without a copy.
+    Device,
+}
+
+/// Per-call options of [`TGraphHead::step`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepOptions {
+    /// Read the loss back (a readback waits for the GPU; do it every N steps).
+    pub read_loss: bool,
+    pub feature_grad: FeatureGrad,
+    /// Wait for the step and fail if its gradients were not finite, naming the first op
+    /// that produced a non-finite value. Parameters are protected either way: the GPU skips
+    /// an AdamW step whose gradients are not finite.
+    pub check_finite: bool,
+}
+
+/// What a step returns.
+#[derive(Debug, Default)]
+pub struct StepOutput {
+    /// `L_T-Graph` before this step's update (unweighted by λ), if asked for.
+    pub loss: Option<f32>,
+    /// dL/dfeatures `[N, D]` (λ included), with `FeatureGrad::Host`.
+    pub grad_features: Option<Vec<f32>>,
+    /// dL/dfeatures on the GPU, with `FeatureGrad::Device`.
+    pub grad_tensor: Option<Tensor>,
+}
+
+/// The GPU-side index of a batch layout, built once per distinct layout and reused.
+pub(crate) struct LayoutEntry {
+    offsets: Vec<usize>,
+    pub ix: Arc<PairIndex>,
+    pub scale: Tensor,
+}
+
+const LAYOUT_CACHE: usize = 16;
+
+/// The T-Graph head: parameters, AdamW state and the per-layout caches.
+pub struct TGraphHead {
+    engine: Engine,
+    config: HeadConfig,
+    params: ParamSet,
+    layouts: VecDeque<Arc<LayoutEntry>>,
+    last_loss: Option<Tensor>,
+}
+
+impl std::fmt::Debug for TGraphHead {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TGraphHead").field("config", &self.config).finish()
+    }
+}
+
+impl TGraphHead {
+    /// A freshly initialised head (PyTorch `nn.Linear` init, seeded by `config.seed`).
+    pub fn new(engine: &Engine, config: HeadConfig) -> Result<TGraphHead> {
+        config.validate()?;
+        let mut params = ParamSet::zeros(engine, &linear_tensors(&config.layers()))?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
+        params.init_linear_uniform(&mut rng)?;
+        Ok(TGraphHead { engine: engine.clone(), config, params, layouts: VecDeque::new(), last_loss: None })
+    }
+
+    pub fn config(&self) -> &HeadConfig {
+        &self.config
+    }
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+    pub fn params(&self) -> &ParamSet {
+        &self.params
+    }
+    pub fn params_mut(&mut self) -> &mut ParamSet {
+        &mut self.params
+    }
+    /// Switches between the factorised and the naive first layer (same parameters).
+    pub fn set_factorized(&mut self, on: bool) {
+        self.config.factorized = on;
+    }
+    /// Changes the AdamW hyper-parameters (e.g. a learning-rate schedule).
+    pub fn set_adamw(&mut self, cfg: AdamWConfig) {
+        self.config.adamw = cfg;
+    }
+
+    /// Loss rows of a layout for this head's representation.
+    pub fn num_rows(&self, layout: &BatchLayout) -> usize {
+        layout.num_rows(self.config.repr)
+    }
+
+    pub(crate) fn layout_entry(&mut self, layout: &BatchLayout) -> Result<Arc<LayoutEntry>> {
+        if let Some(pos) = self.layouts.iter().position(|e| e.offsets == layout.offsets()) {
+            let e = self.layouts.remove(pos).ok_or_else(|| Error::Readback("layout cache".into()))?;
+            self.layouts.push_front(e.clone());
+            return Ok(e);
+        }
+        let ix = Arc::new(PairIndex::new(&self.engine, layout, self.config.repr.into())?);
+        let scale: Vec<f32> = l1_loss::tgraph_scales(layout, self.config.repr, self.config.reduction)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let scale = Tensor::from_host(&self.engine, &scale, scale.len(), 1)?;
+        let e = Arc::new(LayoutEntry { offsets: layout.offsets().to_vec(), ix, scale });
+        self.layouts.push_front(e.clone());
+        self.layouts.truncate(LAYOUT_CACHE);
+        Ok(e)
+    }
+
+    fn check_features(&self, layout: &BatchLayout, features: Features) -> Result<Tensor> {
+        let (n, d) = (layout.num_cameras(), self.config.feature_dim);
+        match features {
+            Features::Host(x) => {
+                if x.len() != n * d {
+                    if d > 0 && x.len() % d == 0 {
+                        return Err(Error::shape(
+                            "features",
+                            format!("[{n}, {d}]"),
+                            format!("[{}, {d}]", x.len() / d),
+                        ));
+                    }
+                    return Err(Error::shape(
+                        "features",
+                        format!("[{n}, {d}] = {} values", n * d),
+                        format!("{} values (feature dim ≠ {d}?)", x.len()),
+                    ));
+                }
+                check_finite_slice("features", x)?;
+                Tensor::from_host(&self.engine, x, n, d)
+            }
+            Features::Device(buf) => Tensor::from_buffer(buf, n, d),
+        }
+    }
+
+    fn check_targets(&self, layout: &BatchLayout, targets: &[f32], mask: &[f32]) -> Result<(Tensor, Tensor)> {
+        let r = self.num_rows(layout);
+        if targets.len() != 3 * r {
+            return Err(Error::shape(
+                format!("targets ({} rows for {})", r, self.config.repr),
+                format!("[{r}, 3]"),
+                format!("{} values", targets.len()),
+            ));
+        }
+        if mask.len() != r {
+            return Err(Error::shape("mask", format!("[{r}]"), mask.len()));
+        }
+        check_finite_slice("targets", targets)?;
+        check_finite_slice("mask", mask)?;
+        Ok((Tensor::from_host(&self.engine, targets, r, 3)?, Tensor::from_host(&self.engine, mask, r, 1)?))
+    }
+
+    /// Records the head's forward on `tape` for camera features `f` (`[N, D]`), returning
+    /// the raw MLP output `[R, 3]` (without the + e3 of pair-t).
+    pub(crate) fn record_forward(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        entry: &LayoutEntry,
+    ) -> Result<Var> {
+        let slope = self.config.negative_slope as f32;
+        let p = &self.params;
+        let embed = p.linear(LAYER_NAMES[0])?;
+        let e = if self.config.factorized {
+            tape.pair_embed(cmds, f, &embed, &entry.ix)?
+        } else {
+            let x = tape.pair_gather(cmds, f, &entry.ix)?;
+            tape.linear(cmds, x, &embed)?
+        };
+        let x = tape.leaky_relu(cmds, e, slope)?;
+        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[1])?)?;
+        let x = tape.leaky_relu(cmds, x, slope)?;
+        let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
+        let x = tape.leaky_relu(cmds, h, slope)?;
+        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[3])?)?;
+        let x = tape.leaky_relu(cmds, x, slope)?;
+        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
+        let h = tape.add(cmds, h, x)?;
+        let x = tape.leaky_relu(cmds, h, slope)?;
+        tape.linear(cmds, x, &p.linear(LAYER_NAMES[5])?)
+    }
+
+    fn z_offset(&self) -> f32 {
+        match self.config.repr {
+            Repr::PairT => 1.0,
+            Repr::RelativeT => 0.0,
+        }
+    }
+
+    /// Records forward and loss on a tape the caller owns (to train the head inside a bigger
+    /// model on the same engine); the caller runs `tape.backward`, then [`TGraphHead::update`].
+    /// Returns the loss value (`1 × 1`).
+    pub fn record_loss(
+        &mut self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        layout: &BatchLayout,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Result<Var> {
+        let entry = self.layout_entry(layout)?;
+        if tape.value(f).rows != layout.num_cameras() || tape.value(f).cols != self.config.feature_dim {
+            return Err(Error::shape(
+                "features",
+                format!("[{}, {}]", layout.num_cameras(), self.config.feature_dim),
+                format!("[{}, {}]", tape.value(f).rows, tape.value(f).cols),
+            ));
+        }
+        let (t, m) = self.check_targets(layout, targets, mask)?;
+        self.record_training(tape, cmds, f, layout, &entry, t, m)
+    }
+
+    /// Zeroes the gradients, then records forward and loss.
+    #[allow(clippy::too_many_arguments)]
+    fn record_training(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        layout: &BatchLayout,
+        entry: &LayoutEntry,
+        target: Tensor,
+        mask: Tensor,
+    ) -> Result<Var> {
+        self.params.zero_grads(cmds);
+        let pred = self.record_forward(tape, cmds, f, entry)?;
+        let spec = LossSpec {
+            target,
+            mask,
+            scale: entry.scale.clone(),
+            offs: entry.ix.offsets_binding(),
+            row_base: layout.num_sequences() + 1,
+            sequences: layout.num_sequences(),
+            z_offset: self.z_offset(),
+            weight: self.config.loss_weight as f32,
+        };
+        tape.l1_loss(cmds, pred, spec)
+    }
+
+    /// Records the head's AdamW step (after the tape's backward).
+    pub fn update(&mut self, cmds: &mut Commands) -> Result<()> {
+        let cfg = self.config.adamw;
+        self.params.adamw_step(cmds, &cfg)
+    }
+
+    /// One training step: forward, loss, backward (with dL/dfeatures if asked), AdamW —
+    /// recorded into one command encoder and submitted once.
+    ///
+    /// `targets` is `[R, 3]` and `mask` `[R]` in SPEC row order (see
+    /// [`crate::geometry::targets`] to build them from poses). Bad input is an error and
+    /// changes nothing.
+    pub fn step(
+        &mut self,
+        layout: &BatchLayout,
+        features: Features,
+        targets: &[f32],
+        mask: &[f32],
+        opts: &StepOptions,
+    ) -> Result<StepOutput> {
+        let f = self.check_features(layout, features)?;
+        let entry = self.layout_entry(layout)?;
+        let (t, m) = self.check_targets(layout, targets, mask)?;
+        let steps_before = self.params.steps_submitted();
+        let mut cmds = self.engine.commands("tgraph step");
+        let mut tape = Tape::new(&self.engine);
+        let result = (|| {
+            let fv = tape.input(f, opts.feature_grad != FeatureGrad::None);
+            let loss = self.record_training(&mut tape, &mut cmds, fv, layout, &entry, t, m)?;
+            tape.backward(&mut cmds)?;
+            self.update(&mut cmds)?;
+            let loss_t = tape.value(loss).clone();
+            let loss_rb = if opts.read_loss || opts.check_finite {
+                Some(cmds.readback(&loss_t.binding())?)
+            } else {
+                None
+            };
+            let grad = tape.grad(fv).cloned();
+            let grad_rb = match (&grad, opts.feature_grad) {
+                (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.binding())?),
+                _ => None,
+            };
+            let done = cmds.submit()?;
+            self.last_loss = Some(loss_t);
+            let mut out = StepOutput::default();
+            if let Some(id) = loss_rb {
+                out.loss = done.read_f32(id)?.first().copied();
+            }
+            if let Some(id) = grad_rb {
+                out.grad_features = Some(done.read_f32(id)?);
+            }
+            if opts.feature_grad == FeatureGrad::Device {
+                out.grad_tensor = grad;
+            }
+            if opts.check_finite {
+                let (_, refused) = self.params.optimizer_state()?;
+                if refused {
+                    return Err(tape.find_non_finite()?.unwrap_or(Error::Anomaly {
+                        op: "AdamW".into(),
+                        tensor: "parameter gradients".into(),
+                        phase: "backward".into(),
+                    }));
+                }
+            }
+            Ok(out)
+        })();
+        if result.is_err() && self.params.steps_submitted() != steps_before {
+            // The submission failed or the step was refused on the GPU: either way nothing
+            // was applied, so the next step is still step `steps_before + 1`.
+            self.params.set_steps_submitted(steps_before);
+        }
+        result
+    }
+
+    /// The loss of the most recent step, read back now (waits for the GPU).
+    pub fn last_loss(&self) -> Result<Option<f32>> {
+        match &self.last_loss {
+            Some(t) => Ok(t.to_host(&self.engine)?.first().copied()),
+            None => Ok(None),
+        }
+    }
+
+    /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of SPEC §3).
+    pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
+        let f = self.check_features(layout, features)?;
+        let entry = self.layout_entry(layout)?;
+        let mut cmds = self.engine.commands("tgraph predict");
+        let mut tape = Tape::new(&self.engine);
+        let fv = tape.input(f, false);
+        let y = self.record_forward(&mut tape, &mut cmds, fv, &entry)?;
+        let id = cmds.readback(&tape.value(y).binding())?;
+        let mut out = cmds.submit()?.read_f32(id)?;
+        let z = self.z_offset();
+        for row in out.chunks_mut(3) {
+            row[2] += z;
+        }
+        Ok(out)
+    }
+
+    /// Forward, loss and backward only (no update), for gradient checks: returns the loss,
+    /// dL/dfeatures and the parameter gradients (flat, in `params().specs()` layout).
+    pub fn gradients(
+        &mut self,
+        layout: &BatchLayout,
+        features: Features,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Result<(f32, Vec<f32>, Vec<(String, Vec<usize>, Vec<f32>)>)> {
+        let f = self.check_features(layout, features)?;
+        let entry = self.layout_entry(layout)?;
+        let (t, m) = self.check_targets(layout, targets, mask)?;
+        let mut cmds = self.engine.commands("tgraph gradients");
+        let mut tape = Tape::new(&self.engine);
+        let fv = tape.input(f, true);
+        let loss = self.record_training(&mut tape, &mut cmds, fv, layout, &entry, t, m)?;
+        tape.backward(&mut cmds)?;
+        let loss_rb = cmds.readback(&tape.value(loss).binding())?;
+        let g = tape.grad(fv).cloned().ok_or_else(|| Error::Readback("no feature gradient".into()))?;
+        let grad_rb = cmds.readback(&g.binding())?;
+        let done = cmds.submit()?;
+        let loss = done.read_f32(loss_rb)?[0];
+        let df = done.read_f32(grad_rb)?;
+        Ok((loss, df, self.params.grads()?))
+    }
+}
+
+/// Fails with the first non-finite entry of `x`.
+pub fn check_finite_slice(what: &str, x: &[f32]) -> Result<()> {
+    match x.iter().position(|v| !v.is_finite()) {
+        Some(k) => Err(Error::NonFinite { what: what.to_string(), index: k, value: x[k] as f64 }),
+        None => Ok(()),
+    }
+}

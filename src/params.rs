@@ -1,0 +1,282 @@
+//! A model's parameters in one flat GPU buffer (plus gradients and AdamW moments of the same
+//! layout), so one fused AdamW dispatch steps them all. Each named tensor keeps its PyTorch
+//! shape and starts on a 64-element boundary; the zero padding stays zero under AdamW.
+use crate::error::{Error, Result};
+use crate::gpu::pool::GpuBuffer;
+use crate::gpu::{Binding, Commands, Engine};
+use crate::ops::adamw::{self, AdamWConfig};
+use crate::ops::linear::WeightView;
+use rand::Rng;
+use std::sync::Arc;
+
+const ALIGN: usize = 64;
+
+/// One named tensor of the flat buffer.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ParamSpec {
+    pub name: String,
+    /// PyTorch shape: `[out, in]` for weights, `[out]` for biases.
+    pub shape: Vec<usize>,
+    /// Element offset in the flat buffer.
+    pub offset: usize,
+}
+
+impl ParamSpec {
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A linear layer's weight and bias inside a [`ParamSet`].
+#[derive(Clone, Debug)]
+pub struct LinearParam {
+    pub values: Arc<GpuBuffer>,
+    pub grads: Arc<GpuBuffer>,
+    pub w: WeightView,
+    pub b: usize,
+}
+
+/// The parameters of one model, with their gradients and AdamW state on the GPU.
+pub struct ParamSet {
+    engine: Engine,
+    specs: Vec<ParamSpec>,
+    len: usize,
+    pub(crate) values: Arc<GpuBuffer>,
+    pub(crate) grads: Arc<GpuBuffer>,
+    m: Arc<GpuBuffer>,
+    v: Arc<GpuBuffer>,
+    /// `[steps applied, last step's non-finite flag]` (u32), owned by the GPU.
+    opt_state: Arc<GpuBuffer>,
+    /// AdamW's per-step scalars for steps 1..=capacity, built for one configuration.
+    table: Option<(Arc<GpuBuffer>, usize, AdamWConfig)>,
+    /// AdamW steps recorded so far (an upper bound on the steps applied).
+    submitted: u64,
+}
+
+impl std::fmt::Debug for ParamSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ParamSet").field("tensors", &self.specs.len()).field("len", &self.len).finish()
+    }
+}
+
+/// Lays out `(name, shape)` tensors in order, each on a 64-element boundary.
+pub fn layout(tensors: &[(String, Vec<usize>)]) -> (Vec<ParamSpec>, usize) {
+    let mut off = 0;
+    let mut specs = Vec::with_capacity(tensors.len());
+    for (name, shape) in tensors {
+        specs.push(ParamSpec { name: name.clone(), shape: shape.clone(), offset: off });
+        off += shape.iter().product::<usize>().div_ceil(ALIGN) * ALIGN;
+    }
+    (specs, off.max(ALIGN))
+}
+
+/// `(name.weight [out, inp], name.bias [out])` for each linear layer.
+pub fn linear_tensors(layers: &[(&str, usize, usize)]) -> Vec<(String, Vec<usize>)> {
+    layers
+        .iter()
+        .flat_map(|&(name, inp, out)| {
+            [(format!("{name}.weight"), vec![out, inp]), (format!("{name}.bias"), vec![out])]
+        })
+        .collect()
+}
+
+impl ParamSet {
+    /// Zero-initialised parameters with the given layout.
+    pub fn zeros(engine: &Engine, tensors: &[(String, Vec<usize>)]) -> Result<ParamSet> {
+        let (specs, len) = layout(tensors);
+        let zeros = vec![0.0f32; len];
+        Ok(ParamSet {
+            engine: engine.clone(),
+            specs,
+            len,
+            values: engine.upload(&zeros)?,
+            grads: engine.upload(&zeros)?,
+            m: engine.upload(&zeros)?,
+            v: engine.upload(&zeros)?,
+            opt_state: engine.upload(&[0u32, 0u32])?,
+            table: None,
+            submitted: 0,
+        })
+    }
+
+    /// PyTorch `nn.Linear` initialisation: weight and bias ~ U(−1/√in, 1/√in), drawn in
+    /// tensor order from `rng`.
+    pub fn init_linear_uniform(&mut self, rng: &mut impl Rng) -> Result<()> {
+        let mut host = vec![0.0f32; self.len];
+        for s in &self.specs {
+            let fan_in = if s.shape.len() == 2 { s.shape[1] } else { self.fan_in_of_bias(s) };
+            let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
+            for x in &mut host[s.offset..s.offset + s.len()] {
+                *x = rng.random_range(-bound..bound) as f32;
+            }
+        }
+        self.engine.write(&self.values, 0, &host)
+    }
+
+    fn fan_in_of_bias(&self, bias: &ParamSpec) -> usize {
+        let stem = bias.name.strip_suffix(".bias").unwrap_or(&bias.name);
+        self.specs
+            .iter()
+            .find(|s| s.name == format!("{stem}.weight") && s.shape.len() == 2)
+            .map(|s| s.shape[1])
+            .unwrap_or(1)
+    }
+
+    pub fn specs(&self) -> &[ParamSpec] {
+        &self.specs
+    }
+    pub fn spec(&self, name: &str) -> Result<&ParamSpec> {
+        self.specs
+            .iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| Error::Checkpoint(format!("no parameter named {name:?}")))
+    }
+    /// Elements of the flat buffer (padding included).
+    pub fn flat_len(&self) -> usize {
+        self.len
+    }
+    /// Parameters (padding excluded).
+    pub fn num_params(&self) -> usize {
+        self.specs.iter().map(|s| s.len()).sum()
+    }
+    /// AdamW steps recorded so far; equals the steps applied unless some were refused.
+    pub fn steps_submitted(&self) -> u64 {
+        self.submitted
+    }
+    /// Forgets recorded steps whose submission failed or that were refused.
+    pub(crate) fn set_steps_submitted(&mut self, n: u64) {
+        self.submitted = n;
+    }
+    /// `(steps applied, whether the last step was refused for non-finite gradients)`,
+    /// read from the GPU (waits for submitted work).
+    pub fn optimizer_state(&self) -> Result<(u64, bool)> {
+        let s: Vec<u32> = self.engine.read(&self.opt_state, 0, 2)?;
+        Ok((s[0] as u64, s[1] != 0))
+    }
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    /// The linear layer `name` (`name.weight`, `name.bias`).
+    pub fn linear(&self, name: &str) -> Result<LinearParam> {
+        let w = self.spec(&format!("{name}.weight"))?;
+        let b = self.spec(&format!("{name}.bias"))?;
+        Ok(LinearParam {
+            values: self.values.clone(),
+            grads: self.grads.clone(),
+            w: WeightView { off: w.offset, out: w.shape[0], inp: w.shape[1], ld: w.shape[1] },
+            b: b.offset,
+        })
+    }
+
+    /// Records zeroing the gradients (every backward accumulates into them).
+    pub fn zero_grads(&self, cmds: &mut Commands) {
+        cmds.clear(Binding::whole(&self.grads));
+    }
+
+    /// Records one guarded AdamW step over every parameter: skipped on the GPU, leaving
+    /// parameters, moments and the step count untouched, if any gradient is not finite.
+    pub fn adamw_step(&mut self, cmds: &mut Commands, cfg: &AdamWConfig) -> Result<()> {
+        let need = (self.submitted + 1) as usize;
+        let rebuild = match &self.table {
+            Some((_, cap, c)) => *cap < need || c != cfg,
+            None => true,
+        };
+        if rebuild {
+            // Grows geometrically, so the upload happens a handful of times in a long run.
+            let cap = (2 * need).max(1024);
+            let t = self.engine.upload(&adamw::table(cfg, cap as u64))?;
+            self.table = Some((t, cap, *cfg));
+        }
+        let (table, cap, _) = self.table.as_ref().ok_or_else(|| Error::Readback("no AdamW table".into()))?;
+        adamw::step(
+            cmds,
+            cfg,
+            self.len,
+            &Binding::whole(&self.values),
+            &Binding::whole(&self.grads),
+            &Binding::whole(&self.m),
+            &Binding::whole(&self.v),
+            &adamw::AdamWBuffers {
+                state: &Binding::whole(&self.opt_state),
+                table: &Binding::whole(table),
+                table_len: *cap,
+            },
+        )?;
+        self.submitted += 1;
+        Ok(())
+    }
+
+    fn read(&self, buf: &Arc<GpuBuffer>) -> Result<Vec<f32>> {
+        self.engine.read_f32(buf, 0, self.len)
+    }
+
+    /// Every tensor's values as `(name, shape, data)`, from one flat buffer read.
+    fn named(&self, flat: &[f32]) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+        self.specs
+            .iter()
+            .map(|s| (s.name.clone(), s.shape.clone(), flat[s.offset..s.offset + s.len()].to_vec()))
+            .collect()
+    }
+
+    pub fn values(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+        Ok(self.named(&self.read(&self.values)?))
+    }
+    pub fn grads(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+        Ok(self.named(&self.read(&self.grads)?))
+    }
+    /// AdamW's `exp_avg` and `exp_avg_sq` per tensor.
+    pub fn moments(
+        &self,
+    ) -> Result<(Vec<(String, Vec<usize>, Vec<f32>)>, Vec<(String, Vec<usize>, Vec<f32>)>)> {
+        Ok((self.named(&self.read(&self.m)?), self.named(&self.read(&self.v)?)))
+    }
+    /// The flat parameter buffer (padding included), for bitwise comparisons.
+    pub fn flat_values(&self) -> Result<Vec<f32>> {
+        self.read(&self.values)
+    }
+
+    /// Replaces values (and optionally the AdamW state) from per-name host tensors; every
+    /// tensor must be present with its exact shape. Nothing changes unless all checks pass.
+    pub fn load(
+        &mut self,
+        values: &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
+        moments: Option<(
+            &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
+            &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
+            u64,
+        )>,
+    ) -> Result<()> {
+        let fill = |get: &dyn Fn(&ParamSpec) -> Result<Vec<f32>>| -> Result<Vec<f32>> {
+            let mut flat = vec![0.0f32; self.len];
+            for s in &self.specs {
+                let data = get(s)?;
+                if data.len() != s.len() {
+                    return Err(Error::shape(&s.name, format!("{:?}", s.shape), data.len()));
+                }
+                if let Some((k, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                    return Err(Error::NonFinite { what: s.name.clone(), index: k, value: *v as f64 });
+                }
+                flat[s.offset..s.offset + s.len()].copy_from_slice(&data);
+            }
+            Ok(flat)
+        };
+        let v = fill(values)?;
+        let mv = match moments {
+            Some((m, vv, step)) => Some((fill(m)?, fill(vv)?, step)),
+            None => None,
+        };
+        self.engine.write(&self.values, 0, &v)?;
+        let (m, vv, step) = mv.unwrap_or_else(|| (vec![0.0; self.len], vec![0.0; self.len], 0));
+        let step32 =
+            u32::try_from(step).map_err(|_| Error::Checkpoint(format!("step {step} out of range")))?;
+        self.engine.write(&self.m, 0, &m)?;
+        self.engine.write(&self.v, 0, &vv)?;
+        self.engine.write(&self.opt_state, 0, &[step32, 0u32])?;
+        self.submitted = step;
+        Ok(())
+    }
+}

@@ -1,0 +1,443 @@
+//! The autodiff tape: every forward op dispatches its kernel and is recorded here with the
+//! tensors its backward needs; `backward` walks the list in reverse and dispatches each op's
+//! backward into the same command recording, so a whole training step is one submission.
+use crate::error::{Error, Result};
+use crate::gpu::{Binding, Commands, Engine};
+use crate::ops::l1_loss::{self, LossInputs, LossRows};
+use crate::ops::linear::{self, WeightView};
+use crate::ops::pair_gather::{self, PairIndex};
+use crate::ops::{activation, View};
+use crate::params::LinearParam;
+use crate::tensor::Tensor;
+use std::sync::Arc;
+
+/// A value recorded on the tape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Var(usize);
+
+/// What a loss op needs besides its prediction: targets, mask, per-sequence scales and the
+/// offsets buffer holding its row offsets.
+#[derive(Clone)]
+pub struct LossSpec {
+    pub target: Tensor,
+    pub mask: Tensor,
+    pub scale: Tensor,
+    pub offs: Binding,
+    pub row_base: usize,
+    pub sequences: usize,
+    pub z_offset: f32,
+    /// Multiplies the gradient (λ of `L_full = L_ori + λ·L_T-Graph`); the reported loss is
+    /// not weighted.
+    pub weight: f32,
+}
+
+enum Op {
+    Linear { x: Var, y: Var, p: LinearParam },
+    LeakyRelu { x: Var, y: Var, slope: f32 },
+    Add { a: Var, b: Var, y: Var },
+    PairGather { f: Var, y: Var, ix: Arc<PairIndex> },
+    PairEmbed { f: Var, y: Var, p: LinearParam, ix: Arc<PairIndex> },
+    L1 { pred: Var, loss: Var, spec: LossSpec },
+}
+
+impl Op {
+    fn name(&self) -> &'static str {
+        match self {
+            Op::Linear { .. } => "linear",
+            Op::LeakyRelu { .. } => "leaky_relu",
+            Op::Add { .. } => "add",
+            Op::PairGather { .. } => "pair_gather",
+            Op::PairEmbed { .. } => "pair_embed",
+            Op::L1 { .. } => "l1_loss",
+        }
+    }
+    fn output(&self) -> Var {
+        match self {
+            Op::Linear { y, .. }
+            | Op::LeakyRelu { y, .. }
+            | Op::Add { y, .. }
+            | Op::PairGather { y, .. }
+            | Op::PairEmbed { y, .. } => *y,
+            Op::L1 { loss, .. } => *loss,
+        }
+    }
+}
+
+/// A recording of one forward pass (and, after `backward`, its backward pass).
+pub struct Tape {
+    engine: Engine,
+    values: Vec<Tensor>,
+    needs_grad: Vec<bool>,
+    grads: Vec<Option<Tensor>>,
+    ops: Vec<Op>,
+}
+
+fn rows_view(t: &Tensor) -> View {
+    View::rows(&t.buf, 0, t.cols)
+}
+
+impl Tape {
+    pub fn new(engine: &Engine) -> Tape {
+        Tape {
+            engine: engine.clone(),
+            values: Vec::new(),
+            needs_grad: Vec::new(),
+            grads: Vec::new(),
+            ops: Vec::new(),
+        }
+    }
+
+    /// Adds an input; with `requires_grad` its gradient is available after `backward`.
+    pub fn input(&mut self, t: Tensor, requires_grad: bool) -> Var {
+        self.push(t, requires_grad)
+    }
+
+    fn push(&mut self, t: Tensor, needs_grad: bool) -> Var {
+        self.values.push(t);
+        self.needs_grad.push(needs_grad);
+        self.grads.push(None);
+        Var(self.values.len() - 1)
+    }
+
+    pub fn value(&self, v: Var) -> &Tensor {
+        &self.values[v.0]
+    }
+
+    /// The gradient of `v` after `backward` (None if nothing flowed into it).
+    pub fn grad(&self, v: Var) -> Option<&Tensor> {
+        self.grads[v.0].as_ref()
+    }
+
+    fn new_value(&mut self, rows: usize, cols: usize, needs_grad: bool) -> Result<Var> {
+        let t = Tensor::empty(&self.engine, rows, cols)?;
+        Ok(self.push(t, needs_grad))
+    }
+
+    // ---- forward ops: each dispatches now and records what its backward needs ------------
+
+    /// `y = x Wᵀ + b`.
+    pub fn linear(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        if xt.cols != p.w.inp {
+            return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
+        }
+        let y = self.new_value(xt.rows, p.w.out, true)?;
+        linear::forward(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &rows_view(&self.values[y.0]))?;
+        self.ops.push(Op::Linear { x, y, p: p.clone() });
+        Ok(y)
+    }
+
+    /// `y = x > 0 ? x : slope·x`.
+    pub fn leaky_relu(&mut self, cmds: &mut Commands, x: Var, slope: f32) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        let y = self.new_value(xt.rows, xt.cols, self.needs_grad[x.0])?;
+        activation::leaky_relu(cmds, xt.len(), slope, &xt.binding(), &self.values[y.0].binding())?;
+        self.ops.push(Op::LeakyRelu { x, y, slope });
+        Ok(y)
+    }
+
+    /// `y = a + b` (the residual connection).
+    pub fn add(&mut self, cmds: &mut Commands, a: Var, b: Var) -> Result<Var> {
+        let (at, bt) = (self.values[a.0].clone(), self.values[b.0].clone());
+        if (at.rows, at.cols) != (bt.rows, bt.cols) {
+            return Err(Error::shape(
+                "add",
+                format!("{}×{}", at.rows, at.cols),
+                format!("{}×{}", bt.rows, bt.cols),
+            ));
+        }
+        let y = self.new_value(at.rows, at.cols, self.needs_grad[a.0] || self.needs_grad[b.0])?;
+        activation::add(cmds, at.len(), &at.binding(), &bt.binding(), &self.values[y.0].binding())?;
+        self.ops.push(Op::Add { a, b, y });
+        Ok(y)
+    }
+
+    /// Naive pair rows `[f_a ; f_b]` of every row of `ix`.
+    pub fn pair_gather(&mut self, cmds: &mut Commands, f: Var, ix: &Arc<PairIndex>) -> Result<Var> {
+        let ft = self.values[f.0].clone();
+        check_cameras(&ft, ix)?;
+        let y = self.new_value(ix.rows, 2 * ft.cols, self.needs_grad[f.0])?;
+        pair_gather::gather(cmds, ix, &ft.binding(), ft.cols, &self.values[y.0].binding())?;
+        self.ops.push(Op::PairGather { f, y, ix: ix.clone() });
+        Ok(y)
+    }
+
+    /// The factorised first layer (SPEC §3): with `W = [W_a | W_b]` (`p.w` is `[H, 2D]`),
+    /// `y[r] = W_a f_a + W_b f_b + b`, computed as per-camera projections `[A | B] = F [W_a; W_b]ᵀ`
+    /// gathered per row. Equal to `linear(pair_gather(f))`, with Σn instead of 2P products.
+    pub fn pair_embed(
+        &mut self,
+        cmds: &mut Commands,
+        f: Var,
+        p: &LinearParam,
+        ix: &Arc<PairIndex>,
+    ) -> Result<Var> {
+        let ft = self.values[f.0].clone();
+        check_cameras(&ft, ix)?;
+        let (d, h) = (ft.cols, p.w.out);
+        if p.w.inp != 2 * d {
+            return Err(Error::shape("pair_embed input columns", p.w.inp, 2 * d));
+        }
+        let ab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
+        for (half, w) in halves(p.w).into_iter().enumerate() {
+            let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
+            let c = View { buf: ab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
+            linear::gemm(cmds, ft.rows, h, d, &rows_view(&ft), &wt, &c, None, false)?;
+        }
+        let y = self.new_value(ix.rows, h, true)?;
+        pair_gather::gather_add(
+            cmds,
+            ix,
+            &ab.binding(),
+            h,
+            &Binding::whole(&p.values),
+            p.b,
+            &self.values[y.0].binding(),
+        )?;
+        self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        Ok(y)
+    }
+
+    /// The masked, scaled L1 loss of SPEC §4; returns the loss as a `1 × 1` value.
+    pub fn l1_loss(&mut self, cmds: &mut Commands, pred: Var, spec: LossSpec) -> Result<Var> {
+        let pt = self.values[pred.0].clone();
+        if pt.cols != 3 {
+            return Err(Error::shape("loss prediction columns", 3, pt.cols));
+        }
+        if (spec.target.rows, spec.target.cols) != (pt.rows, 3) || spec.mask.len() != pt.rows {
+            return Err(Error::shape(
+                "loss targets / mask rows",
+                pt.rows,
+                format!("{} / {}", spec.target.rows, spec.mask.len()),
+            ));
+        }
+        let loss = self.new_value(1, 1, false)?;
+        let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
+        let rows = LossRows {
+            offs: &spec.offs,
+            row_base: spec.row_base,
+            sequences: spec.sequences,
+            rows: pt.rows,
+            scale: &spec.scale.binding(),
+        };
+        let inputs = LossInputs {
+            pred: &pt.binding(),
+            target: &spec.target.binding(),
+            mask: &spec.mask.binding(),
+            z_offset: spec.z_offset,
+        };
+        l1_loss::forward(cmds, &rows, &inputs, &partial.binding(), &self.values[loss.0].binding())?;
+        self.ops.push(Op::L1 { pred, loss, spec });
+        Ok(loss)
+    }
+
+    // ---- backward ----------------------------------------------------------------------
+
+    /// A gradient buffer for `v`, and whether a gradient is already there to add to.
+    fn grad_slot(&mut self, v: Var) -> Result<(Tensor, bool)> {
+        if let Some(g) = &self.grads[v.0] {
+            return Ok((g.clone(), true));
+        }
+        let t = &self.values[v.0];
+        let g = Tensor::empty(&self.engine, t.rows, t.cols)?;
+        self.grads[v.0] = Some(g.clone());
+        Ok((g, false))
+    }
+
+    /// Writes `result` (a freshly computed gradient) into `v`'s gradient, adding if needed.
+    /// Used by kernels that can only overwrite.
+    fn deposit(
+        &mut self,
+        cmds: &mut Commands,
+        v: Var,
+        write: impl FnOnce(&mut Commands, &Tensor) -> Result<()>,
+    ) -> Result<()> {
+        let (g, exists) = self.grad_slot(v)?;
+        if !exists {
+            return write(cmds, &g);
+        }
+        let tmp = Tensor::empty(&self.engine, g.rows, g.cols)?;
+        write(cmds, &tmp)?;
+        activation::accumulate(cmds, g.len(), &tmp.binding(), &g.binding(), true)
+    }
+
+    /// Walks the tape in reverse from every recorded loss, accumulating gradients of the
+    /// values that need them and of every parameter used (into the parameter sets' gradient
+    /// buffers, which the caller zeroes before the step).
+    pub fn backward(&mut self, cmds: &mut Commands) -> Result<()> {
+        let ops = std::mem::take(&mut self.ops);
+        let result = (|| {
+            for op in ops.iter().rev() {
+                self.backward_op(cmds, op)?;
+            }
+            Ok(())
+        })();
+        self.ops = ops;
+        result
+    }
+
+    fn backward_op(&mut self, cmds: &mut Commands, op: &Op) -> Result<()> {
+        if let Op::L1 { pred, spec, .. } = op {
+            let pt = self.values[pred.0].clone();
+            let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
+            let rows = LossRows {
+                offs: &spec.offs,
+                row_base: spec.row_base,
+                sequences: spec.sequences,
+                rows: pt.rows,
+                scale: &spec.scale.binding(),
+            };
+            let inputs = LossInputs {
+                pred: &pt.binding(),
+                target: &spec.target.binding(),
+                mask: &spec.mask.binding(),
+                z_offset: spec.z_offset,
+            };
+            let w = spec.weight;
+            return self.deposit(cmds, *pred, |c, g| {
+                l1_loss::backward(c, &rows, &inputs, w, &g.binding(), &partial.binding())
+            });
+        }
+        let Some(dy) = self.grads[op.output().0].clone() else { return Ok(()) };
+        match op {
+            Op::Linear { x, p, .. } => {
+                let xt = self.values[x.0].clone();
+                linear::backward_weight(
+                    cmds,
+                    &rows_view(&dy),
+                    &rows_view(&xt),
+                    xt.rows,
+                    &p.grads,
+                    p.w,
+                    Some(p.b),
+                )?;
+                if self.needs_grad[x.0] {
+                    let (dx, acc) = self.grad_slot(*x)?;
+                    linear::backward_input(
+                        cmds,
+                        &rows_view(&dy),
+                        xt.rows,
+                        &p.values,
+                        p.w,
+                        &rows_view(&dx),
+                        acc,
+                    )?;
+                }
+            }
+            Op::LeakyRelu { x, slope, .. } => {
+                if self.needs_grad[x.0] {
+                    let xt = self.values[x.0].clone();
+                    let (dx, acc) = self.grad_slot(*x)?;
+                    activation::leaky_relu_backward(
+                        cmds,
+                        xt.len(),
+                        *slope,
+                        &xt.binding(),
+                        &dy.binding(),
+                        &dx.binding(),
+                        acc,
+                    )?;
+                }
+            }
+            Op::Add { a, b, .. } => {
+                for v in [*a, *b] {
+                    if self.needs_grad[v.0] {
+                        let (dv, acc) = self.grad_slot(v)?;
+                        activation::accumulate(cmds, dy.len(), &dy.binding(), &dv.binding(), acc)?;
+                    }
+                }
+            }
+            Op::PairGather { f, ix, .. } => {
+                if self.needs_grad[f.0] {
+                    let d = self.values[f.0].cols;
+                    let ix = ix.clone();
+                    self.deposit(cmds, *f, |c, g| {
+                        pair_gather::gather_backward(c, &ix, &dy.binding(), d, &g.binding())
+                    })?;
+                }
+            }
+            Op::PairEmbed { f, p, ix, .. } => {
+                let ft = self.values[f.0].clone();
+                let (d, h) = (ft.cols, p.w.out);
+                // dA, dB: per-camera sums of the rows' gradients; db: the column sum.
+                let dab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
+                pair_gather::gather_add_backward(cmds, ix, &dy.binding(), h, &dab.binding())?;
+                linear::col_sum(cmds, &rows_view(&dy), dy.rows, h, &p.grads, p.b, true)?;
+                let halves = halves(p.w);
+                for (half, w) in halves.iter().enumerate() {
+                    // dW_a = dAᵀ F, dW_b = dBᵀ F, written in place into [dW_a | dW_b].
+                    let dt = View { buf: dab.buf.clone(), off: half * h, rs: 1, cs: 2 * h };
+                    let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
+                    linear::gemm(cmds, h, d, ft.rows, &dt, &rows_view(&ft), &dw, None, true)?;
+                }
+                if self.needs_grad[f.0] {
+                    // dF = dA W_a + dB W_b.
+                    let (df, acc) = self.grad_slot(*f)?;
+                    for (half, w) in halves.iter().enumerate() {
+                        let da = View { buf: dab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
+                        let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
+                        linear::gemm(cmds, ft.rows, d, h, &da, &wv, &rows_view(&df), None, acc || half == 1)?;
+                    }
+                }
+            }
+            Op::L1 { .. } => {}
+        }
+        Ok(())
+    }
+
+    /// Reads every recorded value and gradient back (after submission) and names the first
+    /// op whose output is not finite: the forward outputs in order, then the gradients in
+    /// the order backward produced them. For anomaly detection; it stalls the queue.
+    pub fn find_non_finite(&self) -> Result<Option<Error>> {
+        for op in &self.ops {
+            let y = op.output();
+            if has_non_finite(&self.values[y.0].to_host(&self.engine)?) {
+                return Ok(Some(Error::Anomaly {
+                    op: op.name().into(),
+                    tensor: format!("value #{}", y.0),
+                    phase: "forward".into(),
+                }));
+            }
+        }
+        for op in self.ops.iter().rev() {
+            let inputs: Vec<Var> = match op {
+                Op::Linear { x, .. } | Op::LeakyRelu { x, .. } => vec![*x],
+                Op::Add { a, b, .. } => vec![*a, *b],
+                Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
+                Op::L1 { pred, .. } => vec![*pred],
+            };
+            for v in inputs {
+                if let Some(g) = &self.grads[v.0] {
+                    if has_non_finite(&g.to_host(&self.engine)?) {
+                        return Ok(Some(Error::Anomaly {
+                            op: format!("{} (backward)", op.name()),
+                            tensor: format!("gradient of value #{}", v.0),
+                            phase: "backward".into(),
+                        }));
+                    }
+                }
+            }
+        }
+        Ok(None)
+    }
+}
+
+fn has_non_finite(v: &[f32]) -> bool {
+    v.iter().any(|x| !x.is_finite())
+}
+
+/// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight, as strided views.
+fn halves(w: WeightView) -> [WeightView; 2] {
+    let d = w.inp / 2;
+    [
+        WeightView { off: w.off, out: w.out, inp: d, ld: w.ld },
+        WeightView { off: w.off + d, out: w.out, inp: d, ld: w.ld },
+    ]
+}
+
+fn check_cameras(f: &Tensor, ix: &PairIndex) -> Result<()> {
+    if f.rows != ix.cameras {
+        return Err(Error::shape("feature rows (cameras)", ix.cameras, f.rows));
+    }
+    Ok(())
+}

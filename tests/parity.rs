@@ -1,0 +1,71 @@
+//! The whole head against PyTorch: every committed fixture replayed on the test adapter.
+mod common;
+use common::*;
+use tgraph::io::TensorFile;
+use tgraph::replay::ReplayInput;
+
+fn fixtures() -> Vec<std::path::PathBuf> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let mut v: Vec<_> = std::fs::read_dir(&dir)
+        .expect("tests/fixtures")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.to_string_lossy().ends_with(".in.safetensors"))
+        .collect();
+    v.sort();
+    assert!(v.len() >= 6, "expected the committed fixtures, found {v:?}");
+    v
+}
+
+fn expected_path(input: &std::path::Path) -> std::path::PathBuf {
+    std::path::PathBuf::from(input.to_string_lossy().replace(".in.safetensors", ".expected.safetensors"))
+}
+
+#[test]
+fn replay_matches_pytorch_on_every_fixture() {
+    let e = engine();
+    for path in fixtures() {
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        let input = ReplayInput::read(&path).unwrap();
+        let want = TensorFile::read(expected_path(&path)).unwrap();
+        for factorized in [true, false] {
+            let (out, _) = input.run(e, factorized, |_| {}).unwrap();
+            let what = format!("{name} (factorized {factorized})");
+            let (_, loss) = want.f64("loss").unwrap();
+            assert_eq!(out.loss.len(), loss.len(), "{what}: steps");
+            for (k, (a, b)) in out.loss.iter().zip(&loss).enumerate() {
+                let rel = (*a as f64 - b).abs() / b.abs().max(1e-30);
+                assert!(rel <= 1e-5, "{what}: loss at step {k}: {a} vs {b} (rel {rel:.2e})");
+            }
+            let (_, gf) = want.f64("grad.features").unwrap();
+            assert_close(&format!("{what}: grad.features"), &out.grad_features, &gf, 1e-4);
+            for (pname, _, g) in &out.grads {
+                let (_, w) = want.f64(&format!("grad.{pname}")).unwrap();
+                assert_close(&format!("{what}: grad.{pname}"), g, &w, 1e-4);
+            }
+            for (pname, _, p) in &out.final_params {
+                let (_, w) = want.f64(&format!("final.{pname}")).unwrap();
+                assert_close(&format!("{what}: final.{pname}"), p, &w, 1e-5);
+            }
+        }
+    }
+}
+
+#[test]
+fn factorised_and_naive_agree_and_runs_are_bitwise_reproducible() {
+    let e = engine();
+    let path = fixtures().into_iter().find(|p| p.to_string_lossy().contains("pair_t_sum_ragged")).unwrap();
+    let input = ReplayInput::read(&path).unwrap();
+    let (a, _) = input.run(e, true, |_| {}).unwrap();
+    let (b, _) = input.run(e, true, |_| {}).unwrap();
+    let (c, _) = input.run(e, false, |_| {}).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a.loss), bits(&b.loss), "two identical runs differ");
+    assert_eq!(bits(&a.grad_features), bits(&b.grad_features));
+    for ((_, _, x), (_, _, y)) in a.final_params.iter().zip(&b.final_params) {
+        assert_eq!(bits(x), bits(y), "final parameters differ between identical runs");
+    }
+    assert_close("factorised vs naive grad.features", &a.grad_features, &to_f64(&c.grad_features), 1e-5);
+    for ((n, _, x), (_, _, y)) in a.final_params.iter().zip(&c.final_params) {
+        assert_close(&format!("factorised vs naive final {n}"), x, &to_f64(y), 1e-5);
+    }
+}
