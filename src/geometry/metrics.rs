@@ -322,6 +322,9 @@ pub fn batch_metrics(
             ));
         }
     }
+    // Validate up front so errors name the global camera index.
+    validate_poses(gt, 0).map_err(|e| Error::Geometry(format!("ground truth: {e}")))?;
+    validate_poses(pred, 0).map_err(|e| Error::Geometry(format!("prediction: {e}")))?;
     (0..layout.num_sequences())
         .map(|s| {
             let cams = layout.cameras(s);
