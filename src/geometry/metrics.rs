@@ -37,8 +37,11 @@ impl Default for Thresholds {
 /// A similarity `x ↦ s R x + t` (column vectors).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Similarity {
+    /// Scale (≥ 0; 0 only for degenerate, collapsed input).
     pub s: f64,
+    /// Proper rotation.
     pub r: DMat3,
+    /// Translation.
     pub t: DVec3,
 }
 
@@ -209,8 +212,11 @@ pub struct SequenceMetrics {
     pub center_errors: Vec<f64>,
     /// Translation errors after the (s, u) alignment, divided by the scene scale.
     pub translation_errors: Vec<f64>,
+    /// Share of rotation errors below the threshold.
     pub rotation_acc: f64,
+    /// Share of camera-centre errors below the threshold.
     pub camera_center_acc: f64,
+    /// Share of translation errors below the threshold.
     pub translation_acc: f64,
     /// Max distance from the ground-truth centroid to a ground-truth centre.
     pub scene_scale: f64,
@@ -341,8 +347,11 @@ pub fn batch_metrics(
 /// Accuracies averaged per sequence, then over the sequences of one n.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct NMetrics {
+    /// Mean rotation accuracy.
     pub rotation_acc: f64,
+    /// Mean camera-centre accuracy.
     pub camera_center_acc: f64,
+    /// Mean translation accuracy.
     pub translation_acc: f64,
     /// Number of sequences averaged.
     pub sequences: usize,

@@ -43,8 +43,11 @@ pub struct RigStatsOptions {
     pub n: usize,
     /// Number of sampled sequences (default 200).
     pub sequences: usize,
+    /// Seed of the sequence sampling.
     pub seed: u64,
+    /// How sequences are drawn (frame gap of trajectories).
     pub sample: SampleOptions,
+    /// θ_min of the pair-t fallback.
     pub targets: TargetOptions,
 }
 
@@ -63,10 +66,15 @@ impl Default for RigStatsOptions {
 /// Five-number summary.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Quantiles {
+    /// Smallest value.
     pub min: f64,
+    /// First quartile.
     pub q1: f64,
+    /// Median.
     pub median: f64,
+    /// Third quartile.
     pub q3: f64,
+    /// Largest value.
     pub max: f64,
 }
 
@@ -96,8 +104,11 @@ impl Quantiles {
 /// One histogram bin `[lo, hi)` of axis angles (degrees).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Bin {
+    /// Lower edge (inclusive).
     pub lo: f64,
+    /// Upper edge (exclusive; the last bin includes 180°).
     pub hi: f64,
+    /// Number of pairs in the bin.
     pub count: usize,
 }
 
@@ -173,11 +184,15 @@ fn ser_repr<S: Serializer>(r: &Repr, s: S) -> std::result::Result<S::Ok, S::Erro
 /// The statistics of a rig and the recommended representation.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RigStats {
+    /// Frames in the rig.
     pub frames: usize,
+    /// File format of the rig.
     pub format: RigFormat,
+    /// Unordered or trajectory.
     pub kind: RigKind,
     /// Cameras per sampled sequence.
     pub n: usize,
+    /// Number of sampled sequences.
     pub sequences: usize,
     /// Minimum frame gap used for trajectories (1 for unordered rigs).
     pub min_gap: usize,
@@ -206,6 +221,7 @@ pub struct RigStats {
     pub sequence_median_miss_deg: Option<f64>,
     /// The meeting point of all frames of the rig.
     pub rig_meeting_point: MeetingPoint,
+    /// The representation the criterion picks.
     #[serde(serialize_with = "ser_repr")]
     pub recommendation: Repr,
     /// Human-readable justification with the numbers of the criterion.

@@ -17,7 +17,9 @@ use std::path::Path;
 /// Poses with their sequence layout.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PoseBatch {
+    /// All cameras, sequences concatenated.
     pub poses: Vec<Pose>,
+    /// CSR offsets of the sequences.
     pub layout: BatchLayout,
 }
 

@@ -33,6 +33,7 @@ pub enum RigKind {
 }
 
 impl RigKind {
+    /// `"unordered"` or `"trajectory"`.
     pub fn as_str(self) -> &'static str {
         match self {
             RigKind::Unordered => "unordered",
@@ -62,6 +63,7 @@ pub enum RigFormat {
 }
 
 impl RigFormat {
+    /// The name used by `--format`: colmap, nerf, tum or kitti.
     pub fn as_str(self) -> &'static str {
         match self {
             RigFormat::Colmap => "colmap",
@@ -109,7 +111,9 @@ pub struct Rig {
     /// One name per frame: the image name (COLMAP, NeRF), the timestamp as written (TUM),
     /// the zero-based line index (KITTI).
     pub names: Vec<String>,
+    /// Unordered views or a trajectory (decides the sampling).
     pub kind: RigKind,
+    /// The format the rig was read from.
     pub format: RigFormat,
 }
 
@@ -118,6 +122,7 @@ impl Rig {
     pub fn len(&self) -> usize {
         self.poses.len()
     }
+    /// True for a rig without frames (loaders never return one).
     pub fn is_empty(&self) -> bool {
         self.poses.is_empty()
     }
