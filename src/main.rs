@@ -12,6 +12,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// List every GPU adapter with its backend, driver and limits.
+    Adapters(cli::adapters::Args),
+    /// Replay a training run exported from PyTorch and write tgraph's results.
+    Replay(cli::replay::Args),
+    /// Pairwise translations of a trained head for a batch of features.
+    Predict(cli::predict::Args),
     /// Pairwise optical-axis statistics of a camera rig and the representation it suits.
     RigStats(cli::rig_stats::Args),
     /// Sample sparse-view sequences from a rig and write T-Graph targets (safetensors).
@@ -23,6 +29,9 @@ enum Command {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Adapters(a) => cli::adapters::run(a),
+        Command::Replay(a) => cli::replay::run(a),
+        Command::Predict(a) => cli::predict::run(a),
         Command::RigStats(a) => cli::rig_stats::run(a),
         Command::Targets(a) => cli::targets::run(a),
         Command::Metrics(a) => cli::metrics::run(a),

@@ -38,6 +38,7 @@ enum Op {
     PairGather { f: Var, y: Var, ix: Arc<PairIndex> },
     PairEmbed { f: Var, y: Var, p: LinearParam, ix: Arc<PairIndex> },
     L1 { pred: Var, loss: Var, spec: LossSpec },
+    Reshape { x: Var, y: Var },
 }
 
 impl Op {
@@ -49,6 +50,7 @@ impl Op {
             Op::PairGather { .. } => "pair_gather",
             Op::PairEmbed { .. } => "pair_embed",
             Op::L1 { .. } => "l1_loss",
+            Op::Reshape { .. } => "reshape",
         }
     }
     fn output(&self) -> Var {
@@ -57,7 +59,8 @@ impl Op {
             | Op::LeakyRelu { y, .. }
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
-            | Op::PairEmbed { y, .. } => *y,
+            | Op::PairEmbed { y, .. }
+            | Op::Reshape { y, .. } => *y,
             Op::L1 { loss, .. } => *loss,
         }
     }
@@ -195,6 +198,17 @@ impl Tape {
             &self.values[y.0].binding(),
         )?;
         self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        Ok(y)
+    }
+
+    /// The same values seen as `rows × cols` (no copy), e.g. `[n, 9]` as `[3n, 3]`.
+    pub fn reshape(&mut self, x: Var, rows: usize, cols: usize) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        if rows * cols != xt.len() {
+            return Err(Error::shape("reshape", xt.len(), format!("{rows}×{cols}")));
+        }
+        let y = self.push(Tensor { buf: xt.buf.clone(), rows, cols }, self.needs_grad[x.0]);
+        self.ops.push(Op::Reshape { x, y });
         Ok(y)
     }
 
@@ -380,6 +394,12 @@ impl Tape {
                     }
                 }
             }
+            Op::Reshape { x, .. } => {
+                if self.needs_grad[x.0] {
+                    let (dx, acc) = self.grad_slot(*x)?;
+                    activation::accumulate(cmds, dy.len(), &dy.binding(), &dx.binding(), acc)?;
+                }
+            }
             Op::L1 { .. } => {}
         }
         Ok(())
@@ -401,7 +421,7 @@ impl Tape {
         }
         for op in self.ops.iter().rev() {
             let inputs: Vec<Var> = match op {
-                Op::Linear { x, .. } | Op::LeakyRelu { x, .. } => vec![*x],
+                Op::Linear { x, .. } | Op::LeakyRelu { x, .. } | Op::Reshape { x, .. } => vec![*x],
                 Op::Add { a, b, .. } => vec![*a, *b],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
                 Op::L1 { pred, .. } => vec![*pred],

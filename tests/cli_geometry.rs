@@ -6,10 +6,7 @@ use tgraph::geometry::tensors::{read_pose_batch, write_pose_batch, PoseBatch};
 use tgraph::BatchLayout;
 
 fn fox_path() -> &'static str {
-    let p = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/rigs/fox/transforms.json"
-    );
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/rigs/fox/transforms.json");
     assert!(
         Path::new(p).exists(),
         "the fox rig is missing at {p}; these tests read it from the shared data folder \
@@ -19,25 +16,15 @@ fn fox_path() -> &'static str {
 }
 
 fn tum_path() -> &'static str {
-    concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/tum_fr1_xyz_groundtruth.txt"
-    )
+    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
 }
 
 fn tgraph(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tgraph"))
-        .args(args)
-        .output()
-        .expect("the tgraph binary runs")
+    Command::new(env!("CARGO_BIN_EXE_tgraph")).args(args).output().expect("the tgraph binary runs")
 }
 
 fn stdout(o: &Output) -> String {
-    assert!(
-        o.status.success(),
-        "tgraph failed: {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert!(o.status.success(), "tgraph failed: {}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
@@ -45,10 +32,7 @@ fn stdout(o: &Output) -> String {
 fn one_line_error(o: &Output) -> String {
     assert!(!o.status.success(), "expected failure");
     let err = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(
-        !err.contains("panicked") && !err.contains("backtrace"),
-        "{err}"
-    );
+    assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(err.starts_with("error: "), "{err}");
     err
@@ -65,17 +49,8 @@ fn rig_stats_recommends_per_rig() {
     assert_eq!(v["recommendation"], "relative-t");
     assert!(v["reason"].as_str().unwrap().contains("parallel"));
     assert!(v["axis_angle_deg"]["median"].as_f64().unwrap() < 15.0);
-    let out = stdout(&tgraph(&[
-        "rig-stats",
-        fox_path(),
-        "--json",
-        "--n",
-        "5",
-        "--sequences",
-        "50",
-        "--seed",
-        "3",
-    ]));
+    let out =
+        stdout(&tgraph(&["rig-stats", fox_path(), "--json", "--n", "5", "--sequences", "50", "--seed", "3"]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["recommendation"], "pair-t");
     assert_eq!(v["n"], 5);
@@ -115,13 +90,7 @@ fn targets_writes_the_documented_tensors() {
         assert_eq!(shape("mask"), vec![rows]);
         use safetensors::Dtype;
         assert_eq!(
-            [
-                dtype("R"),
-                dtype("t"),
-                dtype("offsets"),
-                dtype("targets"),
-                dtype("mask")
-            ],
+            [dtype("R"), dtype("t"), dtype("offsets"), dtype("targets"), dtype("mask")],
             [Dtype::F64, Dtype::F64, Dtype::I64, Dtype::F32, Dtype::F32]
         );
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
@@ -152,33 +121,17 @@ fn write_f32_batch(path: &Path, batch: &PoseBatch) {
     let r: Vec<u8> = batch
         .poses
         .iter()
-        .flat_map(|p| {
-            tgraph::geometry::pose::mat3_to_rows(p.r)
-                .into_iter()
-                .flatten()
-        })
+        .flat_map(|p| tgraph::geometry::pose::mat3_to_rows(p.r).into_iter().flatten())
         .flat_map(|v| (v as f32).to_le_bytes())
         .collect();
-    let t: Vec<u8> = batch
-        .poses
-        .iter()
-        .flat_map(|p| p.t.to_array())
-        .flat_map(|v| (v as f32).to_le_bytes())
-        .collect();
-    let o: Vec<u8> = batch
-        .layout
-        .offsets()
-        .iter()
-        .flat_map(|&v| (v as i64).to_le_bytes())
-        .collect();
+    let t: Vec<u8> =
+        batch.poses.iter().flat_map(|p| p.t.to_array()).flat_map(|v| (v as f32).to_le_bytes()).collect();
+    let o: Vec<u8> = batch.layout.offsets().iter().flat_map(|&v| (v as i64).to_le_bytes()).collect();
     let n = batch.poses.len();
     let views = vec![
         ("R", TensorView::new(Dtype::F32, vec![n, 3, 3], &r).unwrap()),
         ("t", TensorView::new(Dtype::F32, vec![n, 3], &t).unwrap()),
-        (
-            "offsets",
-            TensorView::new(Dtype::I64, vec![batch.layout.offsets().len()], &o).unwrap(),
-        ),
+        ("offsets", TensorView::new(Dtype::I64, vec![batch.layout.offsets().len()], &o).unwrap()),
     ];
     std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
 }
@@ -217,14 +170,7 @@ fn metrics_of_perfect_predictions_print_the_documented_json() {
     };
     let pred_f = dir.path().join("pred.safetensors");
     write_f32_batch(&pred_f, &pred);
-    let args = [
-        "metrics",
-        "--pred",
-        pred_f.to_str().unwrap(),
-        "--gt",
-        gt_f.to_str().unwrap(),
-        "--json",
-    ];
+    let args = ["metrics", "--pred", pred_f.to_str().unwrap(), "--gt", gt_f.to_str().unwrap(), "--json"];
     let out = stdout(&tgraph(&args));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     let obj = v.as_object().unwrap();
@@ -235,15 +181,7 @@ fn metrics_of_perfect_predictions_print_the_documented_json() {
         let m = m.as_object().unwrap();
         let mut keys: Vec<&str> = m.keys().map(String::as_str).collect();
         keys.sort();
-        assert_eq!(
-            keys,
-            [
-                "camera_center_acc",
-                "rotation_acc",
-                "sequences",
-                "translation_acc"
-            ]
-        );
+        assert_eq!(keys, ["camera_center_acc", "rotation_acc", "sequences", "translation_acc"]);
         for k in ["rotation_acc", "camera_center_acc", "translation_acc"] {
             assert_eq!(m[k].as_f64().unwrap(), 1.0, "n = {n} {k}");
         }
@@ -252,10 +190,7 @@ fn metrics_of_perfect_predictions_print_the_documented_json() {
     assert_eq!(total, 30);
     // The table form.
     let out = stdout(&tgraph(&args[..5]));
-    assert!(
-        out.contains("rotation@15°") && out.contains("1.000"),
-        "{out}"
-    );
+    assert!(out.contains("rotation@15°") && out.contains("1.000"), "{out}");
 }
 
 #[test]
@@ -266,23 +201,12 @@ fn cli_errors_are_one_clear_line() {
     assert!(err.contains("/nonexistent/rig.txt"), "{err}");
     // Malformed rig line: path and line number.
     let bad = dir.path().join("groundtruth.txt");
-    std::fs::write(
-        &bad,
-        "# x\n1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n3 0 0 zero 0 0 0 1\n",
-    )
-    .unwrap();
+    std::fs::write(&bad, "# x\n1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n3 0 0 zero 0 0 0 1\n").unwrap();
     let err = one_line_error(&tgraph(&["rig-stats", bad.to_str().unwrap()]));
     assert!(err.contains("groundtruth.txt:4:"), "{err}");
     // Unknown representation.
     let out = dir.path().join("o.safetensors");
-    let o = tgraph(&[
-        "targets",
-        fox_path(),
-        "--repr",
-        "pairt",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = tgraph(&["targets", fox_path(), "--repr", "pairt", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(!String::from_utf8_lossy(&o.stderr).contains("panicked"));
     // More cameras than the rig has.
@@ -301,50 +225,24 @@ fn cli_errors_are_one_clear_line() {
     let a = dir.path().join("a.safetensors");
     let b = dir.path().join("b.safetensors");
     let poses = |k: usize| -> Vec<Pose> {
-        (0..k)
-            .map(|i| Pose::from_center(glam::DMat3::IDENTITY, glam::DVec3::X * i as f64))
-            .collect()
+        (0..k).map(|i| Pose::from_center(glam::DMat3::IDENTITY, glam::DVec3::X * i as f64)).collect()
     };
-    let pa = PoseBatch {
-        poses: poses(4),
-        layout: BatchLayout::uniform(2, 2).unwrap(),
-    };
-    let pb = PoseBatch {
-        poses: poses(4),
-        layout: BatchLayout::uniform(1, 4).unwrap(),
-    };
+    let pa = PoseBatch { poses: poses(4), layout: BatchLayout::uniform(2, 2).unwrap() };
+    let pb = PoseBatch { poses: poses(4), layout: BatchLayout::uniform(1, 4).unwrap() };
     write_pose_batch(&a, &pa).unwrap();
     write_pose_batch(&b, &pb).unwrap();
-    let err = one_line_error(&tgraph(&[
-        "metrics",
-        "--pred",
-        a.to_str().unwrap(),
-        "--gt",
-        b.to_str().unwrap(),
-    ]));
+    let err =
+        one_line_error(&tgraph(&["metrics", "--pred", a.to_str().unwrap(), "--gt", b.to_str().unwrap()]));
     assert!(err.contains("layout"), "{err}");
     // A file that is not safetensors.
-    let err = one_line_error(&tgraph(&[
-        "metrics",
-        "--pred",
-        bad.to_str().unwrap(),
-        "--gt",
-        b.to_str().unwrap(),
-    ]));
+    let err =
+        one_line_error(&tgraph(&["metrics", "--pred", bad.to_str().unwrap(), "--gt", b.to_str().unwrap()]));
     assert!(err.contains("groundtruth.txt"), "{err}");
     // NaN in predictions names the camera.
     let mut nan = pa.clone();
     nan.poses[3].t.x = f64::NAN;
     write_pose_batch(&b, &nan).unwrap();
-    let err = one_line_error(&tgraph(&[
-        "metrics",
-        "--pred",
-        b.to_str().unwrap(),
-        "--gt",
-        a.to_str().unwrap(),
-    ]));
-    assert!(
-        err.contains("camera 3") && err.contains("prediction"),
-        "{err}"
-    );
+    let err =
+        one_line_error(&tgraph(&["metrics", "--pred", b.to_str().unwrap(), "--gt", a.to_str().unwrap()]));
+    assert!(err.contains("camera 3") && err.contains("prediction"), "{err}");
 }

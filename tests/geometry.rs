@@ -7,18 +7,16 @@ use rand_chacha::ChaCha8Rng;
 use std::path::Path;
 use tgraph::batch::pairs;
 use tgraph::geometry::metrics::{
-    aggregate_by_n, align_translations, align_translations_lstsq, batch_metrics, sequence_metrics,
-    umeyama, Thresholds,
+    aggregate_by_n, align_translations, align_translations_lstsq, batch_metrics, sequence_metrics, umeyama,
+    Thresholds,
 };
 use tgraph::geometry::pose::{mat3_from_rows, Pose, ORTHONORMAL_TOLERANCE};
 use tgraph::geometry::rig_stats::{rig_stats, RigStatsOptions};
 use tgraph::geometry::rigs::{
-    detect_format, load_rig, parse_colmap_images, parse_kitti, parse_nerf_transforms, parse_tum,
-    Rig, RigFormat, RigKind,
+    detect_format, load_rig, parse_colmap_images, parse_kitti, parse_nerf_transforms, parse_tum, Rig,
+    RigFormat, RigKind,
 };
-use tgraph::geometry::sample::{
-    sample_sequences, sample_sequences_from, split_frames, SampleOptions,
-};
+use tgraph::geometry::sample::{sample_sequences, sample_sequences_from, split_frames, SampleOptions};
 use tgraph::geometry::targets::{build_targets, pair_t, relative_t, TargetOptions};
 use tgraph::geometry::tensors::{parse_pose_batch, read_pose_batch, write_pose_batch, PoseBatch};
 use tgraph::{BatchLayout, Error, Repr};
@@ -26,10 +24,7 @@ use tgraph::{BatchLayout, Error, Repr};
 // ---- helpers ------------------------------------------------------------------------------
 
 fn fox_path() -> &'static str {
-    let p = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/rigs/fox/transforms.json"
-    );
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/rigs/fox/transforms.json");
     assert!(
         Path::new(p).exists(),
         "the fox rig is missing at {p}; these tests read it from the shared data folder \
@@ -39,10 +34,7 @@ fn fox_path() -> &'static str {
 }
 
 fn tum_path() -> &'static str {
-    concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/tum_fr1_xyz_groundtruth.txt"
-    )
+    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
 }
 
 fn rand_rot(rng: &mut impl Rng) -> DMat3 {
@@ -61,11 +53,7 @@ fn rand_rot(rng: &mut impl Rng) -> DMat3 {
 }
 
 fn rand_vec(rng: &mut impl Rng, r: f64) -> DVec3 {
-    DVec3::new(
-        rng.random_range(-r..r),
-        rng.random_range(-r..r),
-        rng.random_range(-r..r),
-    )
+    DVec3::new(rng.random_range(-r..r), rng.random_range(-r..r), rng.random_range(-r..r))
 }
 
 fn rand_unit(rng: &mut impl Rng) -> DVec3 {
@@ -111,28 +99,18 @@ fn co3d_conversion_known_case() {
     // the origin, +y up: R = diag(-1, 1, -1), T = (0, 0, 2).
     let r_p3d = mat3_from_rows([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]);
     let p = Pose::from_pytorch3d(r_p3d, DVec3::new(0.0, 0.0, 2.0));
-    assert!(p.r.abs_diff_eq(
-        mat3_from_rows([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]),
-        0.0
-    ));
+    assert!(p.r.abs_diff_eq(mat3_from_rows([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]), 0.0));
     assert_eq!(p.t, DVec3::new(0.0, 0.0, 2.0));
     assert!(close(p.center(), DVec3::new(0.0, 0.0, 2.0), 1e-15));
     assert!(close(p.axis(), DVec3::new(0.0, 0.0, -1.0), 1e-15));
     // The origin is 2 in front; world up (+y) is image up (−y in OpenCV).
-    assert!(close(
-        p.transform_point(DVec3::ZERO),
-        DVec3::new(0.0, 0.0, 2.0),
-        1e-15
-    ));
+    assert!(close(p.transform_point(DVec3::ZERO), DVec3::new(0.0, 0.0, 2.0), 1e-15));
     assert!(p.transform_point(DVec3::Y).y < 0.0);
     // Row-major asymmetric case: R_p3d = rotation with a known row layout.
     let r_p3d = mat3_from_rows([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]);
     let p = Pose::from_pytorch3d(r_p3d, DVec3::new(1.0, 2.0, 3.0));
     // R = F R_p3dᵀ: R_p3dᵀ = [[0,-1,0],[1,0,0],[0,0,1]], rows 0 and 1 negated.
-    assert!(p.r.abs_diff_eq(
-        mat3_from_rows([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
-        0.0
-    ));
+    assert!(p.r.abs_diff_eq(mat3_from_rows([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), 0.0));
     assert_eq!(p.t, DVec3::new(-1.0, -2.0, 3.0));
 }
 
@@ -194,11 +172,7 @@ fn non_orthonormal_rotation_is_rejected_with_the_documented_tolerance() {
     p.r.x_axis.x += 1e-3;
     let e = p.validate(7).unwrap_err();
     match &e {
-        Error::NotOrthonormal {
-            index,
-            deviation,
-            tolerance,
-        } => {
+        Error::NotOrthonormal { index, deviation, tolerance } => {
             assert_eq!(*index, 7);
             assert_eq!(*tolerance, ORTHONORMAL_TOLERANCE);
             assert_eq!(*tolerance, 1e-4);
@@ -208,10 +182,7 @@ fn non_orthonormal_rotation_is_rejected_with_the_documented_tolerance() {
     }
     assert!(e.to_string().contains("tolerance 1e-4"), "{e}");
     // A reflection is orthonormal but no rotation.
-    let refl = Pose::new(
-        DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0)),
-        DVec3::ZERO,
-    );
+    let refl = Pose::new(DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0)), DVec3::ZERO);
     assert!(matches!(refl.validate(0), Err(Error::Geometry(_))));
     // Through build_targets as well, naming the global camera.
     let mut poses: Vec<Pose> = (0..4).map(|_| rand_pose(&mut rng)).collect();
@@ -255,16 +226,8 @@ fn pair_t_is_depth_along_the_axis_when_axes_intersect() {
         let pt = pair_t(&pi, &pj, &TargetOptions::default());
         assert!(!pt.degenerate && pt.valid);
         assert!(close(pt.w, w, 1e-9), "{:?} vs {w:?}", pt.w);
-        assert!(
-            close(pt.t_ki, DVec3::new(0.0, 0.0, di), 1e-9),
-            "{:?}",
-            pt.t_ki
-        );
-        assert!(
-            close(pt.t_kj, DVec3::new(0.0, 0.0, dj), 1e-9),
-            "{:?}",
-            pt.t_kj
-        );
+        assert!(close(pt.t_ki, DVec3::new(0.0, 0.0, di), 1e-9), "{:?}", pt.t_ki);
+        assert!(close(pt.t_kj, DVec3::new(0.0, 0.0, dj), 1e-9), "{:?}", pt.t_kj);
     }
 }
 
@@ -279,11 +242,7 @@ fn pair_t_falls_back_for_parallel_axes() {
     assert!(close(pt.w, 0.5 * (ci + cj), 1e-12));
     assert!(pt.t_ki.is_finite() && pt.t_kj.is_finite());
     // W sits on the cameras' common plane: half the baseline sideways, z ≈ 0.
-    assert!(
-        close(pt.t_ki, DVec3::new(0.25, 0.0, 0.0), 1e-12),
-        "{:?}",
-        pt.t_ki
-    );
+    assert!(close(pt.t_ki, DVec3::new(0.25, 0.0, 0.0), 1e-12), "{:?}", pt.t_ki);
     // The same with an axis 0.5° off (still below θ_min = 1°).
     let rj = DMat3::from_axis_angle(DVec3::Y, 0.5_f64.to_radians()) * r;
     let pt = pair_t(&pi, &Pose::from_center(rj, cj), &TargetOptions::default());
@@ -301,12 +260,7 @@ fn pair_t_falls_back_for_collinear_facing_cameras() {
     assert!(close(pt.t_ki, DVec3::new(0.0, 0.0, 3.0), 1e-12));
     assert!(close(pt.t_kj, DVec3::new(0.0, 0.0, 3.0), 1e-12));
     // Collinear, both looking the same way (one behind the other).
-    let pj = Pose::look_at(
-        DVec3::new(0.0, 0.0, 4.0),
-        DVec3::new(0.0, 0.0, 9.0),
-        DVec3::Y,
-    )
-    .unwrap();
+    let pj = Pose::look_at(DVec3::new(0.0, 0.0, 4.0), DVec3::new(0.0, 0.0, 9.0), DVec3::Y).unwrap();
     let pt = pair_t(&pi, &pj, &TargetOptions::default());
     assert!(pt.degenerate && pt.t_ki.is_finite() && pt.t_kj.is_finite());
     assert!(!pt.valid, "W between them is behind camera j");
@@ -316,13 +270,7 @@ fn pair_t_falls_back_for_collinear_facing_cameras() {
 fn degeneracy_test_is_one_minus_beta_squared_below_sin2_theta_min() {
     let opts = TargetOptions::default();
     let pi = Pose::from_center(DMat3::IDENTITY, DVec3::ZERO);
-    for (deg, degenerate) in [
-        (0.0, true),
-        (0.99, true),
-        (1.01, false),
-        (179.01, true),
-        (178.9, false),
-    ] {
+    for (deg, degenerate) in [(0.0, true), (0.99, true), (1.01, false), (179.01, true), (178.9, false)] {
         let r = DMat3::from_axis_angle(DVec3::Y, f64::to_radians(deg));
         let pj = Pose::from_center(r.transpose(), DVec3::new(1.0, 0.0, 0.0));
         let pt = pair_t(&pi, &pj, &opts);
@@ -335,11 +283,7 @@ fn degeneracy_test_is_one_minus_beta_squared_below_sin2_theta_min() {
     let zero = TargetOptions { theta_min_deg: 0.0 };
     let pt = pair_t(&pi, &Pose::from_center(DMat3::IDENTITY, DVec3::X), &zero);
     assert!(pt.degenerate && pt.t_ki.is_finite());
-    assert!(TargetOptions {
-        theta_min_deg: f64::NAN
-    }
-    .validate()
-    .is_err());
+    assert!(TargetOptions { theta_min_deg: f64::NAN }.validate().is_err());
 }
 
 #[test]
@@ -354,15 +298,8 @@ fn targets_are_frame_independent() {
             poses[1] = Pose::from_center(poses[0].r, poses[0].center() + rand_vec(&mut rng, 1.0));
             let c2 = poses[2].center();
             poses[3] = Pose::look_at(c2 + 2.0 * poses[2].axis(), c2, rand_unit(&mut rng)).unwrap();
-            let (s, q, off) = (
-                rng.random_range(0.1..10.0),
-                rand_rot(&mut rng),
-                rand_vec(&mut rng, 100.0),
-            );
-            let moved: Vec<Pose> = poses
-                .iter()
-                .map(|p| p.transformed_world(s, q, off))
-                .collect();
+            let (s, q, off) = (rng.random_range(0.1..10.0), rand_rot(&mut rng), rand_vec(&mut rng, 100.0));
+            let moved: Vec<Pose> = poses.iter().map(|p| p.transformed_world(s, q, off)).collect();
             let layout = BatchLayout::uniform(1, 6).unwrap();
             let a = build_targets(&poses, &layout, repr, &TargetOptions::default()).unwrap();
             let b = build_targets(&moved, &layout, repr, &TargetOptions::default()).unwrap();
@@ -385,10 +322,7 @@ fn coincident_cameras_are_a_clear_error() {
     let layout = BatchLayout::new(&[0, 3, 7], 7).unwrap();
     for repr in [Repr::PairT, Repr::RelativeT] {
         let e = build_targets(&poses, &layout, repr, &TargetOptions::default()).unwrap_err();
-        assert!(
-            matches!(e, Error::CoincidentCameras { sequence: 1, .. }),
-            "{e:?}"
-        );
+        assert!(matches!(e, Error::CoincidentCameras { sequence: 1, .. }), "{e:?}");
         assert!(e.to_string().contains("all cameras coincide"), "{e}");
     }
     // Two coincident cameras among others are fine.
@@ -470,11 +404,7 @@ fn masked_rows_are_zero_and_all_masked_sequences_are_no_error() {
     assert!(t.scale[0] > 0.0);
 }
 
-fn check_targets_invariants(
-    poses: &[Pose],
-    layout: &BatchLayout,
-    repr: Repr,
-) -> Result<(), String> {
+fn check_targets_invariants(poses: &[Pose], layout: &BatchLayout, repr: Repr) -> Result<(), String> {
     let t = match build_targets(poses, layout, repr, &TargetOptions::default()) {
         Ok(t) => t,
         Err(Error::CoincidentCameras { .. }) => return Ok(()),
@@ -520,18 +450,14 @@ fn check_targets_invariants(
 }
 
 fn pose_strategy() -> impl Strategy<Value = Pose> {
-    (
-        prop::array::uniform4(-1.0f64..1.0),
-        prop::array::uniform3(-10.0f64..10.0),
-    )
-        .prop_map(|(q, c)| {
-            let q = DVec4::from_array(q);
-            let r = match q.try_normalize() {
-                Some(q) => DMat3::from_quat(DQuat::from_vec4(q)),
-                None => DMat3::IDENTITY,
-            };
-            Pose::from_center(r, DVec3::from_array(c))
-        })
+    (prop::array::uniform4(-1.0f64..1.0), prop::array::uniform3(-10.0f64..10.0)).prop_map(|(q, c)| {
+        let q = DVec4::from_array(q);
+        let r = match q.try_normalize() {
+            Some(q) => DMat3::from_quat(DQuat::from_vec4(q)),
+            None => DMat3::IDENTITY,
+        };
+        Pose::from_center(r, DVec3::from_array(c))
+    })
 }
 
 /// Random rigs with a share of deliberately degenerate cameras: copies of camera 0's
@@ -586,10 +512,7 @@ fn hard_pair(rng: &mut ChaCha8Rng) -> (Pose, Pose) {
         1 => {
             let c = pi.center() + rng.random_range(0.01..5.0) * pi.axis();
             let p = Pose::look_at(c, pi.center(), rand_unit(rng)).unwrap_or(pi);
-            Pose::from_center(
-                DMat3::from_axis_angle(rand_unit(rng), tiny) * p.r,
-                p.center(),
-            )
+            Pose::from_center(DMat3::from_axis_angle(rand_unit(rng), tiny) * p.r, p.center())
         }
         // collinear, same direction
         2 => Pose::from_center(pi.r, pi.center() + rng.random_range(-5.0..5.0) * pi.axis()),
@@ -650,17 +573,10 @@ fn perfect_predictions_score_one() {
         let (s, q, off) = (0.37, rand_rot(&mut rng), rand_vec(&mut rng, 5.0));
         let pred: Vec<Pose> = gt.iter().map(|p| p.transformed_world(s, q, off)).collect();
         let m = sequence_metrics(&pred, &gt, &Thresholds::default(), None).unwrap();
-        assert_eq!(
-            (m.rotation_acc, m.camera_center_acc, m.translation_acc),
-            (1.0, 1.0, 1.0)
-        );
+        assert_eq!((m.rotation_acc, m.camera_center_acc, m.translation_acc), (1.0, 1.0, 1.0));
         assert_eq!(m.rotation_errors_deg.len(), n * (n - 1));
         assert!(m.rotation_errors_deg.iter().all(|&e| e < 1e-5));
-        assert!(m
-            .center_errors
-            .iter()
-            .chain(&m.translation_errors)
-            .all(|&e| e < 1e-9));
+        assert!(m.center_errors.iter().chain(&m.translation_errors).all(|&e| e < 1e-9));
     }
 }
 
@@ -672,15 +588,8 @@ fn every_metric_is_invariant_to_a_similarity_of_the_predictions() {
         let n = rng.random_range(2..=8);
         let gt = centre_facing(&mut rng, n);
         let pred: Vec<Pose> = gt.iter().map(|p| perturb(&mut rng, p, 30.0, 0.8)).collect();
-        let (s, q, off) = (
-            rng.random_range(0.05..20.0),
-            rand_rot(&mut rng),
-            rand_vec(&mut rng, 50.0),
-        );
-        let moved: Vec<Pose> = pred
-            .iter()
-            .map(|p| p.transformed_world(s, q, off))
-            .collect();
+        let (s, q, off) = (rng.random_range(0.05..20.0), rand_rot(&mut rng), rand_vec(&mut rng, 50.0));
+        let moved: Vec<Pose> = pred.iter().map(|p| p.transformed_world(s, q, off)).collect();
         let a = sequence_metrics(&pred, &gt, &th, None).unwrap();
         let b = sequence_metrics(&moved, &gt, &th, None).unwrap();
         for (x, y) in [
@@ -706,11 +615,7 @@ fn umeyama_recovers_a_known_similarity() {
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     for k in 3..20 {
         let src: Vec<DVec3> = (0..k).map(|_| rand_vec(&mut rng, 3.0)).collect();
-        let (s, r, t) = (
-            rng.random_range(0.1..10.0),
-            rand_rot(&mut rng),
-            rand_vec(&mut rng, 10.0),
-        );
+        let (s, r, t) = (rng.random_range(0.1..10.0), rand_rot(&mut rng), rand_vec(&mut rng, 10.0));
         let dst: Vec<DVec3> = src.iter().map(|x| s * (r * *x) + t).collect();
         let sim = umeyama(&src, &dst).unwrap();
         assert!((sim.s - s).abs() < 1e-9 * s, "{} vs {s}", sim.s);
@@ -735,21 +640,12 @@ fn closed_form_translation_alignment_equals_least_squares() {
         let gt = centre_facing(&mut rng, n);
         let pred: Vec<Pose> = gt
             .iter()
-            .map(|p| {
-                perturb(&mut rng, p, 20.0, 1.0).transformed_world(
-                    2.0,
-                    rand_rot(&mut rng),
-                    DVec3::ONE,
-                )
-            })
+            .map(|p| perturb(&mut rng, p, 20.0, 1.0).transformed_world(2.0, rand_rot(&mut rng), DVec3::ONE))
             .collect();
         let (s1, u1) = align_translations(&pred, &gt);
         let (s2, u2) = align_translations_lstsq(&pred, &gt).unwrap();
         assert!((s1 - s2).abs() < 1e-9 * (1.0 + s2.abs()), "{s1} vs {s2}");
-        assert!(
-            close(u1, u2, 1e-8 * (1.0 + u2.length())),
-            "{u1:?} vs {u2:?}"
-        );
+        assert!(close(u1, u2, 1e-8 * (1.0 + u2.length())), "{u1:?} vs {u2:?}");
     }
 }
 
@@ -798,10 +694,7 @@ fn aggregation_averages_sequences_then_groups_by_n() {
 #[test]
 fn fox_loader_matches_the_file() {
     let rig = load_rig(fox_path()).unwrap();
-    assert_eq!(
-        (rig.format, rig.kind, rig.len()),
-        (RigFormat::Nerf, RigKind::Unordered, 67)
-    );
+    assert_eq!((rig.format, rig.kind, rig.len()), (RigFormat::Nerf, RigKind::Unordered, 67));
     assert_eq!(rig.names[0], "images/0001.jpg");
     assert_eq!(rig.names[66], "images/0115.jpg");
     // Frame 0001: transform_matrix typed in from the file (OpenGL camera-to-world). The
@@ -809,47 +702,23 @@ fn fox_loader_matches_the_file() {
     // file's rotations are orthonormal to ~1e-6 only, and center() = −Rᵀt = RᵀR·C, hence
     // the looser tolerance on centres; rows of R are taken verbatim.
     let p = rig.poses[0];
-    assert!(close(
-        p.center(),
-        DVec3::new(3.168359405609479, -5.4794898611466945, -0.9791660699008925),
-        1e-5
-    ));
-    assert!(close(
-        p.axis(),
-        DVec3::new(-0.4420900262071262, 0.8940689141475064, 0.07209178487538156),
-        1e-12
-    ));
+    assert!(close(p.center(), DVec3::new(3.168359405609479, -5.4794898611466945, -0.9791660699008925), 1e-5));
+    assert!(close(p.axis(), DVec3::new(-0.4420900262071262, 0.8940689141475064, 0.07209178487538156), 1e-12));
     // OpenCV x axis = the first column, y = minus the second.
     assert!(close(
         p.r.row(0),
-        DVec3::new(
-            0.8926439112348871,
-            0.4464189982715247,
-            -0.062425682580756266
-        ),
+        DVec3::new(0.8926439112348871, 0.4464189982715247, -0.062425682580756266),
         1e-12
     ));
     assert!(close(
         p.r.row(1),
-        DVec3::new(
-            -0.08799600283226543,
-            0.03675452191179031,
-            -0.995442519072023
-        ),
+        DVec3::new(-0.08799600283226543, 0.03675452191179031, -0.995442519072023),
         1e-12
     ));
     // Frame 0115 (the last one).
     let p = rig.poses[66];
-    assert!(close(
-        p.center(),
-        DVec3::new(3.321342166848285, 0.8029906118159125, -1.8932756193951594),
-        1e-5
-    ));
-    assert!(close(
-        p.axis(),
-        DVec3::new(-0.93546759295429, -0.172507838095889, 0.30844995481346466),
-        1e-12
-    ));
+    assert!(close(p.center(), DVec3::new(3.321342166848285, 0.8029906118159125, -1.8932756193951594), 1e-5));
+    assert!(close(p.axis(), DVec3::new(-0.93546759295429, -0.172507838095889, 0.30844995481346466), 1e-12));
     for (k, p) in rig.poses.iter().enumerate() {
         p.validate(k).unwrap();
     }
@@ -858,10 +727,7 @@ fn fox_loader_matches_the_file() {
 #[test]
 fn tum_loader_matches_the_file() {
     let rig = load_rig(tum_path()).unwrap();
-    assert_eq!(
-        (rig.format, rig.kind, rig.len()),
-        (RigFormat::Tum, RigKind::Trajectory, 3000)
-    );
+    assert_eq!((rig.format, rig.kind, rig.len()), (RigFormat::Tum, RigKind::Trajectory, 3000));
     // First line: 1305031098.6659 1.3563 0.6305 1.6380 0.6132 0.5962 -0.3311 -0.3986
     assert_eq!(rig.names[0], "1305031098.6659");
     let p = rig.poses[0];
@@ -870,11 +736,7 @@ fn tum_loader_matches_the_file() {
     // (2(xz + wy), 2(yz − wx), 1 − 2(x² + y²)).
     assert!(close(
         p.axis(),
-        DVec3::new(
-            -0.8813712023721327,
-            0.09404148301884885,
-            -0.46296976478028995
-        ),
+        DVec3::new(-0.8813712023721327, 0.09404148301884885, -0.46296976478028995),
         1e-12
     ));
     // Last line: 1305031128.7555 1.2788 0.5813 1.4568 0.6649 0.6517 -0.2803 -0.2336
@@ -883,11 +745,7 @@ fn tum_loader_matches_the_file() {
     assert!(close(p.center(), DVec3::new(1.2788, 0.5813, 1.4568), 1e-12));
     assert!(close(
         p.axis(),
-        DVec3::new(
-            -0.6772564947395195,
-            -0.054704915620351735,
-            -0.7337104418911515
-        ),
+        DVec3::new(-0.6772564947395195, -0.054704915620351735, -0.7337104418911515),
         1e-12
     ));
 }
@@ -908,16 +766,10 @@ const COLMAP_IMAGES: &str = "# Image list with two lines of data per image:
 fn colmap_loader_handles_empty_points_lines() {
     let rig = parse_colmap_images(COLMAP_IMAGES, Path::new("images.txt")).unwrap();
     assert_eq!(rig.names, vec!["a.jpg", "b.jpg", "c.jpg"]);
-    assert_eq!(
-        (rig.format, rig.kind),
-        (RigFormat::Colmap, RigKind::Unordered)
-    );
+    assert_eq!((rig.format, rig.kind), (RigFormat::Colmap, RigKind::Unordered));
     // World-to-camera as stored: image 2 is 90° about y, t = (1, 2, 3).
     let p = rig.poses[1];
-    assert!(p.r.abs_diff_eq(
-        mat3_from_rows([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]),
-        1e-15
-    ));
+    assert!(p.r.abs_diff_eq(mat3_from_rows([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), 1e-15));
     assert_eq!(p.t, DVec3::new(1.0, 2.0, 3.0));
     assert_eq!(rig.poses[2].t, DVec3::new(-1.0, -2.0, -3.0));
     // The first image has an empty points line, the last image none at all.
@@ -933,15 +785,9 @@ fn colmap_loader_handles_empty_points_lines() {
 
 #[test]
 fn kitti_and_nerf_known_cases() {
-    let rig = parse_kitti(
-        "1 0 0 1 0 1 0 2 0 0 1 3\n0 -1 0 0 1 0 0 0 0 0 1 5\n",
-        Path::new("00.txt"),
-    )
-    .unwrap();
-    assert_eq!(
-        (rig.format, rig.kind, rig.len()),
-        (RigFormat::Kitti, RigKind::Trajectory, 2)
-    );
+    let rig =
+        parse_kitti("1 0 0 1 0 1 0 2 0 0 1 3\n0 -1 0 0 1 0 0 0 0 0 1 5\n", Path::new("00.txt")).unwrap();
+    assert_eq!((rig.format, rig.kind, rig.len()), (RigFormat::Kitti, RigKind::Trajectory, 2));
     assert_eq!(rig.names, vec!["000000", "000001"]);
     assert!(close(rig.poses[0].center(), DVec3::new(1.0, 2.0, 3.0), 0.0));
     assert_eq!(rig.poses[0].t, DVec3::new(-1.0, -2.0, -3.0));
@@ -957,27 +803,12 @@ fn kitti_and_nerf_known_cases() {
 #[test]
 fn formats_are_detected() {
     let p = Path::new;
-    assert_eq!(
-        detect_format(p("x/images.txt"), "").unwrap(),
-        RigFormat::Colmap
-    );
-    assert_eq!(
-        detect_format(p("poses.txt"), COLMAP_IMAGES).unwrap(),
-        RigFormat::Colmap
-    );
+    assert_eq!(detect_format(p("x/images.txt"), "").unwrap(), RigFormat::Colmap);
+    assert_eq!(detect_format(p("poses.txt"), COLMAP_IMAGES).unwrap(), RigFormat::Colmap);
     assert_eq!(detect_format(p("t.json"), "{}").unwrap(), RigFormat::Nerf);
-    assert_eq!(
-        detect_format(p("t"), " {\"frames\": []}").unwrap(),
-        RigFormat::Nerf
-    );
-    assert_eq!(
-        detect_format(p("g.txt"), "# c\n1 2 3 4 5 6 7 8\n").unwrap(),
-        RigFormat::Tum
-    );
-    assert_eq!(
-        detect_format(p("00.txt"), "1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap(),
-        RigFormat::Kitti
-    );
+    assert_eq!(detect_format(p("t"), " {\"frames\": []}").unwrap(), RigFormat::Nerf);
+    assert_eq!(detect_format(p("g.txt"), "# c\n1 2 3 4 5 6 7 8\n").unwrap(), RigFormat::Tum);
+    assert_eq!(detect_format(p("00.txt"), "1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap(), RigFormat::Kitti);
     let e = detect_format(p("x.txt"), "\n\nhello world\n").unwrap_err();
     assert!(matches!(e, Error::Parse { line: 3, .. }), "{e:?}");
 }
@@ -1010,11 +841,7 @@ fn malformed_rig_lines_report_their_line_number() {
     ];
     for (k, (res, line, needle)) in cases.into_iter().enumerate() {
         match res {
-            Err(Error::Parse {
-                line: l,
-                msg,
-                path: p,
-            }) => {
+            Err(Error::Parse { line: l, msg, path: p }) => {
                 assert_eq!(l, line, "case {k}: {msg}");
                 assert!(msg.contains(needle), "case {k}: {msg:?} lacks {needle:?}");
                 assert_eq!(p, path);
@@ -1108,10 +935,7 @@ fn sampling_is_seeded_and_respects_the_frame_gap() {
         assert_eq!(u.len(), s.len(), "distinct frames");
     }
     // Impossible requests are errors, not hangs.
-    let tight = SampleOptions {
-        min_gap: Some(1000),
-        ..opts
-    };
+    let tight = SampleOptions { min_gap: Some(1000), ..opts };
     assert!(sample_sequences(&tum, 8..=8, 1, 0, &tight).is_err());
     assert!(sample_sequences(&fox, 1..=1, 1, 0, &opts).is_err());
     assert!(sample_sequences(&fox, 68..=68, 1, 0, &opts).is_err());
@@ -1152,18 +976,8 @@ fn rig_stats_recommends_pair_t_for_fox_and_relative_t_for_tum() {
     // Robust to the seed.
     for seed in 1..4 {
         let o = RigStatsOptions { seed, ..opts };
-        assert_eq!(
-            rig_stats(&load_rig(fox_path()).unwrap(), &o)
-                .unwrap()
-                .recommendation,
-            Repr::PairT
-        );
-        assert_eq!(
-            rig_stats(&load_rig(tum_path()).unwrap(), &o)
-                .unwrap()
-                .recommendation,
-            Repr::RelativeT
-        );
+        assert_eq!(rig_stats(&load_rig(fox_path()).unwrap(), &o).unwrap().recommendation, Repr::PairT);
+        assert_eq!(rig_stats(&load_rig(tum_path()).unwrap(), &o).unwrap().recommendation, Repr::RelativeT);
     }
 }
 
@@ -1173,10 +987,7 @@ fn rig_stats_recommends_pair_t_for_fox_and_relative_t_for_tum() {
 fn pose_batches_roundtrip_through_safetensors() {
     let mut rng = ChaCha8Rng::seed_from_u64(17);
     let poses = centre_facing(&mut rng, 5);
-    let batch = PoseBatch {
-        poses: poses.clone(),
-        layout: BatchLayout::new(&[0, 2, 5], 5).unwrap(),
-    };
+    let batch = PoseBatch { poses: poses.clone(), layout: BatchLayout::new(&[0, 2, 5], 5).unwrap() };
     let dir = tempfile::tempdir().unwrap();
     let f = dir.path().join("p.safetensors");
     write_pose_batch(&f, &batch).unwrap();

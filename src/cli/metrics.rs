@@ -37,11 +37,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &gt.layout.offsets()[..gt.layout.offsets().len().min(5)]
         );
     }
-    let th = Thresholds {
-        rotation_deg: args.rotation_deg,
-        center: args.center,
-        translation: args.translation,
-    };
+    let th =
+        Thresholds { rotation_deg: args.rotation_deg, center: args.center, translation: args.translation };
     let seqs = batch_metrics(&pred.poses, &gt.poses, &gt.layout, &th)?;
     let by_n = aggregate_by_n(&seqs);
     if args.json {

@@ -2,8 +2,7 @@
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use tgraph::geometry::rig_stats::{
-    rig_stats, RigStats, RigStatsOptions, MAX_MASKED_SHARE, MIN_IN_FRONT_SHARE,
-    MIN_MEDIAN_AXIS_ANGLE_DEG,
+    rig_stats, RigStats, RigStatsOptions, MAX_MASKED_SHARE, MIN_IN_FRONT_SHARE, MIN_MEDIAN_AXIS_ANGLE_DEG,
 };
 use tgraph::geometry::rigs::{load_rig, load_rig_as, Rig, RigFormat};
 use tgraph::geometry::sample::{SampleOptions, DEFAULT_MIN_GAP};
@@ -52,15 +51,10 @@ impl RigOpts {
         Ok(rig)
     }
     pub fn sample(&self) -> SampleOptions {
-        SampleOptions {
-            min_gap: self.min_gap,
-            ..SampleOptions::default()
-        }
+        SampleOptions { min_gap: self.min_gap, ..SampleOptions::default() }
     }
     pub fn targets(&self) -> TargetOptions {
-        TargetOptions {
-            theta_min_deg: self.theta_min_deg,
-        }
+        TargetOptions { theta_min_deg: self.theta_min_deg }
     }
 }
 
@@ -73,8 +67,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         sample: args.rig_opts.sample(),
         targets: args.rig_opts.targets(),
     };
-    let stats =
-        rig_stats(&rig, &opts).with_context(|| format!("rig-stats of {}", args.rig.display()))?;
+    let stats = rig_stats(&rig, &opts).with_context(|| format!("rig-stats of {}", args.rig.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&stats)?);
     } else {
@@ -91,19 +84,8 @@ fn pct(x: f64) -> String {
 fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
     use std::fmt::Write;
     let mut o = String::new();
-    let _ = writeln!(
-        o,
-        "rig: {} ({}, {}, {} frames)",
-        path.display(),
-        s.format,
-        s.kind,
-        s.frames
-    );
-    let gap = if s.min_gap > 1 {
-        format!(", frames ≥ {} apart", s.min_gap)
-    } else {
-        String::new()
-    };
+    let _ = writeln!(o, "rig: {} ({}, {}, {} frames)", path.display(), s.format, s.kind, s.frames);
+    let gap = if s.min_gap > 1 { format!(", frames ≥ {} apart", s.min_gap) } else { String::new() };
     let _ = writeln!(
         o,
         "sampled {} sequences of n = {} (seed {}{gap}): {} camera pairs",
@@ -115,18 +97,8 @@ fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
         "\npairwise optical-axis angle (deg): min {:.1}  q1 {:.1}  median {:.1}  q3 {:.1}  max {:.1}",
         q.min, q.q1, q.median, q.q3, q.max
     );
-    let last = s
-        .axis_angle_histogram
-        .iter()
-        .rposition(|b| b.count > 0)
-        .unwrap_or(0);
-    let peak = s
-        .axis_angle_histogram
-        .iter()
-        .map(|b| b.count)
-        .max()
-        .unwrap_or(1)
-        .max(1);
+    let last = s.axis_angle_histogram.iter().rposition(|b| b.count > 0).unwrap_or(0);
+    let peak = s.axis_angle_histogram.iter().map(|b| b.count).max().unwrap_or(1).max(1);
     for b in &s.axis_angle_histogram[..=last] {
         let bar = "#".repeat((40 * b.count).div_ceil(peak));
         let _ = writeln!(o, "  {:>3}-{:>3}° |{bar:<40}| {}", b.lo, b.hi, b.count);
@@ -137,11 +109,7 @@ fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
         opts.targets.theta_min_deg,
         pct(s.degenerate_share)
     );
-    let _ = writeln!(
-        o,
-        "masked pair-t rows (meeting point behind a camera): {}",
-        pct(s.masked_share)
-    );
+    let _ = writeln!(o, "masked pair-t rows (meeting point behind a camera): {}", pct(s.masked_share));
     if let Some(r) = s.pair_t_norm_over_baseline {
         let _ = writeln!(
             o,
@@ -150,14 +118,9 @@ fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
         );
     }
     if let Some(cv) = s.pair_t_norm_cv {
-        let _ = writeln!(
-            o,
-            "pair-t norm spread within a sequence (median CV): {cv:.2}"
-        );
+        let _ = writeln!(o, "pair-t norm spread within a sequence (median CV): {cv:.2}");
     }
-    let miss = s
-        .sequence_median_miss_deg
-        .map_or("-".to_string(), |m| format!("{m:.1}°"));
+    let miss = s.sequence_median_miss_deg.map_or("-".to_string(), |m| format!("{m:.1}°"));
     let _ = writeln!(
         o,
         "least-squares meeting point of each sequence's axes: in front of {} of cameras (mean), axes miss it by {miss} (median); none for {} of sequences",
@@ -180,11 +143,7 @@ fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
             );
         }
         None => {
-            let _ = writeln!(
-                o,
-                "meeting point of all {} frames: none (axes parallel)",
-                s.frames
-            );
+            let _ = writeln!(o, "meeting point of all {} frames: none (axes parallel)", s.frames);
         }
     }
     let _ = writeln!(
@@ -196,10 +155,7 @@ fn report(path: &Path, s: &RigStats, opts: &RigStatsOptions) -> String {
     let _ = writeln!(o, "recommendation: {}", s.recommendation);
     let _ = writeln!(o, "reason: {}", s.reason);
     if s.min_gap > 1 && opts.sample.min_gap.is_none() {
-        let _ = writeln!(
-            o,
-            "(trajectory: default --min-gap {DEFAULT_MIN_GAP} frames)"
-        );
+        let _ = writeln!(o, "(trajectory: default --min-gap {DEFAULT_MIN_GAP} frames)");
     }
     o
 }

@@ -42,14 +42,8 @@ fn parse_repr(s: &str) -> Result<Repr, String> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let rig = args.rig_opts.load(&args.rig)?;
     let n_min = args.n_min.unwrap_or(args.n);
-    let seqs = sample_sequences(
-        &rig,
-        n_min..=args.n,
-        args.sequences,
-        args.seed,
-        &args.rig_opts.sample(),
-    )
-    .with_context(|| format!("sampling sequences from {}", args.rig.display()))?;
+    let seqs = sample_sequences(&rig, n_min..=args.n, args.sequences, args.seed, &args.rig_opts.sample())
+        .with_context(|| format!("sampling sequences from {}", args.rig.display()))?;
     let frames: Vec<usize> = seqs.iter().flatten().copied().collect();
     let poses = frames.iter().map(|&f| rig.poses[f]).collect::<Vec<_>>();
     let mut offsets = vec![0usize];
@@ -66,18 +60,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ("seed".to_string(), args.seed.to_string()),
         ("n_min".to_string(), n_min.to_string()),
         ("n_max".to_string(), args.n.to_string()),
-        (
-            "theta_min_deg".to_string(),
-            args.rig_opts.theta_min_deg.to_string(),
-        ),
+        ("theta_min_deg".to_string(), args.rig_opts.theta_min_deg.to_string()),
     ]);
-    write_targets(
-        &args.out,
-        &PoseBatch { poses, layout },
-        &targets,
-        &frames,
-        metadata,
-    )?;
+    write_targets(&args.out, &PoseBatch { poses, layout }, &targets, &frames, metadata)?;
     println!(
         "wrote {}: {} sequences, {} cameras, {rows} {} rows ({masked} masked)",
         args.out.display(),

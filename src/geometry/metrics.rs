@@ -26,11 +26,7 @@ pub struct Thresholds {
 
 impl Default for Thresholds {
     fn default() -> Self {
-        Thresholds {
-            rotation_deg: 15.0,
-            center: 0.2,
-            translation: 0.2,
-        }
+        Thresholds { rotation_deg: 15.0, center: 0.2, translation: 0.2 }
     }
 }
 
@@ -79,24 +75,13 @@ pub fn umeyama(src: &[DVec3], dst: &[DVec3]) -> Result<Similarity> {
         return Err(Error::shape("umeyama dst points", src.len(), dst.len()));
     }
     if src.is_empty() {
-        return Err(Error::InvalidInput(
-            "umeyama needs at least one point".into(),
-        ));
+        return Err(Error::InvalidInput("umeyama needs at least one point".into()));
     }
-    if let Some((k, v)) = src
-        .iter()
-        .chain(dst)
-        .enumerate()
-        .find(|(_, v)| !v.is_finite())
-    {
+    if let Some((k, v)) = src.iter().chain(dst).enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(Error::NonFinite {
             what: "umeyama input point".into(),
             index: k % src.len(),
-            value: v
-                .to_array()
-                .into_iter()
-                .find(|x| !x.is_finite())
-                .unwrap_or(f64::NAN),
+            value: v.to_array().into_iter().find(|x| !x.is_finite()).unwrap_or(f64::NAN),
         });
     }
     let mb = mean(src);
@@ -110,29 +95,18 @@ pub fn umeyama(src: &[DVec3], dst: &[DVec3]) -> Result<Similarity> {
         var_b += b.length_squared();
     }
     if var_b < MIN_SCENE_SCALE * MIN_SCENE_SCALE {
-        return Ok(Similarity {
-            s: 0.0,
-            r: DMat3::IDENTITY,
-            t: ma,
-        });
+        return Ok(Similarity { s: 0.0, r: DMat3::IDENTITY, t: ma });
     }
     let svd = to_na(h).svd(true, true);
     let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return Err(Error::Geometry(
-            "SVD of the Umeyama covariance failed".into(),
-        ));
+        return Err(Error::Geometry("SVD of the Umeyama covariance failed".into()));
     };
     let sign = (u * v_t).determinant().signum();
     let sp = Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, sign));
-    let s =
-        (svd.singular_values[0] + svd.singular_values[1] + sign * svd.singular_values[2]) / var_b;
+    let s = (svd.singular_values[0] + svd.singular_values[1] + sign * svd.singular_values[2]) / var_b;
     let r_row = u * sp * v_t;
     let r = from_na(&r_row.transpose());
-    Ok(Similarity {
-        s,
-        r,
-        t: ma - s * (r * mb),
-    })
+    Ok(Similarity { s, r, t: ma - s * (r * mb) })
 }
 
 /// The offset-and-scale alignment of translations: `(s, u)` minimising
@@ -149,11 +123,7 @@ pub fn align_translations(pred: &[Pose], gt: &[Pose]) -> (f64, DVec3) {
         return (0.0, DVec3::ZERO);
     }
     let xs: Vec<DVec3> = pred.iter().map(|p| p.r.transpose() * p.t).collect();
-    let ys: Vec<DVec3> = pred
-        .iter()
-        .zip(gt)
-        .map(|(p, g)| p.r.transpose() * g.t)
-        .collect();
+    let ys: Vec<DVec3> = pred.iter().zip(gt).map(|(p, g)| p.r.transpose() * g.t).collect();
     let (xm, ym) = (mean(&xs), mean(&ys));
     let (mut sxy, mut sxx, mut norm) = (0.0, 0.0, 0.0);
     for (x, y) in xs.iter().zip(&ys) {
@@ -162,11 +132,7 @@ pub fn align_translations(pred: &[Pose], gt: &[Pose]) -> (f64, DVec3) {
         norm += x.length_squared();
     }
     // Spread below ~1e-12 of the centres' magnitude is rounding noise, not geometry.
-    let s = if sxx > 1e-24 * norm && sxx > 0.0 {
-        sxy / sxx
-    } else {
-        0.0
-    };
+    let s = if sxx > 1e-24 * norm && sxx > 0.0 { sxy / sxx } else { 0.0 };
     (s, ym - s * xm)
 }
 
@@ -233,10 +199,7 @@ fn fraction_below(errors: &[f64], th: f64) -> f64 {
 pub fn scene_scale(gt: &[Pose]) -> f64 {
     let centers: Vec<DVec3> = gt.iter().map(Pose::center).collect();
     let c = mean(&centers);
-    centers
-        .iter()
-        .map(|x| (*x - c).length())
-        .fold(0.0, f64::max)
+    centers.iter().map(|x| (*x - c).length()).fold(0.0, f64::max)
 }
 
 /// Metrics of one sequence of predicted vs ground-truth poses (SPEC §6).
@@ -255,16 +218,13 @@ pub fn sequence_metrics(
     }
     let n = gt.len();
     if n < 2 {
-        return Err(Error::InvalidInput(format!(
-            "metrics need n ≥ 2 cameras, got {n}"
-        )));
+        return Err(Error::InvalidInput(format!("metrics need n ≥ 2 cameras, got {n}")));
     }
     validate_poses(gt, 0).map_err(|e| Error::Geometry(format!("ground truth: {e}")))?;
     validate_poses(pred, 0).map_err(|e| Error::Geometry(format!("prediction: {e}")))?;
     let scale_poses = scene_scale_from.unwrap_or(gt);
     if scene_scale_from.is_some() {
-        validate_poses(scale_poses, 0)
-            .map_err(|e| Error::Geometry(format!("scene-scale poses: {e}")))?;
+        validate_poses(scale_poses, 0).map_err(|e| Error::Geometry(format!("scene-scale poses: {e}")))?;
     }
     let scale = scene_scale(scale_poses);
     if scale.is_nan() || scale < MIN_SCENE_SCALE {
@@ -287,18 +247,12 @@ pub fn sequence_metrics(
     let c_pred: Vec<DVec3> = pred.iter().map(Pose::center).collect();
     let c_gt: Vec<DVec3> = gt.iter().map(Pose::center).collect();
     let sim = umeyama(&c_pred, &c_gt)?;
-    let center_errors: Vec<f64> = c_pred
-        .iter()
-        .zip(&c_gt)
-        .map(|(p, g)| (sim.apply(*p) - *g).length() / scale)
-        .collect();
+    let center_errors: Vec<f64> =
+        c_pred.iter().zip(&c_gt).map(|(p, g)| (sim.apply(*p) - *g).length() / scale).collect();
 
     let (s, u) = align_translations(pred, gt);
-    let translation_errors: Vec<f64> = pred
-        .iter()
-        .zip(gt)
-        .map(|(p, g)| (g.t - (s * p.t + p.r * u)).length() / scale)
-        .collect();
+    let translation_errors: Vec<f64> =
+        pred.iter().zip(gt).map(|(p, g)| (g.t - (s * p.t + p.r * u)).length() / scale).collect();
 
     Ok(SequenceMetrics {
         n,
@@ -321,11 +275,7 @@ pub fn batch_metrics(
 ) -> Result<Vec<SequenceMetrics>> {
     for (what, p) in [("predicted", pred), ("ground-truth", gt)] {
         if p.len() != layout.num_cameras() {
-            return Err(Error::shape(
-                format!("{what} poses"),
-                layout.num_cameras(),
-                p.len(),
-            ));
+            return Err(Error::shape(format!("{what} poses"), layout.num_cameras(), p.len()));
         }
     }
     // Validate up front so errors name the global camera index.
@@ -335,10 +285,7 @@ pub fn batch_metrics(
         .map(|s| {
             let cams = layout.cameras(s);
             sequence_metrics(&pred[cams.clone()], &gt[cams.clone()], th, None).map_err(|e| {
-                Error::Geometry(format!(
-                    "sequence {s} (cameras {}..{}): {e}",
-                    cams.start, cams.end
-                ))
+                Error::Geometry(format!("sequence {s} (cameras {}..{}): {e}", cams.start, cams.end))
             })
         })
         .collect()

@@ -19,11 +19,8 @@ use glam::{DMat3, DMat4, DQuat, DVec3, DVec4};
 pub const ORTHONORMAL_TOLERANCE: f64 = 1e-4;
 
 /// PyTorch3D → OpenCV axis flip `F = diag(-1, -1, 1)` (x left → right, y up → down).
-pub const P3D_TO_OPENCV: DMat3 = DMat3::from_cols(
-    DVec3::new(-1.0, 0.0, 0.0),
-    DVec3::new(0.0, -1.0, 0.0),
-    DVec3::new(0.0, 0.0, 1.0),
-);
+pub const P3D_TO_OPENCV: DMat3 =
+    DMat3::from_cols(DVec3::new(-1.0, 0.0, 0.0), DVec3::new(0.0, -1.0, 0.0), DVec3::new(0.0, 0.0, 1.0));
 
 /// Builds a matrix from its rows (`rows[r][c]` is row r, column c).
 pub fn mat3_from_rows(rows: [[f64; 3]; 3]) -> DMat3 {
@@ -43,11 +40,7 @@ pub fn mat3_to_rows(m: DMat3) -> [[f64; 3]; 3] {
 pub fn rotation_from_quaternion(w: f64, x: f64, y: f64, z: f64) -> Result<DMat3> {
     let q = [w, x, y, z];
     if let Some(k) = q.iter().position(|v| !v.is_finite()) {
-        return Err(Error::NonFinite {
-            what: "quaternion (w, x, y, z)".into(),
-            index: k,
-            value: q[k],
-        });
+        return Err(Error::NonFinite { what: "quaternion (w, x, y, z)".into(), index: k, value: q[k] });
     }
     let norm = (w * w + x * x + y * y + z * z).sqrt();
     if norm < 1e-12 {
@@ -55,12 +48,7 @@ pub fn rotation_from_quaternion(w: f64, x: f64, y: f64, z: f64) -> Result<DMat3>
             "quaternion ({w}, {x}, {y}, {z}) has zero norm and is no rotation"
         )));
     }
-    Ok(DMat3::from_quat(DQuat::from_xyzw(
-        x / norm,
-        y / norm,
-        z / norm,
-        w / norm,
-    )))
+    Ok(DMat3::from_quat(DQuat::from_xyzw(x / norm, y / norm, z / norm, w / norm)))
 }
 
 /// A camera pose: world-to-camera, OpenCV axes, `x_c = r * x_w + t`.
@@ -80,10 +68,7 @@ impl Default for Pose {
 
 impl Pose {
     /// The camera at the world origin looking along +z.
-    pub const IDENTITY: Pose = Pose {
-        r: DMat3::IDENTITY,
-        t: DVec3::ZERO,
-    };
+    pub const IDENTITY: Pose = Pose { r: DMat3::IDENTITY, t: DVec3::ZERO };
 
     /// A pose from its world-to-camera rotation and translation.
     pub fn new(r: DMat3, t: DVec3) -> Self {
@@ -93,10 +78,7 @@ impl Pose {
     /// A pose from its world-to-camera rotation and its camera centre in the world
     /// (`t = −R C`).
     pub fn from_center(r: DMat3, center: DVec3) -> Self {
-        Pose {
-            r,
-            t: -(r * center),
-        }
+        Pose { r, t: -(r * center) }
     }
 
     /// A camera at `eye` looking at `target`, image "up" (−y) as close to `up` as possible.
@@ -134,10 +116,7 @@ impl Pose {
     /// `t_ij = t_j − R_ij t_i`, so that `x_cj = R_ij x_ci + t_ij` (SPEC §2).
     pub fn relative_to(&self, other: &Pose) -> Pose {
         let r_ij = other.r * self.r.transpose();
-        Pose {
-            r: r_ij,
-            t: other.t - r_ij * self.t,
-        }
+        Pose { r: r_ij, t: other.t - r_ij * self.t }
     }
 
     /// Converts a PyTorch3D / CO3D camera (row vectors, +x left, +y up:
@@ -148,10 +127,7 @@ impl Pose {
     /// the tensor `R[k, :]`; build it with [`mat3_from_rows`] from a nested list.
     pub fn from_pytorch3d(r_p3d: DMat3, t_p3d: DVec3) -> Self {
         // Row-vector X R + T is the column-vector Rᵀ X + T; then flip x and y.
-        Pose {
-            r: P3D_TO_OPENCV * r_p3d.transpose(),
-            t: P3D_TO_OPENCV * t_p3d,
-        }
+        Pose { r: P3D_TO_OPENCV * r_p3d.transpose(), t: P3D_TO_OPENCV * t_p3d }
     }
 
     /// The inverse of [`Pose::from_pytorch3d`]: `(R_p3d, T_p3d)`.
@@ -190,18 +166,13 @@ impl Pose {
     pub fn transformed_world(&self, s: f64, q_rot: DMat3, q: DVec3) -> Pose {
         // x_c' = s x_c = s(R x + t) with x = Qᵀ(x' − q)/s  →  R' = R Qᵀ, t' = s t − R' q.
         let r = self.r * q_rot.transpose();
-        Pose {
-            r,
-            t: s * self.t - r * q,
-        }
+        Pose { r, t: s * self.t - r * q }
     }
 
     /// The largest element of `|RᵀR − I|`.
     pub fn orthonormality_error(&self) -> f64 {
         let m = self.r.transpose() * self.r - DMat3::IDENTITY;
-        m.to_cols_array()
-            .iter()
-            .fold(0.0_f64, |acc, v| acc.max(v.abs()))
+        m.to_cols_array().iter().fold(0.0_f64, |acc, v| acc.max(v.abs()))
     }
 
     /// Checks that the pose is usable: all 12 numbers finite, `R` orthonormal within
@@ -233,11 +204,7 @@ impl Pose {
         let deviation = self.orthonormality_error();
         // A NaN deviation (overflowing products of huge entries) is also a failure.
         if deviation.is_nan() || deviation > ORTHONORMAL_TOLERANCE {
-            return Err(Error::NotOrthonormal {
-                index,
-                deviation,
-                tolerance: ORTHONORMAL_TOLERANCE,
-            });
+            return Err(Error::NotOrthonormal { index, deviation, tolerance: ORTHONORMAL_TOLERANCE });
         }
         let det = self.r.determinant();
         if det <= 0.0 {
@@ -251,10 +218,7 @@ impl Pose {
 
 /// Validates every pose; camera k of the slice is reported as `first_index + k`.
 pub fn validate_poses(poses: &[Pose], first_index: usize) -> Result<()> {
-    poses
-        .iter()
-        .enumerate()
-        .try_for_each(|(k, p)| p.validate(first_index + k))
+    poses.iter().enumerate().try_for_each(|(k, p)| p.validate(first_index + k))
 }
 
 #[cfg(test)]

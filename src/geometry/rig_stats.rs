@@ -91,13 +91,7 @@ impl Quantiles {
             let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
             v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
         };
-        Some(Quantiles {
-            min: v[0],
-            q1: q(0.25),
-            median: q(0.5),
-            q3: q(0.75),
-            max: v[v.len() - 1],
-        })
+        Some(Quantiles { min: v[0], q1: q(0.25), median: q(0.5), q3: q(0.75), max: v[v.len() - 1] })
     }
 }
 
@@ -140,11 +134,7 @@ pub fn meeting_point_of(poses: &[Pose]) -> MeetingPoint {
         b += proj * Vector3::new(c.x, c.y, c.z);
         axes.push((c, d));
     }
-    let none = MeetingPoint {
-        point: None,
-        in_front_share: 0.0,
-        median_miss_deg: None,
-    };
+    let none = MeetingPoint { point: None, in_front_share: 0.0, median_miss_deg: None };
     if axes.len() < 2 {
         return none;
     }
@@ -232,17 +222,9 @@ pub struct RigStats {
 /// recommendation criterion).
 pub fn rig_stats(rig: &Rig, opts: &RigStatsOptions) -> Result<RigStats> {
     if opts.sequences == 0 {
-        return Err(Error::InvalidInput(
-            "rig-stats needs at least one sequence".into(),
-        ));
+        return Err(Error::InvalidInput("rig-stats needs at least one sequence".into()));
     }
-    let seqs = sample_sequences(
-        rig,
-        opts.n..=opts.n,
-        opts.sequences,
-        opts.seed,
-        &opts.sample,
-    )?;
+    let seqs = sample_sequences(rig, opts.n..=opts.n, opts.sequences, opts.seed, &opts.sample)?;
     let poses: Vec<Pose> = seqs.iter().flatten().map(|&f| rig.poses[f]).collect();
     let mut offsets = vec![0usize];
     for s in &seqs {
@@ -295,26 +277,19 @@ pub fn rig_stats(rig: &Rig, opts: &RigStatsOptions) -> Result<RigStats> {
     }
 
     let nseq = layout.num_sequences() as f64;
-    let axis_angle_deg = Quantiles::of(&angles)
-        .ok_or_else(|| Error::Geometry("no camera pairs to analyse".into()))?;
-    let mut histogram: Vec<Bin> = (0..18)
-        .map(|k| Bin {
-            lo: 10.0 * k as f64,
-            hi: 10.0 * (k + 1) as f64,
-            count: 0,
-        })
-        .collect();
+    let axis_angle_deg =
+        Quantiles::of(&angles).ok_or_else(|| Error::Geometry("no camera pairs to analyse".into()))?;
+    let mut histogram: Vec<Bin> =
+        (0..18).map(|k| Bin { lo: 10.0 * k as f64, hi: 10.0 * (k + 1) as f64, count: 0 }).collect();
     for a in &angles {
         let k = ((a / 10.0).floor() as usize).min(17);
         histogram[k].count += 1;
     }
-    let degenerate_share =
-        pt.degenerate.iter().filter(|&&d| d).count() as f64 / pt.degenerate.len() as f64;
+    let degenerate_share = pt.degenerate.iter().filter(|&&d| d).count() as f64 / pt.degenerate.len() as f64;
     let masked_share = pt.mask.iter().filter(|&&m| m == 0.0).count() as f64 / pt.mask.len() as f64;
     let sequence_in_front_share = in_front / nseq;
 
-    let (recommendation, reason) =
-        recommend(axis_angle_deg.median, sequence_in_front_share, masked_share);
+    let (recommendation, reason) = recommend(axis_angle_deg.median, sequence_in_front_share, masked_share);
     Ok(RigStats {
         frames: rig.len(),
         format: rig.format,

@@ -29,10 +29,7 @@ pub struct SampleOptions {
 
 impl Default for SampleOptions {
     fn default() -> Self {
-        SampleOptions {
-            min_gap: None,
-            max_tries: 64,
-        }
+        SampleOptions { min_gap: None, max_tries: 64 }
     }
 }
 
@@ -90,11 +87,7 @@ pub fn sample_sequences_from(
         return Err(Error::InvalidInput(format!(
             "cannot draw {n_hi} frames from {} available frames{}; at most {capacity} fit",
             pool.len(),
-            if gap > 1 {
-                format!(" at least {gap} frames apart (lower --min-gap)")
-            } else {
-                String::new()
-            }
+            if gap > 1 { format!(" at least {gap} frames apart (lower --min-gap)") } else { String::new() }
         )));
     }
 
@@ -121,13 +114,7 @@ fn max_spaced(pool: &[usize], gap: usize) -> usize {
     count
 }
 
-fn draw_one(
-    pool: &[usize],
-    n: usize,
-    gap: usize,
-    tries: usize,
-    rng: &mut ChaCha8Rng,
-) -> Result<Vec<usize>> {
+fn draw_one(pool: &[usize], n: usize, gap: usize, tries: usize, rng: &mut ChaCha8Rng) -> Result<Vec<usize>> {
     if gap <= 1 {
         let picked = rand::seq::index::sample(rng, pool.len(), n);
         return Ok(picked.into_iter().map(|k| pool[k]).collect());
@@ -174,9 +161,7 @@ pub fn split_frames(
     seed: u64,
 ) -> Result<(Vec<usize>, Vec<usize>)> {
     if !(0.0..=1.0).contains(&test_fraction) {
-        return Err(Error::InvalidInput(format!(
-            "test fraction must lie in [0, 1], got {test_fraction}"
-        )));
+        return Err(Error::InvalidInput(format!("test fraction must lie in [0, 1], got {test_fraction}")));
     }
     let unit = match rig.kind {
         RigKind::Unordered => 1,

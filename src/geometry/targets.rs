@@ -94,22 +94,10 @@ pub struct PairT {
 
 /// pair-t of cameras i and j (SPEC §2). Never NaN for finite poses.
 pub fn pair_t(pi: &Pose, pj: &Pose, opts: &TargetOptions) -> PairT {
-    let (w, degenerate) = meeting_point(
-        pi.center(),
-        pi.axis(),
-        pj.center(),
-        pj.axis(),
-        opts.sin2_min(),
-    );
+    let (w, degenerate) = meeting_point(pi.center(), pi.axis(), pj.center(), pj.axis(), opts.sin2_min());
     let t_ki = pi.transform_point(w);
     let t_kj = pj.transform_point(w);
-    PairT {
-        t_ki,
-        t_kj,
-        w,
-        degenerate,
-        valid: t_ki.z > 0.0 && t_kj.z > 0.0,
-    }
+    PairT { t_ki, t_kj, w, degenerate, valid: t_ki.z > 0.0 && t_kj.z > 0.0 }
 }
 
 /// The targets of a batch, rows in [`BatchLayout::row_cameras`] order.
@@ -156,11 +144,7 @@ pub fn build_targets(
 ) -> Result<Targets> {
     opts.validate()?;
     if poses.len() != layout.num_cameras() {
-        return Err(Error::shape(
-            "poses",
-            format!("{} (offsets end)", layout.num_cameras()),
-            poses.len(),
-        ));
+        return Err(Error::shape("poses", format!("{} (offsets end)", layout.num_cameras()), poses.len()));
     }
     validate_poses(poses, 0)?;
 
@@ -197,16 +181,10 @@ pub fn build_targets(
             .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))));
         let norm = match max_valid {
             Some(m) => m,
-            None => seq_rows
-                .clone()
-                .map(|r| raw[r].length())
-                .fold(0.0, f64::max),
+            None => seq_rows.clone().map(|r| raw[r].length()).fold(0.0, f64::max),
         };
         if norm.is_nan() || norm < COINCIDENT_NORM {
-            return Err(Error::CoincidentCameras {
-                sequence: s,
-                max_norm: norm,
-            });
+            return Err(Error::CoincidentCameras { sequence: s, max_norm: norm });
         }
         scale.push(norm);
     }

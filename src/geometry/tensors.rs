@@ -24,16 +24,11 @@ pub struct PoseBatch {
 }
 
 fn st_err(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Safetensors {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
+    Error::Safetensors { path: path.to_path_buf(), msg: msg.into() }
 }
 
 fn floats(st: &SafeTensors, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<f64>)> {
-    let t = st
-        .tensor(name)
-        .map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
+    let t = st.tensor(name).map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
     let data = t.data();
     // Byte-wise decoding: the buffer need not be aligned for f64.
     let v: Vec<f64> = match t.dtype() {
@@ -41,39 +36,29 @@ fn floats(st: &SafeTensors, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
             .collect(),
-        Dtype::F32 => data
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
-            .collect(),
+        Dtype::F32 => {
+            data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64).collect()
+        }
         other => {
-            return Err(st_err(
-                path,
-                format!("tensor {name:?} has dtype {other:?}, expected F32 or F64"),
-            ))
+            return Err(st_err(path, format!("tensor {name:?} has dtype {other:?}, expected F32 or F64")))
         }
     };
     Ok((t.shape().to_vec(), v))
 }
 
 fn ints(st: &SafeTensors, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<i64>)> {
-    let t = st
-        .tensor(name)
-        .map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
+    let t = st.tensor(name).map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
     let data = t.data();
     let v: Vec<i64> = match t.dtype() {
         Dtype::I64 => data
             .chunks_exact(8)
             .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
             .collect(),
-        Dtype::I32 => data
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64)
-            .collect(),
+        Dtype::I32 => {
+            data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect()
+        }
         other => {
-            return Err(st_err(
-                path,
-                format!("tensor {name:?} has dtype {other:?}, expected I64 (or I32)"),
-            ))
+            return Err(st_err(path, format!("tensor {name:?} has dtype {other:?}, expected I64 (or I32)")))
         }
     };
     Ok((t.shape().to_vec(), v))
@@ -93,26 +78,14 @@ pub fn parse_pose_batch(bytes: &[u8], path: &Path) -> Result<PoseBatch> {
     let (t_shape, t) = floats(&st, "t", path)?;
     let (o_shape, offsets) = ints(&st, "offsets", path)?;
     if r_shape.len() != 3 || r_shape[1..] != [3, 3] {
-        return Err(Error::shape(
-            "tensor R",
-            "[N, 3, 3]",
-            format!("{r_shape:?}"),
-        ));
+        return Err(Error::shape("tensor R", "[N, 3, 3]", format!("{r_shape:?}")));
     }
     let n = r_shape[0];
     if t_shape != [n, 3] {
-        return Err(Error::shape(
-            "tensor t",
-            format!("[{n}, 3]"),
-            format!("{t_shape:?}"),
-        ));
+        return Err(Error::shape("tensor t", format!("[{n}, 3]"), format!("{t_shape:?}")));
     }
     if o_shape.len() != 1 {
-        return Err(Error::shape(
-            "tensor offsets",
-            "[B+1]",
-            format!("{o_shape:?}"),
-        ));
+        return Err(Error::shape("tensor offsets", "[B+1]", format!("{o_shape:?}")));
     }
     let layout = BatchLayout::from_i64(&offsets, n)?;
     let poses = (0..n)
@@ -130,11 +103,7 @@ fn f64_bytes(v: impl IntoIterator<Item = f64>) -> Vec<u8> {
 }
 
 fn pose_tensors(poses: &[Pose]) -> (Vec<u8>, Vec<u8>) {
-    let r = f64_bytes(
-        poses
-            .iter()
-            .flat_map(|p| mat3_to_rows(p.r).into_iter().flatten()),
-    );
+    let r = f64_bytes(poses.iter().flat_map(|p| mat3_to_rows(p.r).into_iter().flatten()));
     let t = f64_bytes(poses.iter().flat_map(|p| p.t.to_array()));
     (r, t)
 }
@@ -164,12 +133,7 @@ pub fn write_pose_batch(path: impl AsRef<Path>, batch: &PoseBatch) -> Result<()>
     let path = path.as_ref();
     let (r, t) = pose_tensors(&batch.poses);
     let n = batch.poses.len();
-    let offsets: Vec<u8> = batch
-        .layout
-        .offsets()
-        .iter()
-        .flat_map(|&o| (o as i64).to_le_bytes())
-        .collect();
+    let offsets: Vec<u8> = batch.layout.offsets().iter().flat_map(|&o| (o as i64).to_le_bytes()).collect();
     let b1 = batch.layout.offsets().len();
     let bytes = serialize(
         vec![
@@ -198,44 +162,25 @@ pub fn write_targets(
         return Err(Error::shape("frames", n, frames.len()));
     }
     if targets.num_rows() != batch.layout.num_rows(targets.repr) {
-        return Err(Error::shape(
-            "targets rows",
-            batch.layout.num_rows(targets.repr),
-            targets.num_rows(),
-        ));
+        return Err(Error::shape("targets rows", batch.layout.num_rows(targets.repr), targets.num_rows()));
     }
     let (r, t) = pose_tensors(&batch.poses);
-    let i64s =
-        |v: &[usize]| -> Vec<u8> { v.iter().flat_map(|&o| (o as i64).to_le_bytes()).collect() };
+    let i64s = |v: &[usize]| -> Vec<u8> { v.iter().flat_map(|&o| (o as i64).to_le_bytes()).collect() };
     let rows = targets.num_rows();
     metadata.insert("repr".into(), targets.repr.as_str().into());
     let bytes = serialize(
         vec![
             ("R", Dtype::F64, vec![n, 3, 3], r),
             ("t", Dtype::F64, vec![n, 3], t),
-            (
-                "offsets",
-                Dtype::I64,
-                vec![batch.layout.offsets().len()],
-                i64s(batch.layout.offsets()),
-            ),
+            ("offsets", Dtype::I64, vec![batch.layout.offsets().len()], i64s(batch.layout.offsets())),
             ("frames", Dtype::I64, vec![n], i64s(frames)),
             (
                 "targets",
                 Dtype::F32,
                 vec![rows, 3],
-                targets
-                    .targets
-                    .iter()
-                    .flat_map(|v| v.to_le_bytes())
-                    .collect(),
+                targets.targets.iter().flat_map(|v| v.to_le_bytes()).collect(),
             ),
-            (
-                "mask",
-                Dtype::F32,
-                vec![rows],
-                targets.mask.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            ),
+            ("mask", Dtype::F32, vec![rows], targets.mask.iter().flat_map(|v| v.to_le_bytes()).collect()),
         ],
         metadata,
         path,

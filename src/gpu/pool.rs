@@ -17,14 +17,14 @@ pub(crate) struct BufferPool {
     shared: Arc<Shared>,
 }
 
-/// Rounds a request up to a size class: multiples of 256 B up to 4 KiB, then eighths of the
+/// Rounds a request up to a size class: multiples of 256 B up to 4 KiB, then sixteenths of the
 /// next power of two, so reuse works across nearby sizes while wasting at most 12.5 %.
 fn size_class(bytes: u64) -> u64 {
     let bytes = bytes.max(16);
     if bytes <= 4096 {
         return bytes.div_ceil(256) * 256;
     }
-    let step = bytes.next_power_of_two() / 8;
+    let step = bytes.next_power_of_two() / 16;
     bytes.div_ceil(step) * step
 }
 

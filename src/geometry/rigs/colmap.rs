@@ -19,17 +19,7 @@ use crate::geometry::pose::{rotation_from_quaternion, Pose};
 use std::collections::HashSet;
 use std::path::Path;
 
-const FIELDS: [&str; 9] = [
-    "IMAGE_ID",
-    "QW",
-    "QX",
-    "QY",
-    "QZ",
-    "TX",
-    "TY",
-    "TZ",
-    "CAMERA_ID",
-];
+const FIELDS: [&str; 9] = ["IMAGE_ID", "QW", "QX", "QY", "QZ", "TX", "TY", "TZ", "CAMERA_ID"];
 
 /// Parses a COLMAP `images.txt`; frames in file order, names = image names.
 pub fn parse_colmap_images(text: &str, path: &Path) -> Result<Rig> {
@@ -38,11 +28,8 @@ pub fn parse_colmap_images(text: &str, path: &Path) -> Result<Rig> {
     let mut ids = HashSet::new();
     // Comments may appear anywhere; blank lines are only skipped where an image line is
     // expected (between records), never where the points line is.
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .map(|(k, l)| (k + 1, l))
-        .filter(|(_, l)| !l.trim_start().starts_with('#'));
+    let mut lines =
+        text.lines().enumerate().map(|(k, l)| (k + 1, l)).filter(|(_, l)| !l.trim_start().starts_with('#'));
     while let Some((line_no, line)) = lines.next() {
         let toks: Vec<&str> = line.split_whitespace().collect();
         if toks.is_empty() {
@@ -69,11 +56,7 @@ pub fn parse_colmap_images(text: &str, path: &Path) -> Result<Rig> {
             }
         }
         if !ids.insert(toks[0]) {
-            return Err(parse_error(
-                path,
-                line_no,
-                format!("duplicate IMAGE_ID {}", toks[0]),
-            ));
+            return Err(parse_error(path, line_no, format!("duplicate IMAGE_ID {}", toks[0])));
         }
         let r = rotation_from_quaternion(v[1], v[2], v[3], v[4])
             .map_err(|e| parse_error(path, line_no, e.to_string()))?;
@@ -101,10 +84,5 @@ pub fn parse_colmap_images(text: &str, path: &Path) -> Result<Rig> {
     if poses.is_empty() {
         return Err(no_cameras(path));
     }
-    Ok(Rig {
-        poses,
-        names,
-        kind: RigKind::Unordered,
-        format: RigFormat::Colmap,
-    })
+    Ok(Rig { poses, names, kind: RigKind::Unordered, format: RigFormat::Colmap })
 }

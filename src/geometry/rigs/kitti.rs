@@ -1,16 +1,12 @@
 //! KITTI odometry poses: 12 numbers per line, the camera-to-world matrix `[R | C]` (3×4,
 //! row-major) of each frame, OpenCV camera axes, world = the first camera's frame.
-use super::{
-    check_pose, data_lines, no_cameras, parse_error, parse_numbers, Rig, RigFormat, RigKind,
-};
+use super::{check_pose, data_lines, no_cameras, parse_error, parse_numbers, Rig, RigFormat, RigKind};
 use crate::error::Result;
 use crate::geometry::pose::{mat3_from_rows, Pose};
 use glam::DVec3;
 use std::path::Path;
 
-const FIELDS: [&str; 12] = [
-    "r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz",
-];
+const FIELDS: [&str; 12] = ["r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz"];
 
 /// Parses a KITTI pose file; names = zero-based frame indices ("000000", …).
 pub fn parse_kitti(text: &str, path: &Path) -> Result<Rig> {
@@ -38,10 +34,5 @@ pub fn parse_kitti(text: &str, path: &Path) -> Result<Rig> {
     if poses.is_empty() {
         return Err(no_cameras(path));
     }
-    Ok(Rig {
-        poses,
-        names,
-        kind: RigKind::Trajectory,
-        format: RigFormat::Kitti,
-    })
+    Ok(Rig { poses, names, kind: RigKind::Trajectory, format: RigFormat::Kitti })
 }

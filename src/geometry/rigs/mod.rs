@@ -162,10 +162,8 @@ pub fn detect_format(path: &Path, text: &str) -> Result<RigFormat> {
     if file_name.eq_ignore_ascii_case("images.txt") {
         return Ok(RigFormat::Colmap);
     }
-    let is_json_ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    let is_json_ext =
+        path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("json"));
     if is_json_ext || text.trim_start().starts_with('{') {
         return Ok(RigFormat::Nerf);
     }
@@ -209,20 +207,11 @@ pub(crate) fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
 }
 
 pub(crate) fn parse_error(path: &Path, line: usize, msg: impl Into<String>) -> Error {
-    Error::Parse {
-        path: path.to_path_buf(),
-        line,
-        msg: msg.into(),
-    }
+    Error::Parse { path: path.to_path_buf(), line, msg: msg.into() }
 }
 
 /// Parses the whitespace-separated fields of a line as finite numbers.
-pub(crate) fn parse_numbers(
-    fields: &[&str],
-    path: &Path,
-    line: usize,
-    names: &[&str],
-) -> Result<Vec<f64>> {
+pub(crate) fn parse_numbers(fields: &[&str], path: &Path, line: usize, names: &[&str]) -> Result<Vec<f64>> {
     fields
         .iter()
         .enumerate()
@@ -230,16 +219,10 @@ pub(crate) fn parse_numbers(
             let name = names.get(k).copied().unwrap_or("value");
             match f.parse::<f64>() {
                 Ok(v) if v.is_finite() => Ok(v),
-                Ok(v) => Err(parse_error(
-                    path,
-                    line,
-                    format!("field {} ({name}) is not finite: {v}", k + 1),
-                )),
-                Err(_) => Err(parse_error(
-                    path,
-                    line,
-                    format!("field {} ({name}) is not a number: {f:?}", k + 1),
-                )),
+                Ok(v) => Err(parse_error(path, line, format!("field {} ({name}) is not finite: {v}", k + 1))),
+                Err(_) => {
+                    Err(parse_error(path, line, format!("field {} ({name}) is not a number: {f:?}", k + 1)))
+                }
             }
         })
         .collect()
@@ -247,8 +230,7 @@ pub(crate) fn parse_numbers(
 
 /// Checks a parsed pose and turns a failure into a parse error on its line.
 pub(crate) fn check_pose(pose: &Pose, index: usize, path: &Path, line: usize) -> Result<()> {
-    pose.validate(index)
-        .map_err(|e| parse_error(path, line, e.to_string()))
+    pose.validate(index).map_err(|e| parse_error(path, line, e.to_string()))
 }
 
 pub(crate) fn no_cameras(path: &Path) -> Error {

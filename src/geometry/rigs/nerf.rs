@@ -26,11 +26,7 @@ fn json_error(e: &serde_json::Error, path: &Path) -> crate::error::Error {
     let full = e.to_string();
     let suffix = format!(" at line {} column {}", e.line(), e.column());
     let msg = full.strip_suffix(&suffix).unwrap_or(&full);
-    parse_error(
-        path,
-        e.line().max(1),
-        format!("{msg} (column {}, invalid transforms.json)", e.column()),
-    )
+    parse_error(path, e.line().max(1), format!("{msg} (column {}, invalid transforms.json)", e.column()))
 }
 
 /// 1-based line of the k-th `"transform_matrix"` key, for errors found after deserialising.
@@ -54,10 +50,7 @@ pub fn parse_nerf_transforms(text: &str, path: &Path) -> Result<Rig> {
             return Err(parse_error(
                 path,
                 line(),
-                format!(
-                    "frame {k}: transform_matrix has {} rows, expected 4 (or 3)",
-                    m.len()
-                ),
+                format!("frame {k}: transform_matrix has {} rows, expected 4 (or 3)", m.len()),
             ));
         }
         if m.len() == 4 {
@@ -84,20 +77,10 @@ pub fn parse_nerf_transforms(text: &str, path: &Path) -> Result<Rig> {
         let pose = Pose::from_c2w_opengl(c2w);
         check_pose(&pose, k, path, line())?;
         poses.push(pose);
-        names.push(
-            frame
-                .file_path
-                .clone()
-                .unwrap_or_else(|| format!("frame {k}")),
-        );
+        names.push(frame.file_path.clone().unwrap_or_else(|| format!("frame {k}")));
     }
     if poses.is_empty() {
         return Err(no_cameras(path));
     }
-    Ok(Rig {
-        poses,
-        names,
-        kind: RigKind::Unordered,
-        format: RigFormat::Nerf,
-    })
+    Ok(Rig { poses, names, kind: RigKind::Unordered, format: RigFormat::Nerf })
 }

@@ -1,8 +1,6 @@
 //! TUM RGB-D trajectories, `timestamp tx ty tz qx qy qz qw` per line: the camera-to-world
 //! pose of the OpenCV optical frame (translation = camera centre, quaternion x y z w).
-use super::{
-    check_pose, data_lines, no_cameras, parse_error, parse_numbers, Rig, RigFormat, RigKind,
-};
+use super::{check_pose, data_lines, no_cameras, parse_error, parse_numbers, Rig, RigFormat, RigKind};
 use crate::error::Result;
 use crate::geometry::pose::{rotation_from_quaternion, Pose};
 use glam::DVec3;
@@ -20,10 +18,7 @@ pub fn parse_tum(text: &str, path: &Path) -> Result<Rig> {
             return Err(parse_error(
                 path,
                 line_no,
-                format!(
-                    "expected 8 fields (timestamp tx ty tz qx qy qz qw), got {}",
-                    toks.len()
-                ),
+                format!("expected 8 fields (timestamp tx ty tz qx qy qz qw), got {}", toks.len()),
             ));
         }
         let v = parse_numbers(&toks, path, line_no, &FIELDS)?;
@@ -37,10 +32,5 @@ pub fn parse_tum(text: &str, path: &Path) -> Result<Rig> {
     if poses.is_empty() {
         return Err(no_cameras(path));
     }
-    Ok(Rig {
-        poses,
-        names,
-        kind: RigKind::Trajectory,
-        format: RigFormat::Tum,
-    })
+    Ok(Rig { poses, names, kind: RigKind::Trajectory, format: RigFormat::Tum })
 }

@@ -1,0 +1,37 @@
+//! `tgraph adapters`: every adapter wgpu can see, with the limits that matter to tgraph.
+use tgraph::gpu::{list_adapters, LAVAPIPE_HINT};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn mib(b: u64) -> String {
+    format!("{} MiB", b >> 20)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let list = list_adapters();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&list)?);
+        return Ok(());
+    }
+    if list.is_empty() {
+        anyhow::bail!("no GPU adapter found. {LAVAPIPE_HINT}");
+    }
+    for (k, a) in list.iter().enumerate() {
+        println!("#{k} {} ({})", a.name, a.backend);
+        println!("    type               {}", a.device_type);
+        println!("    driver             {} {}", a.driver, a.driver_info);
+        println!("    max storage binding {}", mib(a.max_storage_binding));
+        println!("    max buffer          {}", mib(a.max_buffer_size));
+        println!("    workgroup memory    {} KiB", a.max_workgroup_memory / 1024);
+        println!("    invocations/group   {}", a.max_invocations_per_workgroup);
+        println!("    subgroup size       {}..{}", a.subgroup_min_size, a.subgroup_max_size);
+        println!("    timestamp queries   {}", if a.timestamps { "yes" } else { "no" });
+        println!("    shader f16          {}", if a.shader_f16 { "yes" } else { "no" });
+    }
+    Ok(())
+}
