@@ -165,6 +165,16 @@ impl TensorWriter {
     pub fn f64(&mut self, name: &str, shape: &[usize], data: &[f64]) -> &mut Self {
         self.push(name, Dtype::F64, shape, bytemuck::cast_slice(data))
     }
+    /// Stores f32 values rounded to IEEE half precision.
+    pub fn f16(&mut self, name: &str, shape: &[usize], data: &[f32]) -> &mut Self {
+        let h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
+        self.push(name, Dtype::F16, shape, bytemuck::cast_slice(&h))
+    }
+    /// Stores f32 values rounded to bfloat16.
+    pub fn bf16(&mut self, name: &str, shape: &[usize], data: &[f32]) -> &mut Self {
+        let h: Vec<half::bf16> = data.iter().map(|&v| half::bf16::from_f32(v)).collect();
+        self.push(name, Dtype::BF16, shape, bytemuck::cast_slice(&h))
+    }
     pub fn i64(&mut self, name: &str, shape: &[usize], data: &[i64]) -> &mut Self {
         self.push(name, Dtype::I64, shape, bytemuck::cast_slice(data))
     }

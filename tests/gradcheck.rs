@@ -1,0 +1,225 @@
+//! Every backward against central finite differences of an f64 CPU model of the same op,
+//! and the whole head's GPU gradients against an f64 CPU model checked the same way.
+//! (tests/kernels.rs ties each GPU kernel to these CPU references.)
+mod common;
+use common::*;
+use rand::Rng;
+use tgraph::batch::BatchLayout;
+use tgraph::ops::pair_gather::{cpu as pg, PairMode};
+use tgraph::ops::{activation, l1_loss, linear};
+use tgraph::{Features, HeadConfig, Reduction, Repr, TGraphHead};
+
+/// d/dx_k of f by central differences, for every k.
+fn numeric_grad(f: &dyn Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
+    let h = 1e-6;
+    let mut x = x.to_vec();
+    (0..x.len())
+        .map(|k| {
+            let x0 = x[k];
+            x[k] = x0 + h;
+            let fp = f(&x);
+            x[k] = x0 - h;
+            let fm = f(&x);
+            x[k] = x0;
+            (fp - fm) / (2.0 * h)
+        })
+        .collect()
+}
+
+#[track_caller]
+fn assert_grad(what: &str, analytic: &[f64], numeric: &[f64]) {
+    let scale = numeric.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
+    let err = analytic.iter().zip(numeric).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
+    assert!(err < 1e-6, "{what}: analytic vs finite differences differ by {err:.2e} (relative)");
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn randv(r: &mut impl Rng, n: usize) -> Vec<f64> {
+    (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
+}
+
+#[test]
+fn linear_backward_matches_finite_differences() {
+    let mut r = rng(10);
+    let (rows, inp, out) = (4, 5, 3);
+    let (x, w, b, u) = (randv(&mut r, rows * inp), randv(&mut r, out * inp), randv(&mut r, out), randv(&mut r, rows * out));
+    // L = Σ u ⊙ (x Wᵀ + b), so dL/dy = u.
+    let dx = linear::cpu::backward_input(&u, &w, rows, inp, out);
+    let (dw, db) = linear::cpu::backward_weight(&u, &x, rows, inp, out);
+    assert_grad("dx", &dx, &numeric_grad(&|x| dot(&u, &linear::cpu::forward(x, &w, &b, rows, inp, out)), &x));
+    assert_grad("dw", &dw, &numeric_grad(&|w| dot(&u, &linear::cpu::forward(&x, w, &b, rows, inp, out)), &w));
+    assert_grad("db", &db, &numeric_grad(&|b| dot(&u, &linear::cpu::forward(&x, &w, b, rows, inp, out)), &b));
+}
+
+#[test]
+fn leaky_relu_backward_matches_finite_differences() {
+    let mut r = rng(11);
+    // Keep away from the kink at 0, where the derivative is one-sided.
+    let x: Vec<f64> = randv(&mut r, 40).into_iter().map(|v| if v.abs() < 1e-3 { 0.5 } else { v }).collect();
+    let u = randv(&mut r, 40);
+    let dx = activation::cpu::leaky_relu_backward(&x, &u, 0.01);
+    assert_grad("leaky_relu", &dx, &numeric_grad(&|x| dot(&u, &activation::cpu::leaky_relu(x, 0.01)), &x));
+}
+
+#[test]
+fn pair_gather_backward_matches_finite_differences() {
+    let mut r = rng(12);
+    let layout = BatchLayout::new(&[0, 2, 5, 9], 9).unwrap();
+    for mode in [PairMode::RelativeT, PairMode::PairT, PairMode::Anchor] {
+        let rows = pg::row_cameras(&layout, mode);
+        let d = 3;
+        let f = randv(&mut r, 9 * d);
+        let u = randv(&mut r, rows.len() * 2 * d);
+        let df = pg::gather_backward(&rows, &u, d, 9);
+        assert_grad(&format!("{mode:?}"), &df, &numeric_grad(&|f| dot(&u, &pg::gather(&rows, f, d)), &f));
+    }
+}
+
+#[test]
+fn l1_loss_backward_matches_finite_differences() {
+    let mut r = rng(13);
+    let layout = BatchLayout::new(&[0, 3, 7], 7).unwrap();
+    for repr in [Repr::PairT, Repr::RelativeT] {
+        for red in [Reduction::Mean, Reduction::Sum] {
+            let ro = layout.row_offsets(repr);
+            let rows = ro[ro.len() - 1];
+            let pred = randv(&mut r, rows * 3);
+            let target = randv(&mut r, rows * 3);
+            let mask: Vec<f64> = (0..rows).map(|k| (k % 3 != 1) as u8 as f64).collect();
+            let scale = l1_loss::tgraph_scales(&layout, repr, red);
+            let (_, g) = l1_loss::cpu::loss_and_grad(&pred, &target, &mask, &ro, &scale, 1.0);
+            let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
+            assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));
+        }
+    }
+}
+
+/// The head in f64 on the CPU: forward and backward built from the ops' CPU references.
+struct CpuHead {
+    d: usize,
+    layers: Vec<(usize, usize, Vec<f64>, Vec<f64>)>, // (inp, out, w, b)
+    slope: f64,
+}
+
+struct CpuGrads {
+    loss: f64,
+    df: Vec<f64>,
+    dparams: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+impl CpuHead {
+    fn forward_backward(&self, f: &[f64], rows: &[(usize, usize)], target: &[f64], mask: &[f64], ro: &[usize], scale: &[f64], z: f64) -> CpuGrads {
+        let s = self.slope;
+        let lr = |v: &[f64]| activation::cpu::leaky_relu(v, s);
+        let lin = |k: usize, x: &[f64], m: usize| {
+            let (i, o, w, b) = &self.layers[k];
+            linear::cpu::forward(x, w, b, m, *i, *o)
+        };
+        let m = rows.len();
+        let x0 = pg::gather(rows, f, self.d);
+        let e = lin(0, &x0, m);
+        let a1 = lr(&e);
+        let z1 = lin(1, &a1, m);
+        let a2 = lr(&z1);
+        let h = lin(2, &a2, m);
+        let a3 = lr(&h);
+        let z3 = lin(3, &a3, m);
+        let a4 = lr(&z3);
+        let z4 = lin(4, &a4, m);
+        let h2: Vec<f64> = h.iter().zip(&z4).map(|(a, b)| a + b).collect();
+        let a5 = lr(&h2);
+        let y = lin(5, &a5, m);
+        let (loss, dy) = l1_loss::cpu::loss_and_grad(&y, target, mask, ro, scale, z);
+        let mut dparams = vec![(vec![], vec![]); 6];
+        let mut back = |k: usize, dout: &[f64], x: &[f64]| -> Vec<f64> {
+            let (i, o, w, _) = &self.layers[k];
+            dparams[k] = linear::cpu::backward_weight(dout, x, m, *i, *o);
+            linear::cpu::backward_input(dout, w, m, *i, *o)
+        };
+        let da5 = back(5, &dy, &a5);
+        let dh2 = activation::cpu::leaky_relu_backward(&h2, &da5, s);
+        let da4 = back(4, &dh2, &a4);
+        let dz3 = activation::cpu::leaky_relu_backward(&z3, &da4, s);
+        let da3 = back(3, &dz3, &a3);
+        let mut dh = activation::cpu::leaky_relu_backward(&h, &da3, s);
+        for (a, b) in dh.iter_mut().zip(&dh2) {
+            *a += b;
+        }
+        let da2 = back(2, &dh, &a2);
+        let dz1 = activation::cpu::leaky_relu_backward(&z1, &da2, s);
+        let da1 = back(1, &dz1, &a1);
+        let de = activation::cpu::leaky_relu_backward(&e, &da1, s);
+        let dx0 = back(0, &de, &x0);
+        let df = pg::gather_backward(rows, &dx0, self.d, f.len() / self.d);
+        CpuGrads { loss, df, dparams }
+    }
+}
+
+#[test]
+fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
+    let e = engine();
+    let layout = BatchLayout::new(&[0, 3, 5, 9], 9).unwrap();
+    for repr in [Repr::PairT, Repr::RelativeT] {
+        for factorized in [true, false] {
+            let mut cfg = HeadConfig::new(4, 6, 5, repr);
+            cfg.reduction = Reduction::Sum;
+            cfg.negative_slope = 0.1;
+            cfg.factorized = factorized;
+            cfg.seed = 3;
+            let mut head = TGraphHead::new(e, cfg.clone()).unwrap();
+            let mut r = rng(14);
+            let n = layout.num_cameras();
+            let (f32s, f) = rand_vec(&mut r, n * 4);
+            let rows_n = layout.num_rows(repr);
+            let (t32, t) = rand_vec(&mut r, rows_n * 3);
+            let mask32: Vec<f32> = (0..rows_n).map(|k| (k % 5 != 2) as u8 as f32).collect();
+            let (loss, df, grads) = head.gradients(&layout, Features::Host(&f32s), &t32, &mask32).unwrap();
+
+            let values = head.params().values().unwrap();
+            let cpu = CpuHead {
+                d: 4,
+                layers: cfg
+                    .layers()
+                    .iter()
+                    .enumerate()
+                    .map(|(k, (_, i, o))| (*i, *o, to_f64(&values[2 * k].2), to_f64(&values[2 * k + 1].2)))
+                    .collect(),
+                slope: cfg.negative_slope as f32 as f64,
+            };
+            let rows = pg::row_cameras(&layout, repr.into());
+            let ro = layout.row_offsets(repr);
+            let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum).iter().map(|&v| v as f32 as f64).collect();
+            let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
+            let mask = to_f64(&mask32);
+            let g = cpu.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z);
+
+            // The CPU model's own gradient against finite differences of its loss.
+            let fd = numeric_grad(&|f| cpu.forward_backward(f, &rows, &t, &mask, &ro, &scale, z).loss, &f);
+            assert_grad(&format!("{repr}: CPU head dF"), &g.df, &fd);
+            let fd_w5 = {
+                let w = cpu.layers[5].2.clone();
+                numeric_grad(
+                    &|w| {
+                        let mut c = CpuHead { d: 4, layers: cpu.layers.clone(), slope: cpu.slope };
+                        c.layers[5].2 = w.to_vec();
+                        c.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z).loss
+                    },
+                    &w,
+                )
+            };
+            assert_grad(&format!("{repr}: CPU head dW(decode)"), &g.dparams[5].0, &fd_w5);
+
+            // The GPU head against the CPU model.
+            let what = format!("{repr} factorized {factorized}");
+            assert!(((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(), "{what}: loss {loss} vs {}", g.loss);
+            assert_close(&format!("{what}: dF"), &df, &g.df, 1e-5);
+            for k in 0..6 {
+                assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);
+                assert_close(&format!("{what}: db{k}"), &grads[2 * k + 1].2, &g.dparams[k].1, 1e-5);
+            }
+        }
+    }
+}
