@@ -45,7 +45,8 @@ fn randv(r: &mut impl Rng, n: usize) -> Vec<f64> {
 fn linear_backward_matches_finite_differences() {
     let mut r = rng(10);
     let (rows, inp, out) = (4, 5, 3);
-    let (x, w, b, u) = (randv(&mut r, rows * inp), randv(&mut r, out * inp), randv(&mut r, out), randv(&mut r, rows * out));
+    let (x, w, b, u) =
+        (randv(&mut r, rows * inp), randv(&mut r, out * inp), randv(&mut r, out), randv(&mut r, rows * out));
     // L = Σ u ⊙ (x Wᵀ + b), so dL/dy = u.
     let dx = linear::cpu::backward_input(&u, &w, rows, inp, out);
     let (dw, db) = linear::cpu::backward_weight(&u, &x, rows, inp, out);
@@ -111,7 +112,16 @@ struct CpuGrads {
 }
 
 impl CpuHead {
-    fn forward_backward(&self, f: &[f64], rows: &[(usize, usize)], target: &[f64], mask: &[f64], ro: &[usize], scale: &[f64], z: f64) -> CpuGrads {
+    fn forward_backward(
+        &self,
+        f: &[f64],
+        rows: &[(usize, usize)],
+        target: &[f64],
+        mask: &[f64],
+        ro: &[usize],
+        scale: &[f64],
+        z: f64,
+    ) -> CpuGrads {
         let s = self.slope;
         let lr = |v: &[f64]| activation::cpu::leaky_relu(v, s);
         let lin = |k: usize, x: &[f64], m: usize| {
@@ -191,7 +201,10 @@ fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
             };
             let rows = pg::row_cameras(&layout, repr.into());
             let ro = layout.row_offsets(repr);
-            let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum).iter().map(|&v| v as f32 as f64).collect();
+            let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum)
+                .iter()
+                .map(|&v| v as f32 as f64)
+                .collect();
             let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
             let mask = to_f64(&mask32);
             let g = cpu.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z);
@@ -214,7 +227,11 @@ fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
 
             // The GPU head against the CPU model.
             let what = format!("{repr} factorized {factorized}");
-            assert!(((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(), "{what}: loss {loss} vs {}", g.loss);
+            assert!(
+                ((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(),
+                "{what}: loss {loss} vs {}",
+                g.loss
+            );
             assert_close(&format!("{what}: dF"), &df, &g.df, 1e-5);
             for k in 0..6 {
                 assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);

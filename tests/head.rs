@@ -101,7 +101,9 @@ fn checkpoint_round_trip_and_resume_are_exact() {
     for repr in [Repr::PairT, Repr::RelativeT] {
         let b = batch(repr, 4);
         let opts = StepOptions { read_loss: true, ..Default::default() };
-        let step = |h: &mut TGraphHead| h.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap().loss.unwrap();
+        let step = |h: &mut TGraphHead| {
+            h.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap().loss.unwrap()
+        };
 
         let mut straight = TGraphHead::new(e, config(repr)).unwrap();
         let losses: Vec<f32> = (0..25).map(|_| step(&mut straight)).collect();
@@ -112,11 +114,17 @@ fn checkpoint_round_trip_and_resume_are_exact() {
         first.save(&path).unwrap();
         let mut resumed = TGraphHead::load(e, &path, None).unwrap();
         assert_eq!(resumed.config(), first.config(), "config survives the round trip");
-        assert_eq!(bits(&resumed.params().flat_values().unwrap()), bits(&first.params().flat_values().unwrap()));
+        assert_eq!(
+            bits(&resumed.params().flat_values().unwrap()),
+            bits(&first.params().flat_values().unwrap())
+        );
         assert_eq!(resumed.params().optimizer_state().unwrap(), (10, false));
         resumed_losses.extend((0..15).map(|_| step(&mut resumed)));
         assert_eq!(bits(&losses), bits(&resumed_losses), "{repr}: resumed run diverges");
-        assert_eq!(bits(&straight.params().flat_values().unwrap()), bits(&resumed.params().flat_values().unwrap()));
+        assert_eq!(
+            bits(&straight.params().flat_values().unwrap()),
+            bits(&resumed.params().flat_values().unwrap())
+        );
 
         // The file holds what the PyTorch side expects.
         let f = TensorFile::read(&path).unwrap();
@@ -147,7 +155,8 @@ fn half_precision_state_dicts_load() {
         let loaded = TGraphHead::load(e, &path, Some(config(Repr::PairT))).unwrap();
         for ((name, _, want), (_, _, got)) in values.iter().zip(loaded.params().values().unwrap()) {
             for (a, b) in want.iter().zip(&got) {
-                let rounded = if half { half::f16::from_f32(*a).to_f32() } else { half::bf16::from_f32(*a).to_f32() };
+                let rounded =
+                    if half { half::f16::from_f32(*a).to_f32() } else { half::bf16::from_f32(*a).to_f32() };
                 assert_eq!(rounded.to_bits(), b.to_bits(), "{name}");
             }
         }
@@ -167,7 +176,9 @@ fn an_interrupted_save_keeps_the_previous_checkpoint() {
     head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &StepOptions::default()).unwrap();
     let err = head
         .save_with_hook(&path, &mut |stage| match stage {
-            WriteStage::BeforeRename => Err(tgraph::Error::Checkpoint("simulated crash before rename".into())),
+            WriteStage::BeforeRename => {
+                Err(tgraph::Error::Checkpoint("simulated crash before rename".into()))
+            }
         })
         .unwrap_err();
     assert!(err.to_string().contains("simulated crash"));
