@@ -13,7 +13,7 @@ use crate::gpu::{Commands, Engine};
 use crate::ops::adamw::AdamWConfig;
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
-use crate::params::{linear_tensors, ParamSet};
+use crate::params::{linear_tensors, NamedTensor, ParamSet};
 use crate::tape::{LossSpec, Tape, Var};
 use crate::tensor::Tensor;
 use rand::SeedableRng;
@@ -469,7 +469,7 @@ impl TGraphHead {
         features: Features,
         targets: &[f32],
         mask: &[f32],
-    ) -> Result<(f32, Vec<f32>, Vec<(String, Vec<usize>, Vec<f32>)>)> {
+    ) -> Result<(f32, Vec<f32>, Vec<NamedTensor>)> {
         let f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;
         let (t, m) = self.check_targets(layout, targets, mask)?;

@@ -11,6 +11,12 @@ use std::sync::Arc;
 
 const ALIGN: usize = 64;
 
+/// A named host copy of one tensor: `(name, shape, data)`.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
+/// Supplies the data of each tensor when loading.
+pub type TensorSource<'a> = &'a dyn Fn(&ParamSpec) -> Result<Vec<f32>>;
+
 /// One named tensor of the flat buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ParamSpec {
@@ -215,23 +221,21 @@ impl ParamSet {
     }
 
     /// Every tensor's values as `(name, shape, data)`, from one flat buffer read.
-    fn named(&self, flat: &[f32]) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    fn named(&self, flat: &[f32]) -> Vec<NamedTensor> {
         self.specs
             .iter()
             .map(|s| (s.name.clone(), s.shape.clone(), flat[s.offset..s.offset + s.len()].to_vec()))
             .collect()
     }
 
-    pub fn values(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    pub fn values(&self) -> Result<Vec<NamedTensor>> {
         Ok(self.named(&self.read(&self.values)?))
     }
-    pub fn grads(&self) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>> {
+    pub fn grads(&self) -> Result<Vec<NamedTensor>> {
         Ok(self.named(&self.read(&self.grads)?))
     }
     /// AdamW's `exp_avg` and `exp_avg_sq` per tensor.
-    pub fn moments(
-        &self,
-    ) -> Result<(Vec<(String, Vec<usize>, Vec<f32>)>, Vec<(String, Vec<usize>, Vec<f32>)>)> {
+    pub fn moments(&self) -> Result<(Vec<NamedTensor>, Vec<NamedTensor>)> {
         Ok((self.named(&self.read(&self.m)?), self.named(&self.read(&self.v)?)))
     }
     /// The flat parameter buffer (padding included), for bitwise comparisons.
@@ -243,14 +247,10 @@ impl ParamSet {
     /// tensor must be present with its exact shape. Nothing changes unless all checks pass.
     pub fn load(
         &mut self,
-        values: &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
-        moments: Option<(
-            &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
-            &dyn Fn(&ParamSpec) -> Result<Vec<f32>>,
-            u64,
-        )>,
+        values: TensorSource,
+        moments: Option<(TensorSource, TensorSource, u64)>,
     ) -> Result<()> {
-        let fill = |get: &dyn Fn(&ParamSpec) -> Result<Vec<f32>>| -> Result<Vec<f32>> {
+        let fill = |get: TensorSource| -> Result<Vec<f32>> {
             let mut flat = vec![0.0f32; self.len];
             for s in &self.specs {
                 let data = get(s)?;

@@ -9,6 +9,7 @@ use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
 use crate::io::{TensorFile, TensorWriter};
 use crate::ops::adamw::AdamWConfig;
 use crate::ops::l1_loss::Reduction;
+use crate::params::NamedTensor;
 
 /// A replay input, checked.
 pub struct ReplayInput {
@@ -28,9 +29,9 @@ pub struct ReplayOutput {
     /// dL/dfeatures at step 0.
     pub grad_features: Vec<f32>,
     /// Parameter gradients at step 0, `(name, shape, data)`.
-    pub grads: Vec<(String, Vec<usize>, Vec<f32>)>,
+    pub grads: Vec<NamedTensor>,
     /// Parameters after all steps.
-    pub final_params: Vec<(String, Vec<usize>, Vec<f32>)>,
+    pub final_params: Vec<NamedTensor>,
     pub feature_shape: [usize; 2],
 }
 

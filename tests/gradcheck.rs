@@ -112,6 +112,7 @@ struct CpuGrads {
 }
 
 impl CpuHead {
+    #[allow(clippy::too_many_arguments)]
     fn forward_backward(
         &self,
         f: &[f64],

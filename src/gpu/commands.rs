@@ -176,7 +176,7 @@ impl Commands {
         bindings: &[Binding],
         groups: [u32; 3],
     ) -> Result<()> {
-        if groups.iter().any(|&g| g == 0) {
+        if groups.contains(&0) {
             return Ok(());
         }
         if groups.iter().any(|&g| g > MAX_GROUPS) {

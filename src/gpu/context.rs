@@ -36,7 +36,7 @@ impl AdapterReport {
             device_type: format!("{:?}", info.device_type),
             driver: info.driver.clone(),
             driver_info: info.driver_info.clone(),
-            max_storage_binding: limits.max_storage_buffer_binding_size as u64,
+            max_storage_binding: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
             max_workgroup_memory: limits.max_compute_workgroup_storage_size,
             max_invocations_per_workgroup: limits.max_compute_invocations_per_workgroup,
@@ -246,7 +246,7 @@ impl Engine {
             }
         });
         let report = AdapterReport::new(&info, &limits, features);
-        let mut max_binding = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let mut max_binding = (limits.max_storage_buffer_binding_size).min(limits.max_buffer_size);
         if let Some(cap) = max_binding_override {
             max_binding = max_binding.min(cap);
         }

@@ -114,12 +114,6 @@ impl BufferPool {
     pub fn count_submission(&self) {
         self.shared.submissions.fetch_add(1, Ordering::Relaxed);
     }
-    /// Drops every free buffer (after an error, or to give memory back).
-    pub fn trim(&self) {
-        if let Ok(mut f) = self.shared.free.lock() {
-            f.clear();
-        }
-    }
 }
 
 #[cfg(test)]

@@ -19,6 +19,7 @@ struct EltParams {
     _p0: u32,
 }
 
+#[allow(clippy::too_many_arguments)]
 fn run(
     cmds: &mut Commands,
     k: Kernel,

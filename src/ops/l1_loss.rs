@@ -164,6 +164,7 @@ pub fn forward(
 
 pub mod cpu {
     /// Loss and gradient in f64: rows of sequence s are `row_offsets[s]..row_offsets[s+1]`.
+    #[allow(clippy::needless_range_loop)]
     pub fn loss_and_grad(
         pred: &[f64],
         target: &[f64],
