@@ -1,10 +1,11 @@
 // Masked L1 loss of SPEC §4 with per-sequence scales (k_s, the reduction, the batch size),
 // reduced in a fixed order — per sequence, then over sequences — so the loss is bitwise
-// reproducible. Row offsets are offs[row_base + s], s = 0..=B; scale[s] multiplies sequence s.
+// reproducible. A dispatch may cover a chunk of rows: local row r is global row
+// row_start + r, and pred/tgt/mask hold the chunk only. Row offsets are offs[row_base + s], s = 0..=B; scale[s] multiplies sequence s.
 
 struct L1 {
     rows: u32, b: u32, flags: u32, z_offset: f32,  // z_offset: +1 on z for pair-t (+ e3)
-    grad_weight: f32, row_base: u32, _p1: u32, _p2: u32,
+    grad_weight: f32, row_base: u32, row_start: u32, _p2: u32,  // row_start: global row of local row 0
 }
 
 @group(0) @binding(0) var<uniform> p: L1;
@@ -41,7 +42,7 @@ fn l1_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
     let e = (wg.y * nwg.x + wg.x) * 256u + lid;
     if (e >= 3u * p.rows) { return; }
     let r = e / 3u;
-    out[e] = p.grad_weight * scale[find_seq(r)] * mask[r] * sign(diff(e));
+    out[e] = p.grad_weight * scale[find_seq(p.row_start + r)] * mask[r] * sign(diff(e));
 }
 
 var<workgroup> part: array<f32, 64>;
@@ -50,8 +51,11 @@ var<workgroup> part: array<f32, 64>;
 @compute @workgroup_size(64)
 fn l1_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let s = wg.x;
-    let e0 = 3u * row_off(s);
-    let e1 = 3u * row_off(s + 1u);
+    // The rows of sequence s that fall in this chunk, as local element indices.
+    let g0 = clamp(row_off(s), p.row_start, p.row_start + p.rows);
+    let g1 = clamp(row_off(s + 1u), p.row_start, p.row_start + p.rows);
+    let e0 = 3u * (g0 - p.row_start);
+    let e1 = 3u * (g1 - p.row_start);
     var acc = 0.0;
     for (var e = e0 + lid; e < e1; e += 64u) {
         acc += abs(diff(e)) * mask[e / 3u];

@@ -3,7 +3,8 @@
 // Modes: 0 relative-t (row p = (i, j)), 1 pair-t (rows 2p = (i, j), 2p+1 = (j, i)),
 //        2 anchor (row k-1 = (0, k), k = 1..n-1: camera 0 paired with every other camera).
 // The backward kernels are gathers over each camera's rows in a fixed order, never atomics,
-// so gradients are bitwise reproducible.
+// so gradients are bitwise reproducible. A dispatch may cover a chunk of the rows only:
+// local row r is global row row_start + r (batches too large for one binding).
 
 struct Pairs {
     b: u32, mode: u32, rows: u32, cams: u32,
@@ -11,6 +12,8 @@ struct Pairs {
     out_cols: u32,  // columns of the output
     src_rs: u32,    // row stride of the source
     bias_off: u32,
+    row_start: u32, // first global row of this chunk; `rows` is the chunk's row count
+    _p0: u32, _p1: u32, _p2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Pairs;
@@ -67,7 +70,7 @@ fn gather(@builtin(global_invocation_id) gid: vec3<u32>) {
     let col = gid.x;
     let r = gid.y;
     if (col >= p.out_cols || r >= p.rows) { return; }
-    let ab = row_cameras(r);
+    let ab = row_cameras(p.row_start + r);
     var v: f32;
     if (col < p.width) {
         v = src[ab.x * p.src_rs + col];
@@ -84,13 +87,19 @@ fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
     let h = gid.x;
     let r = gid.y;
     if (h >= p.out_cols || r >= p.rows) { return; }
-    let ab = row_cameras(r);
+    let ab = row_cameras(p.row_start + r);
     out[r * p.out_cols + h] =
         src[ab.x * p.src_rs + h] + src[ab.y * p.src_rs + p.width + h] + bias[p.bias_off + h];
 }
 
-// Sum over the rows in which camera c (local index i of a sequence of n) takes role a and
-// role b, reading source columns ca (role a) and cb (role b); NONE skips a role.
+// src[(global row g) − row_start, col] if g lies in this chunk, else 0.
+fn chunk_src(g: u32, col: u32) -> f32 {
+    if (g < p.row_start || g >= p.row_start + p.rows) { return 0.0; }
+    return src[(g - p.row_start) * p.src_rs + col];
+}
+
+// Sum over the rows (of this chunk) in which camera c (local index i of a sequence of n)
+// takes role a and role b, reading source columns ca (role a) and cb (role b); NONE skips.
 fn camera_sum(c: u32, ca: u32, cb: u32) -> f32 {
     let s = find_seq(c, false);
     let base = cam_off(s);
@@ -101,10 +110,10 @@ fn camera_sum(c: u32, ca: u32, cb: u32) -> f32 {
     if (p.mode == 2u) {
         if (i == 0u) {
             if (ca != NONE) {
-                for (var q = 0u; q + 1u < n; q++) { acc += src[(r0 + q) * p.src_rs + ca]; }
+                for (var q = 0u; q + 1u < n; q++) { acc += chunk_src(r0 + q, ca); }
             }
         } else if (cb != NONE) {
-            acc += src[(r0 + i - 1u) * p.src_rs + cb];
+            acc += chunk_src(r0 + i - 1u, cb);
         }
         return acc;
     }
@@ -120,8 +129,8 @@ fn camera_sum(c: u32, ca: u32, cb: u32) -> f32 {
         } else {
             if (i == lo) { ra = pi; rb = NONE; } else { ra = NONE; rb = pi; }
         }
-        if (ra != NONE && ca != NONE) { acc += src[(r0 + ra) * p.src_rs + ca]; }
-        if (rb != NONE && cb != NONE) { acc += src[(r0 + rb) * p.src_rs + cb]; }
+        if (ra != NONE && ca != NONE) { acc += chunk_src(r0 + ra, ca); }
+        if (rb != NONE && cb != NONE) { acc += chunk_src(r0 + rb, cb); }
     }
     return acc;
 }

@@ -11,6 +11,7 @@ use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Result};
 use crate::gpu::{Commands, Engine};
 use crate::ops::adamw::AdamWConfig;
+use crate::ops::activation;
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
@@ -256,7 +257,7 @@ impl TGraphHead {
         }
     }
 
-    fn check_targets(&self, layout: &BatchLayout, targets: &[f32], mask: &[f32]) -> Result<(Tensor, Tensor)> {
+    fn check_targets(&self, layout: &BatchLayout, targets: &[f32], mask: &[f32]) -> Result<()> {
         let r = self.num_rows(layout);
         if targets.len() != 3 * r {
             return Err(Error::shape(
@@ -269,26 +270,50 @@ impl TGraphHead {
             return Err(Error::shape("mask", format!("[{r}]"), mask.len()));
         }
         check_finite_slice("targets", targets)?;
-        check_finite_slice("mask", mask)?;
-        Ok((Tensor::from_host(&self.engine, targets, r, 3)?, Tensor::from_host(&self.engine, mask, r, 1)?))
+        check_finite_slice("mask", mask)
     }
 
-    /// Records the head's forward on `tape` for camera features `f` (`[N, D]`), returning
-    /// the raw MLP output `[R, 3]` (without the + e3 of pair-t).
-    pub(crate) fn record_forward(
-        &self,
-        tape: &mut Tape,
-        cmds: &mut Commands,
-        f: Var,
-        entry: &LayoutEntry,
-    ) -> Result<Var> {
+    /// Splits the batch's rows into chunks whose buffers each fit in one binding (and whose
+    /// dispatches stay within the per-dimension workgroup limit). Per-camera buffers are not
+    /// split: they must fit whole.
+    pub fn plan_chunks(&self, layout: &BatchLayout) -> Result<Vec<(usize, usize)>> {
+        let c = &self.config;
+        let limit = self.engine.max_binding();
+        let cam_cols = if c.factorized { c.feature_dim.max(2 * c.hidden1) } else { c.feature_dim };
+        let cam_bytes = (layout.num_cameras() * cam_cols * 4) as u64;
+        if cam_bytes > limit {
+            return Err(Error::TooLarge {
+                what: format!(
+                    "the per-camera buffers of {} cameras ({} columns; split the batch into smaller ones)",
+                    layout.num_cameras(),
+                    cam_cols
+                ),
+                bytes: cam_bytes,
+                limit,
+            });
+        }
+        let row_cols = c.hidden1.max(c.hidden2).max(3).max(if c.factorized { 0 } else { 2 * c.feature_dim });
+        let row_bytes = (row_cols * 4) as u64;
+        let fit = (limit / row_bytes) as usize;
+        if fit == 0 {
+            return Err(Error::TooLarge { what: format!("one pair row ({row_cols} columns)"), bytes: row_bytes, limit });
+        }
+        // The pair-gather kernels cover 4 rows per workgroup in y.
+        let per_chunk = fit.min(4 * 65_535);
+        let total = self.num_rows(layout);
+        Ok((0..total).step_by(per_chunk).map(|s| (s, per_chunk.min(total - s))).collect())
+    }
+
+    /// Records the head's forward on `tape` for camera features `f` (`[N, D]`) and the rows
+    /// of `ix`, returning the raw MLP output `[rows, 3]` (without the + e3 of pair-t).
+    pub(crate) fn record_forward(&self, tape: &mut Tape, cmds: &mut Commands, f: Var, ix: &Arc<PairIndex>) -> Result<Var> {
         let slope = self.config.negative_slope as f32;
         let p = &self.params;
         let embed = p.linear(LAYER_NAMES[0])?;
         let e = if self.config.factorized {
-            tape.pair_embed(cmds, f, &embed, &entry.ix)?
+            tape.pair_embed(cmds, f, &embed, ix)?
         } else {
-            let x = tape.pair_gather(cmds, f, &entry.ix)?;
+            let x = tape.pair_gather(cmds, f, ix)?;
             tape.linear(cmds, x, &embed)?
         };
         let x = tape.leaky_relu(cmds, e, slope)?;
@@ -311,9 +336,41 @@ impl TGraphHead {
         }
     }
 
+    /// Records forward and loss for the rows of `ix` (targets and mask of those rows only).
+    #[allow(clippy::too_many_arguments)]
+    fn record_rows(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        layout: &BatchLayout,
+        ix: &Arc<PairIndex>,
+        scale: &Tensor,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Result<Var> {
+        let (a, n) = (ix.row_start, ix.rows);
+        let target = Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?;
+        let mask = Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?;
+        let pred = self.record_forward(tape, cmds, f, ix)?;
+        let spec = LossSpec {
+            target,
+            mask,
+            scale: scale.clone(),
+            offs: ix.offsets_binding(),
+            row_base: layout.num_sequences() + 1,
+            sequences: layout.num_sequences(),
+            row_start: a,
+            z_offset: self.z_offset(),
+            weight: self.config.loss_weight as f32,
+        };
+        tape.l1_loss(cmds, pred, spec)
+    }
+
     /// Records forward and loss on a tape the caller owns (to train the head inside a bigger
     /// model on the same engine); the caller runs `tape.backward`, then [`TGraphHead::update`].
-    /// Returns the loss value (`1 × 1`).
+    /// Zeroes the head's gradients first. Returns the loss value (`1 × 1`). The batch must fit
+    /// in one chunk (see [`TGraphHead::plan_chunks`]).
     pub fn record_loss(
         &mut self,
         tape: &mut Tape,
@@ -324,42 +381,24 @@ impl TGraphHead {
         mask: &[f32],
     ) -> Result<Var> {
         let entry = self.layout_entry(layout)?;
-        if tape.value(f).rows != layout.num_cameras() || tape.value(f).cols != self.config.feature_dim {
+        let (rows, cols) = (tape.value(f).rows, tape.value(f).cols);
+        if rows != layout.num_cameras() || cols != self.config.feature_dim {
             return Err(Error::shape(
                 "features",
                 format!("[{}, {}]", layout.num_cameras(), self.config.feature_dim),
-                format!("[{}, {}]", tape.value(f).rows, tape.value(f).cols),
+                format!("[{rows}, {cols}]"),
             ));
         }
-        let (t, m) = self.check_targets(layout, targets, mask)?;
-        self.record_training(tape, cmds, f, layout, &entry, t, m)
-    }
-
-    /// Zeroes the gradients, then records forward and loss.
-    #[allow(clippy::too_many_arguments)]
-    fn record_training(
-        &self,
-        tape: &mut Tape,
-        cmds: &mut Commands,
-        f: Var,
-        layout: &BatchLayout,
-        entry: &LayoutEntry,
-        target: Tensor,
-        mask: Tensor,
-    ) -> Result<Var> {
+        self.check_targets(layout, targets, mask)?;
+        if self.plan_chunks(layout)?.len() > 1 {
+            return Err(Error::TooLarge {
+                what: "a batch recorded on an external tape (use TGraphHead::step, which chunks)".into(),
+                bytes: (self.num_rows(layout) * self.config.hidden1 * 4) as u64,
+                limit: self.engine.max_binding(),
+            });
+        }
         self.params.zero_grads(cmds);
-        let pred = self.record_forward(tape, cmds, f, entry)?;
-        let spec = LossSpec {
-            target,
-            mask,
-            scale: entry.scale.clone(),
-            offs: entry.ix.offsets_binding(),
-            row_base: layout.num_sequences() + 1,
-            sequences: layout.num_sequences(),
-            z_offset: self.z_offset(),
-            weight: self.config.loss_weight as f32,
-        };
-        tape.l1_loss(cmds, pred, spec)
+        self.record_rows(tape, cmds, f, layout, &entry.ix, &entry.scale, targets, mask)
     }
 
     /// Records the head's AdamW step (after the tape's backward).
@@ -368,8 +407,51 @@ impl TGraphHead {
         self.params.adamw_step(cmds, &cfg)
     }
 
+    /// Records forward, loss and backward of a whole batch, chunk by chunk when it is too
+    /// large for one binding. Returns the loss (`1 × 1`), dL/dF if asked for, and the tapes,
+    /// which must live until the submission.
+    #[allow(clippy::type_complexity)]
+    fn record_batch(
+        &mut self,
+        cmds: &mut Commands,
+        f: Tensor,
+        want_df: bool,
+        layout: &BatchLayout,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Result<(Tensor, Option<Tensor>, Vec<Tape>)> {
+        let entry = self.layout_entry(layout)?;
+        let chunks = self.plan_chunks(layout)?;
+        self.params.zero_grads(cmds);
+        let mut tapes = Vec::with_capacity(chunks.len());
+        let (mut loss, mut df): (Option<Tensor>, Option<Tensor>) = (None, None);
+        for &(start, len) in &chunks {
+            let ix = if chunks.len() == 1 { entry.ix.clone() } else { Arc::new(entry.ix.chunk(start, len)) };
+            let mut tape = Tape::new(&self.engine);
+            let fv = tape.input(f.clone(), want_df);
+            let l = self.record_rows(&mut tape, cmds, fv, layout, &ix, &entry.scale, targets, mask)?;
+            tape.backward(cmds)?;
+            // Chunks add up in order, so the result is deterministic.
+            let lt = tape.value(l).clone();
+            match &loss {
+                None => loss = Some(lt),
+                Some(total) => activation::accumulate(cmds, 1, &lt.binding(), &total.binding(), true)?,
+            }
+            if let Some(g) = tape.grad(fv).cloned() {
+                match &df {
+                    None => df = Some(g),
+                    Some(total) => activation::accumulate(cmds, g.len(), &g.binding(), &total.binding(), true)?,
+                }
+            }
+            tapes.push(tape);
+        }
+        let loss = loss.ok_or_else(|| Error::InvalidInput("empty batch".into()))?;
+        Ok((loss, df, tapes))
+    }
+
     /// One training step: forward, loss, backward (with dL/dfeatures if asked), AdamW —
-    /// recorded into one command encoder and submitted once.
+    /// recorded into one command encoder and submitted once. Batches too large for one
+    /// binding are processed in chunks of rows, transparently.
     ///
     /// `targets` is `[R, 3]` and `mask` `[R]` in SPEC row order (see
     /// [`crate::geometry::targets`] to build them from poses). Bad input is an error and
@@ -383,23 +465,14 @@ impl TGraphHead {
         opts: &StepOptions,
     ) -> Result<StepOutput> {
         let f = self.check_features(layout, features)?;
-        let entry = self.layout_entry(layout)?;
-        let (t, m) = self.check_targets(layout, targets, mask)?;
+        self.check_targets(layout, targets, mask)?;
         let steps_before = self.params.steps_submitted();
         let mut cmds = self.engine.commands("tgraph step");
-        let mut tape = Tape::new(&self.engine);
         let result = (|| {
-            let fv = tape.input(f, opts.feature_grad != FeatureGrad::None);
-            let loss = self.record_training(&mut tape, &mut cmds, fv, layout, &entry, t, m)?;
-            tape.backward(&mut cmds)?;
+            let want_df = opts.feature_grad != FeatureGrad::None;
+            let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
-            let loss_t = tape.value(loss).clone();
-            let loss_rb = if opts.read_loss || opts.check_finite {
-                Some(cmds.readback(&loss_t.binding())?)
-            } else {
-                None
-            };
-            let grad = tape.grad(fv).cloned();
+            let loss_rb = if opts.read_loss || opts.check_finite { Some(cmds.readback(&loss_t.binding())?) } else { None };
             let grad_rb = match (&grad, opts.feature_grad) {
                 (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.binding())?),
                 _ => None,
@@ -419,11 +492,16 @@ impl TGraphHead {
             if opts.check_finite {
                 let (_, refused) = self.params.optimizer_state()?;
                 if refused {
-                    return Err(tape.find_non_finite()?.unwrap_or(Error::Anomaly {
+                    for tape in &tapes {
+                        if let Some(e) = tape.find_non_finite()? {
+                            return Err(e);
+                        }
+                    }
+                    return Err(Error::Anomaly {
                         op: "AdamW".into(),
                         tensor: "parameter gradients".into(),
                         phase: "backward".into(),
-                    }));
+                    });
                 }
             }
             Ok(out)
@@ -448,12 +526,16 @@ impl TGraphHead {
     pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
         let f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;
-        let mut cmds = self.engine.commands("tgraph predict");
-        let mut tape = Tape::new(&self.engine);
-        let fv = tape.input(f, false);
-        let y = self.record_forward(&mut tape, &mut cmds, fv, &entry)?;
-        let id = cmds.readback(&tape.value(y).binding())?;
-        let mut out = cmds.submit()?.read_f32(id)?;
+        let mut out = Vec::with_capacity(3 * self.num_rows(layout));
+        for (start, len) in self.plan_chunks(layout)? {
+            let ix = Arc::new(entry.ix.chunk(start, len));
+            let mut cmds = self.engine.commands("tgraph predict");
+            let mut tape = Tape::new(&self.engine);
+            let fv = tape.input(f.clone(), false);
+            let y = self.record_forward(&mut tape, &mut cmds, fv, &ix)?;
+            let id = cmds.readback(&tape.value(y).binding())?;
+            out.extend(cmds.submit()?.read_f32(id)?);
+        }
         let z = self.z_offset();
         for row in out.chunks_mut(3) {
             row[2] += z;
@@ -462,7 +544,7 @@ impl TGraphHead {
     }
 
     /// Forward, loss and backward only (no update), for gradient checks: returns the loss,
-    /// dL/dfeatures and the parameter gradients (flat, in `params().specs()` layout).
+    /// dL/dfeatures and the parameter gradients.
     pub fn gradients(
         &mut self,
         layout: &BatchLayout,
@@ -471,16 +553,12 @@ impl TGraphHead {
         mask: &[f32],
     ) -> Result<(f32, Vec<f32>, Vec<NamedTensor>)> {
         let f = self.check_features(layout, features)?;
-        let entry = self.layout_entry(layout)?;
-        let (t, m) = self.check_targets(layout, targets, mask)?;
+        self.check_targets(layout, targets, mask)?;
         let mut cmds = self.engine.commands("tgraph gradients");
-        let mut tape = Tape::new(&self.engine);
-        let fv = tape.input(f, true);
-        let loss = self.record_training(&mut tape, &mut cmds, fv, layout, &entry, t, m)?;
-        tape.backward(&mut cmds)?;
-        let loss_rb = cmds.readback(&tape.value(loss).binding())?;
-        let g = tape.grad(fv).cloned().ok_or_else(|| Error::Readback("no feature gradient".into()))?;
-        let grad_rb = cmds.readback(&g.binding())?;
+        let (loss, df, _tapes) = self.record_batch(&mut cmds, f, true, layout, targets, mask)?;
+        let df = df.ok_or_else(|| Error::Readback("no feature gradient".into()))?;
+        let loss_rb = cmds.readback(&loss.binding())?;
+        let grad_rb = cmds.readback(&df.binding())?;
         let done = cmds.submit()?;
         let loss = done.read_f32(loss_rb)?[0];
         let df = done.read_f32(grad_rb)?;

@@ -193,7 +193,7 @@ impl ParamSet {
         };
         if rebuild {
             // Grows geometrically, so the upload happens a handful of times in a long run.
-            let cap = (2 * need).max(1024);
+            let cap = (2 * need).max(64);
             let t = self.engine.upload(&adamw::table(cfg, cap as u64))?;
             self.table = Some((t, cap, *cfg));
         }

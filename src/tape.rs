@@ -25,10 +25,33 @@ pub struct LossSpec {
     pub offs: Binding,
     pub row_base: usize,
     pub sequences: usize,
+    /// Global row of the prediction's first row (non-zero for a chunk of a large batch).
+    pub row_start: usize,
     pub z_offset: f32,
     /// Multiplies the gradient (λ of `L_full = L_ori + λ·L_T-Graph`); the reported loss is
     /// not weighted.
     pub weight: f32,
+}
+
+impl LossSpec {
+    /// The loss kernels' view of this spec for prediction `pred`.
+    fn bind(&self, pred: &Tensor) -> (LossRows, LossInputs) {
+        let rows = LossRows {
+            offs: self.offs.clone(),
+            row_base: self.row_base,
+            sequences: self.sequences,
+            rows: pred.rows,
+            row_start: self.row_start,
+            scale: self.scale.binding(),
+        };
+        let inputs = LossInputs {
+            pred: pred.binding(),
+            target: self.target.binding(),
+            mask: self.mask.binding(),
+            z_offset: self.z_offset,
+        };
+        (rows, inputs)
+    }
 }
 
 enum Op {
@@ -227,19 +250,7 @@ impl Tape {
         }
         let loss = self.new_value(1, 1, false)?;
         let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
-        let rows = LossRows {
-            offs: &spec.offs,
-            row_base: spec.row_base,
-            sequences: spec.sequences,
-            rows: pt.rows,
-            scale: &spec.scale.binding(),
-        };
-        let inputs = LossInputs {
-            pred: &pt.binding(),
-            target: &spec.target.binding(),
-            mask: &spec.mask.binding(),
-            z_offset: spec.z_offset,
-        };
+        let (rows, inputs) = spec.bind(&pt);
         l1_loss::forward(cmds, &rows, &inputs, &partial.binding(), &self.values[loss.0].binding())?;
         self.ops.push(Op::L1 { pred, loss, spec });
         Ok(loss)
@@ -294,19 +305,7 @@ impl Tape {
         if let Op::L1 { pred, spec, .. } = op {
             let pt = self.values[pred.0].clone();
             let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
-            let rows = LossRows {
-                offs: &spec.offs,
-                row_base: spec.row_base,
-                sequences: spec.sequences,
-                rows: pt.rows,
-                scale: &spec.scale.binding(),
-            };
-            let inputs = LossInputs {
-                pred: &pt.binding(),
-                target: &spec.target.binding(),
-                mask: &spec.mask.binding(),
-                z_offset: spec.z_offset,
-            };
+            let (rows, inputs) = spec.bind(&pt);
             let w = spec.weight;
             return self.deposit(cmds, *pred, |c, g| {
                 l1_loss::backward(c, &rows, &inputs, w, &g.binding(), &partial.binding())

@@ -193,6 +193,32 @@ fn pair_gather_and_scatter_match_cpu() {
                 1e-6,
             );
 
+            // The same in two chunks of rows: gathers concatenate, scatters add up.
+            let half = rows.len() / 2;
+            let mut got = Vec::new();
+            let mut dsum = vec![0.0f64; cams * d];
+            for (a, n) in [(0, half), (half, rows.len() - half)] {
+                if n == 0 {
+                    continue;
+                }
+                let cix = ix.chunk(a, n);
+                let part = Tensor::empty(e, n, 2 * d).unwrap();
+                let dxc = Tensor::from_host(e, &dx32[a * 2 * d..(a + n) * 2 * d], n, 2 * d).unwrap();
+                let dfc = Tensor::empty(e, cams, d).unwrap();
+                let mut c = e.commands("test");
+                pair_gather::gather(&mut c, &cix, &ft.binding(), d, &part.binding()).unwrap();
+                pair_gather::gather_backward(&mut c, &cix, &dxc.binding(), d, &dfc.binding()).unwrap();
+                c.submit().unwrap();
+                got.extend(part.to_host(e).unwrap());
+                for (s, v) in dsum.iter_mut().zip(dfc.to_host(e).unwrap()) {
+                    *s += v as f64;
+                }
+            }
+            assert_close(&format!("chunked gather {what}"), &got, &pair_gather::cpu::gather(&rows, &f, d), 0.0);
+            let want = pair_gather::cpu::gather_backward(&rows, &dx, d, cams);
+            let dsum32: Vec<f32> = dsum.iter().map(|&v| v as f32).collect();
+            assert_close(&format!("chunked scatter {what}"), &dsum32, &want, 1e-6);
+
             // Factorised: ab = [A | B] per camera, out = A[a] + B[b] + bias.
             let h = 3;
             let (ab32, ab) = rand_vec(&mut r, cams * 2 * h);
@@ -241,30 +267,39 @@ fn l1_loss_matches_cpu() {
                 let mask32: Vec<f32> = (0..rows).map(|k| if k % 4 == 3 { 0.0 } else { 1.0 }).collect();
                 let scale = l1_loss::tgraph_scales(&layout, repr, red);
                 let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
-                let pt = Tensor::from_host(e, &p32, rows, 3).unwrap();
-                let tt = Tensor::from_host(e, &t32, rows, 3).unwrap();
-                let mt = Tensor::from_host(e, &mask32, rows, 1).unwrap();
                 let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
-                let grad = Tensor::empty(e, rows, 3).unwrap();
-                let partial = Tensor::empty(e, scale.len(), 1).unwrap();
-                let loss = Tensor::empty(e, 1, 1).unwrap();
-                let lr = l1_loss::LossRows {
-                    offs: &ix.offsets_binding(),
-                    row_base: layout.num_sequences() + 1,
-                    sequences: layout.num_sequences(),
-                    rows,
-                    scale: &st.binding(),
-                };
-                let li = l1_loss::LossInputs {
-                    pred: &pt.binding(),
-                    target: &tt.binding(),
-                    mask: &mt.binding(),
-                    z_offset: z,
-                };
-                let mut c = e.commands("test");
-                l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-                l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding()).unwrap();
-                c.submit().unwrap();
+                // The whole batch at once, and in two chunks of rows (as large batches run).
+                let mut results = Vec::new();
+                for chunks in [vec![(0, rows)], vec![(0, rows / 2), (rows / 2, rows - rows / 2)]] {
+                    let (mut loss_sum, mut g) = (0.0f32, Vec::new());
+                    for (a, n) in chunks {
+                        if n == 0 {
+                            continue;
+                        }
+                        let pt = Tensor::from_host(e, &p32[3 * a..3 * (a + n)], n, 3).unwrap();
+                        let tt = Tensor::from_host(e, &t32[3 * a..3 * (a + n)], n, 3).unwrap();
+                        let mt = Tensor::from_host(e, &mask32[a..a + n], n, 1).unwrap();
+                        let grad = Tensor::empty(e, n, 3).unwrap();
+                        let partial = Tensor::empty(e, scale.len(), 1).unwrap();
+                        let loss = Tensor::empty(e, 1, 1).unwrap();
+                        let lr = l1_loss::LossRows {
+                            offs: ix.offsets_binding(),
+                            row_base: layout.num_sequences() + 1,
+                            sequences: layout.num_sequences(),
+                            rows: n,
+                            row_start: a,
+                            scale: st.binding(),
+                        };
+                        let li = l1_loss::LossInputs { pred: pt.binding(), target: tt.binding(), mask: mt.binding(), z_offset: z };
+                        let mut c = e.commands("test");
+                        l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
+                        l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding()).unwrap();
+                        c.submit().unwrap();
+                        loss_sum += loss.to_host(e).unwrap()[0];
+                        g.extend(grad.to_host(e).unwrap());
+                    }
+                    results.push((loss_sum, g));
+                }
                 let scale_f: Vec<f64> = scale32.iter().map(|&v| v as f64).collect();
                 let (want_loss, want_grad) = l1_loss::cpu::loss_and_grad(
                     &to_f64(&p32),
@@ -275,12 +310,14 @@ fn l1_loss_matches_cpu() {
                     z as f64,
                 );
                 let what = format!("{repr} {red} {:?}", layout.offsets());
-                assert_close(&format!("loss {what}"), &loss.to_host(e).unwrap(), &[want_loss], 1e-6);
-                let g = grad.to_host(e).unwrap();
                 let want_grad: Vec<f64> = want_grad.iter().map(|v| 0.5 * v).collect();
-                assert_close(&format!("grad {what}"), &g, &want_grad, 1e-6);
-                assert_eq!(g[0], 0.0, "sign(0) must be 0");
-                assert_eq!(g[2], 0.0, "sign(0) must be 0 after the + e3 offset");
+                for (k, (loss, g)) in results.iter().enumerate() {
+                    let what = format!("{what} chunking #{k}");
+                    assert_close(&format!("loss {what}"), &[*loss], &[want_loss], 1e-6);
+                    assert_close(&format!("grad {what}"), g, &want_grad, 1e-6);
+                    assert_eq!(g[0], 0.0, "sign(0) must be 0");
+                    assert_eq!(g[2], 0.0, "sign(0) must be 0 after the + e3 offset");
+                }
             }
         }
     }

@@ -75,25 +75,27 @@ struct L1Params {
     z_offset: f32,
     grad_weight: f32,
     row_base: u32,
-    _p1: u32,
+    row_start: u32,
     _p2: u32,
 }
 
 /// Where the loss finds its rows: a u32 buffer whose entries `row_base..=row_base+B` are
-/// the row offsets, and the per-sequence scales (f32, `[B]`).
-pub struct LossRows<'a> {
-    pub offs: &'a Binding,
+/// the row offsets of the batch, and the per-sequence scales (f32, `[B]`). The tensors hold
+/// global rows `row_start..row_start + rows` (a chunk, or all rows with `row_start = 0`).
+pub struct LossRows {
+    pub offs: Binding,
     pub row_base: usize,
     pub sequences: usize,
     pub rows: usize,
-    pub scale: &'a Binding,
+    pub row_start: usize,
+    pub scale: Binding,
 }
 
 /// The tensors of one loss evaluation: `pred`, `target` `[rows, 3]`, `mask` `[rows]`.
-pub struct LossInputs<'a> {
-    pub pred: &'a Binding,
-    pub target: &'a Binding,
-    pub mask: &'a Binding,
+pub struct LossInputs {
+    pub pred: Binding,
+    pub target: Binding,
+    pub mask: Binding,
     /// Added to the z component of every prediction (1 for pair-t: the + e3 of SPEC §3).
     pub z_offset: f32,
 }
@@ -106,7 +108,7 @@ fn params(rows: &LossRows, z_offset: f32, grad_weight: f32) -> Result<L1Params> 
         z_offset,
         grad_weight,
         row_base: u32_of("offset", rows.row_base)?,
-        _p1: 0,
+        row_start: u32_of("row offset", rows.row_start)?,
         _p2: 0,
     })
 }

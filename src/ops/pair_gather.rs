@@ -52,13 +52,17 @@ impl From<Repr> for PairMode {
     }
 }
 
-/// The batch's offsets on the GPU: `[cam_off[0..=B], row_off[0..=B]]` as u32.
+/// The batch's offsets on the GPU: `[cam_off[0..=B], row_off[0..=B]]` as u32, and the
+/// range of rows this index covers (all of them, or one chunk).
 #[derive(Clone, Debug)]
 pub struct PairIndex {
     pub mode: PairMode,
     pub sequences: usize,
     pub cameras: usize,
+    /// Rows covered: global rows `row_start..row_start + rows`.
     pub rows: usize,
+    pub row_start: usize,
+    /// Row offsets of the whole batch, `[B+1]`.
     pub row_offsets: Vec<usize>,
     pub(crate) offs: Arc<GpuBuffer>,
 }
@@ -82,9 +86,21 @@ impl PairIndex {
             sequences: layout.num_sequences(),
             cameras: layout.num_cameras(),
             rows: row_offsets[row_offsets.len() - 1],
+            row_start: 0,
             row_offsets,
             offs: engine.upload(&offs)?,
         })
+    }
+
+    /// Rows of the whole batch.
+    pub fn total_rows(&self) -> usize {
+        self.row_offsets[self.row_offsets.len() - 1]
+    }
+
+    /// The same batch restricted to global rows `start..start + len` (shares the buffer).
+    pub fn chunk(&self, start: usize, len: usize) -> PairIndex {
+        let start = start.min(self.total_rows());
+        PairIndex { row_start: start, rows: len.min(self.total_rows() - start), ..self.clone() }
     }
 
     /// The offsets buffer, for other kernels that need the row offsets.
@@ -104,6 +120,10 @@ struct PairParams {
     out_cols: u32,
     src_rs: u32,
     bias_off: u32,
+    row_start: u32,
+    _p0: u32,
+    _p1: u32,
+    _p2: u32,
 }
 
 fn params(
@@ -122,6 +142,10 @@ fn params(
         out_cols: u32_of("columns", out_cols)?,
         src_rs: u32_of("stride", src_rs)?,
         bias_off: u32_of("offset", bias_off)?,
+        row_start: u32_of("row offset", ix.row_start)?,
+        _p0: 0,
+        _p1: 0,
+        _p2: 0,
     })
 }
 
