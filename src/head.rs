@@ -10,8 +10,8 @@
 use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Result};
 use crate::gpu::{Commands, Engine};
-use crate::ops::adamw::AdamWConfig;
 use crate::ops::activation;
+use crate::ops::adamw::AdamWConfig;
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
@@ -296,7 +296,11 @@ impl TGraphHead {
         let row_bytes = (row_cols * 4) as u64;
         let fit = (limit / row_bytes) as usize;
         if fit == 0 {
-            return Err(Error::TooLarge { what: format!("one pair row ({row_cols} columns)"), bytes: row_bytes, limit });
+            return Err(Error::TooLarge {
+                what: format!("one pair row ({row_cols} columns)"),
+                bytes: row_bytes,
+                limit,
+            });
         }
         // The pair-gather kernels cover 4 rows per workgroup in y.
         let per_chunk = fit.min(4 * 65_535);
@@ -306,7 +310,13 @@ impl TGraphHead {
 
     /// Records the head's forward on `tape` for camera features `f` (`[N, D]`) and the rows
     /// of `ix`, returning the raw MLP output `[rows, 3]` (without the + e3 of pair-t).
-    pub(crate) fn record_forward(&self, tape: &mut Tape, cmds: &mut Commands, f: Var, ix: &Arc<PairIndex>) -> Result<Var> {
+    pub(crate) fn record_forward(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+    ) -> Result<Var> {
         let slope = self.config.negative_slope as f32;
         let p = &self.params;
         let embed = p.linear(LAYER_NAMES[0])?;
@@ -440,7 +450,9 @@ impl TGraphHead {
             if let Some(g) = tape.grad(fv).cloned() {
                 match &df {
                     None => df = Some(g),
-                    Some(total) => activation::accumulate(cmds, g.len(), &g.binding(), &total.binding(), true)?,
+                    Some(total) => {
+                        activation::accumulate(cmds, g.len(), &g.binding(), &total.binding(), true)?
+                    }
                 }
             }
             tapes.push(tape);
@@ -472,7 +484,11 @@ impl TGraphHead {
             let want_df = opts.feature_grad != FeatureGrad::None;
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
-            let loss_rb = if opts.read_loss || opts.check_finite { Some(cmds.readback(&loss_t.binding())?) } else { None };
+            let loss_rb = if opts.read_loss || opts.check_finite {
+                Some(cmds.readback(&loss_t.binding())?)
+            } else {
+                None
+            };
             let grad_rb = match (&grad, opts.feature_grad) {
                 (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.binding())?),
                 _ => None,

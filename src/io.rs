@@ -186,6 +186,10 @@ impl TensorWriter {
         self.metadata.insert(key.to_string(), value.to_string());
         self
     }
+    pub fn remove_meta(&mut self, key: &str) -> &mut Self {
+        self.metadata.remove(key);
+        self
+    }
 
     /// The file's bytes.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {

@@ -5,7 +5,7 @@ use crate::batch::{BatchLayout, Repr};
 use crate::checkpoint::{infer_sizes, load_params};
 use crate::error::{Error, Result};
 use crate::gpu::Engine;
-use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use crate::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
 use crate::io::{TensorFile, TensorWriter};
 use crate::ops::adamw::AdamWConfig;
 use crate::ops::l1_loss::Reduction;
@@ -68,6 +68,9 @@ impl ReplayInput {
         let r = layout.num_rows(repr);
         let targets = file.f32_shaped("targets", &[r, 3]).map_err(|e| rows_hint(e, r, repr))?;
         let mask = file.f32_shaped("mask", &[r]).map_err(|e| rows_hint(e, r, repr))?;
+        check_finite_slice("features", &features)?;
+        check_finite_slice("targets", &targets)?;
+        check_finite_slice("mask", &mask)?;
         let mut config = HeadConfig::new(d, h1, h2, repr);
         config.reduction = reduction;
         config.adamw = adamw;

@@ -214,7 +214,12 @@ fn pair_gather_and_scatter_match_cpu() {
                     *s += v as f64;
                 }
             }
-            assert_close(&format!("chunked gather {what}"), &got, &pair_gather::cpu::gather(&rows, &f, d), 0.0);
+            assert_close(
+                &format!("chunked gather {what}"),
+                &got,
+                &pair_gather::cpu::gather(&rows, &f, d),
+                0.0,
+            );
             let want = pair_gather::cpu::gather_backward(&rows, &dx, d, cams);
             let dsum32: Vec<f32> = dsum.iter().map(|&v| v as f32).collect();
             assert_close(&format!("chunked scatter {what}"), &dsum32, &want, 1e-6);
@@ -290,10 +295,16 @@ fn l1_loss_matches_cpu() {
                             row_start: a,
                             scale: st.binding(),
                         };
-                        let li = l1_loss::LossInputs { pred: pt.binding(), target: tt.binding(), mask: mt.binding(), z_offset: z };
+                        let li = l1_loss::LossInputs {
+                            pred: pt.binding(),
+                            target: tt.binding(),
+                            mask: mt.binding(),
+                            z_offset: z,
+                        };
                         let mut c = e.commands("test");
                         l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-                        l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding()).unwrap();
+                        l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding())
+                            .unwrap();
                         c.submit().unwrap();
                         loss_sum += loss.to_host(e).unwrap()[0];
                         g.extend(grad.to_host(e).unwrap());
