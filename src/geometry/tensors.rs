@@ -9,8 +9,8 @@ use super::pose::{mat3_from_rows, mat3_to_rows, Pose};
 use super::targets::Targets;
 use crate::batch::BatchLayout;
 use crate::error::{Error, Result};
+use crate::io::{TensorFile, TensorWriter};
 use glam::DVec3;
-use safetensors::{tensor::TensorView, Dtype, SafeTensors};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -23,60 +23,20 @@ pub struct PoseBatch {
     pub layout: BatchLayout,
 }
 
-fn st_err(path: &Path, msg: impl Into<String>) -> Error {
-    Error::Safetensors { path: path.to_path_buf(), msg: msg.into() }
-}
-
-fn floats(st: &SafeTensors, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<f64>)> {
-    let t = st.tensor(name).map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
-    let data = t.data();
-    // Byte-wise decoding: the buffer need not be aligned for f64.
-    let v: Vec<f64> = match t.dtype() {
-        Dtype::F64 => data
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect(),
-        Dtype::F32 => {
-            data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64).collect()
-        }
-        other => {
-            return Err(st_err(path, format!("tensor {name:?} has dtype {other:?}, expected F32 or F64")))
-        }
-    };
-    Ok((t.shape().to_vec(), v))
-}
-
-fn ints(st: &SafeTensors, name: &str, path: &Path) -> Result<(Vec<usize>, Vec<i64>)> {
-    let t = st.tensor(name).map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))?;
-    let data = t.data();
-    let v: Vec<i64> = match t.dtype() {
-        Dtype::I64 => data
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect(),
-        Dtype::I32 => {
-            data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect()
-        }
-        other => {
-            return Err(st_err(path, format!("tensor {name:?} has dtype {other:?}, expected I64 (or I32)")))
-        }
-    };
-    Ok((t.shape().to_vec(), v))
-}
-
 /// Reads a pose batch from a safetensors file (see the module doc for the layout).
 pub fn read_pose_batch(path: impl AsRef<Path>) -> Result<PoseBatch> {
-    let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    parse_pose_batch(&bytes, path)
+    pose_batch(&TensorFile::read(path)?)
 }
 
 /// Decodes a pose batch from safetensors bytes; `path` is used in errors only.
 pub fn parse_pose_batch(bytes: &[u8], path: &Path) -> Result<PoseBatch> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| st_err(path, e.to_string()))?;
-    let (r_shape, r) = floats(&st, "R", path)?;
-    let (t_shape, t) = floats(&st, "t", path)?;
-    let (o_shape, offsets) = ints(&st, "offsets", path)?;
+    pose_batch(&TensorFile::parse(bytes, path)?)
+}
+
+fn pose_batch(f: &TensorFile) -> Result<PoseBatch> {
+    let (r_shape, r) = f.f64("R")?;
+    let (t_shape, t) = f.f64("t")?;
+    let (o_shape, offsets) = f.i64("offsets")?;
     if r_shape.len() != 3 || r_shape[1..] != [3, 3] {
         return Err(Error::shape("tensor R", "[N, 3, 3]", format!("{r_shape:?}")));
     }
@@ -98,65 +58,31 @@ pub fn parse_pose_batch(bytes: &[u8], path: &Path) -> Result<PoseBatch> {
     Ok(PoseBatch { poses, layout })
 }
 
-fn f64_bytes(v: impl IntoIterator<Item = f64>) -> Vec<u8> {
-    v.into_iter().flat_map(f64::to_le_bytes).collect()
-}
-
-fn pose_tensors(poses: &[Pose]) -> (Vec<u8>, Vec<u8>) {
-    let r = f64_bytes(poses.iter().flat_map(|p| mat3_to_rows(p.r).into_iter().flatten()));
-    let t = f64_bytes(poses.iter().flat_map(|p| p.t.to_array()));
-    (r, t)
-}
-
-fn serialize(
-    tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)>,
-    metadata: HashMap<String, String>,
-    path: &Path,
-) -> Result<Vec<u8>> {
-    let views = tensors
-        .iter()
-        .map(|(name, dt, shape, data)| {
-            TensorView::new(*dt, shape.clone(), data)
-                .map(|v| (name.to_string(), v))
-                .map_err(|e| st_err(path, format!("tensor {name:?}: {e}")))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    safetensors::serialize(views, Some(metadata)).map_err(|e| st_err(path, e.to_string()))
-}
-
-fn write(path: &Path, bytes: &[u8]) -> Result<()> {
-    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
-}
-
-/// Writes a pose batch (`R` f64, `t` f64, `offsets` i64).
-pub fn write_pose_batch(path: impl AsRef<Path>, batch: &PoseBatch) -> Result<()> {
-    let path = path.as_ref();
-    let (r, t) = pose_tensors(&batch.poses);
+/// `R` f64 `[N, 3, 3]`, `t` f64 `[N, 3]` and `offsets` i64 `[B+1]` of a batch.
+fn pose_writer(batch: &PoseBatch) -> TensorWriter {
     let n = batch.poses.len();
-    let offsets: Vec<u8> = batch.layout.offsets().iter().flat_map(|&o| (o as i64).to_le_bytes()).collect();
-    let b1 = batch.layout.offsets().len();
-    let bytes = serialize(
-        vec![
-            ("R", Dtype::F64, vec![n, 3, 3], r),
-            ("t", Dtype::F64, vec![n, 3], t),
-            ("offsets", Dtype::I64, vec![b1], offsets),
-        ],
-        HashMap::new(),
-        path,
-    )?;
-    write(path, &bytes)
+    let r: Vec<f64> = batch.poses.iter().flat_map(|p| mat3_to_rows(p.r).into_iter().flatten()).collect();
+    let t: Vec<f64> = batch.poses.iter().flat_map(|p| p.t.to_array()).collect();
+    let offsets: Vec<i64> = batch.layout.offsets().iter().map(|&o| o as i64).collect();
+    let mut w = TensorWriter::new();
+    w.f64("R", &[n, 3, 3], &r).f64("t", &[n, 3], &t).i64("offsets", &[offsets.len()], &offsets);
+    w
 }
 
-/// Writes poses, layout, targets and the frames they came from; `metadata` gets `repr`
-/// added.
+/// Writes a pose batch (`R` f64, `t` f64, `offsets` i64), atomically.
+pub fn write_pose_batch(path: impl AsRef<Path>, batch: &PoseBatch) -> Result<()> {
+    pose_writer(batch).write(path)
+}
+
+/// Writes poses, layout, targets and the frames they came from (atomically); `metadata`
+/// gets `repr` added.
 pub fn write_targets(
     path: impl AsRef<Path>,
     batch: &PoseBatch,
     targets: &Targets,
     frames: &[usize],
-    mut metadata: HashMap<String, String>,
+    metadata: HashMap<String, String>,
 ) -> Result<()> {
-    let path = path.as_ref();
     let n = batch.poses.len();
     if frames.len() != n {
         return Err(Error::shape("frames", n, frames.len()));
@@ -164,26 +90,17 @@ pub fn write_targets(
     if targets.num_rows() != batch.layout.num_rows(targets.repr) {
         return Err(Error::shape("targets rows", batch.layout.num_rows(targets.repr), targets.num_rows()));
     }
-    let (r, t) = pose_tensors(&batch.poses);
-    let i64s = |v: &[usize]| -> Vec<u8> { v.iter().flat_map(|&o| (o as i64).to_le_bytes()).collect() };
     let rows = targets.num_rows();
-    metadata.insert("repr".into(), targets.repr.as_str().into());
-    let bytes = serialize(
-        vec![
-            ("R", Dtype::F64, vec![n, 3, 3], r),
-            ("t", Dtype::F64, vec![n, 3], t),
-            ("offsets", Dtype::I64, vec![batch.layout.offsets().len()], i64s(batch.layout.offsets())),
-            ("frames", Dtype::I64, vec![n], i64s(frames)),
-            (
-                "targets",
-                Dtype::F32,
-                vec![rows, 3],
-                targets.targets.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            ),
-            ("mask", Dtype::F32, vec![rows], targets.mask.iter().flat_map(|v| v.to_le_bytes()).collect()),
-        ],
-        metadata,
-        path,
-    )?;
-    write(path, &bytes)
+    let frames: Vec<i64> = frames.iter().map(|&f| f as i64).collect();
+    let mut w = pose_writer(batch);
+    w.i64("frames", &[n], &frames).f32("targets", &[rows, 3], &targets.targets).f32(
+        "mask",
+        &[rows],
+        &targets.mask,
+    );
+    for (k, v) in metadata {
+        w.meta(&k, v);
+    }
+    w.meta("repr", targets.repr.as_str());
+    w.write(path)
 }
