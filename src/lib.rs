@@ -37,6 +37,7 @@
 //! # }
 //! ```
 pub mod batch;
+pub mod bench;
 pub mod checkpoint;
 pub mod error;
 pub mod geometry;

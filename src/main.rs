@@ -18,6 +18,8 @@ enum Command {
     Replay(cli::replay::Args),
     /// Pairwise translations of a trained head for a batch of features.
     Predict(cli::predict::Args),
+    /// Peak, kernel and step benchmarks on every adapter.
+    Bench(cli::bench::Args),
     /// Pairwise optical-axis statistics of a camera rig and the representation it suits.
     RigStats(cli::rig_stats::Args),
     /// Sample sparse-view sequences from a rig and write T-Graph targets (safetensors).
@@ -30,6 +32,7 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Adapters(a) => cli::adapters::run(a),
+        Command::Bench(a) => cli::bench::run(a),
         Command::Replay(a) => cli::replay::run(a),
         Command::Predict(a) => cli::predict::run(a),
         Command::RigStats(a) => cli::rig_stats::run(a),

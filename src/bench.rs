@@ -1,0 +1,511 @@
+//! The cross-adapter benchmark: the adapter's own peak (FMA throughput and copy bandwidth,
+//! measured in the same run), every kernel at the official head's shapes as a fraction of
+//! that peak, and the whole training step.
+use crate::batch::{BatchLayout, Repr};
+use crate::error::Result;
+use crate::gpu::kernels::Kernel;
+use crate::gpu::{grid_1d, Binding, Commands, Engine};
+use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use crate::ops::linear::{self, WeightView};
+use crate::ops::pair_gather::{self, PairIndex};
+use crate::ops::{activation, l1_loss, View};
+use crate::params::{linear_tensors, ParamSet};
+use crate::tensor::Tensor;
+use rand::{Rng, SeedableRng};
+use std::time::Instant;
+
+/// What to run.
+#[derive(Clone, Debug, Default)]
+pub struct BenchOptions {
+    /// Fewer repetitions, pair-t kernels only, and the (22, 8) steps only.
+    pub quick: bool,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct KernelResult {
+    pub name: String,
+    pub shape: String,
+    pub ms: f64,
+    pub gflops: Option<f64>,
+    pub gbps: Option<f64>,
+    /// Of the FMA peak for compute kernels, of the copy bandwidth for memory-bound ones.
+    pub pct_of_peak: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct StepResult {
+    pub repr: String,
+    #[serde(rename = "B")]
+    pub b: usize,
+    pub n: usize,
+    pub factorized: bool,
+    /// Median wall-clock time of a warmed-up step (submission to completion).
+    pub ms: f64,
+    /// Useful FLOPs of the step (forward, dX and dW of every matmul).
+    pub gflop: f64,
+    /// Useful FLOP/s over the measured FMA peak.
+    pub efficiency: f64,
+    /// GPU buffers created and queue submissions per warmed-up step.
+    pub buffers_per_step: f64,
+    pub submissions_per_step: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct AdapterResult {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    /// "gpu-timestamps" or "wall": how kernel times were taken.
+    pub timing: String,
+    pub peak_gflops: f64,
+    pub peak_gbps: f64,
+    /// Engine creation, head creation and the first official pair-t step (B = 22, n = 8),
+    /// pipeline compilation included.
+    pub cold_start_ms: f64,
+    pub kernels: Vec<KernelResult>,
+    pub steps: Vec<StepResult>,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct BenchReport {
+    pub adapters: Vec<AdapterResult>,
+}
+
+/// Official sizes (SPEC §3).
+const D: usize = 2096;
+const H1: usize = 1024;
+
+/// Useful FLOPs of one training step: 2·M·N·K for each matmul of forward, dX and dW.
+pub fn step_flops(cfg: &HeadConfig, cameras: usize, rows: usize) -> f64 {
+    let (d, h1, h2) = (cfg.feature_dim as f64, cfg.hidden1 as f64, cfg.hidden2 as f64);
+    let (c, r) = (cameras as f64, rows as f64);
+    let rest = 6.0 * r * (h1 * h1 + h1 * h2 + 2.0 * h2 * h2 + 3.0 * h2);
+    let first = if cfg.factorized { 12.0 * c * d * h1 } else { 6.0 * r * 2.0 * d * h1 };
+    first + rest
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[v.len() / 2]
+}
+
+/// Times what `record` dispatches: GPU timestamps around each dispatch when the adapter has
+/// them (summed per repetition), else the wall clock of a submission. Returns median ms.
+fn time_kernel(engine: &Engine, reps: usize, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
+    // Warm-up: compiles the pipelines and settles the pool.
+    let mut c = engine.commands("bench warm-up");
+    record(&mut c)?;
+    c.submit()?.wait()?;
+    if engine.has_timestamps() {
+        let mut c = engine.commands("bench");
+        c.profile(true);
+        let mut per_rep = 0;
+        for k in 0..reps {
+            record(&mut c)?;
+            if k == 0 {
+                per_rep = c.num_dispatches();
+            }
+        }
+        let done = c.submit()?;
+        let t = done.timings()?.unwrap_or_default();
+        let per_rep = per_rep.max(1);
+        let sums: Vec<f64> = t.chunks(per_rep).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
+        return Ok(median(sums));
+    }
+    let mut samples = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let mut c = engine.commands("bench");
+        record(&mut c)?;
+        let t0 = Instant::now();
+        c.submit()?.wait()?;
+        samples.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(samples))
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PeakParams {
+    len: u32,
+    iters: u32,
+    _p0: u32,
+    _p1: u32,
+}
+
+const FMA: Kernel = Kernel::new("peak", "fma_peak");
+const COPY: Kernel = Kernel::new("peak", "copy_peak");
+
+/// Register-only FMA throughput in GFLOP/s: 8 independent vec4 chains per invocation.
+pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
+    let groups = 1024usize;
+    let len = groups * 64;
+    let src = engine.upload(&vec![0.5f32; 4 * len])?;
+    let dst = engine.storage((16 * len) as u64)?;
+    let mut iters = 256u32;
+    loop {
+        let p = PeakParams { len: len as u32, iters, _p0: 0, _p1: 0 };
+        let ms = time_kernel(engine, reps, &|c| {
+            c.dispatch(FMA, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(len, 64))
+        })?;
+        // Long enough to swamp launch overheads, bounded so slow adapters finish.
+        if ms >= 20.0 || iters >= 1 << 16 {
+            let flops = len as f64 * iters as f64 * 8.0 * 4.0 * 2.0;
+            return Ok(flops / (ms * 1e-3) / 1e9);
+        }
+        iters *= 4;
+    }
+}
+
+/// Copy bandwidth in GB/s (bytes read + written), vec4 loads and stores.
+pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
+    let bytes = (32usize << 20).min(engine.max_binding() as usize / 2);
+    let n4 = bytes / 16;
+    let src = engine.upload(&vec![1.0f32; bytes / 4])?;
+    let dst = engine.storage(bytes as u64)?;
+    let p = PeakParams { len: n4 as u32, iters: 0, _p0: 0, _p1: 0 };
+    let ms = time_kernel(engine, reps, &|c| {
+        c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4, 256))
+    })?;
+    Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
+}
+
+fn rand_tensor(engine: &Engine, rows: usize, cols: usize, seed: u64) -> Result<Tensor> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<f32> = (0..rows * cols).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    Tensor::from_host(engine, &v, rows, cols)
+}
+
+struct Ctx<'a> {
+    engine: &'a Engine,
+    reps: usize,
+    peak_gflops: f64,
+    peak_gbps: f64,
+    out: Vec<KernelResult>,
+}
+
+impl Ctx<'_> {
+    fn compute(
+        &mut self,
+        name: &str,
+        shape: String,
+        flops: f64,
+        record: &dyn Fn(&mut Commands) -> Result<()>,
+    ) -> Result<()> {
+        let ms = time_kernel(self.engine, self.reps, record)?;
+        let gflops = flops / (ms * 1e-3) / 1e9;
+        self.out.push(KernelResult {
+            name: name.into(),
+            shape,
+            ms,
+            gflops: Some(gflops),
+            gbps: None,
+            pct_of_peak: 100.0 * gflops / self.peak_gflops,
+        });
+        Ok(())
+    }
+    fn memory(
+        &mut self,
+        name: &str,
+        shape: String,
+        bytes: f64,
+        record: &dyn Fn(&mut Commands) -> Result<()>,
+    ) -> Result<()> {
+        let ms = time_kernel(self.engine, self.reps, record)?;
+        let gbps = bytes / (ms * 1e-3) / 1e9;
+        self.out.push(KernelResult {
+            name: name.into(),
+            shape,
+            ms,
+            gflops: None,
+            gbps: Some(gbps),
+            pct_of_peak: 100.0 * gbps / self.peak_gbps,
+        });
+        Ok(())
+    }
+
+    /// Forward, dX and dW of one `[out, inp]` layer over `m` rows.
+    fn layer(&mut self, name: &str, m: usize, inp: usize, out: usize) -> Result<()> {
+        let e = self.engine;
+        let x = rand_tensor(e, m, inp, 1)?;
+        let dy = rand_tensor(e, m, out, 2)?;
+        let y = Tensor::empty(e, m, out)?;
+        let dx = Tensor::empty(e, m, inp)?;
+        let mut params = ParamSet::zeros(e, &linear_tensors(&[("l", inp, out)]))?;
+        params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3))?;
+        let lp = params.linear("l")?;
+        let flops = 2.0 * (m * inp * out) as f64;
+        let shape = format!("{m}x{inp}->{out}");
+        let xv = View::rows(&x.buf, 0, inp);
+        let dyv = View::rows(&dy.buf, 0, out);
+        self.compute(&format!("{name} forward"), shape.clone(), flops, &|c| {
+            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(&y.buf, 0, out))
+        })?;
+        self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
+            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(&dx.buf, 0, inp), false)
+        })?;
+        self.compute(&format!("{name} dW"), shape, flops, &|c| {
+            linear::backward_weight(c, &dyv, &xv, m, &lp.grads, lp.w, Some(lp.b))
+        })
+    }
+}
+
+/// The factorised first layer at the official shape: per-camera projections `[A | B]`.
+fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
+    let e = ctx.engine;
+    let f = rand_tensor(e, cams, D, 4)?;
+    let dab = rand_tensor(e, cams, 2 * H1, 5)?;
+    let ab = Tensor::empty(e, cams, 2 * H1)?;
+    let df = Tensor::empty(e, cams, D)?;
+    let mut params = ParamSet::zeros(e, &linear_tensors(&[("embed_feature", 2 * D, H1)]))?;
+    params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(6))?;
+    let p = params.linear("embed_feature")?;
+    let halves = [
+        WeightView { off: p.w.off, out: H1, inp: D, ld: 2 * D },
+        WeightView { off: p.w.off + D, out: H1, inp: D, ld: 2 * D },
+    ];
+    let flops = 2.0 * 2.0 * (cams * D * H1) as f64;
+    let shape = format!("{cams}x{D}->2x{H1}");
+    ctx.compute("embed_feature (factorised) forward", shape.clone(), flops, &|c| {
+        for (k, w) in halves.iter().enumerate() {
+            let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
+            let out = View { buf: ab.buf.clone(), off: k * H1, rs: 2 * H1, cs: 1 };
+            linear::gemm(c, cams, H1, D, &View::rows(&f.buf, 0, D), &wt, &out, None, false)?;
+        }
+        Ok(())
+    })?;
+    ctx.compute("embed_feature (factorised) dX", shape.clone(), flops, &|c| {
+        for (k, w) in halves.iter().enumerate() {
+            let da = View { buf: dab.buf.clone(), off: k * H1, rs: 2 * H1, cs: 1 };
+            let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
+            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(&df.buf, 0, D), None, k == 1)?;
+        }
+        Ok(())
+    })?;
+    ctx.compute("embed_feature (factorised) dW", shape, flops, &|c| {
+        for (k, w) in halves.iter().enumerate() {
+            let dt = View { buf: dab.buf.clone(), off: k * H1, rs: 1, cs: 2 * H1 };
+            let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
+            linear::gemm(c, H1, D, cams, &dt, &View::rows(&f.buf, 0, D), &dw, None, true)?;
+        }
+        Ok(())
+    })
+}
+
+/// Gathers, scatters, the loss and the element-wise ops: memory-bound, in GB/s.
+fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()> {
+    let e = ctx.engine;
+    let ix = PairIndex::new(e, layout, repr.into())?;
+    let (c, r) = (layout.num_cameras(), ix.rows);
+    let tag = repr.as_str();
+    let f = rand_tensor(e, c, D, 7)?;
+    let rows2d = Tensor::empty(e, r, 2 * D)?;
+    let df = Tensor::empty(e, c, D)?;
+    ctx.memory(&format!("pair_gather {tag}"), format!("{r}x{}", 2 * D), (2 * r * 2 * D * 4) as f64, &|cm| {
+        pair_gather::gather(cm, &ix, &f.binding(), D, &rows2d.binding())
+    })?;
+    ctx.memory(&format!("pair_scatter {tag}"), format!("{c}x{D}"), (2 * r * 2 * D * 4) as f64, &|cm| {
+        pair_gather::gather_backward(cm, &ix, &rows2d.binding(), D, &df.binding())
+    })?;
+    let ab = rand_tensor(e, c, 2 * H1, 8)?;
+    let bias = rand_tensor(e, H1, 1, 9)?;
+    let emb = Tensor::empty(e, r, H1)?;
+    let dab = Tensor::empty(e, c, 2 * H1)?;
+    ctx.memory(&format!("pair_gather_add {tag}"), format!("{r}x{H1}"), (3 * r * H1 * 4) as f64, &|cm| {
+        pair_gather::gather_add(cm, &ix, &ab.binding(), H1, &bias.binding(), 0, &emb.binding())
+    })?;
+    ctx.memory(
+        &format!("pair_scatter_split {tag}"),
+        format!("{c}x{}", 2 * H1),
+        (2 * r * H1 * 4) as f64,
+        &|cm| pair_gather::gather_add_backward(cm, &ix, &emb.binding(), H1, &dab.binding()),
+    )?;
+    let len = r * H1;
+    let y = Tensor::empty(e, r, H1)?;
+    ctx.memory(&format!("leaky_relu {tag}"), format!("{r}x{H1}"), (2 * len * 4) as f64, &|cm| {
+        activation::leaky_relu(cm, len, 0.01, &emb.binding(), &y.binding())
+    })?;
+    ctx.memory(&format!("leaky_relu backward {tag}"), format!("{r}x{H1}"), (3 * len * 4) as f64, &|cm| {
+        activation::leaky_relu_backward(cm, len, 0.01, &emb.binding(), &emb.binding(), &y.binding(), false)
+    })?;
+    let pred = rand_tensor(e, r, 3, 10)?;
+    let target = rand_tensor(e, r, 3, 11)?;
+    let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
+    let scale: Vec<f32> =
+        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
+    let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
+    let grad = Tensor::empty(e, r, 3)?;
+    let partial = Tensor::empty(e, layout.num_sequences(), 1)?;
+    let loss = Tensor::empty(e, 1, 1)?;
+    let rows = l1_loss::LossRows {
+        offs: ix.offsets_binding(),
+        row_base: layout.num_sequences() + 1,
+        sequences: layout.num_sequences(),
+        rows: r,
+        row_start: 0,
+        scale: scale.binding(),
+    };
+    let inputs = l1_loss::LossInputs {
+        pred: pred.binding(),
+        target: target.binding(),
+        mask: mask.binding(),
+        z_offset: 1.0,
+    };
+    ctx.memory(
+        &format!("l1_loss forward+backward {tag}"),
+        format!("{r}x3"),
+        (r * 4 * (3 + 3 + 1 + 3) * 2) as f64,
+        &|cm| {
+            l1_loss::forward(cm, &rows, &inputs, &partial.binding(), &loss.binding())?;
+            l1_loss::backward(cm, &rows, &inputs, 1.0, &grad.binding(), &partial.binding())
+        },
+    )
+}
+
+/// AdamW over all the head's parameters.
+fn adamw_kernel(ctx: &mut Ctx) -> Result<()> {
+    let e = ctx.engine;
+    let cfg = HeadConfig::official(Repr::PairT);
+    let mut params = ParamSet::zeros(e, &linear_tensors(&cfg.layers()))?;
+    let n = params.flat_len();
+    let adam = cfg.adamw;
+    let cell = std::cell::RefCell::new(&mut params);
+    // Reads θ, g, m, v (and g again for the finite check); writes θ, m, v.
+    ctx.memory("adamw (all parameters)", format!("{}", cfg.num_params()), (8 * n * 4) as f64, &|c| {
+        cell.borrow_mut().adamw_step(c, &adam)
+    })
+}
+
+/// Benchmarks one adapter.
+pub fn bench_adapter(
+    engine: &Engine,
+    opts: &BenchOptions,
+    progress: &mut dyn FnMut(&str),
+) -> Result<AdapterResult> {
+    let reps = if opts.quick { 3 } else { 7 };
+    progress("peak FMA");
+    let peak_gflops = peak_gflops(engine, reps)?;
+    progress("peak copy");
+    let peak_gbps = peak_gbps(engine, reps)?;
+    let mut ctx = Ctx { engine, reps, peak_gflops, peak_gbps, out: Vec::new() };
+    let reprs: &[Repr] = if opts.quick { &[Repr::PairT] } else { &[Repr::PairT, Repr::RelativeT] };
+    let layout = BatchLayout::uniform(22, 8)?;
+    progress("embed_feature");
+    factorised_embed(&mut ctx, layout.num_cameras())?;
+    for &repr in reprs {
+        let m = layout.num_rows(repr);
+        let tag = repr.as_str();
+        for (name, inp, out) in HeadConfig::official(repr).layers() {
+            progress(&format!("{name} ({tag})"));
+            let label = if name == "embed_feature" {
+                format!("{name} (naive) {tag}")
+            } else {
+                format!("{name} {tag}")
+            };
+            ctx.layer(&label, m, inp, out)?;
+        }
+        progress(&format!("memory-bound kernels ({tag})"));
+        memory_kernels(&mut ctx, &layout, repr)?;
+    }
+    progress("adamw");
+    adamw_kernel(&mut ctx)?;
+    let kernels = ctx.out;
+
+    let mut steps = Vec::new();
+    let configs: Vec<(Repr, usize, usize, bool)> = if opts.quick {
+        vec![(Repr::PairT, 22, 8, true), (Repr::PairT, 22, 8, false)]
+    } else {
+        let mut v = Vec::new();
+        for repr in [Repr::PairT, Repr::RelativeT] {
+            for (b, n) in [(22, 8), (22, 4), (8, 8), (16, 8)] {
+                for fact in [true, false] {
+                    v.push((repr, b, n, fact));
+                }
+            }
+        }
+        v
+    };
+    for (repr, b, n, fact) in configs {
+        progress(&format!("step {repr} B={b} n={n} {}", if fact { "factorised" } else { "naive" }));
+        steps.push(bench_step(engine, repr, b, n, fact, peak_gflops, if opts.quick { 2 } else { 4 })?);
+    }
+    progress("cold start");
+    let cold_start_ms = cold_start(engine)?;
+    let a = engine.adapter();
+    Ok(AdapterResult {
+        name: a.name.clone(),
+        backend: a.backend.clone(),
+        device_type: a.device_type.clone(),
+        driver: format!("{} {}", a.driver, a.driver_info).trim().to_string(),
+        timing: if engine.has_timestamps() { "gpu-timestamps" } else { "wall" }.into(),
+        peak_gflops,
+        peak_gbps,
+        cold_start_ms,
+        kernels,
+        steps,
+    })
+}
+
+fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    let f = (0..layout.num_cameras() * D).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    let r = layout.num_rows(repr);
+    let t = (0..3 * r).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    (f, t, vec![1.0; r])
+}
+
+fn bench_step(
+    engine: &Engine,
+    repr: Repr,
+    b: usize,
+    n: usize,
+    factorized: bool,
+    peak: f64,
+    reps: usize,
+) -> Result<StepResult> {
+    let mut cfg = HeadConfig::official(repr);
+    cfg.factorized = factorized;
+    let layout = BatchLayout::uniform(b, n)?;
+    let (f, t, m) = step_inputs(&layout, repr);
+    let mut head = TGraphHead::new(engine, cfg.clone())?;
+    // The loss readback makes each step wait for the GPU, so the wall clock is the step.
+    let opts = StepOptions { read_loss: true, ..Default::default() };
+    for _ in 0..2 {
+        head.step(&layout, Features::Host(&f), &t, &m, &opts)?;
+    }
+    let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
+    let mut samples = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        head.step(&layout, Features::Host(&f), &t, &m, &opts)?;
+        samples.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    let ms = median(samples);
+    let flops = step_flops(&cfg, layout.num_cameras(), layout.num_rows(repr));
+    Ok(StepResult {
+        repr: repr.as_str().into(),
+        b,
+        n,
+        factorized,
+        ms,
+        gflop: flops / 1e9,
+        efficiency: flops / (ms * 1e-3) / 1e9 / peak,
+        buffers_per_step: (engine.buffers_created() - buf0) as f64 / reps as f64,
+        submissions_per_step: (engine.submissions() - sub0) as f64 / reps as f64,
+    })
+}
+
+/// A fresh engine on the same adapter, a new head and its first official pair-t step.
+fn cold_start(engine: &Engine) -> Result<f64> {
+    let name = engine.adapter().label();
+    let layout = BatchLayout::uniform(22, 8)?;
+    let (f, t, m) = step_inputs(&layout, Repr::PairT);
+    let t0 = Instant::now();
+    let fresh = Engine::with_adapter_name(&name)?;
+    let mut head = TGraphHead::new(&fresh, HeadConfig::official(Repr::PairT))?;
+    head.step(&layout, Features::Host(&f), &t, &m, &StepOptions { read_loss: true, ..Default::default() })?;
+    Ok(t0.elapsed().as_secs_f64() * 1e3)
+}

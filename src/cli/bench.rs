@@ -1,0 +1,96 @@
+//! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick]`: peak, kernels and steps on
+//! every adapter, as absolute figures and as a percentage of the adapter's measured peak.
+use anyhow::Context;
+use std::path::PathBuf;
+use tgraph::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport};
+use tgraph::gpu::{list_adapters, AdapterChoice, EngineOptions};
+use tgraph::Engine;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// An adapter name (substring of "name (backend)"), or "all".
+    #[arg(long, default_value = "all")]
+    pub adapter: String,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// A short run: pair-t kernels and the (22, 8) steps only, fewer repetitions.
+    #[arg(long)]
+    pub quick: bool,
+}
+
+fn print(a: &AdapterResult) {
+    println!("\n{} ({}, {}), timing: {}", a.name, a.backend, a.device_type, a.timing);
+    println!(
+        "  peak: {:.1} GFLOP/s FMA, {:.1} GB/s copy; cold start {:.2} s",
+        a.peak_gflops,
+        a.peak_gbps,
+        a.cold_start_ms / 1e3
+    );
+    println!("  {:<44} {:>18} {:>9} {:>10} {:>8}", "kernel", "shape", "ms", "rate", "% peak");
+    for k in &a.kernels {
+        let rate = match (k.gflops, k.gbps) {
+            (Some(g), _) => format!("{g:.1} GF/s"),
+            (_, Some(b)) => format!("{b:.1} GB/s"),
+            _ => String::new(),
+        };
+        println!("  {:<44} {:>18} {:>9.3} {:>10} {:>7.1}%", k.name, k.shape, k.ms, rate, k.pct_of_peak);
+    }
+    println!(
+        "  {:<12} {:>3} {:>2} {:<11} {:>10} {:>8} {:>11}",
+        "step", "B", "n", "first layer", "ms", "GFLOP", "efficiency"
+    );
+    for s in &a.steps {
+        let fl = if s.factorized { "factorised" } else { "naive" };
+        println!(
+            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>8.2} {:>10.1}%",
+            s.repr,
+            s.b,
+            s.n,
+            fl,
+            s.ms,
+            s.gflop,
+            100.0 * s.efficiency
+        );
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let adapters = list_adapters();
+    anyhow::ensure!(!adapters.is_empty(), "no GPU adapter found. {}", tgraph::gpu::LAVAPIPE_HINT);
+    let chosen: Vec<usize> = if args.adapter == "all" {
+        (0..adapters.len()).collect()
+    } else {
+        let needle = args.adapter.to_lowercase();
+        let v: Vec<usize> =
+            (0..adapters.len()).filter(|&k| adapters[k].label().to_lowercase().contains(&needle)).collect();
+        anyhow::ensure!(
+            !v.is_empty(),
+            "no adapter matches {:?}; available: {}",
+            args.adapter,
+            adapters.iter().map(|a| a.label()).collect::<Vec<_>>().join(", ")
+        );
+        v
+    };
+    let opts = BenchOptions { quick: args.quick };
+    let mut report = BenchReport::default();
+    for k in chosen {
+        let label = adapters[k].label();
+        let engine =
+            Engine::with_options(EngineOptions { adapter: AdapterChoice::Index(k), ..Default::default() })
+                .with_context(|| format!("opening {label}"))?;
+        let bar = indicatif::ProgressBar::new_spinner();
+        bar.enable_steady_tick(std::time::Duration::from_millis(200));
+        let result = bench_adapter(&engine, &opts, &mut |what| bar.set_message(format!("{label}: {what}")))
+            .with_context(|| format!("benchmarking {label}"))?;
+        bar.finish_and_clear();
+        print(&result);
+        report.adapters.push(result);
+    }
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report)?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        println!("\nwrote {}", path.display());
+    }
+    Ok(())
+}
