@@ -1,31 +1,14 @@
 //! The command line as a user meets it: real runs, and bad input that must end in one
 //! clear `error:` line and exit code 1 — never a panic or a backtrace.
 mod common;
+use common::{one_line_error, stdout, tgraph};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use tgraph::io::{TensorFile, TensorWriter};
-
-fn tgraph(args: &[&str]) -> (i32, String, String) {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_tgraph")).args(args).env("RUST_BACKTRACE", "1").output().unwrap();
-    let strip = |b: &[u8]| {
-        String::from_utf8_lossy(b)
-            .lines()
-            .filter(|l| !l.contains("XDG_RUNTIME_DIR"))
-            .collect::<Vec<_>>()
-            .join("\n")
-    };
-    (out.status.code().unwrap_or(-1), strip(&out.stdout), strip(&out.stderr))
-}
 
 #[track_caller]
 fn assert_clean_failure(args: &[&str], want: &str) {
-    let (code, _, err) = tgraph(args);
-    assert_eq!(code, 1, "{args:?}: exit code {code}, stderr:\n{err}");
-    assert!(!err.contains("panicked") && !err.contains("stack backtrace"), "{args:?} panicked:\n{err}");
-    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "{args:?}: expected one line, got:\n{err}");
-    assert!(lines[0].starts_with("error: ") && lines[0].contains(want), "{args:?}: {err}");
+    let line = one_line_error(&tgraph(args));
+    assert!(line.contains(want), "{args:?}: {line}");
 }
 
 fn fixture(name: &str) -> PathBuf {
@@ -38,11 +21,9 @@ fn s(p: &Path) -> &str {
 
 #[test]
 fn adapters_lists_the_test_adapter() {
-    let (code, out, err) = tgraph(&["adapters"]);
-    assert_eq!(code, 0, "{err}");
+    let out = stdout(&tgraph(&["adapters"]));
     assert!(out.contains(&common::engine().adapter().name) && out.contains("max storage binding"), "{out}");
-    let (code, out, _) = tgraph(&["adapters", "--json"]);
-    assert_eq!(code, 0);
+    let out = stdout(&tgraph(&["adapters", "--json"]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!(v.as_array().is_some_and(|a| !a.is_empty() && a[0]["max_storage_binding"].as_u64().is_some()));
 }
@@ -57,7 +38,7 @@ fn replay_checkpoint_predict_round_trip() {
     );
     let input = fixture("pair_t_mean_uniform.in.safetensors");
     let expected = fixture("pair_t_mean_uniform.expected.safetensors");
-    let (code, stdout, err) = tgraph(&[
+    let text = stdout(&tgraph(&[
         "replay",
         "--input",
         s(&input),
@@ -67,17 +48,15 @@ fn replay_checkpoint_predict_round_trip() {
         s(&expected),
         "--checkpoint",
         s(&ck),
-    ]);
-    assert_eq!(code, 0, "{stdout}\n{err}");
-    assert!(stdout.contains("within tolerance"), "{stdout}");
+    ]));
+    assert!(text.contains("within tolerance"), "{text}");
     let f = TensorFile::read(&out).unwrap();
     for name in ["loss", "grad.features", "grad.embed_feature.weight", "final.decode.1.bias"] {
         assert!(f.has(name), "{name} missing from the replay output");
     }
-    let (code, stdout, err) =
-        tgraph(&["predict", "--checkpoint", s(&ck), "--input", s(&input), "--output", s(&pred)]);
-    assert_eq!(code, 0, "{err}");
-    assert!(stdout.contains("pair-t rows"), "{stdout}");
+    let text =
+        stdout(&tgraph(&["predict", "--checkpoint", s(&ck), "--input", s(&input), "--output", s(&pred)]));
+    assert!(text.contains("pair-t rows"), "{text}");
     let p = TensorFile::read(&pred).unwrap();
     let rows = TensorFile::read(&input).unwrap().get("targets").unwrap().shape[0];
     assert_eq!(p.get("pred").unwrap().shape, vec![rows, 3]);

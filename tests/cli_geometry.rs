@@ -1,42 +1,11 @@
 //! End-to-end tests of `tgraph rig-stats`, `tgraph targets` and `tgraph metrics`.
+mod common;
+use common::{fox_path, one_line_error, stdout, tgraph, tum_path};
 use std::path::Path;
-use std::process::{Command, Output};
+
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::tensors::{read_pose_batch, write_pose_batch, PoseBatch};
 use tgraph::BatchLayout;
-
-fn fox_path() -> &'static str {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/rigs/fox/transforms.json");
-    assert!(
-        Path::new(p).exists(),
-        "the fox rig is missing at {p}; these tests read it from the shared data folder \
-         (shared/data/rigs/README.md) and it must not be copied into the project"
-    );
-    p
-}
-
-fn tum_path() -> &'static str {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
-}
-
-fn tgraph(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tgraph")).args(args).output().expect("the tgraph binary runs")
-}
-
-fn stdout(o: &Output) -> String {
-    assert!(o.status.success(), "tgraph failed: {}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-/// A failing command: non-zero exit, exactly one `error:` line, no panic or backtrace.
-fn one_line_error(o: &Output) -> String {
-    assert!(!o.status.success(), "expected failure");
-    let err = String::from_utf8_lossy(&o.stderr).into_owned();
-    assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    assert!(err.starts_with("error: "), "{err}");
-    err
-}
 
 #[test]
 fn rig_stats_recommends_per_rig() {

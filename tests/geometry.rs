@@ -1,5 +1,7 @@
 //! Tests of the CPU geometry (issue 3): conventions, targets, metrics, rig loaders,
 //! sampling and rig statistics, on synthetic and on the two real rigs.
+mod common;
+use common::{fox_path, tum_path};
 use glam::{DMat3, DQuat, DVec3, DVec4};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -22,20 +24,6 @@ use tgraph::geometry::tensors::{parse_pose_batch, read_pose_batch, write_pose_ba
 use tgraph::{BatchLayout, Error, Repr};
 
 // ---- helpers ------------------------------------------------------------------------------
-
-fn fox_path() -> &'static str {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/rigs/fox/transforms.json");
-    assert!(
-        Path::new(p).exists(),
-        "the fox rig is missing at {p}; these tests read it from the shared data folder \
-         (shared/data/rigs/README.md) and it must not be copied into the project"
-    );
-    p
-}
-
-fn tum_path() -> &'static str {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
-}
 
 fn rand_rot(rng: &mut impl Rng) -> DMat3 {
     loop {

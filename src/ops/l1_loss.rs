@@ -113,6 +113,19 @@ fn params(rows: &LossRows, z_offset: f32, grad_weight: f32) -> Result<L1Params> 
     })
 }
 
+/// The family's bindings: offsets, pred, target, mask, scale, then the two outputs.
+fn bindings(rows: &LossRows, x: &LossInputs, out: &Binding, aux: &Binding) -> [Binding; 7] {
+    [
+        rows.offs.clone(),
+        x.pred.clone(),
+        x.target.clone(),
+        x.mask.clone(),
+        rows.scale.clone(),
+        out.clone(),
+        aux.clone(),
+    ]
+}
+
 /// `dpred = grad_weight · scale_s · mask · sign(pred + z − target)`.
 pub fn backward(
     cmds: &mut Commands,
@@ -123,16 +136,7 @@ pub fn backward(
     partial: &Binding,
 ) -> Result<()> {
     let p = params(rows, x.z_offset, grad_weight)?;
-    let b = [
-        rows.offs.clone(),
-        x.pred.clone(),
-        x.target.clone(),
-        x.mask.clone(),
-        rows.scale.clone(),
-        dpred.clone(),
-        partial.clone(),
-    ];
-    cmds.dispatch(BACKWARD, &p, &b, grid_1d(3 * rows.rows, 256))
+    cmds.dispatch(BACKWARD, &p, &bindings(rows, x, dpred, partial), grid_1d(3 * rows.rows, 256))
 }
 
 /// `loss[0] = Σ_s scale_s Σ |pred + z − target|·mask`, via `partial[s]` (`[B]`).
@@ -151,15 +155,7 @@ pub fn forward(
         });
     }
     let p = params(rows, x.z_offset, 1.0)?;
-    let b = [
-        rows.offs.clone(),
-        x.pred.clone(),
-        x.target.clone(),
-        x.mask.clone(),
-        rows.scale.clone(),
-        loss.clone(),
-        partial.clone(),
-    ];
+    let b = bindings(rows, x, loss, partial);
     cmds.dispatch(PARTIAL, &p, &b, [rows.sequences as u32, 1, 1])?;
     cmds.dispatch(TOTAL, &p, &b, [1, 1, 1])
 }
