@@ -62,6 +62,9 @@ fn replay_checkpoint_predict_round_trip() {
     assert_eq!(p.get("pred").unwrap().shape, vec![rows, 3]);
 }
 
+/// Rewrites one tensor of a replay input (returns false to keep it as it is).
+type Edit = dyn Fn(&mut TensorWriter, &str, &[usize], &[f32]) -> bool;
+
 #[test]
 fn bad_input_ends_in_one_clear_line() {
     let dir = tempfile::tempdir().unwrap();
@@ -69,7 +72,7 @@ fn bad_input_ends_in_one_clear_line() {
     let out = dir.path().join("out.safetensors");
     // A replay input rewritten with one thing wrong.
     let variant = |name: &str,
-                   edit: &dyn Fn(&mut TensorWriter, &str, &[usize], &[f32]) -> bool,
+                   edit: &Edit,
                    meta: &[(&str, Option<&str>)]| {
         let mut w = TensorWriter::new();
         for tname in good.tensors.keys() {
