@@ -90,3 +90,28 @@ fn col_sum(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     c[p.c_off + n] = s;
 }
+
+// The k-block-major layout the CPU-tuned dW kernel streams (shaders/linear_cpu.rs):
+//   c[(blk·I + i)·RB + t] = A(i, blk·RB + t), zero past RD, for blk < ceil(RD / RB),
+// reading A(i, r) through the strided A view; m = I, k = RD, n = RB. One invocation per
+// element of the output, on a 2-D grid of 64-wide workgroups.
+@compute @workgroup_size(64)
+fn pack_blocks(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let e = (wg.y * nwg.x + wg.x) * 64u + lid;
+    let rb = p.n;
+    let nb = (p.k + rb - 1u) / rb;
+    if (e >= nb * p.m * rb) {
+        return;
+    }
+    let plane = p.m * rb;
+    let blk = e / plane;
+    let rem = e - blk * plane;
+    let i = rem / rb;
+    let r = blk * rb + (rem - i * rb);
+    var v = 0.0;
+    if (r < p.k) {
+        v = a[p.a_off + i * p.a_rs + r * p.a_cs];
+    }
+    c[p.c_off + e] = v;
+}

@@ -93,13 +93,47 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Times what `record` dispatches: GPU timestamps around each dispatch when the adapter has
-/// them (summed per repetition), else the wall clock of a submission. Returns median ms.
-fn time_kernel(engine: &Engine, reps: usize, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
-    // Warm-up: compiles the pipelines and settles the pool.
-    let mut c = engine.commands("bench warm-up");
-    record(&mut c)?;
+/// How a time was taken.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Timing {
+    GpuTimestamps,
+    Wall,
+}
+
+fn wall_ms(engine: &Engine, copies: usize, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
+    let mut c = engine.commands("bench");
+    for _ in 0..copies {
+        record(&mut c)?;
+    }
+    let t0 = Instant::now();
     c.submit()?.wait()?;
+    Ok(t0.elapsed().as_secs_f64() * 1e3 / copies as f64)
+}
+
+/// Times what `record` dispatches, as the median of `reps` samples: GPU timestamps around
+/// each dispatch (summed per repetition) where the adapter has them and they agree with the
+/// wall clock, else the wall clock of a submission — with short kernels repeated inside one
+/// submission so that its overhead does not count. CPU implementations' timestamps can read
+/// near zero for long kernels, hence the cross-check.
+fn time_kernel(
+    engine: &Engine,
+    reps: usize,
+    record: &dyn Fn(&mut Commands) -> Result<()>,
+) -> Result<(f64, Timing)> {
+    // Warm-up: compiles the pipelines (and lets slow-compiling tiers finish), settles the pool.
+    for _ in 0..2 {
+        let mut c = engine.commands("bench warm-up");
+        record(&mut c)?;
+        c.submit()?.wait()?;
+        engine.finish_background_compiles();
+    }
+    let single = wall_ms(engine, 1, record)?;
+    let copies = ((5.0 / single.max(1e-3)).ceil() as usize).clamp(1, 50);
+    let mut walls = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        walls.push(wall_ms(engine, copies, record)?);
+    }
+    let wall = median(walls);
     if engine.has_timestamps() {
         let mut c = engine.commands("bench");
         c.profile(true);
@@ -110,21 +144,14 @@ fn time_kernel(engine: &Engine, reps: usize, record: &dyn Fn(&mut Commands) -> R
                 per_rep = c.num_dispatches();
             }
         }
-        let done = c.submit()?;
-        let t = done.timings()?.unwrap_or_default();
-        let per_rep = per_rep.max(1);
-        let sums: Vec<f64> = t.chunks(per_rep).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
-        return Ok(median(sums));
+        let t = c.submit()?.timings()?.unwrap_or_default();
+        let sums: Vec<f64> = t.chunks(per_rep.max(1)).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
+        let gpu = median(sums);
+        if gpu.is_finite() && gpu > 0.5 * wall && gpu < 1.5 * wall {
+            return Ok((gpu, Timing::GpuTimestamps));
+        }
     }
-    let mut samples = Vec::with_capacity(reps);
-    for _ in 0..reps {
-        let mut c = engine.commands("bench");
-        record(&mut c)?;
-        let t0 = Instant::now();
-        c.submit()?.wait()?;
-        samples.push(t0.elapsed().as_secs_f64() * 1e3);
-    }
-    Ok(median(samples))
+    Ok((wall, Timing::Wall))
 }
 
 #[repr(C)]
@@ -132,28 +159,31 @@ fn time_kernel(engine: &Engine, reps: usize, record: &dyn Fn(&mut Commands) -> R
 struct PeakParams {
     len: u32,
     iters: u32,
-    _p0: u32,
-    _p1: u32,
+    x: f32,
+    y: f32,
 }
 
 const FMA: Kernel = Kernel::new("peak", "fma_peak");
 const COPY: Kernel = Kernel::new("peak", "copy_peak");
 
-/// Register-only FMA throughput in GFLOP/s: 8 independent vec4 chains per invocation.
+/// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
-    let groups = 1024usize;
+    let groups = 256usize;
     let len = groups * 64;
     let src = engine.upload(&vec![0.5f32; 4 * len])?;
     let dst = engine.storage((16 * len) as u64)?;
-    let mut iters = 256u32;
+    let mut iters = 8u32;
     loop {
-        let p = PeakParams { len: len as u32, iters, _p0: 0, _p1: 0 };
-        let ms = time_kernel(engine, reps, &|c| {
+        // x < 1 and y small keep the chains finite and away from denormals.
+        let p = PeakParams { len: len as u32, iters, x: 0.999, y: 0.001 };
+        let (ms, _) = time_kernel(engine, reps, &|c| {
             c.dispatch(FMA, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(len, 64))
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
-            let flops = len as f64 * iters as f64 * 8.0 * 4.0 * 2.0;
+            let per_iter =
+                (crate::gpu::kernels::PEAK_CHAINS * crate::gpu::kernels::PEAK_UNROLL * 4 * 2) as f64;
+            let flops = len as f64 * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
         iters *= 4;
@@ -166,8 +196,8 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let n4 = bytes / 16;
     let src = engine.upload(&vec![1.0f32; bytes / 4])?;
     let dst = engine.storage(bytes as u64)?;
-    let p = PeakParams { len: n4 as u32, iters: 0, _p0: 0, _p1: 0 };
-    let ms = time_kernel(engine, reps, &|c| {
+    let p = PeakParams { len: n4 as u32, iters: 0, x: 0.0, y: 0.0 };
+    let (ms, _) = time_kernel(engine, reps, &|c| {
         c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4, 256))
     })?;
     Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
@@ -185,6 +215,8 @@ struct Ctx<'a> {
     peak_gflops: f64,
     peak_gbps: f64,
     out: Vec<KernelResult>,
+    /// Whether every kernel time came from GPU timestamps.
+    all_timestamps: bool,
 }
 
 impl Ctx<'_> {
@@ -195,7 +227,8 @@ impl Ctx<'_> {
         flops: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let ms = time_kernel(self.engine, self.reps, record)?;
+        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
+        self.all_timestamps &= how == Timing::GpuTimestamps;
         let gflops = flops / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),
@@ -214,7 +247,8 @@ impl Ctx<'_> {
         bytes: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let ms = time_kernel(self.engine, self.reps, record)?;
+        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
+        self.all_timestamps &= how == Timing::GpuTimestamps;
         let gbps = bytes / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),
@@ -390,7 +424,7 @@ pub fn bench_adapter(
     let peak_gflops = peak_gflops(engine, reps)?;
     progress("peak copy");
     let peak_gbps = peak_gbps(engine, reps)?;
-    let mut ctx = Ctx { engine, reps, peak_gflops, peak_gbps, out: Vec::new() };
+    let mut ctx = Ctx { engine, reps, peak_gflops, peak_gbps, out: Vec::new(), all_timestamps: true };
     let reprs: &[Repr] = if opts.quick { &[Repr::PairT] } else { &[Repr::PairT, Repr::RelativeT] };
     let layout = BatchLayout::uniform(22, 8)?;
     progress("embed_feature");
@@ -412,6 +446,7 @@ pub fn bench_adapter(
     }
     progress("adamw");
     adamw_kernel(&mut ctx)?;
+    let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
     let kernels = ctx.out;
 
     let mut steps = Vec::new();
@@ -440,7 +475,7 @@ pub fn bench_adapter(
         backend: a.backend.clone(),
         device_type: a.device_type.clone(),
         driver: format!("{} {}", a.driver, a.driver_info).trim().to_string(),
-        timing: if engine.has_timestamps() { "gpu-timestamps" } else { "wall" }.into(),
+        timing: timing.into(),
         peak_gflops,
         peak_gbps,
         cold_start_ms,
@@ -475,6 +510,7 @@ fn bench_step(
     let opts = StepOptions { read_loss: true, ..Default::default() };
     for _ in 0..2 {
         head.step(&layout, Features::Host(&f), &t, &m, &opts)?;
+        engine.finish_background_compiles();
     }
     let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
     let mut samples = Vec::with_capacity(reps);

@@ -71,9 +71,7 @@ fn bad_input_ends_in_one_clear_line() {
     let good = TensorFile::read(fixture("relative_t_mean_uniform.in.safetensors")).unwrap();
     let out = dir.path().join("out.safetensors");
     // A replay input rewritten with one thing wrong.
-    let variant = |name: &str,
-                   edit: &Edit,
-                   meta: &[(&str, Option<&str>)]| {
+    let variant = |name: &str, edit: &Edit, meta: &[(&str, Option<&str>)]| {
         let mut w = TensorWriter::new();
         for tname in good.tensors.keys() {
             if tname == "offsets" {

@@ -107,6 +107,132 @@ fn linear_forward_and_backward_match_cpu() {
     }
 }
 
+/// Every dense-layer path and tier against the CPU, on aligned shapes (where the CPU kernels
+/// run), awkward ones (where they fall back), and the strided halves of the factorised
+/// first layer; and the two tiers of each CPU path bitwise equal.
+#[test]
+fn linear_paths_and_tiers_match_cpu_and_each_other() {
+    use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
+    let shapes: &[(usize, usize, usize)] =
+        &[(1, 4, 4), (12, 8, 16), (70, 132, 68), (129, 256, 64), (33, 4, 8), (5, 17, 3), (200, 40, 12)];
+    let mut r = rng(7);
+    let data: Vec<_> = shapes
+        .iter()
+        .map(|&(rows, inp, out)| {
+            (
+                rand_vec(&mut r, rows * inp),
+                rand_vec(&mut r, out * 2 * inp),
+                rand_vec(&mut r, out),
+                rand_vec(&mut r, rows * out),
+            )
+        })
+        .collect();
+    for path in [LinearPath::Portable, LinearPath::CpuSubgroup, LinearPath::CpuNoSubgroup] {
+        let mut tiers = Vec::new();
+        for tier in [KernelTier::Quick, KernelTier::Best] {
+            let e = tgraph::Engine::with_options(EngineOptions {
+                linear: Some(path),
+                tier: Some(tier),
+                ..Default::default()
+            })
+            .unwrap();
+            let mut outputs = Vec::new();
+            for (&(rows, inp, out), ((x32, x), (w32, w2), (b32, b), (dy32, dy))) in shapes.iter().zip(&data) {
+                // W is the second half of a [out, 2·inp] matrix (the factorised layer's W_b):
+                // row stride 2·inp, offset inp. Y and dX are written into the second half
+                // of twice-as-wide outputs.
+                let w: Vec<f64> =
+                    (0..out).flat_map(|o| w2[o * 2 * inp + inp..(o + 1) * 2 * inp].to_vec()).collect();
+                let mut flat = w32.clone();
+                flat.extend(b32);
+                let params = e.upload(&flat).unwrap();
+                let wv = linear::WeightView { off: inp, out, inp, ld: 2 * inp };
+                let b_off = out * 2 * inp;
+                let xt = Tensor::from_host(&e, x32, rows, inp).unwrap();
+                let dyt = Tensor::from_host(&e, dy32, rows, out).unwrap();
+                let y = Tensor::from_host(&e, &vec![7.0; rows * 2 * out], rows, 2 * out).unwrap();
+                let dx = Tensor::from_host(&e, &vec![7.0; rows * 2 * inp], rows, 2 * inp).unwrap();
+                let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
+                let mut c = e.commands("test");
+                let yv = View { buf: y.buf_arc(), off: out, rs: 2 * out, cs: 1 };
+                let dxv = View { buf: dx.buf_arc(), off: inp, rs: 2 * inp, cs: 1 };
+                linear::forward(&mut c, &View::rows(&xt.buf_arc(), 0, inp), rows, &params, wv, b_off, &yv)
+                    .unwrap();
+                linear::backward_input(
+                    &mut c,
+                    &View::rows(&dyt.buf_arc(), 0, out),
+                    rows,
+                    &params,
+                    wv,
+                    &dxv,
+                    true,
+                )
+                .unwrap();
+                linear::backward_weight(
+                    &mut c,
+                    &View::rows(&dyt.buf_arc(), 0, out),
+                    &View::rows(&xt.buf_arc(), 0, inp),
+                    rows,
+                    &grads,
+                    wv,
+                    Some(b_off),
+                )
+                .unwrap();
+                c.submit().unwrap();
+                let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out}");
+                let yh = y.to_host(&e).unwrap();
+                let dxh = dx.to_host(&e).unwrap();
+                let g = e.read_f32(&grads, 0, flat.len()).unwrap();
+                let half = |v: &[f32], width: usize| -> Vec<f32> {
+                    (0..rows).flat_map(|m| v[m * 2 * width + width..(m + 1) * 2 * width].to_vec()).collect()
+                };
+                assert!(
+                    (0..rows).all(|m| yh[m * 2 * out..m * 2 * out + out].iter().all(|&v| v == 7.0)),
+                    "{what}: wrote outside Y's view"
+                );
+                assert_close(
+                    &format!("{what}: forward"),
+                    &half(&yh, out),
+                    &linear::cpu::forward(x, &w, b, rows, inp, out),
+                    1e-5,
+                );
+                let want_dx: Vec<f64> =
+                    linear::cpu::backward_input(dy, &w, rows, inp, out).iter().map(|v| v + 7.0).collect();
+                assert_close(&format!("{what}: dX (accumulated)"), &half(&dxh, inp), &want_dx, 1e-5);
+                let (dw, db) = linear::cpu::backward_weight(dy, x, rows, inp, out);
+                let got_dw: Vec<f32> =
+                    (0..out).flat_map(|o| g[o * 2 * inp + inp..(o + 1) * 2 * inp].to_vec()).collect();
+                assert!(
+                    (0..out).all(|o| g[o * 2 * inp..o * 2 * inp + inp].iter().all(|&v| v == 1.0)),
+                    "{what}: wrote outside dW's view"
+                );
+                assert_close(
+                    &format!("{what}: dW"),
+                    &got_dw,
+                    &dw.iter().map(|v| v + 1.0).collect::<Vec<_>>(),
+                    1e-5,
+                );
+                assert_close(
+                    &format!("{what}: db"),
+                    &g[b_off..],
+                    &db.iter().map(|v| v + 1.0).collect::<Vec<_>>(),
+                    1e-5,
+                );
+                outputs.push((yh, dxh, g));
+            }
+            tiers.push(outputs);
+        }
+        if path != LinearPath::Portable {
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            for (k, (q, b)) in tiers[0].iter().zip(&tiers[1]).enumerate() {
+                assert_eq!(bits(&q.0), bits(&b.0), "{path:?} shape #{k}: quick and best forward differ");
+                assert_eq!(bits(&q.1), bits(&b.1), "{path:?} shape #{k}: quick and best dX differ");
+                assert_eq!(bits(&q.2), bits(&b.2), "{path:?} shape #{k}: quick and best dW differ");
+            }
+        }
+    }
+}
+
 #[test]
 fn leaky_relu_and_adds_match_cpu() {
     let e = engine();

@@ -100,12 +100,75 @@ pub enum AdapterChoice {
     Index(usize),
 }
 
+/// Which dense-layer kernels an engine runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum LinearPath {
+    /// The strided 4×4 register-tile kernel: any shape, any adapter.
+    Portable,
+    /// Kernels generated for CPU Vulkan implementations with 8-wide subgroups (llvmpipe).
+    CpuSubgroup,
+    /// The same design without subgroup operations (e.g. llvmpipe through OpenGL).
+    CpuNoSubgroup,
+}
+
+/// Which of the CPU kernels' two compiled forms to use (see `shaders/linear_cpu.rs`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum KernelTier {
+    /// Short reduction blocks: compile in about a second.
+    Quick,
+    /// Long blocks: faster, compile for several seconds.
+    Best,
+    /// Quick until Best has compiled in the background, then Best (bitwise the same results).
+    Auto,
+}
+
 /// Optional tweaks for opening an engine.
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {
     pub adapter: AdapterChoice,
     /// Pretend the adapter's max storage binding is this small (bytes); tests chunking.
     pub max_binding_override: Option<u64>,
+    /// Force a dense-layer path (default: chosen from the adapter, or `TGRAPH_LINEAR`).
+    pub linear: Option<LinearPath>,
+    /// Force a kernel tier (default `Auto`, or `TGRAPH_KERNEL_TIER`).
+    pub tier: Option<KernelTier>,
+}
+
+impl LinearPath {
+    /// The natural path of an adapter: the CPU kernels on CPU implementations, else portable.
+    fn for_adapter(info: &wgpu::AdapterInfo, features: wgpu::Features) -> Self {
+        if info.device_type != wgpu::DeviceType::Cpu {
+            return LinearPath::Portable;
+        }
+        if features.contains(wgpu::Features::SUBGROUP)
+            && info.subgroup_min_size == 8
+            && info.subgroup_max_size == 8
+        {
+            LinearPath::CpuSubgroup
+        } else {
+            LinearPath::CpuNoSubgroup
+        }
+    }
+
+    fn from_env() -> Option<Self> {
+        match std::env::var("TGRAPH_LINEAR").ok()?.as_str() {
+            "portable" => Some(LinearPath::Portable),
+            "cpu" => Some(LinearPath::CpuSubgroup),
+            "cpu-nosg" => Some(LinearPath::CpuNoSubgroup),
+            _ => None,
+        }
+    }
+}
+
+impl KernelTier {
+    fn from_env() -> Option<Self> {
+        match std::env::var("TGRAPH_KERNEL_TIER").ok()?.as_str() {
+            "quick" => Some(KernelTier::Quick),
+            "best" => Some(KernelTier::Best),
+            "auto" => Some(KernelTier::Auto),
+            _ => None,
+        }
+    }
 }
 
 pub(crate) struct Inner {
@@ -115,6 +178,8 @@ pub(crate) struct Inner {
     pub features: wgpu::Features,
     pub limits: wgpu::Limits,
     pub max_binding: u64,
+    pub linear: LinearPath,
+    pub tier: KernelTier,
     pub kernels: KernelCache,
     pub pool: BufferPool,
     pub params_arena: crate::gpu::commands::ParamArena,
@@ -186,10 +251,10 @@ impl Engine {
                 .min_by_key(|a| rank(&a.get_info()))
                 .ok_or_else(|| Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() })?
         };
-        Self::open(adapter, opts.max_binding_override)
+        Self::open(adapter, &opts)
     }
 
-    fn open(adapter: &wgpu::Adapter, max_binding_override: Option<u64>) -> Result<Engine> {
+    fn open(adapter: &wgpu::Adapter, opts: &EngineOptions) -> Result<Engine> {
         let info = adapter.get_info();
         let wanted = wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
@@ -214,7 +279,7 @@ impl Engine {
                 slot.get_or_insert_with(|| e.to_string());
             }
         }));
-        Self::assemble(device, queue, info, features, limits, uncaptured, max_binding_override)
+        Self::assemble(device, queue, info, features, limits, uncaptured, opts)
     }
 
     /// Wraps a device the host already owns, so that tgraph shares its buffers.
@@ -226,7 +291,15 @@ impl Engine {
         let info = device.adapter_info();
         let features = device.features();
         let limits = device.limits();
-        Self::assemble(device, queue, info, features, limits, Arc::new(Mutex::new(None)), None)
+        Self::assemble(
+            device,
+            queue,
+            info,
+            features,
+            limits,
+            Arc::new(Mutex::new(None)),
+            &EngineOptions::default(),
+        )
     }
 
     fn assemble(
@@ -236,7 +309,7 @@ impl Engine {
         features: wgpu::Features,
         limits: wgpu::Limits,
         uncaptured: Arc<Mutex<Option<String>>>,
-        max_binding_override: Option<u64>,
+        opts: &EngineOptions,
     ) -> Result<Engine> {
         let lost = Arc::new(Mutex::new(None));
         let sink = lost.clone();
@@ -247,9 +320,15 @@ impl Engine {
         });
         let report = AdapterReport::new(&info, &limits, features);
         let mut max_binding = (limits.max_storage_buffer_binding_size).min(limits.max_buffer_size);
-        if let Some(cap) = max_binding_override {
+        if let Some(cap) = opts.max_binding_override {
             max_binding = max_binding.min(cap);
         }
+        let mut linear =
+            opts.linear.or_else(LinearPath::from_env).unwrap_or(LinearPath::for_adapter(&info, features));
+        if linear == LinearPath::CpuSubgroup && !features.contains(wgpu::Features::SUBGROUP) {
+            linear = LinearPath::CpuNoSubgroup;
+        }
+        let tier = opts.tier.or_else(KernelTier::from_env).unwrap_or(KernelTier::Auto);
         Ok(Engine {
             inner: Arc::new(Inner {
                 device,
@@ -258,6 +337,8 @@ impl Engine {
                 features,
                 limits,
                 max_binding,
+                linear,
+                tier,
                 kernels: KernelCache::default(),
                 pool: BufferPool::default(),
                 params_arena: Default::default(),
@@ -285,6 +366,13 @@ impl Engine {
     /// Largest buffer binding (bytes) the engine will use; batches beyond it are chunked.
     pub fn max_binding(&self) -> u64 {
         self.inner.max_binding
+    }
+    /// The dense-layer kernels this engine runs.
+    pub fn linear_path(&self) -> LinearPath {
+        self.inner.linear
+    }
+    pub fn kernel_tier(&self) -> KernelTier {
+        self.inner.tier
     }
     /// Whether GPU timestamp queries can time passes.
     pub fn has_timestamps(&self) -> bool {

@@ -5,7 +5,9 @@ pub mod kernels;
 pub mod pool;
 
 pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
-pub use context::{list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, LAVAPIPE_HINT};
+pub use context::{
+    list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, LinearPath, LAVAPIPE_HINT,
+};
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D
 /// when it exceeds the 65 535-per-dimension limit (kernels rebuild the flat index).

@@ -4,11 +4,13 @@ use super::{u32_of, View};
 use crate::error::Result;
 use crate::gpu::kernels::Kernel;
 use crate::gpu::pool::GpuBuffer;
-use crate::gpu::{Binding, Commands};
+use crate::gpu::{Binding, Commands, LinearPath};
+use bytemuck::Zeroable;
 use std::sync::Arc;
 
 const GEMM: Kernel = Kernel::new("linear", "gemm");
 const COL_SUM: Kernel = Kernel::new("linear", "col_sum");
+const PACK_BLOCKS: Kernel = Kernel::new("linear", "pack_blocks");
 /// Each workgroup covers a 32 × 32 tile of C (8 × 8 invocations, 4 × 4 outputs each).
 const TILE: usize = 32;
 
@@ -49,7 +51,144 @@ fn whole(buf: &Arc<GpuBuffer>) -> Binding {
     Binding::whole(buf)
 }
 
+/// The three shapes of product the CPU kernels (shaders/linear_cpu.rs) are written for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum CpuOp {
+    /// A row-major, B(r, j) = W[j, r]: the forward.
+    Fwd,
+    /// A row-major, B row-major: dX.
+    Dx,
+    /// A transposed (packed first), B row-major: dW.
+    Dw,
+}
+
+/// Reduction blocks of the two tiers (build.rs compiles both).
+const QUICK_RB: usize = 32;
+const BEST_RB: usize = 128;
+
+fn entry(op: CpuOp, rb: usize) -> &'static str {
+    match (op, rb) {
+        (CpuOp::Fwd, QUICK_RB) => "fwd_rb32",
+        (CpuOp::Dx, QUICK_RB) => "dx_rb32",
+        (CpuOp::Dw, QUICK_RB) => "dw_rb32",
+        (CpuOp::Fwd, _) => "fwd_rb128",
+        (CpuOp::Dx, _) => "dx_rb128",
+        (CpuOp::Dw, _) => "dw_rb128",
+    }
+}
+
+fn aligned(v: usize) -> bool {
+    v % 4 == 0
+}
+
+/// The CPU kernel that computes this product, if the views fit its vec4 layout.
+fn cpu_op(n: usize, k: usize, a: &View, b: &View, c: &View, bias: Option<usize>) -> Option<CpuOp> {
+    let out_ok = aligned(n) && aligned(c.rs) && aligned(c.off) && c.cs == 1;
+    let a_rows = a.cs == 1 && aligned(a.rs) && aligned(a.off) && aligned(k);
+    let op = if a_rows && b.rs == 1 && aligned(b.cs) && aligned(b.off) {
+        CpuOp::Fwd
+    } else if a_rows && b.cs == 1 && aligned(b.rs) && aligned(b.off) {
+        CpuOp::Dx
+    } else if a.rs == 1 && b.cs == 1 && aligned(b.rs) && aligned(b.off) {
+        CpuOp::Dw
+    } else {
+        return None;
+    };
+    // Only the forward adds a bias; its offset must be vec4-aligned too.
+    match bias {
+        Some(off) if op != CpuOp::Fwd || !aligned(off) => None,
+        _ if out_ok => Some(op),
+        _ => None,
+    }
+}
+
+/// `C (+)= A·B (+ bias)` on the CPU-tuned kernels.
+#[allow(clippy::too_many_arguments)]
+fn gemm_cpu(
+    cmds: &mut Commands,
+    op: CpuOp,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &View,
+    b: &View,
+    c: &View,
+    bias: Option<(&Arc<GpuBuffer>, usize)>,
+    accumulate: bool,
+) -> Result<()> {
+    let engine = cmds.engine().clone();
+    let family = match engine.linear_path() {
+        LinearPath::CpuSubgroup => "linear_cpu",
+        _ => "linear_cpu_nosg",
+    };
+    let quick = Kernel::new(family, entry(op, QUICK_RB));
+    let best = Kernel::new(family, entry(op, BEST_RB));
+    let kernel = engine.choose_tier(quick, best)?;
+    let rb = if kernel == quick { QUICK_RB } else { BEST_RB };
+    // dW streams dYᵀ in blocks of rb reduction steps: pack it first (a pooled scratch buffer).
+    let (a_buf, a_off, lda) = if op == CpuOp::Dw {
+        let blocks = k.div_ceil(rb).max(1);
+        let packed = engine.storage((blocks * m * rb * 4) as u64)?;
+        let params = GemmParams {
+            m: u32_of("gemm rows", m)?,
+            n: u32_of("block", rb)?,
+            k: u32_of("gemm depth", k)?,
+            a_off: u32_of("offset", a.off)?,
+            a_rs: u32_of("stride", a.rs)?,
+            a_cs: u32_of("stride", a.cs)?,
+            ..GemmParams::zeroed()
+        };
+        let bind = [whole(&a.buf), whole(&a.buf), whole(&a.buf), whole(&packed)];
+        cmds.dispatch(PACK_BLOCKS, &params, &bind, crate::gpu::grid_1d(blocks * m * rb, 64))?;
+        (packed, 0, 0)
+    } else {
+        (a.buf.clone(), a.off, a.rs)
+    };
+    let (ldb, b_off) = if op == CpuOp::Fwd { (b.cs, b.off) } else { (b.rs, b.off) };
+    let params = CpuParams {
+        m: u32_of("gemm rows", m)?,
+        k: u32_of("gemm depth", k)?,
+        n: u32_of("gemm columns", n)?,
+        flags: accumulate as u32,
+        lda: u32_of("stride", lda)?,
+        ldb: u32_of("stride", ldb)?,
+        ldc: u32_of("stride", c.rs)?,
+        a_off: u32_of("offset", a_off)?,
+        b_off: u32_of("offset", b_off)?,
+        c_off: u32_of("offset", c.off)?,
+        bias_off: u32_of("offset", bias.map(|x| x.1).unwrap_or(0))?,
+        _p0: 0,
+    };
+    let bias_buf = bias.map(|x| x.0.clone()).unwrap_or_else(|| b.buf.clone());
+    // One workgroup (one SIMD vector) per 64 output columns, streaming every row.
+    cmds.dispatch(
+        kernel,
+        &params,
+        &[whole(&a_buf), whole(&b.buf), whole(&bias_buf), whole(&c.buf)],
+        [n.div_ceil(64) as u32, 1, 1],
+    )
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CpuParams {
+    m: u32,
+    k: u32,
+    n: u32,
+    flags: u32,
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    bias_off: u32,
+    _p0: u32,
+}
+
 /// `C[m, n] (+)= Σ_k A[m, k] B[k, n] (+ bias[n])`; C must be row-major (`c.cs == 1`).
+/// Runs the engine's dense-layer path: the CPU-tuned kernels where the views allow, else
+/// the portable strided kernel.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(
     cmds: &mut Commands,
@@ -63,6 +202,11 @@ pub fn gemm(
     accumulate: bool,
 ) -> Result<()> {
     debug_assert_eq!(c.cs, 1);
+    if cmds.engine().linear_path() != LinearPath::Portable {
+        if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1)) {
+            return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate);
+        }
+    }
     let mut flags = if accumulate { ACCUMULATE } else { 0 };
     if bias.is_some() {
         flags |= BIAS;
