@@ -1,26 +1,34 @@
 // Element-wise ops of the head: LeakyReLU (PyTorch: x > 0 ? x : slope·x, so x = 0 takes
 // the slope branch), its backward, and the adds used by the residual block and by gradient
-// accumulation. Large tensors use a 2-D grid: idx = (gid.y · groups_x + gid.x) · 256 + lane.
+// accumulation. Each invocation handles one vec4: on CPU implementations every buffer access
+// is a loop over the SIMD lanes, so fewer, wider accesses pay. `len` counts vec4s; a tensor
+// whose length is not a multiple of 4 computes its last vec4 into the buffer's padding
+// (bindings are rounded up to 16 bytes, inside the pooled allocation). Large tensors use a
+// 2-D grid: idx = (gid.y · groups_x + gid.x) · 256 + lane.
 
 struct Elt {
     len: u32, flags: u32, slope: f32, _p0: u32,   // flags: 1 = accumulate into the output
 }
 
 @group(0) @binding(0) var<uniform> p: Elt;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> y_in: array<f32>;
-@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> y_in: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> out: array<vec4<f32>>;
 
 fn index(wg: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wg.y * nwg.x + wg.x) * 256u + lid;
 }
 
-fn store(i: u32, v: f32) {
+fn store(i: u32, v: vec4<f32>) {
     if ((p.flags & 1u) != 0u) {
         out[i] = out[i] + v;
     } else {
         out[i] = v;
     }
+}
+
+fn slope_or_one(v: vec4<f32>) -> vec4<f32> {
+    return select(vec4<f32>(p.slope), vec4<f32>(1.0), v > vec4<f32>(0.0));
 }
 
 // out = lrelu(x); y_in unused.
@@ -30,7 +38,7 @@ fn leaky_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg
     let i = index(wg, nwg, lid);
     if (i >= p.len) { return; }
     let v = x[i];
-    store(i, select(p.slope * v, v, v > 0.0));
+    store(i, v * slope_or_one(v));
 }
 
 // out (+)= dy · lrelu'(x), with x the forward input and dy in y_in.
@@ -39,7 +47,7 @@ fn leaky_relu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgr
                        @builtin(local_invocation_index) lid: u32) {
     let i = index(wg, nwg, lid);
     if (i >= p.len) { return; }
-    store(i, select(p.slope, 1.0, x[i] > 0.0) * y_in[i]);
+    store(i, slope_or_one(x[i]) * y_in[i]);
 }
 
 // out (+)= x + y_in.

@@ -18,10 +18,12 @@ struct AdamW {
 }
 
 @group(0) @binding(0) var<uniform> p: AdamW;
-@group(0) @binding(1) var<storage, read_write> theta: array<f32>;
-@group(0) @binding(2) var<storage, read> grad: array<f32>;
-@group(0) @binding(3) var<storage, read_write> m: array<f32>;
-@group(0) @binding(4) var<storage, read_write> v: array<f32>;
+// One vec4 per invocation (the flat buffer's length is a multiple of 64; `len` counts vec4s):
+// fewer, wider buffer accesses pay on CPU implementations.
+@group(0) @binding(1) var<storage, read_write> theta: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> grad: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> m: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> v: array<vec4<f32>>;
 // state[0] = steps applied, state[1] = non-finite gradient seen in this step.
 @group(0) @binding(5) var<storage, read_write> state: array<atomic<u32>>;
 // table[2(t−1)] = step_size(t), table[2(t−1)+1] = √(1 − β2^t).
@@ -37,7 +39,8 @@ fn check_finite(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) n
     let i = flat(wg, nwg, lid);
     if (i >= p.len) { return; }
     // Exponent bits all ones ⇔ Inf or NaN (a float compare could be optimised away for NaN).
-    if ((bitcast<u32>(grad[i]) & 0x7f800000u) == 0x7f800000u) {
+    let e = bitcast<vec4<u32>>(grad[i]) & vec4<u32>(0x7f800000u);
+    if (any(e == vec4<u32>(0x7f800000u))) {
         atomicOr(&state[1], 1u);
     }
 }

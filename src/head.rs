@@ -485,12 +485,12 @@ impl TGraphHead {
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
             let loss_rb = if opts.read_loss || opts.check_finite {
-                Some(cmds.readback(&loss_t.binding())?)
+                Some(cmds.readback(&loss_t.exact_binding())?)
             } else {
                 None
             };
             let grad_rb = match (&grad, opts.feature_grad) {
-                (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.binding())?),
+                (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.exact_binding())?),
                 _ => None,
             };
             let done = cmds.submit()?;
@@ -549,7 +549,7 @@ impl TGraphHead {
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.clone(), false);
             let y = self.record_forward(&mut tape, &mut cmds, fv, &ix)?;
-            let id = cmds.readback(&tape.value(y).binding())?;
+            let id = cmds.readback(&tape.value(y).exact_binding())?;
             out.extend(cmds.submit()?.read_f32(id)?);
         }
         let z = self.z_offset();
@@ -573,8 +573,8 @@ impl TGraphHead {
         let mut cmds = self.engine.commands("tgraph gradients");
         let (loss, df, _tapes) = self.record_batch(&mut cmds, f, true, layout, targets, mask)?;
         let df = df.ok_or_else(|| Error::Readback("no feature gradient".into()))?;
-        let loss_rb = cmds.readback(&loss.binding())?;
-        let grad_rb = cmds.readback(&df.binding())?;
+        let loss_rb = cmds.readback(&loss.exact_binding())?;
+        let grad_rb = cmds.readback(&df.exact_binding())?;
         let done = cmds.submit()?;
         let loss = done.read_f32(loss_rb)?[0];
         let df = done.read_f32(grad_rb)?;

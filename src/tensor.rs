@@ -57,8 +57,14 @@ impl Tensor {
     pub fn bytes(&self) -> u64 {
         (self.len() * 4) as u64
     }
-    /// The whole tensor as a binding.
+    /// The whole tensor as a binding, rounded up to 16 bytes (kernels that work in vec4s
+    /// read and write the padding of a partial last vec4) where the buffer has room.
     pub fn binding(&self) -> Binding {
+        let size = self.bytes().max(4).div_ceil(16) * 16;
+        Binding { buf: self.buf.clone(), offset: 0, size: size.min(self.buf.raw().size()) }
+    }
+    /// Exactly the tensor's bytes, e.g. to read it back.
+    pub fn exact_binding(&self) -> Binding {
         Binding { buf: self.buf.clone(), offset: 0, size: self.bytes().max(4) }
     }
     /// The pooled buffer, for building views.

@@ -351,31 +351,37 @@ fn pair_gather_and_scatter_match_cpu() {
             assert_close(&format!("chunked scatter {what}"), &dsum32, &want, 1e-6);
 
             // Factorised: ab = [A | B] per camera, out = A[a] + B[b] + bias.
-            let h = 3;
-            let (ab32, ab) = rand_vec(&mut r, cams * 2 * h);
-            let (bias32, bias) = rand_vec(&mut r, h + 2);
-            let (de32, de) = rand_vec(&mut r, rows.len() * h);
-            let abt = Tensor::from_host(e, &ab32, cams, 2 * h).unwrap();
-            let biast = Tensor::from_host(e, &bias32, h + 2, 1).unwrap();
-            let det = Tensor::from_host(e, &de32, rows.len(), h).unwrap();
-            let emb = Tensor::empty(e, rows.len(), h).unwrap();
-            let dab = Tensor::empty(e, cams, 2 * h).unwrap();
-            let mut c = e.commands("test");
-            pair_gather::gather_add(&mut c, &ix, &abt.binding(), h, &biast.binding(), 2, &emb.binding())
-                .unwrap();
-            pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
-            c.submit().unwrap();
-            let mut want = vec![0.0; rows.len() * h];
-            let mut want_dab = vec![0.0; cams * 2 * h];
-            for (k, &(a, b)) in rows.iter().enumerate() {
-                for j in 0..h {
-                    want[k * h + j] = ab[a * 2 * h + j] + ab[b * 2 * h + h + j] + bias[2 + j];
-                    want_dab[a * 2 * h + j] += de[k * h + j];
-                    want_dab[b * 2 * h + h + j] += de[k * h + j];
+            for h in [3usize, 5, 8] {
+                let (ab32, ab) = rand_vec(&mut r, cams * 2 * h);
+                let (bias32, bias) = rand_vec(&mut r, h + 2);
+                let (de32, de) = rand_vec(&mut r, rows.len() * h);
+                let abt = Tensor::from_host(e, &ab32, cams, 2 * h).unwrap();
+                let biast = Tensor::from_host(e, &bias32, h + 2, 1).unwrap();
+                let det = Tensor::from_host(e, &de32, rows.len(), h).unwrap();
+                let emb = Tensor::empty(e, rows.len(), h).unwrap();
+                let dab = Tensor::empty(e, cams, 2 * h).unwrap();
+                let mut c = e.commands("test");
+                pair_gather::gather_add(&mut c, &ix, &abt.binding(), h, &biast.binding(), 2, &emb.binding())
+                    .unwrap();
+                pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
+                c.submit().unwrap();
+                let mut want = vec![0.0; rows.len() * h];
+                let mut want_dab = vec![0.0; cams * 2 * h];
+                for (k, &(a, b)) in rows.iter().enumerate() {
+                    for j in 0..h {
+                        want[k * h + j] = ab[a * 2 * h + j] + ab[b * 2 * h + h + j] + bias[2 + j];
+                        want_dab[a * 2 * h + j] += de[k * h + j];
+                        want_dab[b * 2 * h + h + j] += de[k * h + j];
+                    }
                 }
+                assert_close(&format!("gather_add {what}"), &emb.to_host(e).unwrap(), &want, 1e-6);
+                assert_close(
+                    &format!("gather_add_backward {what} h {h}"),
+                    &dab.to_host(e).unwrap(),
+                    &want_dab,
+                    1e-6,
+                );
             }
-            assert_close(&format!("gather_add {what}"), &emb.to_host(e).unwrap(), &want, 1e-6);
-            assert_close(&format!("gather_add_backward {what}"), &dab.to_host(e).unwrap(), &want_dab, 1e-6);
         }
     }
 }

@@ -83,8 +83,14 @@ pub fn step(
     v: &Binding,
     opt: &AdamWBuffers,
 ) -> Result<()> {
+    if len % 4 != 0 {
+        return Err(crate::Error::InvalidInput(format!(
+            "AdamW runs on vec4s; {len} parameters is not a multiple of 4"
+        )));
+    }
+    let vecs = len / 4;
     let p = AdamWParams {
-        len: u32_of("parameters", len)?,
+        len: u32_of("parameters", vecs)?,
         table_len: u32_of("steps", opt.table_len)?,
         _p1: 0,
         _p2: 0,
@@ -99,8 +105,8 @@ pub fn step(
     };
     let b = [theta.clone(), grad.clone(), m.clone(), v.clone(), opt.state.clone(), opt.table.clone()];
     cmds.dispatch(RESET_FLAG, &p, &b, [1, 1, 1])?;
-    cmds.dispatch(CHECK_FINITE, &p, &b, grid_1d(len, 256))?;
-    cmds.dispatch(ADAMW, &p, &b, grid_1d(len, 256))?;
+    cmds.dispatch(CHECK_FINITE, &p, &b, grid_1d(vecs, 256))?;
+    cmds.dispatch(ADAMW, &p, &b, grid_1d(vecs, 256))?;
     cmds.dispatch(COMMIT, &p, &b, [1, 1, 1])
 }
 

@@ -64,30 +64,58 @@ pub struct PairIndex {
     pub row_start: usize,
     /// Row offsets of the whole batch, `[B+1]`.
     pub row_offsets: Vec<usize>,
+    /// Where the (a, b) table, the per-camera entry offsets and the entries start in `offs`.
+    bases: [usize; 3],
     pub(crate) offs: Arc<GpuBuffer>,
 }
 
 impl PairIndex {
+    /// Builds the index tables on the host (once per layout) and uploads them.
     pub fn new(engine: &Engine, layout: &BatchLayout, mode: PairMode) -> Result<PairIndex> {
         let mut row_offsets = vec![0usize];
         for s in 0..layout.num_sequences() {
             let last = row_offsets[s];
             row_offsets.push(last + mode.rows(layout.n(s)));
         }
-        let mut offs: Vec<u32> = Vec::with_capacity(2 * row_offsets.len());
+        let rows = cpu::row_cameras(layout, mode);
+        // Each camera's rows in a fixed order (row order, role a before b), for the
+        // deterministic backward gathers.
+        let cams = layout.num_cameras();
+        let mut per_cam: Vec<Vec<u32>> = vec![Vec::new(); cams];
+        for (r, &(a, b)) in rows.iter().enumerate() {
+            let r = u32_of("row", r)?;
+            per_cam[a].push(2 * r);
+            per_cam[b].push(2 * r + 1);
+        }
+        let mut offs: Vec<u32> = Vec::with_capacity(2 * row_offsets.len() + 4 * rows.len() + cams + 1);
         for &o in layout.offsets() {
             offs.push(u32_of("camera offset", o)?);
         }
         for &o in &row_offsets {
             offs.push(u32_of("row offset", o)?);
         }
+        let ab_base = offs.len();
+        for &(a, b) in &rows {
+            offs.push(u32_of("camera", a)?);
+            offs.push(u32_of("camera", b)?);
+        }
+        let ent_off_base = offs.len();
+        let mut acc = 0u32;
+        offs.push(0);
+        for list in &per_cam {
+            acc += list.len() as u32;
+            offs.push(acc);
+        }
+        let ent_base = offs.len();
+        offs.extend(per_cam.into_iter().flatten());
         Ok(PairIndex {
             mode,
             sequences: layout.num_sequences(),
-            cameras: layout.num_cameras(),
+            cameras: cams,
             rows: row_offsets[row_offsets.len() - 1],
             row_start: 0,
             row_offsets,
+            bases: [ab_base, ent_off_base, ent_base],
             offs: engine.upload(&offs)?,
         })
     }
@@ -121,9 +149,9 @@ struct PairParams {
     src_rs: u32,
     bias_off: u32,
     row_start: u32,
-    _p0: u32,
-    _p1: u32,
-    _p2: u32,
+    ab_base: u32,
+    ent_off_base: u32,
+    ent_base: u32,
 }
 
 fn params(
@@ -143,14 +171,15 @@ fn params(
         src_rs: u32_of("stride", src_rs)?,
         bias_off: u32_of("offset", bias_off)?,
         row_start: u32_of("row offset", ix.row_start)?,
-        _p0: 0,
-        _p1: 0,
-        _p2: 0,
+        ab_base: u32_of("offset", ix.bases[0])?,
+        ent_off_base: u32_of("offset", ix.bases[1])?,
+        ent_base: u32_of("offset", ix.bases[2])?,
     })
 }
 
+/// 64 × 4 invocations per workgroup, each covering 4 columns of one row.
 fn grid(cols: usize, rows: usize) -> [u32; 3] {
-    [cols.div_ceil(64) as u32, rows.div_ceil(4) as u32, 1]
+    [cols.div_ceil(4).div_ceil(64) as u32, rows.div_ceil(4) as u32, 1]
 }
 
 /// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [rows, 2d]`.
@@ -214,7 +243,8 @@ pub fn gather_add_backward(
         SCATTER_SPLIT,
         &p,
         &[ix.offsets_binding(), de.clone(), de.clone(), dab.clone()],
-        grid(2 * h, ix.cameras),
+        // The quads of each half separately, so that none straddles them.
+        grid(4 * 2 * h.div_ceil(4), ix.cameras),
     )
 }
 
