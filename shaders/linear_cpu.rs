@@ -69,8 +69,9 @@ fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(
 }
 
 /// One entry point `{op}_rb{rb}`.
+#[allow(clippy::needless_range_loop)] // the unrolled code is indexed by (step, column)
 pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
-    assert!(rb % 8 == 0 && rb <= 128);
+    assert!(rb.is_multiple_of(8) && rb <= 128);
     // How B is laid out: B(r, j) = b[j·ldb + r] for the forward (W as stored), else b[r·ldb + j].
     let b_jr = match op {
         "fwd" => true,
