@@ -83,7 +83,7 @@ pub fn step(
     v: &Binding,
     opt: &AdamWBuffers,
 ) -> Result<()> {
-    if len % 4 != 0 {
+    if !len.is_multiple_of(4) {
         return Err(crate::Error::InvalidInput(format!(
             "AdamW runs on vec4s; {len} parameters is not a multiple of 4"
         )));

@@ -78,7 +78,7 @@ fn entry(op: CpuOp, rb: usize) -> &'static str {
 }
 
 fn aligned(v: usize) -> bool {
-    v % 4 == 0
+    v.is_multiple_of(4)
 }
 
 /// The CPU kernel that computes this product, if the views fit its vec4 layout.
