@@ -16,6 +16,11 @@ fn every_shader_validates_with_naga() {
             .validate(&module)
             .unwrap_or_else(|e| panic!("{}.wgsl: {e:?}", fam.name));
         assert!(!module.entry_points.is_empty(), "{} has no entry point", fam.name);
+        // Families whose features the adapter lacks are validated, not compiled (the engine
+        // never dispatches them there).
+        if !engine().features().contains(fam.requires) {
+            continue;
+        }
         for ep in &module.entry_points {
             // Every entry point must compile into a pipeline on the test adapter.
             let name: &'static str = Box::leak(ep.name.clone().into_boxed_str());

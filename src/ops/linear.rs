@@ -204,7 +204,12 @@ pub fn gemm(
     debug_assert_eq!(c.cs, 1);
     if cmds.engine().linear_path() != LinearPath::Portable {
         if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1)) {
-            return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate);
+            // dW packs dYᵀ into a scratch buffer first; where that would not fit in one
+            // binding, the portable kernel reads dY in place instead.
+            let packed = (k.div_ceil(BEST_RB).max(1) * m * BEST_RB * 4) as u64;
+            if op != CpuOp::Dw || packed <= cmds.engine().max_binding() {
+                return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate);
+            }
         }
     }
     let mut flags = if accumulate { ACCUMULATE } else { 0 };
