@@ -24,6 +24,8 @@ enum Command {
     Targets(cli::targets::Args),
     /// RelPose++ metrics of predicted vs ground-truth poses, per number of views.
     Metrics(cli::metrics::Args),
+    /// Train a baseline pose estimator with and without T-Graph on seeded rigs; print tables.
+    Experiment(cli::experiment::Args),
 }
 
 fn main() {
@@ -35,6 +37,7 @@ fn main() {
         Command::RigStats(a) => cli::rig_stats::run(a),
         Command::Targets(a) => cli::targets::run(a),
         Command::Metrics(a) => cli::metrics::run(a),
+        Command::Experiment(a) => cli::experiment::run(a),
     };
     if let Err(e) = result {
         // One clear line, the cause chain joined; no backtrace.

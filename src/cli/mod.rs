@@ -1,5 +1,6 @@
 //! One file per subcommand: its clap arguments and its `run`.
 pub mod adapters;
+pub mod experiment;
 pub mod gpu;
 pub mod metrics;
 pub mod predict;
