@@ -385,11 +385,12 @@ struct Frame {
     plot: Rect,
 }
 
-fn frame(c: &mut Canvas, r: Rect, title: &str, x_label: &str, y_label: &str, legend: &[String]) -> Frame {
+fn frame(c: &mut Canvas, r: Rect, labels: (&str, &str, &str), tick_w: usize, legend: &[String]) -> Frame {
+    let (title, x_label, y_label) = labels;
     let legend_rows = legend_layout(legend, r.w - 20).len() as i64;
     let top = 10 + LINE_H + 10;
     let bottom = 8 + LINE_H + 8 + LINE_H + 8 + legend_rows * (LINE_H + 6);
-    let left = 10 + LINE_H + 8 + text_width("0.00", SCALE) as i64 + 8;
+    let left = 10 + LINE_H + 10 + tick_w as i64 + 8;
     let plot =
         Rect { x: r.x + left, y: r.y + top, w: (r.w - left - 14).max(20), h: (r.h - top - bottom).max(20) };
     let tw = text_width(title, SCALE) as i64;
@@ -457,21 +458,63 @@ pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
     out
 }
 
-/// A tick label with as few decimals as the tick step needs.
-fn tick_label(v: f64, step: f64) -> String {
-    let decimals = if step >= 1.0 { 0 } else { (-step.log10().floor()) as usize + usize::from(step < 0.1) };
-    let decimals = decimals.min(4);
-    if v.abs() >= 1e4 || (v != 0.0 && v.abs() < 1e-3) {
-        format!("{v:.0e}")
-    } else {
-        format!("{v:.decimals$}")
+/// Ticks of a log axis spanning 10^lo..10^hi, as log10 values: decades, else 1-2-5 steps,
+/// else every integer multiple, else round linear values (a range inside one decade).
+fn log_ticks(lo: f64, hi: f64) -> Vec<f64> {
+    let within = |mults: &[f64]| -> Vec<f64> {
+        let mut out = Vec::new();
+        for e in (lo.floor() as i64)..=(hi.ceil() as i64) {
+            for m in mults {
+                let t = (m * 10f64.powi(e as i32)).log10();
+                if t >= lo - 1e-9 && t <= hi + 1e-9 {
+                    out.push(t);
+                }
+            }
+        }
+        out
+    };
+    for mults in [&[1.0][..], &[1.0, 2.0, 5.0], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]] {
+        let t = within(mults);
+        if t.len() >= 3 {
+            return t;
+        }
     }
+    nice_ticks(10f64.powf(lo), 10f64.powf(hi), 4).into_iter().filter(|v| *v > 0.0).map(f64::log10).collect()
+}
+
+/// A tick label with as few decimals as the tick step needs (0.25 keeps two).
+fn tick_label(v: f64, step: f64) -> String {
+    if v.abs() >= 1e4 || (v != 0.0 && v.abs() < 1e-3) {
+        return format!("{v:.0e}");
+    }
+    let decimals = (0..=4)
+        .find(|&d| {
+            let x = step * 10f64.powi(d);
+            (x - x.round()).abs() < 1e-6 * x.abs().max(1.0)
+        })
+        .unwrap_or(4) as usize;
+    format!("{v:.decimals$}")
+}
+
+/// Tick labels of the y axis (the left margin is sized to the widest).
+fn y_tick_labels(ticks: &[f64], log: bool) -> Vec<String> {
+    let step = if ticks.len() > 1 { ticks[1] - ticks[0] } else { 1.0 };
+    ticks
+        .iter()
+        .map(|&t| {
+            if log {
+                // As many decimals as the value itself needs (0.15, 0.2, 3).
+                let v = 10f64.powf(t);
+                tick_label(v, v)
+            } else {
+                tick_label(t, step)
+            }
+        })
+        .collect()
 }
 
 fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
     let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
-    let f = frame(c, r, &chart.title, &chart.x_label, &chart.y_label, &labels);
-    let p = f.plot;
     let tf = |y: f64| if chart.log_y { y.log10() } else { y };
     let ok = |y: f64| y.is_finite() && (!chart.log_y || y > 0.0);
     let pts = chart.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && ok(*y));
@@ -502,20 +545,16 @@ fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
         let pad = 0.05 * (y_hi - y_lo);
         (y_lo, y_hi) = (y_lo - pad, y_hi + pad);
     }
+    let y_ticks: Vec<f64> = if chart.log_y { log_ticks(y_lo, y_hi) } else { nice_ticks(y_lo, y_hi, 5) };
+    let y_labels = y_tick_labels(&y_ticks, chart.log_y);
+    let tick_w = y_labels.iter().map(|l| text_width(l, SCALE)).max().unwrap_or(0);
+    let f = frame(c, r, (&chart.title, &chart.x_label, &chart.y_label), tick_w, &labels);
+    let p = f.plot;
     let px = |x: f64| p.x + ((x - x_lo) / (x_hi - x_lo) * p.w as f64).round() as i64;
     let py = |y: f64| p.y + p.h - ((y - y_lo) / (y_hi - y_lo) * p.h as f64).round() as i64;
-    // Grid and ticks.
-    let y_ticks = if chart.log_y {
-        (y_lo.ceil() as i64..=y_hi.floor() as i64).map(|e| e as f64).collect()
-    } else {
-        nice_ticks(y_lo, y_hi, 5)
-    };
-    let y_step = if y_ticks.len() > 1 { y_ticks[1] - y_ticks[0] } else { 1.0 };
-    for &t in &y_ticks {
+    for (&t, label) in y_ticks.iter().zip(&y_labels) {
         let y = py(t);
         c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let label =
-            if chart.log_y { tick_label(10f64.powf(t), 10f64.powf(t)) } else { tick_label(t, y_step) };
         let w = text_width(&label, SCALE) as i64;
         c.text(p.x - 8 - w, y - LINE_H / 2, &label, SCALE, Color::AXIS);
     }
@@ -565,8 +604,6 @@ fn axes(c: &mut Canvas, p: Rect) {
 
 fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
     let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
-    let f = frame(c, r, &chart.title, &chart.x_label, &chart.y_label, &labels);
-    let p = f.plot;
     let vals = chart.series.iter().flat_map(|s| s.values.iter()).filter(|v| v.is_finite());
     let (mut lo, mut hi) = (0.0f64, f64::NEG_INFINITY);
     for v in vals {
@@ -579,13 +616,15 @@ fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
     if !hi.is_finite() || hi <= lo {
         hi = lo + 1.0;
     }
-    let py = |y: f64| p.y + p.h - ((y.clamp(lo, hi) - lo) / (hi - lo) * p.h as f64).round() as i64;
     let ticks = nice_ticks(lo, hi, 5);
-    let step = if ticks.len() > 1 { ticks[1] - ticks[0] } else { 1.0 };
-    for &t in &ticks {
+    let y_labels = y_tick_labels(&ticks, false);
+    let tick_w = y_labels.iter().map(|l| text_width(l, SCALE)).max().unwrap_or(0);
+    let f = frame(c, r, (&chart.title, &chart.x_label, &chart.y_label), tick_w, &labels);
+    let p = f.plot;
+    let py = |y: f64| p.y + p.h - ((y.clamp(lo, hi) - lo) / (hi - lo) * p.h as f64).round() as i64;
+    for (&t, label) in ticks.iter().zip(&y_labels) {
         let y = py(t);
         c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let label = tick_label(t, step);
         let w = text_width(&label, SCALE) as i64;
         c.text(p.x - 8 - w, y - LINE_H / 2, &label, SCALE, Color::AXIS);
     }
@@ -624,14 +663,32 @@ fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
 // ---- the font ------------------------------------------------------------------------
 
 const GLYPH_W: usize = 5;
-const GLYPH_H: usize = 7;
+/// Rows of a character cell: 7 for the glyph art plus 2 below the baseline, where the
+/// descenders of g, p, q, y go (their art is drawn 2 rows lower).
+const GLYPH_H: usize = 9;
+const ART_H: usize = 7;
 /// Horizontal distance between glyph origins (one column of spacing).
 const ADVANCE: usize = 6;
 
-/// The 5 × 7 glyph of a character, rows top to bottom, bit 4 = leftmost column. Printable
-/// ASCII plus ° ± λ Δ · —; anything else draws as '?'.
+/// The glyph of a character in its 5 × 9 cell, rows top to bottom, bit 4 = leftmost
+/// column. Printable ASCII plus ° ± λ Δ · —; anything else draws as '?'.
 fn glyph(ch: char) -> [u8; GLYPH_H] {
-    let art = match ch {
+    let (art, shift) = match ch {
+        'g' => (".####/#...#/#...#/#...#/.####/....#/.###.", 2),
+        'p' => ("####./#...#/#...#/#...#/####./#..../#....", 2),
+        'q' => (".####/#...#/#...#/#...#/.####/....#/....#", 2),
+        'y' => ("#...#/#...#/#...#/#...#/.####/....#/.###.", 2),
+        _ => (art_of(ch), 0),
+    };
+    let mut out = [0u8; GLYPH_H];
+    for (row, bits) in art.split('/').take(ART_H).enumerate() {
+        out[row + shift] = bits.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
+    }
+    out
+}
+
+fn art_of(ch: char) -> &'static str {
+    match ch {
         ' '..='~' => FONT[ch as usize - 32],
         '°' => ".##../#..#./#..#./.##../...../...../.....",
         '±' => "..#../..#../#####/..#../..#../...../#####",
@@ -640,12 +697,7 @@ fn glyph(ch: char) -> [u8; GLYPH_H] {
         '·' => "...../...../...../..#../...../...../.....",
         '—' | '–' => "...../...../...../#####/...../...../.....",
         _ => FONT['?' as usize - 32],
-    };
-    let mut out = [0u8; GLYPH_H];
-    for (row, bits) in art.split('/').take(GLYPH_H).enumerate() {
-        out[row] = bits.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
     }
-    out
 }
 
 /// ASCII 32..=126 as 7 rows of 5 pixels ('#' on, '.' off), rows separated by '/'.
@@ -730,7 +782,7 @@ const FONT: [&str; 95] = [
     "...../...../##.#./#.#.#/#.#.#/#...#/#...#", // m
     "...../...../#.##./##..#/#...#/#...#/#...#", // n
     "...../...../.###./#...#/#...#/#...#/.###.", // o
-    "...../...../####./#...#/####./#..../#....", // p
+    "...../...../#.##./##..#/####./#..../#....", // p
     "...../...../.##.#/#..##/.####/....#/....#", // q
     "...../...../#.##./##..#/#..../#..../#....", // r
     "...../...../.###./#..../.###./....#/####.", // s
@@ -755,11 +807,12 @@ mod tests {
     fn font_rows_are_well_formed() {
         for (k, art) in FONT.iter().enumerate() {
             let rows: Vec<&str> = art.split('/').collect();
-            assert_eq!(rows.len(), GLYPH_H, "glyph {:?}", (k as u8 + 32) as char);
+            assert_eq!(rows.len(), ART_H, "glyph {:?}", (k as u8 + 32) as char);
             assert!(rows.iter().all(|r| r.len() == GLYPH_W), "glyph {:?}", (k as u8 + 32) as char);
         }
         assert_eq!(glyph(' '), [0; GLYPH_H]);
-        assert_eq!(glyph('|'), [0b00100; GLYPH_H]);
+        assert_eq!(glyph('|')[..ART_H], [0b00100; ART_H]);
+        assert_eq!(glyph('p')[GLYPH_H - 1], 0b10000);
     }
 
     #[test]

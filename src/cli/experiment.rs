@@ -18,7 +18,7 @@ pub struct Args {
     /// Comma-separated variants to train.
     #[arg(long, value_delimiter = ',', default_value = "none,pair-t,relative-t")]
     pub variants: Vec<String>,
-    /// Training steps per variant and seed [quick: 600, full: 3000].
+    /// Training steps per variant and seed [quick: 800, full: 3000].
     #[arg(long)]
     pub steps: Option<usize>,
     /// Seeds per variant [quick: 1, full: 3].

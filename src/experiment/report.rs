@@ -257,20 +257,39 @@ pub fn accuracy_figure(runs: &[RigRun]) -> Figure {
     Figure::new(charts).columns(3)
 }
 
+/// Logged points averaged per window in the loss plots: n changes from batch to batch and
+/// the loss with it (the T-Graph loss scales with k = n / P), so raw points jump.
+pub const LOSS_SMOOTHING: usize = 5;
+
+/// Centred moving average over `w` points (shorter at the ends).
+fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    let h = w / 2;
+    (0..points.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(h), (i + h + 1).min(points.len()));
+            let mean = points[a..b].iter().map(|p| p.1).sum::<f64>() / (b - a) as f64;
+            (points[i].0, mean)
+        })
+        .collect()
+}
+
 /// Training loss curves: per rig, `L_ori` of every variant and `L_T-Graph` of the T-Graph
-/// variants (seed 0), log scale.
+/// variants (seed 0), log scale, moving average of [`LOSS_SMOOTHING`] logged points.
 pub fn loss_figure(runs: &[RigRun]) -> Figure {
     let mut charts = Vec::new();
     for run in runs {
-        let mut ori = LineChart::new(format!("{}: L_ori (seed 0)", run.rig_label()), "step", "loss").log_y();
-        let mut tg =
-            LineChart::new(format!("{}: L_T-Graph (seed 0)", run.rig_label()), "step", "loss").log_y();
+        let every = run.config.train.log_every * LOSS_SMOOTHING;
+        let title = |what: &str| format!("{}: {what} (seed 0, mean of {every} steps)", run.rig_label());
+        let mut ori = LineChart::new(title("L_ori"), "step", "loss").log_y();
+        let mut tg = LineChart::new(title("L_T-Graph"), "step", "loss").log_y();
         for (v, seeds) in &run.runs {
             let Some(s) = seeds.first() else { continue };
-            let pts = s.losses.iter().map(|p| (p.step as f64, p.l_ori as f64)).collect();
+            let pts: Vec<(f64, f64)> = s.losses.iter().map(|p| (p.step as f64, p.l_ori as f64)).collect();
+            let pts = smooth(&pts, LOSS_SMOOTHING);
             ori = ori.series(Series::new(v.as_str(), pts).without_markers().color(color(*v)));
             let tpts: Vec<(f64, f64)> =
                 s.losses.iter().filter_map(|p| p.l_tgraph.map(|l| (p.step as f64, l as f64))).collect();
+            let tpts = smooth(&tpts, LOSS_SMOOTHING);
             if !tpts.is_empty() {
                 tg = tg.series(Series::new(v.as_str(), tpts).without_markers().color(color(*v)));
             }

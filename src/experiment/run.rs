@@ -106,7 +106,7 @@ impl TrainConfig {
     /// The quick default (one seed, both rigs within minutes on lavapipe; see the README).
     pub fn quick() -> Self {
         TrainConfig {
-            steps: 600,
+            steps: 800,
             batch_size: 16,
             n_min: 2,
             n_max: MAX_VIEWS,
