@@ -278,8 +278,7 @@ fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
 pub fn loss_figure(runs: &[RigRun]) -> Figure {
     let mut charts = Vec::new();
     for run in runs {
-        let every = run.config.train.log_every * LOSS_SMOOTHING;
-        let title = |what: &str| format!("{}: {what} (seed 0, mean of {every} steps)", run.rig_label());
+        let title = |what: &str| format!("{}: {what}", run.rig_label());
         let mut ori = LineChart::new(title("L_ori"), "step", "loss").log_y();
         let mut tg = LineChart::new(title("L_T-Graph"), "step", "loss").log_y();
         for (v, seeds) in &run.runs {
@@ -297,7 +296,11 @@ pub fn loss_figure(runs: &[RigRun]) -> Figure {
         charts.push(Chart::Line(ori));
         charts.push(Chart::Line(tg));
     }
-    Figure::new(charts).columns(2)
+    let every = runs.first().map(|r| r.config.train.log_every * LOSS_SMOOTHING).unwrap_or(0);
+    Figure::new(charts)
+        .columns(2)
+        .panel_size(600, 360)
+        .title(format!("training losses, seed 0 (moving mean over {every} steps)"))
 }
 
 /// One colour per variant in every plot.
