@@ -263,6 +263,9 @@ impl EvalSet {
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct LossPoint {
     pub step: usize,
+    /// Views per sequence of that batch (the losses depend on n: `L_T-Graph` carries
+    /// k = n / P, and more views make `L_ori` no easier).
+    pub n: usize,
     /// `L_ori` (rotation + translation).
     pub l_ori: f32,
     /// `L_T-Graph` (unweighted), for the T-Graph variants.
@@ -406,7 +409,7 @@ impl Trainer {
                         phase: "forward".into(),
                     });
                 }
-                losses.push(LossPoint { step, l_ori, l_tgraph });
+                losses.push(LossPoint { step, n, l_ori, l_tgraph });
             }
             progress(Progress::Step { step: step + 1, steps });
         }
