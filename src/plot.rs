@@ -555,8 +555,8 @@ fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
     for (&t, label) in y_ticks.iter().zip(&y_labels) {
         let y = py(t);
         c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let w = text_width(&label, SCALE) as i64;
-        c.text(p.x - 8 - w, y - LINE_H / 2, &label, SCALE, Color::AXIS);
+        let w = text_width(label, SCALE) as i64;
+        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
     }
     let x_ticks = chart.x_ticks.clone().unwrap_or_else(|| nice_ticks(x_lo, x_hi, 6));
     let x_step = if x_ticks.len() > 1 { x_ticks[1] - x_ticks[0] } else { 1.0 };
@@ -625,8 +625,8 @@ fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
     for (&t, label) in ticks.iter().zip(&y_labels) {
         let y = py(t);
         c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let w = text_width(&label, SCALE) as i64;
-        c.text(p.x - 8 - w, y - LINE_H / 2, &label, SCALE, Color::AXIS);
+        let w = text_width(label, SCALE) as i64;
+        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
     }
     let groups = chart.groups.len().max(1) as i64;
     let gw = p.w / groups;

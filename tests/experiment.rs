@@ -208,10 +208,8 @@ fn scenes_are_valid_and_rigs_differ_as_intended() {
 fn observations_do_not_depend_on_the_world_frame() {
     // The same scene with and without the random similarity: identical observations, and
     // identical baseline targets (relative poses, normalised translations).
-    let mut with = SceneConfig::default();
-    with.random_world = true;
-    let mut without = with.clone();
-    without.random_world = false;
+    let with = SceneConfig { random_world: true, ..Default::default() };
+    let without = SceneConfig { random_world: false, ..Default::default() };
     let ocfg = ObserveConfig::default();
     for rig in [RigChoice::Orbit, RigChoice::Facade] {
         let a = SceneSource::new(&rig, &with).unwrap().scene(5, Split::Train, &mut rng(7)).unwrap();
@@ -234,8 +232,7 @@ fn observations_do_not_depend_on_the_world_frame() {
 
 #[test]
 fn observations_mark_invisible_landmarks_with_zeros() {
-    let mut cfg = SceneConfig::default();
-    cfg.random_world = false;
+    let cfg = SceneConfig { random_world: false, ..Default::default() };
     let src = SceneSource::new(&RigChoice::Orbit, &cfg).unwrap();
     let mut scene = src.scene(2, Split::Train, &mut rng(2)).unwrap();
     // Camera 1 turned around: every landmark is behind it.

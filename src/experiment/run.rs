@@ -246,7 +246,7 @@ pub struct EvalSet {
 }
 
 /// Seed of the held-out set: the same for every variant and model seed.
-pub const EVAL_SEED: u64 = 0xe7a1_5e7;
+pub const EVAL_SEED: u64 = 0x0e7a_15e7;
 
 impl EvalSet {
     /// Draws the held-out set (seeded by [`EVAL_SEED`], split [`Split::Test`]).
