@@ -44,7 +44,11 @@ fn tiny() -> ExperimentConfig {
 }
 
 fn tiny_run() -> RigRun {
-    let cfg = tiny();
+    run_with(&tiny())
+}
+
+fn run_with(cfg: &ExperimentConfig) -> RigRun {
+    let cfg = cfg.clone();
     let source = SceneSource::new(&RigChoice::Facade, &cfg.scene).unwrap();
     run_rig(engine(), &source, &cfg, &Variant::ALL, 1, &mut |_, _| {}, &mut |_| {}).unwrap()
 }
@@ -124,8 +128,11 @@ fn trained_baseline_beats_the_untrained_model() {
 
 #[test]
 fn same_seed_gives_a_bitwise_identical_table() {
-    let a = shared_run();
-    let b = tiny_run();
+    // Shorter than the shared run: two independent runs of the whole pipeline.
+    let mut cfg = tiny();
+    cfg.train.steps = 40;
+    let (a, b) = (run_with(&cfg), run_with(&cfg));
+    let a = &a;
     assert_eq!(report::table(a), report::table(&b));
     for (v, seeds) in &a.runs {
         for (x, y) in seeds.iter().zip(&b.runs[v]) {
