@@ -16,9 +16,13 @@ use std::path::Path;
 pub struct Color(pub [u8; 3]);
 
 impl Color {
+    /// Background.
     pub const WHITE: Color = Color([255, 255, 255]);
+    /// Text.
     pub const BLACK: Color = Color([0, 0, 0]);
+    /// Grid lines.
     pub const GRID: Color = Color([228, 228, 228]);
+    /// Axes and tick labels.
     pub const AXIS: Color = Color([90, 90, 90]);
 }
 
@@ -37,7 +41,9 @@ pub const PALETTE: [Color; 8] = [
 /// One line of a [`LineChart`]: points in x order, optional symmetric error bars.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Series {
+    /// Legend entry.
     pub label: String,
+    /// `(x, y)` points; non-finite ones break the line.
     pub points: Vec<(f64, f64)>,
     /// Half-length of each point's error bar (same length as `points`).
     pub error: Option<Vec<f64>>,
@@ -72,9 +78,13 @@ impl Series {
 /// A line chart with axis labels and a legend.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LineChart {
+    /// Panel title.
     pub title: String,
+    /// x-axis label.
     pub x_label: String,
+    /// y-axis label (drawn vertically).
     pub y_label: String,
+    /// The lines, coloured from [`PALETTE`] in order unless a series fixes its colour.
     pub series: Vec<Series>,
     /// Fixed y range; `None` fits the data.
     pub y_range: Option<(f64, f64)>,
@@ -122,18 +132,26 @@ impl LineChart {
 /// One colour of a [`BarChart`]: a value per group.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BarSeries {
+    /// Legend entry.
     pub label: String,
+    /// One value per group (non-finite values draw no bar).
     pub values: Vec<f64>,
+    /// Half-length of each bar's error bar.
     pub error: Option<Vec<f64>>,
 }
 
 /// A grouped bar chart: for each group, one bar per series side by side.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BarChart {
+    /// Panel title.
     pub title: String,
+    /// x-axis label.
     pub x_label: String,
+    /// y-axis label (drawn vertically).
     pub y_label: String,
+    /// Group names under the x axis.
     pub groups: Vec<String>,
+    /// The bars of each group, coloured from [`PALETTE`] in order.
     pub series: Vec<BarSeries>,
     /// Fixed y range; `None` is `[min(0, data), max(data)]`.
     pub y_range: Option<(f64, f64)>,
@@ -171,14 +189,18 @@ impl BarChart {
 /// A panel of a [`Figure`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum Chart {
+    /// A line chart.
     Line(LineChart),
+    /// A grouped bar chart.
     Bar(BarChart),
 }
 
 /// Panels on a grid, with an optional title on top.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Figure {
+    /// Centred on top of the figure.
     pub title: Option<String>,
+    /// The panels, row by row.
     pub charts: Vec<Chart>,
     /// Panels per row.
     pub columns: usize,
@@ -239,7 +261,9 @@ impl Figure {
 /// An RGB pixel buffer.
 #[derive(Clone, Debug)]
 pub struct Canvas {
+    /// Width in pixels.
     pub width: usize,
+    /// Height in pixels.
     pub height: usize,
     /// Row-major RGB bytes.
     pub pixels: Vec<u8>,

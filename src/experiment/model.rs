@@ -157,7 +157,9 @@ pub struct Forward {
 /// The two parts of `L_ori` (each a `1 × 1` value on the tape).
 #[derive(Clone, Copy, Debug)]
 pub struct OriLoss {
+    /// `L_rot`: mean L1 over the 9 rotation numbers.
     pub rotation: Var,
+    /// `L_trans`: mean L1 over the 3 normalised translation numbers.
     pub translation: Var,
 }
 

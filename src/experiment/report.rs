@@ -13,8 +13,11 @@ use std::path::Path;
 /// The three accuracies, in table order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Metric {
+    /// Rotation accuracy @15°.
     Rotation,
+    /// Camera-centre accuracy @0.2.
     CameraCenter,
+    /// Translation accuracy @0.2.
     Translation,
 }
 
@@ -52,7 +55,9 @@ impl Metric {
 /// Mean and sample standard deviation.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Stat {
+    /// Mean over seeds.
     pub mean: f64,
+    /// Sample standard deviation over seeds (0 for one seed).
     pub std: f64,
 }
 

@@ -85,10 +85,13 @@ pub struct TrainConfig {
     pub steps: usize,
     /// Sequences per batch B (all of one n, drawn per batch from `n_min..=n_max`).
     pub batch_size: usize,
+    /// Fewest views per sequence (n is drawn per batch from `n_min..=n_max`).
     pub n_min: usize,
+    /// Most views per sequence.
     pub n_max: usize,
     /// AdamW learning rate (all three parameter sets).
     pub lr: f64,
+    /// AdamW weight decay.
     pub weight_decay: f64,
     /// The learning rate is multiplied by 0.1 after this share of the steps.
     pub lr_drop_at: f64,
@@ -161,12 +164,17 @@ impl TrainConfig {
 /// Everything that defines one rig's experiment.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct ExperimentConfig {
+    /// Rigs and landmarks.
     pub scene: SceneConfig,
+    /// Observation noise.
     pub observe: ObserveConfig,
+    /// Optimisation and evaluation.
     pub train: TrainConfig,
     /// Encoder / pose-head widths (`input_dim` follows `scene.landmarks`).
     pub encoder_hidden: usize,
+    /// Feature width D (the T-Graph head's per-camera input).
     pub feature_dim: usize,
+    /// Pose-head hidden width.
     pub pose_hidden: usize,
 }
 
@@ -207,6 +215,7 @@ impl ExperimentConfig {
 /// A batch of scenes ready for the GPU.
 #[derive(Clone, Debug)]
 pub struct Batch {
+    /// `B` sequences of `n` cameras.
     pub layout: BatchLayout,
     /// `[N, D_in]`.
     pub observations: Vec<f32>,
@@ -242,6 +251,7 @@ impl Batch {
 /// The fixed held-out set: `count` test scenes for each n in `n_min..=n_max`.
 #[derive(Clone, Debug)]
 pub struct EvalSet {
+    /// One batch per n, in increasing n.
     pub batches: Vec<Batch>,
 }
 
@@ -262,6 +272,7 @@ impl EvalSet {
 /// One logged point of a loss curve (losses of the batch before that step's update).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct LossPoint {
+    /// Step index (0-based).
     pub step: usize,
     /// Views per sequence of that batch (the losses depend on n: `L_T-Graph` carries
     /// k = n / P, and more views make `L_ori` no easier).
@@ -275,9 +286,11 @@ pub struct LossPoint {
 /// The outcome of training one variant with one seed.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct SeedRun {
+    /// The model seed (initial weights and training batches).
     pub seed: u64,
     /// Held-out accuracies per n.
     pub metrics: BTreeMap<usize, NMetrics>,
+    /// Losses logged every `log_every` steps.
     pub losses: Vec<LossPoint>,
     /// Wall-clock seconds of training (evaluation excluded).
     pub train_seconds: f64,
@@ -286,8 +299,13 @@ pub struct SeedRun {
 /// What the caller hears during training.
 #[derive(Clone, Copy, Debug)]
 pub enum Progress {
-    /// Step `step` (1-based) of `steps` is recorded.
-    Step { step: usize, steps: usize },
+    /// A training step was recorded.
+    Step {
+        /// 1-based index of the step.
+        step: usize,
+        /// Steps of this run.
+        steps: usize,
+    },
 }
 
 /// Seed of step `step`'s batch for model seed `seed` (SplitMix64 of both, so neighbouring
@@ -302,8 +320,11 @@ fn batch_seed(seed: u64, step: u64) -> u64 {
 /// The model being trained: the baseline and, for the T-Graph variants, the head.
 pub struct Trainer {
     engine: Engine,
+    /// Which variant this trainer trains.
     pub variant: Variant,
+    /// Encoder and pose head.
     pub baseline: Baseline,
+    /// The T-Graph head (T-Graph variants only).
     pub head: Option<TGraphHead>,
     cfg: TrainConfig,
 }
@@ -437,6 +458,7 @@ impl Trainer {
 pub struct RigRun {
     /// The rig's name (`orbit`, `facade` or the file).
     pub rig: String,
+    /// The configuration every variant used.
     pub config: ExperimentConfig,
     /// Seeds used (0..K).
     pub seeds: Vec<u64>,

@@ -105,6 +105,7 @@ pub struct SceneConfig {
     pub orbit_elevation_deg: (f64, f64),
     /// Orbit: aim jitter (yaw / pitch away from the object centre) and roll, degrees.
     pub orbit_jitter_deg: f64,
+    /// Orbit: roll about the optical axis, uniform in ± this many degrees.
     pub orbit_roll_deg: f64,
     /// Facade: camera distance from the facade, in facade half-widths.
     pub facade_distance: (f64, f64),
@@ -115,6 +116,7 @@ pub struct SceneConfig {
     pub facade_parallel_share: f64,
     /// Facade: aim jitter and roll, degrees.
     pub facade_jitter_deg: f64,
+    /// Facade: roll, uniform in ± this many degrees.
     pub facade_roll_deg: f64,
     /// Apply a random similarity (rotation, translation, scale) to every scene's world.
     pub random_world: bool,
