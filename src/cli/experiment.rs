@@ -112,6 +112,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(r) => vec![r.parse()?],
         None => vec![RigChoice::Orbit, RigChoice::Facade],
     };
+    // Rig files are read before the adapter starts, so a bad path fails at once.
+    let sources = rigs
+        .iter()
+        .map(|rig| SceneSource::new(rig, &cfg.scene).with_context(|| format!("setting up rig {rig}")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let engine = args.gpu.engine()?;
     let m = cfg.model();
     eprintln!(
@@ -139,8 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     let t_all = Instant::now();
     let mut runs: Vec<RigRun> = Vec::new();
-    for rig in &rigs {
-        let source = SceneSource::new(rig, &cfg.scene).with_context(|| format!("setting up rig {rig}"))?;
+    for (rig, source) in rigs.iter().zip(&sources) {
         let bar = std::cell::RefCell::new(None::<indicatif::ProgressBar>);
         let started = std::cell::Cell::new(Instant::now());
         let mut on_start = |v: Variant, seed: u64| {
@@ -157,7 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 b.set_position(step as u64);
             }
         };
-        let result = run_rig(&engine, &source, &cfg, &variants, seeds, &mut on_start, &mut on_step);
+        let result = run_rig(&engine, source, &cfg, &variants, seeds, &mut on_start, &mut on_step);
         if let Some(b) = bar.borrow_mut().take() {
             b.finish_and_clear();
         }
