@@ -417,13 +417,23 @@ fn frame(c: &mut Canvas, r: Rect, labels: (&str, &str, &str), tick_w: usize, leg
     let left = 10 + LINE_H + 10 + tick_w as i64 + 8;
     let plot =
         Rect { x: r.x + left, y: r.y + top, w: (r.w - left - 14).max(20), h: (r.h - top - bottom).max(20) };
-    let tw = text_width(title, SCALE) as i64;
-    c.text(r.x + (r.w - tw).max(0) / 2, r.y + 10, title, SCALE, Color::BLACK);
+    let title = fit(title, (r.w - 8).max(0) as usize);
+    let tw = text_width(&title, SCALE) as i64;
+    c.text(r.x + (r.w - tw).max(0) / 2, r.y + 10, &title, SCALE, Color::BLACK);
     let xw = text_width(x_label, SCALE) as i64;
     c.text(plot.x + (plot.w - xw) / 2, plot.y + plot.h + 8 + LINE_H + 8, x_label, SCALE, Color::BLACK);
     let yw = text_width(y_label, SCALE) as i64;
     c.text_up(r.x + 10, plot.y + (plot.h + yw) / 2, y_label, SCALE, Color::BLACK);
     Frame { plot }
+}
+
+/// `s`, cut to fit `width` px (ending in ".." when cut).
+fn fit(s: &str, width: usize) -> String {
+    if text_width(s, SCALE) <= width {
+        return s.to_string();
+    }
+    let keep = (width / (ADVANCE * SCALE)).saturating_sub(2);
+    s.chars().take(keep).chain("..".chars()).collect()
 }
 
 /// Legend entries per row, wrapping at `width` px.
@@ -858,6 +868,8 @@ mod tests {
         assert_eq!((c.width, c.height), (960, 360 + 34));
         let png = c.to_png().unwrap();
         assert_eq!(&png[1..4], b"PNG");
+        assert_eq!(fit("abcdefghij", text_width("abcdef", SCALE)), "abcd..");
+        assert_eq!(fit("abc", 1000), "abc");
         // Something was drawn in the first series' colour.
         assert!(c.pixels.chunks(3).any(|p| p == PALETTE[0].0));
     }

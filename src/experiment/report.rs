@@ -315,12 +315,15 @@ fn color(v: Variant) -> Color {
 }
 
 impl RigRun {
-    /// The rig's name for plots (file names shortened to their last component).
+    /// The rig's name for plots: a file's stem, at most 14 characters, so panel titles fit.
     pub fn rig_label(&self) -> String {
-        Path::new(&self.rig)
-            .file_name()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_else(|| self.rig.clone())
+        let stem = Path::new(&self.rig).file_stem().map(|s| s.to_string_lossy().to_string());
+        let name = stem.unwrap_or_else(|| self.rig.clone());
+        if name.chars().count() > 14 {
+            name.chars().take(12).chain("..".chars()).collect()
+        } else {
+            name
+        }
     }
 }
 
