@@ -432,7 +432,8 @@ fn fit(s: &str, width: usize) -> String {
     if text_width(s, SCALE) <= width {
         return s.to_string();
     }
-    let keep = (width / (ADVANCE * SCALE)).saturating_sub(2);
+    // n glyphs take (n·ADVANCE − 1)·SCALE px; keep as many as fit next to "..".
+    let keep = ((width + (ADVANCE - GLYPH_W) * SCALE) / (ADVANCE * SCALE)).saturating_sub(2);
     s.chars().take(keep).chain("..".chars()).collect()
 }
 
