@@ -13,7 +13,7 @@
 //!   meeting point is unstable and the paper prefers relative-t.
 //! - a rig file: the file's camera layouts (sequences drawn from disjoint train / test frame
 //!   sets), with a landmark cloud placed where the rig's optical axes meet (see
-//!   [`SceneSource::from_rig`]).
+//!   `rig_source` in this file).
 use crate::error::{Error, Result};
 use crate::geometry::pose::Pose;
 use crate::geometry::rigs::{load_rig, Rig};
