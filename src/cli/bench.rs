@@ -17,6 +17,12 @@ pub struct Args {
     /// A short run: pair-t kernels and the (22, 8) steps only, fewer repetitions.
     #[arg(long)]
     pub quick: bool,
+    /// Write a PNG chart of every kernel's share of the adapter's peak.
+    #[arg(long)]
+    pub chart: Option<PathBuf>,
+    /// Redraw the chart (and print the tables) from an earlier --json file instead of running.
+    #[arg(long)]
+    pub from_json: Option<PathBuf>,
 }
 
 fn print(a: &AdapterResult) {
@@ -56,6 +62,13 @@ fn print(a: &AdapterResult) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(path) = &args.from_json {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let report: BenchReport =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        report.adapters.iter().for_each(print);
+        return write_chart(&args, &report);
+    }
     let adapters = list_adapters();
     anyhow::ensure!(!adapters.is_empty(), "no GPU adapter found. {}", tgraph::gpu::LAVAPIPE_HINT);
     let chosen: Vec<usize> = if args.adapter == "all" {
@@ -91,6 +104,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let text = serde_json::to_string_pretty(&report)?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
+    }
+    write_chart(&args, &report)
+}
+
+fn write_chart(args: &Args, report: &BenchReport) -> anyhow::Result<()> {
+    if let Some(path) = &args.chart {
+        tgraph::bench::chart(report).save_png(path).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
