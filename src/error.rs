@@ -34,9 +34,10 @@ pub enum Error {
     Anomaly { op: String, tensor: String, phase: String },
 
     // ---- files --------------------------------------------------------------------------
-    // The cause is in the message (not also a `source()`), so `{:#}` does not repeat it.
-    #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    // The cause is in the message and deliberately not a `source()` (thiserror would make a
+    // field named `source` one), so `{:#}` does not print it twice.
+    #[error("{}: {cause}", path.display())]
+    Io { path: PathBuf, cause: std::io::Error },
     #[error("{}: {msg}", path.display())]
     Safetensors { path: PathBuf, msg: String },
     #[error("checkpoint: {0}")]
@@ -56,8 +57,8 @@ pub enum Error {
 }
 
 impl Error {
-    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+    pub fn io(path: impl Into<PathBuf>, cause: std::io::Error) -> Self {
+        Error::Io { path: path.into(), cause }
     }
     pub fn shape(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> Self {
         Error::Shape { what: what.into(), expected: expected.to_string(), got: got.to_string() }
