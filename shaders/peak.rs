@@ -3,7 +3,8 @@
 //! `fma_peak` runs 3 independent register-only vec4 multiply-add chains with the loop body
 //! unrolled 64 times — on llvmpipe more chains spill registers and less unrolling lets loop
 //! overhead in (3 × 8 reaches ~80 % of this, 1 × 8 ~45 %). FLOPs per invocation and
-//! iteration: 64 · 3 · 4 · 2. `copy_peak` streams vec4s from one buffer to another.
+//! iteration: 64 · 3 · 4 · 2. `copy_peak` streams vec4s from one buffer to another, four
+//! per invocation.
 //! (llvmpipe emits `fma()` as a multiply and an add, so "peak" counts those pairs.)
 
 pub const CHAINS: usize = 3;
@@ -40,10 +41,15 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     dst[i % p.len] = a0 + a1 + a2;
 }}
 
+// Four vec4s per invocation: on CPU implementations the cost is per access instruction and
+// per invocation, and the engine's own memory-bound kernels move several vec4s each.
 @compute @workgroup_size(256)
 fn copy_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {{
-    let i = gid.y * nwg.x * 256u + gid.x;
-    if (i < p.len) {{ dst[i] = src[i]; }}
+    let i = 4u * (gid.y * nwg.x * 256u + gid.x);
+    if (i + 3u < p.len) {{
+        let a = src[i]; let b = src[i + 1u]; let c = src[i + 2u]; let d = src[i + 3u];
+        dst[i] = a; dst[i + 1u] = b; dst[i + 2u] = c; dst[i + 3u] = d;
+    }}
 }}
 "
     )

@@ -198,7 +198,7 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let dst = engine.storage(bytes as u64)?;
     let p = PeakParams { len: n4 as u32, iters: 0, x: 0.0, y: 0.0 };
     let (ms, _) = time_kernel(engine, reps, &|c| {
-        c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4, 256))
+        c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4 / 4, 256))
     })?;
     Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
 }
