@@ -165,10 +165,12 @@ def main(argv: List[str] = None) -> int:
             results.append(r)
             print(f"{repr_:10} {b:3} {n:2} {'factorised' if factorized else 'naive':10} {r['rows']:5} "
                   f"{r['gflop_per_step']:7.2f} {r['ms']:9.2f} {r['gflops']:8.1f}")
-        # Same seed, same batch: both paths must train identically (up to float32 rounding).
-        gap = max(abs(x - y) / abs(y) for x, y in zip(*pair))
-        if gap > 1e-4:
-            print(f"error: naive and factorised losses differ by {gap:.2e} relative", file=sys.stderr)
+        # Same seed, same batch: before any update both paths compute the same loss (up to
+        # float32 rounding). Later losses are not compared: AdamW's first steps move each
+        # weight by about lr·sign(g), so rounding-level gradient differences grow.
+        gap = abs(pair[0][0] - pair[1][0]) / abs(pair[1][0])
+        if gap > 1e-5:
+            print(f"error: naive and factorised first losses differ by {gap:.2e} relative", file=sys.stderr)
             return 1
     # The peak is measured before and after the steps and the better one kept, so that a
     # moment of contention on a shared machine does not deflate it.

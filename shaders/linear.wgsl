@@ -73,6 +73,37 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
 }
 
+// C for at most 4 columns (the 3-wide decode layer): one invocation per row, every lane busy.
+@compute @workgroup_size(64)
+fn gemm_skinny(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let m = (wg.y * nwg.x + wg.x) * 64u + lid;
+    if (m >= p.m) {
+        return;
+    }
+    var acc = vec4<f32>(0.0);
+    var bc: vec4<u32>;
+    for (var j = 0u; j < 4u; j++) {
+        bc[j] = p.b_off + min(j, p.n - 1u) * p.b_cs;
+    }
+    let ar = p.a_off + m * p.a_rs;
+    for (var kk = 0u; kk < p.k; kk++) {
+        let bk = kk * p.b_rs;
+        acc += a[ar + kk * p.a_cs] * vec4<f32>(b[bc.x + bk], b[bc.y + bk], b[bc.z + bk], b[bc.w + bk]);
+    }
+    for (var j = 0u; j < p.n; j++) {
+        var v = acc[j];
+        if ((p.flags & 2u) != 0u) {
+            v += bias[p.bias_off + j];
+        }
+        let idx = p.c_off + m * p.c_rs + j;
+        if ((p.flags & 1u) != 0u) {
+            v += c[idx];
+        }
+        c[idx] = v;
+    }
+}
+
 // db[n] (+)= Σ_m dY[m, n] with dY read through the A view (a_off, a_rs) and db written at
 // c_off: one invocation per column, rows summed in order, so the result is deterministic.
 @compute @workgroup_size(64)

@@ -11,6 +11,7 @@ use std::sync::Arc;
 const GEMM: Kernel = Kernel::new("linear", "gemm");
 const COL_SUM: Kernel = Kernel::new("linear", "col_sum");
 const PACK_BLOCKS: Kernel = Kernel::new("linear", "pack_blocks");
+const SKINNY: Kernel = Kernel::new("linear", "gemm_skinny");
 /// Each workgroup covers a 32 × 32 tile of C (8 × 8 invocations, 4 × 4 outputs each).
 const TILE: usize = 32;
 
@@ -216,6 +217,13 @@ pub fn gemm(
     if bias.is_some() {
         flags |= BIAS;
     }
+    // At most 4 output columns (the decode layer): one invocation per row keeps every SIMD
+    // lane busy, where 4×4 tiles would leave all but one column tile idle.
+    let (kernel, groups) = if n <= 4 {
+        (SKINNY, crate::gpu::grid_1d(m, 64))
+    } else {
+        (GEMM, [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1])
+    };
     let params = GemmParams {
         m: u32_of("gemm rows", m)?,
         n: u32_of("gemm columns", n)?,
@@ -236,12 +244,7 @@ pub fn gemm(
     };
     // Unused bias slot: bind A again (read-only aliasing is allowed).
     let bias_buf = bias.map(|b| b.0).unwrap_or(&a.buf);
-    cmds.dispatch(
-        GEMM,
-        &params,
-        &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf)],
-        [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1],
-    )
+    cmds.dispatch(kernel, &params, &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf)], groups)
 }
 
 /// `Y = X Wᵀ + b` for `x: [rows, w.inp]`, `y: [rows, w.out]`; W and b live in `params`.
