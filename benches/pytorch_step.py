@@ -125,11 +125,12 @@ def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: 
         t0 = time.perf_counter()
         losses.append(step())
         times.append(time.perf_counter() - t0)
-    ms = statistics.median(times) * 1e3
+    # The fastest step, like `tgraph bench`: other load on a shared machine only adds time.
+    ms = min(times) * 1e3
     flop = step_flop(repr_, b, n, factorized)
     return {"repr": repr_, "B": b, "n": n, "factorized": factorized, "ms": ms,
             "gflops": flop / (ms * 1e-3) / 1e9, "rows": rows, "gflop_per_step": flop / 1e9,
-            "ms_min": min(times) * 1e3, "losses": losses}
+            "ms_median": statistics.median(times) * 1e3, "losses": losses}
 
 
 def main(argv: List[str] = None) -> int:
@@ -152,7 +153,7 @@ def main(argv: List[str] = None) -> int:
     peak_reps = 3 if args.quick else 5
     peak_before = sgemm_peak(2048, peak_reps)
     print(f"torch {torch.__version__}, {args.threads} threads, sgemm {peak_before:.1f} GFLOP/s "
-          f"(2048^3 fp32), AdamW {args.adamw}; warm-up {warmup}, median of {iters}")
+          f"(2048^3 fp32), AdamW {args.adamw}; warm-up {warmup}, fastest of {iters}")
     configs = ([("pair-t", 22, 8)] if args.quick
                else [(r, b, n) for r in ("pair-t", "relative-t") for b, n in SHAPES])
     results = []

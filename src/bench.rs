@@ -39,8 +39,12 @@ pub struct StepResult {
     pub b: usize,
     pub n: usize,
     pub factorized: bool,
-    /// Median wall-clock time of a warmed-up step (submission to completion).
+    /// Wall-clock time of a warmed-up step (submission to completion): the fastest of the
+    /// repetitions, since other load on a shared machine only ever adds time.
     pub ms: f64,
+    /// The median of the same repetitions, to show how noisy the machine was.
+    #[serde(default)]
+    pub ms_median: f64,
     /// Useful FLOPs of the step (forward, dX and dW of every matmul).
     pub gflop: f64,
     /// Useful FLOP/s over the measured FMA peak.
@@ -93,6 +97,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The fastest sample: the estimator of a cost that noise can only lengthen.
+fn fastest(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::NAN, f64::min)
+}
+
 /// How a time was taken.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Timing {
@@ -110,7 +119,7 @@ fn wall_ms(engine: &Engine, copies: usize, record: &dyn Fn(&mut Commands) -> Res
     Ok(t0.elapsed().as_secs_f64() * 1e3 / copies as f64)
 }
 
-/// Times what `record` dispatches, as the median of `reps` samples: GPU timestamps around
+/// Times what `record` dispatches, as the fastest of `reps` samples: GPU timestamps around
 /// each dispatch (summed per repetition) where the adapter has them and they agree with the
 /// wall clock, else the wall clock of a submission — with short kernels repeated inside one
 /// submission so that its overhead does not count. CPU implementations' timestamps can read
@@ -133,7 +142,7 @@ fn time_kernel(
     for _ in 0..reps {
         walls.push(wall_ms(engine, copies, record)?);
     }
-    let wall = median(walls);
+    let wall = fastest(&walls);
     if engine.has_timestamps() {
         let mut c = engine.commands("bench");
         c.profile(true);
@@ -146,7 +155,7 @@ fn time_kernel(
         }
         let t = c.submit()?.timings()?.unwrap_or_default();
         let sums: Vec<f64> = t.chunks(per_rep.max(1)).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
-        let gpu = median(sums);
+        let gpu = fastest(&sums);
         if gpu.is_finite() && gpu > 0.5 * wall && gpu < 1.5 * wall {
             return Ok((gpu, Timing::GpuTimestamps));
         }
@@ -463,10 +472,7 @@ pub fn bench_adapter(
         }
         v
     };
-    for (repr, b, n, fact) in configs {
-        progress(&format!("step {repr} B={b} n={n} {}", if fact { "factorised" } else { "naive" }));
-        steps.push(bench_step(engine, repr, b, n, fact, peak_gflops, if opts.quick { 2 } else { 4 })?);
-    }
+    steps.extend(bench_steps(engine, &configs, peak_gflops, if opts.quick { 3 } else { 7 }, progress)?);
     progress("cold start");
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
@@ -492,46 +498,92 @@ fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32
     (f, t, vec![1.0; r])
 }
 
-fn bench_step(
-    engine: &Engine,
+/// One step configuration being timed.
+struct StepRun {
     repr: Repr,
     b: usize,
     n: usize,
     factorized: bool,
+    layout: BatchLayout,
+    head: TGraphHead,
+    inputs: (Vec<f32>, Vec<f32>, Vec<f32>),
+    samples: Vec<f64>,
+    buffers: u64,
+    submissions: u64,
+}
+
+/// Times every configuration's warmed-up step `reps` times, round-robin: a burst of other
+/// load on a shared machine then lengthens one sample of several configurations instead of
+/// every sample of one, and the fastest sample of each stays clean.
+fn bench_steps(
+    engine: &Engine,
+    configs: &[(Repr, usize, usize, bool)],
     peak: f64,
     reps: usize,
-) -> Result<StepResult> {
-    let mut cfg = HeadConfig::official(repr);
-    cfg.factorized = factorized;
-    let layout = BatchLayout::uniform(b, n)?;
-    let (f, t, m) = step_inputs(&layout, repr);
-    let mut head = TGraphHead::new(engine, cfg.clone())?;
+    progress: &mut dyn FnMut(&str),
+) -> Result<Vec<StepResult>> {
     // The loss readback makes each step wait for the GPU, so the wall clock is the step.
     let opts = StepOptions { read_loss: true, ..Default::default() };
-    for _ in 0..2 {
-        head.step(&layout, Features::Host(&f), &t, &m, &opts)?;
-        engine.finish_background_compiles();
+    let mut runs = Vec::with_capacity(configs.len());
+    for &(repr, b, n, factorized) in configs {
+        progress(&format!(
+            "step {repr} B={b} n={n} {} (warm-up)",
+            if factorized { "factorised" } else { "naive" }
+        ));
+        let mut cfg = HeadConfig::official(repr);
+        cfg.factorized = factorized;
+        let layout = BatchLayout::uniform(b, n)?;
+        let inputs = step_inputs(&layout, repr);
+        let mut head = TGraphHead::new(engine, cfg)?;
+        for _ in 0..2 {
+            head.step(&layout, Features::Host(&inputs.0), &inputs.1, &inputs.2, &opts)?;
+            engine.finish_background_compiles();
+        }
+        runs.push(StepRun {
+            repr,
+            b,
+            n,
+            factorized,
+            layout,
+            head,
+            inputs,
+            samples: Vec::with_capacity(reps),
+            buffers: 0,
+            submissions: 0,
+        });
     }
-    let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
-    let mut samples = Vec::with_capacity(reps);
-    for _ in 0..reps {
-        let t0 = Instant::now();
-        head.step(&layout, Features::Host(&f), &t, &m, &opts)?;
-        samples.push(t0.elapsed().as_secs_f64() * 1e3);
+    for k in 0..reps {
+        progress(&format!("steps, round {} of {reps}", k + 1));
+        for r in &mut runs {
+            let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
+            let t0 = Instant::now();
+            let (f, t, m) = &r.inputs;
+            r.head.step(&r.layout, Features::Host(f), t, m, &opts)?;
+            r.samples.push(t0.elapsed().as_secs_f64() * 1e3);
+            r.buffers += engine.buffers_created() - buf0;
+            r.submissions += engine.submissions() - sub0;
+        }
     }
-    let ms = median(samples);
-    let flops = step_flops(&cfg, layout.num_cameras(), layout.num_rows(repr));
-    Ok(StepResult {
-        repr: repr.as_str().into(),
-        b,
-        n,
-        factorized,
-        ms,
-        gflop: flops / 1e9,
-        efficiency: flops / (ms * 1e-3) / 1e9 / peak,
-        buffers_per_step: (engine.buffers_created() - buf0) as f64 / reps as f64,
-        submissions_per_step: (engine.submissions() - sub0) as f64 / reps as f64,
-    })
+    Ok(runs
+        .into_iter()
+        .map(|r| {
+            let ms = fastest(&r.samples);
+            let cfg = r.head.config();
+            let flops = step_flops(cfg, r.layout.num_cameras(), r.layout.num_rows(r.repr));
+            StepResult {
+                repr: r.repr.as_str().into(),
+                b: r.b,
+                n: r.n,
+                factorized: r.factorized,
+                ms,
+                ms_median: median(r.samples),
+                gflop: flops / 1e9,
+                efficiency: flops / (ms * 1e-3) / 1e9 / peak,
+                buffers_per_step: r.buffers as f64 / reps as f64,
+                submissions_per_step: r.submissions as f64 / reps as f64,
+            }
+        })
+        .collect())
 }
 
 /// A fresh engine on the same adapter, a new head and its first official pair-t step.
@@ -543,7 +595,10 @@ fn cold_start(engine: &Engine) -> Result<f64> {
     let fresh = Engine::with_adapter_name(&name)?;
     let mut head = TGraphHead::new(&fresh, HeadConfig::official(Repr::PairT))?;
     head.step(&layout, Features::Host(&f), &t, &m, &StepOptions { read_loss: true, ..Default::default() })?;
-    Ok(t0.elapsed().as_secs_f64() * 1e3)
+    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    // Not part of the cold start, but it must not run into the next measurement.
+    fresh.finish_background_compiles();
+    Ok(ms)
 }
 
 /// Short group label of a kernel result name (pair-t and shared kernels only).

@@ -42,19 +42,21 @@ fn print(a: &AdapterResult) {
         };
         println!("  {:<44} {:>18} {:>9.3} {:>10} {:>7.1}%", k.name, k.shape, k.ms, rate, k.pct_of_peak);
     }
+    println!("  (times: the fastest repetition; kernels {}, steps wall clock)", a.timing);
     println!(
-        "  {:<12} {:>3} {:>2} {:<11} {:>10} {:>8} {:>11}",
-        "step", "B", "n", "first layer", "ms", "GFLOP", "efficiency"
+        "  {:<12} {:>3} {:>2} {:<11} {:>10} {:>10} {:>8} {:>11}",
+        "step", "B", "n", "first layer", "ms", "median ms", "GFLOP", "efficiency"
     );
     for s in &a.steps {
         let fl = if s.factorized { "factorised" } else { "naive" };
         println!(
-            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>8.2} {:>10.1}%",
+            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>10.1} {:>8.2} {:>10.1}%",
             s.repr,
             s.b,
             s.n,
             fl,
             s.ms,
+            s.ms_median,
             s.gflop,
             100.0 * s.efficiency
         );
