@@ -49,14 +49,16 @@ fn print(a: &AdapterResult) {
     );
     for s in &a.steps {
         let fl = if s.factorized { "factorised" } else { "naive" };
+        // Files from before the median was recorded read 0 there.
+        let median = if s.ms_median > 0.0 { format!("{:.1}", s.ms_median) } else { "-".into() };
         println!(
-            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>10.1} {:>8.2} {:>10.1}%",
+            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>10} {:>8.2} {:>10.1}%",
             s.repr,
             s.b,
             s.n,
             fl,
             s.ms,
-            s.ms_median,
+            median,
             s.gflop,
             100.0 * s.efficiency
         );
