@@ -209,8 +209,13 @@ impl TensorWriter {
 
     /// Writes atomically: a crash or error leaves any previous file at `path` intact.
     pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
-        write_atomic(path.as_ref(), &self.to_bytes()?, &mut |_| Ok(()))
+        write_file(path.as_ref(), &self.to_bytes()?)
     }
+}
+
+/// [`write_atomic`] without a fault hook: what every output file of tgraph goes through.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic(path, bytes, &mut |_| Ok(()))
 }
 
 /// Where [`write_atomic`] stands, for fault-injection tests.

@@ -381,13 +381,10 @@ impl Canvas {
         Ok(out)
     }
 
-    /// Writes the PNG (through a temporary file, so a failed write leaves no half image).
+    /// Writes the PNG atomically (see [`crate::io::write_atomic`]): a failed write leaves
+    /// no half image.
     pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        let bytes = self.to_png()?;
-        let tmp = path.with_extension("png.tmp");
-        std::fs::write(&tmp, &bytes).map_err(|e| Error::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        crate::io::write_file(path.as_ref(), &self.to_png()?)
     }
 }
 

@@ -106,7 +106,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        tgraph::io::write_file(path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("\nwrote {}", path.display());
     }
     write_chart(&args, &report)

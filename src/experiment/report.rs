@@ -229,12 +229,10 @@ pub fn json(run: &RigRun) -> Result<Value> {
     }))
 }
 
-/// Writes `value` as pretty JSON (atomically, through a temporary file).
+/// Writes `value` as pretty JSON (atomically, see [`crate::io::write_atomic`]).
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::InvalidInput(format!("JSON: {e}")))?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text + "\n").map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    crate::io::write_file(path, (text + "\n").as_bytes())
 }
 
 /// Accuracy vs n: one row of three panels (rotation, camera centre, translation) per rig,
