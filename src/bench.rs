@@ -229,6 +229,12 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
+    /// Times `record`, noting whether GPU timestamps timed it.
+    fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
+        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
+        self.all_timestamps &= how == Timing::GpuTimestamps;
+        Ok(ms)
+    }
     fn compute(
         &mut self,
         name: &str,
@@ -236,8 +242,7 @@ impl Ctx<'_> {
         flops: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
-        self.all_timestamps &= how == Timing::GpuTimestamps;
+        let ms = self.timed(record)?;
         let gflops = flops / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),
@@ -256,8 +261,7 @@ impl Ctx<'_> {
         bytes: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
-        self.all_timestamps &= how == Timing::GpuTimestamps;
+        let ms = self.timed(record)?;
         let gbps = bytes / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),
@@ -458,7 +462,6 @@ pub fn bench_adapter(
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
     let kernels = ctx.out;
 
-    let mut steps = Vec::new();
     let configs: Vec<(Repr, usize, usize, bool)> = if opts.quick {
         vec![(Repr::PairT, 22, 8, true), (Repr::PairT, 22, 8, false)]
     } else {
@@ -472,7 +475,7 @@ pub fn bench_adapter(
         }
         v
     };
-    steps.extend(bench_steps(engine, &configs, peak_gflops, if opts.quick { 3 } else { 7 }, progress)?);
+    let steps = bench_steps(engine, &configs, peak_gflops, reps, progress)?;
     progress("cold start");
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
@@ -500,10 +503,8 @@ fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32
 
 /// One step configuration being timed.
 struct StepRun {
-    repr: Repr,
-    b: usize,
-    n: usize,
-    factorized: bool,
+    /// (repr, B, n, factorised), as given.
+    config: (Repr, usize, usize, bool),
     layout: BatchLayout,
     head: TGraphHead,
     inputs: (Vec<f32>, Vec<f32>, Vec<f32>),
@@ -540,10 +541,7 @@ fn bench_steps(
             engine.finish_background_compiles();
         }
         runs.push(StepRun {
-            repr,
-            b,
-            n,
-            factorized,
+            config: (repr, b, n, factorized),
             layout,
             head,
             inputs,
@@ -567,14 +565,14 @@ fn bench_steps(
     Ok(runs
         .into_iter()
         .map(|r| {
+            let (repr, b, n, factorized) = r.config;
             let ms = fastest(&r.samples);
-            let cfg = r.head.config();
-            let flops = step_flops(cfg, r.layout.num_cameras(), r.layout.num_rows(r.repr));
+            let flops = step_flops(r.head.config(), r.layout.num_cameras(), r.layout.num_rows(repr));
             StepResult {
-                repr: r.repr.as_str().into(),
-                b: r.b,
-                n: r.n,
-                factorized: r.factorized,
+                repr: repr.as_str().into(),
+                b,
+                n,
+                factorized,
                 ms,
                 ms_median: median(r.samples),
                 gflop: flops / 1e9,
