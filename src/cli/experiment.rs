@@ -146,14 +146,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut runs: Vec<RigRun> = Vec::new();
     for (rig, source) in rigs.iter().zip(&sources) {
         let bar = std::cell::RefCell::new(None::<indicatif::ProgressBar>);
-        let started = std::cell::Cell::new(Instant::now());
         let mut on_start = |v: Variant, seed: u64| {
             if let Some(b) = bar.borrow_mut().take() {
                 b.finish_and_clear();
             }
             let b = progress(cfg.train.steps as u64, &format!("{} {} s{seed}", rig.slug(), v));
             *bar.borrow_mut() = Some(b);
-            started.set(Instant::now());
         };
         let mut on_step = |p: Progress| {
             let Progress::Step { step, .. } = p;

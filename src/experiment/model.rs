@@ -79,9 +79,7 @@ impl ModelConfig {
 
     /// Parameters of encoder and pose head.
     pub fn num_params(&self) -> usize {
-        let e: usize = self.encoder_layers().iter().map(|(_, i, o)| i * o + o).sum();
-        let p: usize = self.pose_layers().iter().map(|(_, i, o)| i * o + o).sum();
-        e + p
+        self.encoder_layers().iter().chain(&self.pose_layers()).map(|(_, i, o)| i * o + o).sum()
     }
 }
 

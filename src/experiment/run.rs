@@ -39,13 +39,9 @@ impl Variant {
     /// All variants in table order.
     pub const ALL: [Variant; 3] = [Variant::None, Variant::PairT, Variant::RelativeT];
 
-    /// `none`, `pair-t` or `relative-t` (the JSON keys).
+    /// `none`, `pair-t` or `relative-t` (the JSON keys; the T-Graph ones are the reprs').
     pub fn as_str(self) -> &'static str {
-        match self {
-            Variant::None => "none",
-            Variant::PairT => "pair-t",
-            Variant::RelativeT => "relative-t",
-        }
+        self.repr().map_or("none", Repr::as_str)
     }
 
     /// The T-Graph representation, if any.
@@ -67,14 +63,10 @@ impl fmt::Display for Variant {
 impl FromStr for Variant {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
-        match s.trim() {
-            "none" => Ok(Variant::None),
-            "pair-t" => Ok(Variant::PairT),
-            "relative-t" => Ok(Variant::RelativeT),
-            o => Err(Error::InvalidInput(format!(
-                "unknown variant {o:?} (expected none, pair-t or relative-t)"
-            ))),
-        }
+        let s = s.trim();
+        Variant::ALL.into_iter().find(|v| v.as_str() == s).ok_or_else(|| {
+            Error::InvalidInput(format!("unknown variant {s:?} (expected none, pair-t or relative-t)"))
+        })
     }
 }
 
@@ -386,10 +378,10 @@ impl Trainer {
             head.update(&mut cmds)?;
         }
         let ids = if read {
-            let r = cmds.readback(&tape.value(ori.rotation).binding())?;
-            let t = cmds.readback(&tape.value(ori.translation).binding())?;
+            let r = cmds.readback(&tape.value(ori.rotation).exact_binding())?;
+            let t = cmds.readback(&tape.value(ori.translation).exact_binding())?;
             let g = match tg_loss {
-                Some(v) => Some(cmds.readback(&tape.value(v).binding())?),
+                Some(v) => Some(cmds.readback(&tape.value(v).exact_binding())?),
                 None => None,
             };
             Some((r, t, g))
