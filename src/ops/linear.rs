@@ -78,6 +78,12 @@ fn entry(op: CpuOp, rb: usize) -> &'static str {
     }
 }
 
+/// Bytes of dYᵀ packed into blocks of `rb` reduction steps (`pack_blocks`), for an
+/// `m`-row result over a reduction of length `k`.
+fn packed_bytes(m: usize, k: usize, rb: usize) -> u64 {
+    (k.div_ceil(rb).max(1) * m * rb * 4) as u64
+}
+
 fn aligned(v: usize) -> bool {
     v.is_multiple_of(4)
 }
@@ -129,7 +135,7 @@ fn gemm_cpu(
     // dW streams dYᵀ in blocks of rb reduction steps: pack it first (a pooled scratch buffer).
     let (a_buf, a_off, lda) = if op == CpuOp::Dw {
         let blocks = k.div_ceil(rb).max(1);
-        let packed = engine.storage((blocks * m * rb * 4) as u64)?;
+        let packed = engine.storage(packed_bytes(m, k, rb))?;
         let params = GemmParams {
             m: u32_of("gemm rows", m)?,
             n: u32_of("block", rb)?,
@@ -206,9 +212,9 @@ pub fn gemm(
     if cmds.engine().linear_path() != LinearPath::Portable {
         if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1)) {
             // dW packs dYᵀ into a scratch buffer first; where that would not fit in one
-            // binding, the portable kernel reads dY in place instead.
-            let packed = (k.div_ceil(BEST_RB).max(1) * m * BEST_RB * 4) as u64;
-            if op != CpuOp::Dw || packed <= cmds.engine().max_binding() {
+            // binding (checked for the best tier, whose blocks pad the most), the portable
+            // kernel reads dY in place instead.
+            if op != CpuOp::Dw || packed_bytes(m, k, BEST_RB) <= cmds.engine().max_binding() {
                 return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate);
             }
         }
