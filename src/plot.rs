@@ -584,12 +584,7 @@ fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
     let p = f.plot;
     let px = |x: f64| p.x + ((x - x_lo) / (x_hi - x_lo) * p.w as f64).round() as i64;
     let py = |y: f64| p.y + p.h - ((y - y_lo) / (y_hi - y_lo) * p.h as f64).round() as i64;
-    for (&t, label) in y_ticks.iter().zip(&y_labels) {
-        let y = py(t);
-        c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let w = text_width(label, SCALE) as i64;
-        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
-    }
+    y_grid(c, p, &y_ticks, &y_labels, py);
     let x_ticks = chart.x_ticks.clone().unwrap_or_else(|| nice_ticks(x_lo, x_hi, 6));
     let x_step = if x_ticks.len() > 1 { x_ticks[1] - x_ticks[0] } else { 1.0 };
     for &t in &x_ticks {
@@ -614,9 +609,7 @@ fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
             }
             if let Some(e) = s.error.as_ref().and_then(|e| e.get(i)).filter(|e| e.is_finite() && **e > 0.0) {
                 let (a, b) = (py(tf(y - e).clamp(y_lo, y_hi)), py(tf(y + e).clamp(y_lo, y_hi)));
-                c.line((q.0, a), (q.0, b), 1, col);
-                c.line((q.0 - 4, a), (q.0 + 4, a), 1, col);
-                c.line((q.0 - 4, b), (q.0 + 4, b), 1, col);
+                error_bar(c, q.0, (a, b), 4, col);
             }
             if s.markers {
                 c.fill(q.0 - 3, q.1 - 3, 7, 7, col);
@@ -627,6 +620,23 @@ fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
     let colors: Vec<Color> =
         chart.series.iter().enumerate().map(|(k, s)| s.color.unwrap_or(PALETTE[k % PALETTE.len()])).collect();
     draw_legend(c, r, &labels, &colors);
+}
+
+/// Horizontal grid lines at the y ticks, labelled left of the plot area.
+fn y_grid(c: &mut Canvas, p: Rect, ticks: &[f64], labels: &[String], py: impl Fn(f64) -> i64) {
+    for (&t, label) in ticks.iter().zip(labels) {
+        let y = py(t);
+        c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
+        let w = text_width(label, SCALE) as i64;
+        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
+    }
+}
+
+/// A vertical error bar at `x` from pixel row `a` to `b`, with whiskers `half` wide.
+fn error_bar(c: &mut Canvas, x: i64, (a, b): (i64, i64), half: i64, col: Color) {
+    c.line((x, a), (x, b), 1, col);
+    c.line((x - half, a), (x + half, a), 1, col);
+    c.line((x - half, b), (x + half, b), 1, col);
 }
 
 fn axes(c: &mut Canvas, p: Rect) {
@@ -654,12 +664,7 @@ fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
     let f = frame(c, r, (&chart.title, &chart.x_label, &chart.y_label), tick_w, &labels);
     let p = f.plot;
     let py = |y: f64| p.y + p.h - ((y.clamp(lo, hi) - lo) / (hi - lo) * p.h as f64).round() as i64;
-    for (&t, label) in ticks.iter().zip(&y_labels) {
-        let y = py(t);
-        c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let w = text_width(label, SCALE) as i64;
-        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
-    }
+    y_grid(c, p, &ticks, &y_labels, py);
     let groups = chart.groups.len().max(1) as i64;
     let gw = p.w / groups;
     let ns = chart.series.len().max(1) as i64;
@@ -680,10 +685,7 @@ fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
             c.fill(x, a.min(b), (bw - 2).max(1), (a - b).abs().max(1), col);
             if let Some(e) = s.error.as_ref().and_then(|e| e.get(g)).filter(|e| e.is_finite() && **e > 0.0) {
                 let xm = x + (bw - 2) / 2;
-                let (ea, eb) = (py(v - e), py(v + e));
-                c.line((xm, ea), (xm, eb), 1, Color::BLACK);
-                c.line((xm - 3, ea), (xm + 3, ea), 1, Color::BLACK);
-                c.line((xm - 3, eb), (xm + 3, eb), 1, Color::BLACK);
+                error_bar(c, xm, (py(v - e), py(v + e)), 3, Color::BLACK);
             }
         }
     }
