@@ -34,6 +34,30 @@ fn every_shader_validates_with_naga() {
 const SHAPES: &[(usize, usize, usize)] =
     &[(1, 1, 1), (3, 5, 17), (17, 129, 5), (129, 3, 33), (5, 17, 3), (64, 64, 64), (33, 4, 8)];
 
+/// The buffers of one dense layer's forward and backward.
+struct LayerViews {
+    x: View,
+    dy: View,
+    y: View,
+    dx: View,
+}
+
+/// Records a layer's forward, dX (accumulating into `dx` if asked) and dW + db, as a
+/// training step does.
+fn record_layer(
+    c: &mut tgraph::gpu::Commands,
+    v: &LayerViews,
+    rows: usize,
+    params: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
+    grads: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
+    (wv, b_off): (linear::WeightView, usize),
+    accumulate_dx: bool,
+) {
+    linear::forward(c, &v.x, rows, params, wv, b_off, &v.y).unwrap();
+    linear::backward_input(c, &v.dy, rows, params, wv, &v.dx, accumulate_dx).unwrap();
+    linear::backward_weight(c, &v.dy, &v.x, rows, grads, wv, Some(b_off)).unwrap();
+}
+
 #[test]
 fn linear_forward_and_backward_match_cpu() {
     let e = engine();
@@ -58,36 +82,13 @@ fn linear_forward_and_backward_match_cpu() {
         // Gradient buffer pre-filled with 1s: backward_weight accumulates.
         let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
         let mut c = e.commands("test");
-        linear::forward(
-            &mut c,
-            &View::rows(&xt.buf_arc(), 0, inp),
-            rows,
-            &params,
-            wv,
-            b_off,
-            &View::rows(&y.buf_arc(), 0, out),
-        )
-        .unwrap();
-        linear::backward_input(
-            &mut c,
-            &View::rows(&dyt.buf_arc(), 0, out),
-            rows,
-            &params,
-            wv,
-            &View::rows(&dx.buf_arc(), 0, inp),
-            false,
-        )
-        .unwrap();
-        linear::backward_weight(
-            &mut c,
-            &View::rows(&dyt.buf_arc(), 0, out),
-            &View::rows(&xt.buf_arc(), 0, inp),
-            rows,
-            &grads,
-            wv,
-            Some(b_off),
-        )
-        .unwrap();
+        let views = LayerViews {
+            x: View::rows(&xt.buf_arc(), 0, inp),
+            dy: View::rows(&dyt.buf_arc(), 0, out),
+            y: View::rows(&y.buf_arc(), 0, out),
+            dx: View::rows(&dx.buf_arc(), 0, inp),
+        };
+        record_layer(&mut c, &views, rows, &params, &grads, (wv, b_off), false);
         c.submit().unwrap();
         let shape = format!("rows {rows} in {inp} out {out}");
         assert_close(
@@ -159,30 +160,13 @@ fn linear_paths_and_tiers_match_cpu_and_each_other() {
                 let dx = Tensor::from_host(&e, &vec![7.0; rows * 2 * inp], rows, 2 * inp).unwrap();
                 let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
                 let mut c = e.commands("test");
-                let yv = View { buf: y.buf_arc(), off: out, rs: 2 * out, cs: 1 };
-                let dxv = View { buf: dx.buf_arc(), off: inp, rs: 2 * inp, cs: 1 };
-                linear::forward(&mut c, &View::rows(&xt.buf_arc(), 0, inp), rows, &params, wv, b_off, &yv)
-                    .unwrap();
-                linear::backward_input(
-                    &mut c,
-                    &View::rows(&dyt.buf_arc(), 0, out),
-                    rows,
-                    &params,
-                    wv,
-                    &dxv,
-                    true,
-                )
-                .unwrap();
-                linear::backward_weight(
-                    &mut c,
-                    &View::rows(&dyt.buf_arc(), 0, out),
-                    &View::rows(&xt.buf_arc(), 0, inp),
-                    rows,
-                    &grads,
-                    wv,
-                    Some(b_off),
-                )
-                .unwrap();
+                let views = LayerViews {
+                    x: View::rows(&xt.buf_arc(), 0, inp),
+                    dy: View::rows(&dyt.buf_arc(), 0, out),
+                    y: View { buf: y.buf_arc(), off: out, rs: 2 * out, cs: 1 },
+                    dx: View { buf: dx.buf_arc(), off: inp, rs: 2 * inp, cs: 1 },
+                };
+                record_layer(&mut c, &views, rows, &params, &grads, (wv, b_off), true);
                 c.submit().unwrap();
                 let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out}");
                 let yh = y.to_host(&e).unwrap();
