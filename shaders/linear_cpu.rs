@@ -87,7 +87,7 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
         Mode::NoSubgroup => "@builtin(local_invocation_index) l: u32",
     };
     writeln!(w, "\n@compute @workgroup_size(8)").unwrap();
-    writeln!(w, "fn {op}_rb{rb}(@builtin(workgroup_id) wg: vec3<u32>, {lane}) {{").unwrap();
+    writeln!(w, "fn {}(@builtin(workgroup_id) wg: vec3<u32>, {lane}) {{", entry_name(op, rb)).unwrap();
     writeln!(w, "  let I = p.m; let J = p.n; let RD = p.k;   // C[I, J] += A[I, RD] B[RD, J]").unwrap();
     writeln!(w, "  let jl = wg.x * {}u + {}u * l;   // this lane's first output column", 8 * C, C).unwrap();
     writeln!(w, "  let acc_c = (p.flags & 1u) != 0u;").unwrap();
@@ -218,11 +218,19 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     s
 }
 
+/// The ops, in the order of the entry-name arrays build.rs writes for the engine.
+pub const OPS: [&str; 3] = ["fwd", "dx", "dw"];
+
+/// The entry point of `op` at block length `rb`.
+pub fn entry_name(op: &str, rb: usize) -> String {
+    format!("{op}_rb{rb}")
+}
+
 /// The whole module for one mode, with every op at every block length in `rbs`.
 pub fn module(mode: Mode, rbs: &[usize]) -> String {
     let mut s = header();
     for &rb in rbs {
-        for op in ["fwd", "dx", "dw"] {
+        for op in OPS {
             s.push_str(&kernel(op, rb, mode));
         }
     }

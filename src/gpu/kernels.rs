@@ -81,9 +81,8 @@ pub const SHADERS: &[Family] = &[
     },
 ];
 
-/// Shape of the generated peak probe (shaders/peak.rs): vec4 chains, unrolled steps.
-pub const PEAK_CHAINS: usize = 3;
-pub const PEAK_UNROLL: usize = 64;
+// Shapes and entry names of the generated kernels, written by build.rs from the generators.
+include!(concat!(env!("OUT_DIR"), "/kernel_shapes.rs"));
 
 /// One entry point of one shader family.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

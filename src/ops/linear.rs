@@ -2,7 +2,7 @@
 //! all through one strided GEMM kernel (`shaders/linear.wgsl`).
 use super::{u32_of, View};
 use crate::error::Result;
-use crate::gpu::kernels::Kernel;
+use crate::gpu::kernels::{self, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands, LinearPath};
 use bytemuck::Zeroable;
@@ -64,17 +64,17 @@ enum CpuOp {
 }
 
 /// Reduction blocks of the two tiers (build.rs compiles both).
-const QUICK_RB: usize = 32;
-const BEST_RB: usize = 128;
+const QUICK_RB: usize = kernels::LINEAR_CPU_QUICK_RB;
+const BEST_RB: usize = kernels::LINEAR_CPU_BEST_RB;
 
-fn entry(op: CpuOp, rb: usize) -> &'static str {
-    match (op, rb) {
-        (CpuOp::Fwd, QUICK_RB) => "fwd_rb32",
-        (CpuOp::Dx, QUICK_RB) => "dx_rb32",
-        (CpuOp::Dw, QUICK_RB) => "dw_rb32",
-        (CpuOp::Fwd, _) => "fwd_rb128",
-        (CpuOp::Dx, _) => "dx_rb128",
-        (CpuOp::Dw, _) => "dw_rb128",
+impl CpuOp {
+    /// Position in the generated entry-name arrays.
+    fn index(self) -> usize {
+        match self {
+            CpuOp::Fwd => 0,
+            CpuOp::Dx => 1,
+            CpuOp::Dw => 2,
+        }
     }
 }
 
@@ -128,8 +128,8 @@ fn gemm_cpu(
         LinearPath::CpuSubgroup => "linear_cpu",
         _ => "linear_cpu_nosg",
     };
-    let quick = Kernel::new(family, entry(op, QUICK_RB));
-    let best = Kernel::new(family, entry(op, BEST_RB));
+    let quick = Kernel::new(family, kernels::LINEAR_CPU_QUICK[op.index()]);
+    let best = Kernel::new(family, kernels::LINEAR_CPU_BEST[op.index()]);
     let kernel = engine.choose_tier(quick, best)?;
     let rb = if kernel == quick { QUICK_RB } else { BEST_RB };
     // dW streams dYᵀ in blocks of rb reduction steps: pack it first (a pooled scratch buffer).
