@@ -221,12 +221,10 @@ impl Engine {
         if adapters.is_empty() {
             return Err(Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() });
         }
+        // The same labels as `tgraph adapters` prints and `AdapterReport::label` gives.
         let labels: Vec<String> = adapters
             .iter()
-            .map(|a| {
-                let i = a.get_info();
-                format!("{} ({:?})", i.name, i.backend)
-            })
+            .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()).label())
             .collect();
         let wanted = match &opts.adapter {
             AdapterChoice::Named(n) => Some(n.clone()),
