@@ -37,18 +37,14 @@
 //! # }
 //! ```
 pub mod batch;
-pub mod bench;
 pub mod checkpoint;
 pub mod error;
-pub mod experiment;
 pub mod geometry;
 pub mod gpu;
 pub mod head;
 pub mod io;
 pub mod ops;
 pub mod params;
-pub mod plot;
-pub mod replay;
 pub mod tape;
 pub mod tensor;
 

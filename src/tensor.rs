@@ -19,6 +19,11 @@ impl Tensor {
         Ok(Tensor { buf: engine.storage(bytes)?, rows, cols })
     }
 
+    /// The buffer holding the values (for ops that view it with their own strides).
+    pub fn buf(&self) -> &Arc<GpuBuffer> {
+        &self.buf
+    }
+
     /// Wraps a pooled buffer holding `rows × cols` elements.
     pub fn from_pooled(buf: Arc<GpuBuffer>, rows: usize, cols: usize) -> Tensor {
         Tensor { buf, rows, cols }

@@ -244,28 +244,6 @@ fn incomplete_or_mistyped_checkpoints_are_refused_and_change_nothing() {
 }
 
 #[test]
-fn replay_files_with_bad_metadata_name_the_key() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/relative_t_mean_uniform.in.safetensors");
-    let good = TensorFile::read(&path).unwrap();
-    for (key, value) in [
-        ("repr", Some("pair-q")),
-        ("steps", Some("-3")),
-        ("lr", None),
-        ("reduction", Some("avg")),
-        ("steps", Some("0")),
-    ] {
-        let mut f = good.clone();
-        match value {
-            Some(v) => f.metadata.insert(key.to_string(), v.to_string()),
-            None => f.metadata.remove(key),
-        };
-        let err = tgraph::replay::ReplayInput::from_file(f).err().expect("accepted bad metadata").to_string();
-        assert!(err.contains(key) || err.contains(value.unwrap_or("")), "{key}: {err}");
-    }
-}
-
-#[test]
 fn an_unknown_adapter_lists_the_available_ones() {
     let err = Engine::with_adapter_name("no-such-adapter-anywhere").unwrap_err();
     let msg = err.to_string();
@@ -330,7 +308,6 @@ proptest! {
                 let _ = f.f32(name);
                 let _ = f.i64(name);
             }
-            let _ = tgraph::replay::ReplayInput::from_file(f);
         }
     }
 }

@@ -417,7 +417,7 @@ impl Engine {
     }
 
     /// Blocks until all submitted work is done.
-    pub(crate) fn wait(&self) -> Result<()> {
+    pub fn wait(&self) -> Result<()> {
         self.inner
             .device
             .poll(wgpu::PollType::wait_indefinitely())

@@ -58,38 +58,3 @@ pub fn fox_path() -> &'static str {
 pub fn tum_path() -> &'static str {
     concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
 }
-
-/// Runs the `tgraph` binary.
-pub fn tgraph(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_tgraph"))
-        .args(args)
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("the tgraph binary runs")
-}
-
-/// Text of a stream without the OpenGL loader's XDG_RUNTIME_DIR noise.
-pub fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes)
-        .lines()
-        .filter(|l| !l.contains("XDG_RUNTIME_DIR"))
-        .collect::<Vec<_>>()
-        .join("\n")
-}
-
-/// stdout of a command that must succeed.
-pub fn stdout(o: &std::process::Output) -> String {
-    assert!(o.status.success(), "tgraph failed: {}", text(&o.stderr));
-    text(&o.stdout)
-}
-
-/// A failing command: exit code 1, exactly one `error:` line, no panic or backtrace.
-pub fn one_line_error(o: &std::process::Output) -> String {
-    let err = text(&o.stderr);
-    assert_eq!(o.status.code(), Some(1), "expected exit code 1, stderr:\n{err}");
-    assert!(!err.contains("panicked") && !err.contains("stack backtrace"), "{err}");
-    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "expected one line, got:\n{err}");
-    assert!(lines[0].starts_with("error: "), "{err}");
-    lines[0].to_string()
-}

@@ -1,15 +1,15 @@
 //! The parity runner: replays a training run exported from PyTorch (features, offsets,
 //! targets, mask, initial parameters and hyper-parameters in one safetensors file) and
 //! writes what tgraph computes, in the same layout PyTorch's expected file uses.
-use crate::batch::{BatchLayout, Repr};
-use crate::checkpoint::{infer_sizes, load_params};
-use crate::error::{Error, Result};
-use crate::gpu::Engine;
-use crate::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
-use crate::io::{TensorFile, TensorWriter};
-use crate::ops::adamw::AdamWConfig;
-use crate::ops::l1_loss::Reduction;
-use crate::params::NamedTensor;
+use tgraph::batch::{BatchLayout, Repr};
+use tgraph::checkpoint::{infer_sizes, load_params};
+use tgraph::error::{Error, Result};
+use tgraph::gpu::Engine;
+use tgraph::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::io::{TensorFile, TensorWriter};
+use tgraph::ops::adamw::AdamWConfig;
+use tgraph::ops::l1_loss::Reduction;
+use tgraph::params::NamedTensor;
 
 /// A replay input, checked.
 pub struct ReplayInput {

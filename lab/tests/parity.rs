@@ -2,10 +2,10 @@
 mod common;
 use common::*;
 use tgraph::io::TensorFile;
-use tgraph::replay::ReplayInput;
+use tgraph_lab::replay::ReplayInput;
 
 fn fixtures() -> Vec<std::path::PathBuf> {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let dir = common::repo("tests/fixtures");
     let mut v: Vec<_> = std::fs::read_dir(&dir)
         .expect("tests/fixtures")
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -67,5 +67,47 @@ fn factorised_and_naive_agree_and_runs_are_bitwise_reproducible() {
     assert_close("factorised vs naive grad.features", &a.grad_features, &to_f64(&c.grad_features), 1e-5);
     for ((n, _, x), (_, _, y)) in a.final_params.iter().zip(&c.final_params) {
         assert_close(&format!("factorised vs naive final {n}"), x, &to_f64(y), 1e-5);
+    }
+}
+
+#[test]
+fn replay_files_with_bad_metadata_name_the_key() {
+    let path = common::repo("tests/fixtures/relative_t_mean_uniform.in.safetensors");
+    let good = TensorFile::read(&path).unwrap();
+    for (key, value) in [
+        ("repr", Some("pair-q")),
+        ("steps", Some("-3")),
+        ("lr", None),
+        ("reduction", Some("avg")),
+        ("steps", Some("0")),
+    ] {
+        let mut f = good.clone();
+        match value {
+            Some(v) => f.metadata.insert(key.to_string(), v.to_string()),
+            None => f.metadata.remove(key),
+        };
+        let err =
+            tgraph_lab::replay::ReplayInput::from_file(f).err().expect("accepted bad metadata").to_string();
+        assert!(err.contains(key) || err.contains(value.unwrap_or("")), "{key}: {err}");
+    }
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 256, ..Default::default() })]
+
+    /// Whatever safetensors file parses, reading it as a replay input never panics.
+    #[test]
+    fn replay_inputs_never_panic(flips in proptest::collection::vec((proptest::prelude::any::<usize>(), proptest::prelude::any::<u8>()), 0..6),
+                                 cut in proptest::prelude::any::<usize>()) {
+        let path = common::repo("tests/fixtures/pair_t_mean_masked.in.safetensors");
+        let mut bytes = std::fs::read(&path).unwrap();
+        for (at, v) in flips {
+            let k = at % bytes.len();
+            bytes[k] ^= v;
+        }
+        let bytes = &bytes[..cut % (bytes.len() + 1)];
+        if let Ok(f) = TensorFile::parse(bytes, &path) {
+            let _ = tgraph_lab::replay::ReplayInput::from_file(f);
+        }
     }
 }

@@ -1,18 +1,18 @@
 //! The cross-adapter benchmark: the adapter's own peak (FMA throughput and copy bandwidth,
 //! measured in the same run), every kernel at the official head's shapes as a fraction of
 //! that peak, and the whole training step.
-use crate::batch::{BatchLayout, Repr};
-use crate::error::Result;
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands, Engine};
-use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
-use crate::ops::linear::{self, WeightView};
-use crate::ops::pair_gather::{self, PairIndex};
-use crate::ops::{activation, l1_loss, View};
-use crate::params::{linear_tensors, ParamSet};
-use crate::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
+use tgraph::batch::{BatchLayout, Repr};
+use tgraph::error::Result;
+use tgraph::gpu::kernels::Kernel;
+use tgraph::gpu::{grid_1d, Binding, Commands, Engine};
+use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::ops::linear::{self, WeightView};
+use tgraph::ops::pair_gather::{self, PairIndex};
+use tgraph::ops::{activation, l1_loss, View};
+use tgraph::params::{linear_tensors, ParamSet};
+use tgraph::tensor::Tensor;
 
 /// What to run.
 #[derive(Clone, Debug, Default)]
@@ -191,7 +191,7 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
             let per_iter =
-                (crate::gpu::kernels::PEAK_CHAINS * crate::gpu::kernels::PEAK_UNROLL * 4 * 2) as f64;
+                (tgraph::gpu::kernels::PEAK_CHAINS * tgraph::gpu::kernels::PEAK_UNROLL * 4 * 2) as f64;
             let flops = len as f64 * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
@@ -286,13 +286,13 @@ impl Ctx<'_> {
         let lp = params.linear("l")?;
         let flops = 2.0 * (m * inp * out) as f64;
         let shape = format!("{m}x{inp}->{out}");
-        let xv = View::rows(&x.buf, 0, inp);
-        let dyv = View::rows(&dy.buf, 0, out);
+        let xv = View::rows(&x.buf(), 0, inp);
+        let dyv = View::rows(&dy.buf(), 0, out);
         self.compute(&format!("{name} forward"), shape.clone(), flops, &|c| {
-            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(&y.buf, 0, out))
+            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(&y.buf(), 0, out))
         })?;
         self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
-            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(&dx.buf, 0, inp), false)
+            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(&dx.buf(), 0, inp), false)
         })?;
         self.compute(&format!("{name} dW"), shape, flops, &|c| {
             linear::backward_weight(c, &dyv, &xv, m, &lp.grads, lp.w, Some(lp.b))
@@ -319,24 +319,24 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
     ctx.compute("embed_feature (factorised) forward", shape.clone(), flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
             let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
-            let out = View { buf: ab.buf.clone(), off: k * H1, rs: 2 * H1, cs: 1 };
-            linear::gemm(c, cams, H1, D, &View::rows(&f.buf, 0, D), &wt, &out, None, false)?;
+            let out = View { buf: ab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
+            linear::gemm(c, cams, H1, D, &View::rows(&f.buf(), 0, D), &wt, &out, None, false)?;
         }
         Ok(())
     })?;
     ctx.compute("embed_feature (factorised) dX", shape.clone(), flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
-            let da = View { buf: dab.buf.clone(), off: k * H1, rs: 2 * H1, cs: 1 };
+            let da = View { buf: dab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
             let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(&df.buf, 0, D), None, k == 1)?;
+            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(&df.buf(), 0, D), None, k == 1)?;
         }
         Ok(())
     })?;
     ctx.compute("embed_feature (factorised) dW", shape, flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
-            let dt = View { buf: dab.buf.clone(), off: k * H1, rs: 1, cs: 2 * H1 };
+            let dt = View { buf: dab.buf().clone(), off: k * H1, rs: 1, cs: 2 * H1 };
             let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, H1, D, cams, &dt, &View::rows(&f.buf, 0, D), &dw, None, true)?;
+            linear::gemm(c, H1, D, cams, &dt, &View::rows(&f.buf(), 0, D), &dw, None, true)?;
         }
         Ok(())
     })

@@ -14,16 +14,16 @@
 //! - a rig file: the file's camera layouts (sequences drawn from disjoint train / test frame
 //!   sets), with a landmark cloud placed where the rig's optical axes meet (see
 //!   `rig_source` in this file).
-use crate::error::{Error, Result};
-use crate::geometry::pose::Pose;
-use crate::geometry::rigs::{load_rig, Rig};
-use crate::geometry::sample::{sample_sequences_from, split_frames, SampleOptions, DEFAULT_MIN_GAP};
 use glam::{DMat3, DQuat, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
+use tgraph::error::{Error, Result};
+use tgraph::geometry::pose::Pose;
+use tgraph::geometry::rigs::{load_rig, Rig};
+use tgraph::geometry::sample::{sample_sequences_from, split_frames, SampleOptions, DEFAULT_MIN_GAP};
 
 /// Which rig the experiment runs on (`--rig orbit|facade|FILE`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -32,7 +32,7 @@ pub enum RigChoice {
     Orbit,
     /// IMC-like: cameras in front of a large planar landmark.
     Facade,
-    /// A real rig file in any format of [`crate::geometry::rigs`].
+    /// A real rig file in any format of [`tgraph::geometry::rigs`].
     File(PathBuf),
 }
 

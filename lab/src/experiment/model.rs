@@ -10,24 +10,24 @@
 //! R̂   = Prot(h) (9),   t̂ = Ptrans(h) (3)
 //! ```
 //!
-//! The T-Graph head (crate::head) trains on the same `f`, so its gradient reaches the
+//! The T-Graph head (tgraph::head) trains on the same `f`, so its gradient reaches the
 //! encoder; it is a training-time branch only: predictions come from the pose head.
-use crate::batch::BatchLayout;
-use crate::error::{Error, Result};
-use crate::geometry::pose::{mat3_from_rows, Pose};
-use crate::gpu::pool::GpuBuffer;
-use crate::gpu::{Binding, Commands, Engine};
-use crate::ops::adamw::AdamWConfig;
-use crate::ops::pair_gather::{PairIndex, PairMode};
-use crate::params::{linear_tensors, ParamSet};
-use crate::tape::{LossSpec, Tape, Var};
-use crate::tensor::Tensor;
 use glam::DVec3;
 use nalgebra::Matrix3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
 use std::sync::Arc;
+use tgraph::batch::BatchLayout;
+use tgraph::error::{Error, Result};
+use tgraph::geometry::pose::{mat3_from_rows, Pose};
+use tgraph::gpu::pool::GpuBuffer;
+use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::ops::adamw::AdamWConfig;
+use tgraph::ops::pair_gather::{PairIndex, PairMode};
+use tgraph::params::{linear_tensors, ParamSet};
+use tgraph::tape::{LossSpec, Tape, Var};
+use tgraph::tensor::Tensor;
 
 /// Sizes of the baseline.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]

@@ -7,22 +7,22 @@
 use super::model::{Baseline, ModelConfig, PoseTargets};
 use super::observe::{input_dim, observe, ObserveConfig};
 use super::scene::{SceneConfig, SceneSource, Split, MAX_VIEWS};
-use crate::batch::{BatchLayout, Repr};
-use crate::error::{Error, Result};
-use crate::geometry::metrics::{aggregate_by_n, sequence_metrics, NMetrics, Thresholds};
-use crate::geometry::pose::Pose;
-use crate::geometry::targets::{build_targets, TargetOptions};
-use crate::gpu::Engine;
-use crate::head::{HeadConfig, TGraphHead};
-use crate::ops::adamw::AdamWConfig;
-use crate::tape::Tape;
-use crate::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 use std::time::Instant;
+use tgraph::batch::{BatchLayout, Repr};
+use tgraph::error::{Error, Result};
+use tgraph::geometry::metrics::{aggregate_by_n, sequence_metrics, NMetrics, Thresholds};
+use tgraph::geometry::pose::Pose;
+use tgraph::geometry::targets::{build_targets, TargetOptions};
+use tgraph::gpu::Engine;
+use tgraph::head::{HeadConfig, TGraphHead};
+use tgraph::ops::adamw::AdamWConfig;
+use tgraph::tape::Tape;
+use tgraph::tensor::Tensor;
 
 /// A training variant: the baseline alone or with a T-Graph branch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -7,22 +7,22 @@ use common::engine;
 use std::collections::BTreeSet;
 use std::process::Command;
 use std::sync::OnceLock;
-use tgraph::experiment::model::project_to_so3;
-use tgraph::experiment::observe::{input_dim, observe};
-use tgraph::experiment::report;
-use tgraph::experiment::{
+use tgraph::geometry::pose::Pose;
+use tgraph::BatchLayout;
+use tgraph_lab::experiment::model::project_to_so3;
+use tgraph_lab::experiment::observe::{input_dim, observe};
+use tgraph_lab::experiment::report;
+use tgraph_lab::experiment::{
     run_rig, ExperimentConfig, ObserveConfig, PoseTargets, RigChoice, RigRun, SceneConfig, SceneSource,
     Split, Variant,
 };
-use tgraph::geometry::pose::Pose;
-use tgraph::BatchLayout;
 
 fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
     common::rng(seed)
 }
 
 fn tum_path() -> &'static str {
-    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
+    common::tum_path()
 }
 
 /// Small enough for seconds on lavapipe in the dev profile, big enough to learn something.
@@ -280,7 +280,7 @@ fn a_real_rig_gives_scenes_from_disjoint_frames() {
 
 #[test]
 fn projection_to_so3() {
-    let r = tgraph::experiment::scene::random_rotation(&mut rng(4));
+    let r = tgraph_lab::experiment::scene::random_rotation(&mut rng(4));
     let rows = tgraph::geometry::pose::mat3_to_rows(r);
     assert!(project_to_so3(rows).abs_diff_eq(r, 1e-12));
     // A scaled reflection projects to a proper rotation.

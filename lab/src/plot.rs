@@ -2,14 +2,20 @@
 //! optional error bars) and grouped bar charts, laid out as panels of one figure, with an
 //! embedded 5 × 7 bitmap font. Written with the `png` crate.
 //!
+//! Why hand-drawn rather than `plotters`: its bitmap backend draws text through a TrueType
+//! font — a system font via font-kit (fontconfig and FreeType, absent on a bare CI machine)
+//! or an embedded TTF with its own rasteriser — while the lab needs only line and bar
+//! panels with axis labels. This module is one file with no C dependency, and its output is
+//! byte-for-byte reproducible, so a re-run of an experiment can be compared by its PNGs.
+//!
 //! ```no_run
-//! use tgraph::plot::{Chart, Figure, LineChart, Series};
+//! use tgraph_lab::plot::{Chart, Figure, LineChart, Series};
 //! let chart = LineChart::new("accuracy", "n", "acc")
 //!     .series(Series::new("none", vec![(2.0, 0.9), (3.0, 0.8)]));
 //! Figure::new(vec![Chart::Line(chart)]).save_png("acc.png").unwrap();
 //! ```
-use crate::error::{Error, Result};
 use std::path::Path;
+use tgraph::error::{Error, Result};
 
 /// An RGB colour.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -381,10 +387,10 @@ impl Canvas {
         Ok(out)
     }
 
-    /// Writes the PNG atomically (see [`crate::io::write_atomic`]): a failed write leaves
+    /// Writes the PNG atomically (see [`tgraph::io::write_atomic`]): a failed write leaves
     /// no half image.
     pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
-        crate::io::write_file(path.as_ref(), &self.to_png()?)
+        tgraph::io::write_file(path.as_ref(), &self.to_png()?)
     }
 }
 

@@ -2,9 +2,9 @@
 //! every adapter, as absolute figures and as a percentage of the adapter's measured peak.
 use anyhow::Context;
 use std::path::PathBuf;
-use tgraph::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport};
 use tgraph::gpu::{list_adapters, AdapterChoice, EngineOptions};
 use tgraph::Engine;
+use tgraph_lab::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -115,7 +115,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn write_chart(args: &Args, report: &BenchReport) -> anyhow::Result<()> {
     if let Some(path) = &args.chart {
-        tgraph::bench::chart(report).save_png(path).with_context(|| format!("writing {}", path.display()))?;
+        tgraph_lab::bench::chart(report)
+            .save_png(path)
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -4,7 +4,7 @@ use super::gpu::{progress, GpuOpts};
 use anyhow::Context;
 use std::path::PathBuf;
 use tgraph::io::TensorFile;
-use tgraph::replay::{ReplayInput, ReplayOutput};
+use tgraph_lab::replay::{ReplayInput, ReplayOutput};
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -3,12 +3,12 @@
 //! Statistics over seeds: the mean and the sample standard deviation (n − 1 in the
 //! denominator; 0 for a single seed) of each per-n accuracy.
 use super::run::{RigRun, Variant};
-use crate::error::{Error, Result};
 use crate::plot::{Chart, Color, Figure, LineChart, Series, PALETTE};
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
+use tgraph::error::{Error, Result};
 
 /// The three accuracies, in table order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,7 +43,7 @@ impl Metric {
         }
     }
 
-    fn of(self, m: &crate::geometry::metrics::NMetrics) -> f64 {
+    fn of(self, m: &tgraph::geometry::metrics::NMetrics) -> f64 {
         match self {
             Metric::Rotation => m.rotation_acc,
             Metric::CameraCenter => m.camera_center_acc,
@@ -229,10 +229,10 @@ pub fn json(run: &RigRun) -> Result<Value> {
     }))
 }
 
-/// Writes `value` as pretty JSON (atomically, see [`crate::io::write_atomic`]).
+/// Writes `value` as pretty JSON (atomically, see [`tgraph::io::write_atomic`]).
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::InvalidInput(format!("JSON: {e}")))?;
-    crate::io::write_file(path, (text + "\n").as_bytes())
+    tgraph::io::write_file(path, (text + "\n").as_bytes())
 }
 
 /// Accuracy vs n: one row of three panels (rotation, camera centre, translation) per rig,

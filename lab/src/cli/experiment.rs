@@ -4,8 +4,8 @@ use super::gpu::{progress, GpuOpts};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use tgraph::experiment::report::{self, loss_path, with_suffix};
-use tgraph::experiment::{
+use tgraph_lab::experiment::report::{self, loss_path, with_suffix};
+use tgraph_lab::experiment::{
     run_rig, ExperimentConfig, Progress, RigChoice, RigRun, SceneSource, TrainConfig, Variant,
 };
 

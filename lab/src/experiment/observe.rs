@@ -7,9 +7,9 @@
 //! object (when the scene has normals), or randomly dropped (a missed detection). Visible
 //! coordinates get Gaussian pixel noise.
 use super::scene::{Scene, SceneConfig};
-use crate::error::{Error, Result};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use tgraph::error::{Error, Result};
 
 /// Noise of the observations.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]

@@ -12,7 +12,7 @@ fn assert_clean_failure(args: &[&str], want: &str) {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    common::repo("tests/fixtures").join(name)
 }
 
 fn s(p: &Path) -> &str {
