@@ -2,9 +2,16 @@
 //! `load_state_dict` takes them), AdamW state as `optimizer.exp_avg.<name>` /
 //! `optimizer.exp_avg_sq.<name>`, and metadata `format`, `step` and `config` (JSON).
 //! Writes are atomic; an official state_dict saved with safetensors loads too.
+//!
+//! The two representations share one module structure, so nothing in an official state_dict
+//! says whether it is a pair-t or a relative-t head, and reading it as the wrong one gives
+//! well-formed but wrong translations. The representation is therefore never assumed: a
+//! tgraph checkpoint carries it in its `config`, and for an official state_dict the caller
+//! states it; a stated representation that contradicts the checkpoint's config is an error.
+use crate::batch::Repr;
 use crate::error::{Error, Result};
 use crate::gpu::Engine;
-use crate::head::{HeadConfig, TGraphHead, LAYER_NAMES};
+use crate::head::{layer_sizes, HeadConfig, TGraphHead, LAYER_NAMES};
 use crate::io::{write_atomic, TensorFile, TensorWriter, WriteStage};
 use crate::params::ParamSpec;
 use std::path::Path;
@@ -12,6 +19,40 @@ use std::path::Path;
 pub const FORMAT: &str = "tgraph-checkpoint-v1";
 const EXP_AVG: &str = "optimizer.exp_avg.";
 const EXP_AVG_SQ: &str = "optimizer.exp_avg_sq.";
+
+/// The config a tgraph checkpoint stores in its metadata; `None` for an official state_dict,
+/// which has none (and so no representation).
+pub fn stored_config(file: &TensorFile) -> Result<Option<HeadConfig>> {
+    match file.metadata.get("config") {
+        None if file.metadata.get("format").is_some_and(|f| f == FORMAT) => Err(Error::Metadata {
+            key: "config".into(),
+            msg: format!("missing from {}, a {FORMAT} file", file.path.display()),
+        }),
+        None => Ok(None),
+        Some(json) => serde_json::from_str::<HeadConfig>(json)
+            .map(Some)
+            .map_err(|e| Error::Metadata { key: "config".into(), msg: format!("not a tgraph config: {e}") }),
+    }
+}
+
+/// Fails unless `stated` is the representation of the checkpoint's stored config.
+fn agree(stored: &HeadConfig, stated: Repr) -> Result<()> {
+    if stored.repr == stated {
+        return Ok(());
+    }
+    Err(Error::Checkpoint(format!(
+        "the checkpoint's config says repr = {}, but {stated} was stated",
+        stored.repr
+    )))
+}
+
+fn repr_not_stated(file: &TensorFile) -> Error {
+    Error::Checkpoint(format!(
+        "{} is an official state_dict, which does not record its representation: \
+         state it (pair-t or relative-t)",
+        file.path.display()
+    ))
+}
 
 /// Infers D, H1, H2 from the official tensor shapes, checking every one of them.
 pub fn infer_sizes(file: &TensorFile, prefix: &str) -> Result<(usize, usize, usize)> {
@@ -25,8 +66,7 @@ pub fn infer_sizes(file: &TensorFile, prefix: &str) -> Result<(usize, usize, usi
         )));
     }
     let (d, h1, h2) = (e[1] / 2, e[0], b13[0]);
-    let cfg = HeadConfig::new(d, h1, h2, crate::Repr::PairT);
-    for (name, inp, out) in cfg.layers() {
+    for (name, inp, out) in layer_sizes(d, h1, h2) {
         let w = shape(&format!("{name}.weight"))?;
         let b = shape(&format!("{name}.bias"))?;
         if w != [out, inp] || b != [out] {
@@ -79,23 +119,51 @@ impl TGraphHead {
 
     /// Loads a tgraph checkpoint (config from its metadata) or an official state_dict saved
     /// with safetensors (sizes from the shapes; `config` supplies everything else and its
-    /// sizes are overridden). AdamW state is restored when present, so training resumes
-    /// exactly where it stopped.
+    /// sizes are overridden). An official state_dict does not record its representation, so
+    /// it needs `config`, whose `repr` states it; for a tgraph checkpoint `config` replaces
+    /// the stored one but must name the same representation. AdamW state is restored when
+    /// present, so training resumes exactly where it stopped.
     pub fn load(engine: &Engine, path: impl AsRef<Path>, config: Option<HeadConfig>) -> Result<TGraphHead> {
         let file = TensorFile::read(path)?;
         Self::from_file(engine, &file, config)
     }
 
+    /// [`TGraphHead::load`] with only the representation stated: required for an official
+    /// state_dict (which then gets the default settings of [`HeadConfig::new`]), checked
+    /// against the config of a tgraph checkpoint.
+    pub fn load_as(engine: &Engine, path: impl AsRef<Path>, repr: Option<Repr>) -> Result<TGraphHead> {
+        let file = TensorFile::read(path)?;
+        Self::from_file_as(engine, &file, repr)
+    }
+
     pub fn from_file(engine: &Engine, file: &TensorFile, config: Option<HeadConfig>) -> Result<TGraphHead> {
         let (d, h1, h2) = infer_sizes(file, "")?;
-        let mut cfg = match (file.metadata.get("config"), config) {
-            (_, Some(c)) => c,
-            (Some(json), None) => serde_json::from_str::<HeadConfig>(json).map_err(|e| Error::Metadata {
-                key: "config".into(),
-                msg: format!("not a tgraph config: {e}"),
-            })?,
-            (None, None) => HeadConfig::new(d, h1, h2, crate::Repr::PairT),
+        let cfg = match (stored_config(file)?, config) {
+            (Some(stored), Some(c)) => agree(&stored, c.repr).map(|_| c)?,
+            (Some(stored), None) => stored,
+            (None, Some(c)) => c,
+            (None, None) => return Err(repr_not_stated(file)),
         };
+        Self::from_file_with(engine, file, cfg, (d, h1, h2))
+    }
+
+    pub fn from_file_as(engine: &Engine, file: &TensorFile, repr: Option<Repr>) -> Result<TGraphHead> {
+        let (d, h1, h2) = infer_sizes(file, "")?;
+        let cfg = match (stored_config(file)?, repr) {
+            (Some(stored), Some(r)) => agree(&stored, r).map(|_| stored)?,
+            (Some(stored), None) => stored,
+            (None, Some(r)) => HeadConfig::new(d, h1, h2, r),
+            (None, None) => return Err(repr_not_stated(file)),
+        };
+        Self::from_file_with(engine, file, cfg, (d, h1, h2))
+    }
+
+    fn from_file_with(
+        engine: &Engine,
+        file: &TensorFile,
+        mut cfg: HeadConfig,
+        (d, h1, h2): (usize, usize, usize),
+    ) -> Result<TGraphHead> {
         if let Some(f) = file.metadata.get("format") {
             if f != FORMAT {
                 return Err(Error::Metadata {
@@ -127,5 +195,45 @@ impl TGraphHead {
             head.params_mut().load(&values, None)?;
         }
         Ok(head)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+
+    fn fixture(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    }
+
+    /// The representation of an official state_dict is what the caller states, and nothing
+    /// when the caller states none; a tgraph checkpoint's own config cannot be contradicted.
+    #[test]
+    fn the_representation_is_stated_never_assumed() {
+        let engine = Engine::new().expect("the tests need a GPU adapter");
+        let official = fixture("official_relative_t.state_dict.safetensors");
+        for err in [
+            TGraphHead::load(&engine, &official, None).unwrap_err(),
+            TGraphHead::load_as(&engine, &official, None).unwrap_err(),
+        ] {
+            assert!(err.to_string().contains("does not record its representation"), "{err}");
+        }
+        let head = TGraphHead::load_as(&engine, &official, Some(Repr::RelativeT)).unwrap();
+        assert_eq!(head.config().repr, Repr::RelativeT);
+        let head = TGraphHead::load(&engine, &official, Some(HeadConfig::new(0, 0, 0, Repr::PairT))).unwrap();
+        assert_eq!((head.config().repr, head.config().feature_dim), (Repr::PairT, 5));
+
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("ck.safetensors");
+        head.save(&ck).unwrap();
+        assert_eq!(TGraphHead::load(&engine, &ck, None).unwrap().config().repr, Repr::PairT);
+        assert_eq!(TGraphHead::load_as(&engine, &ck, Some(Repr::PairT)).unwrap().config().repr, Repr::PairT);
+        for err in [
+            TGraphHead::load_as(&engine, &ck, Some(Repr::RelativeT)).unwrap_err(),
+            TGraphHead::load(&engine, &ck, Some(HeadConfig::new(5, 7, 4, Repr::RelativeT))).unwrap_err(),
+        ] {
+            assert!(err.to_string().contains("config says repr = pair-t"), "{err}");
+        }
     }
 }

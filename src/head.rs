@@ -95,21 +95,26 @@ impl HeadConfig {
 
     /// `(name, inp, out)` of the six linear layers.
     pub fn layers(&self) -> [(&'static str, usize, usize); 6] {
-        let (d, h1, h2) = (self.feature_dim, self.hidden1, self.hidden2);
-        [
-            (LAYER_NAMES[0], 2 * d, h1),
-            (LAYER_NAMES[1], h1, h1),
-            (LAYER_NAMES[2], h1, h2),
-            (LAYER_NAMES[3], h2, h2),
-            (LAYER_NAMES[4], h2, h2),
-            (LAYER_NAMES[5], h2, 3),
-        ]
+        layer_sizes(self.feature_dim, self.hidden1, self.hidden2)
     }
 
     /// Parameter count (6 394 883 at the official sizes).
     pub fn num_params(&self) -> usize {
         self.layers().iter().map(|(_, i, o)| i * o + o).sum()
     }
+}
+
+/// `(name, inp, out)` of the six linear layers of a head with sizes D, H1, H2: the same for
+/// both representations, so the shapes of a state_dict say nothing about which one it is.
+pub fn layer_sizes(d: usize, h1: usize, h2: usize) -> [(&'static str, usize, usize); 6] {
+    [
+        (LAYER_NAMES[0], 2 * d, h1),
+        (LAYER_NAMES[1], h1, h1),
+        (LAYER_NAMES[2], h1, h2),
+        (LAYER_NAMES[3], h2, h2),
+        (LAYER_NAMES[4], h2, h2),
+        (LAYER_NAMES[5], h2, 3),
+    ]
 }
 
 /// Features of a batch: a host matrix or a buffer on the engine's device (`[N, D]` f32).

@@ -1,6 +1,7 @@
 //! The parity runner: replays a training run exported from PyTorch (features, offsets,
 //! targets, mask, initial parameters and hyper-parameters in one safetensors file) and
-//! writes what tgraph computes, in the same layout PyTorch's expected file uses.
+//! writes what tgraph computes, in the same layout PyTorch's expected file uses. The input's
+//! `repr` metadata states the representation; it is required.
 use crate::batch::{BatchLayout, Repr};
 use crate::checkpoint::{infer_sizes, load_params};
 use crate::error::{Error, Result};
@@ -41,6 +42,18 @@ impl ReplayInput {
     }
 
     pub fn from_file(file: TensorFile) -> Result<ReplayInput> {
+        // The parameters are an official state_dict, which does not record its
+        // representation: the file states it, and nothing is assumed when it does not.
+        if !file.metadata.contains_key("repr") {
+            return Err(Error::Metadata {
+                key: "repr".into(),
+                msg: format!(
+                    "missing from {}: a replay input states its representation (pair-t or relative-t), \
+                     which its parameters alone do not record",
+                    file.path.display()
+                ),
+            });
+        }
         let repr: Repr = file.meta_parse("repr")?;
         let reduction: Reduction = file.meta_parse("reduction")?;
         let steps: usize = file.meta_parse("steps")?;
