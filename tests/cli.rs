@@ -170,3 +170,109 @@ fn bad_input_ends_in_one_clear_line() {
         "No such file",
     );
 }
+
+/// `pred` of a predict output or an expected file, with its metadata's `repr`.
+fn read_pred(p: &Path) -> (Vec<usize>, Vec<f32>, Option<String>) {
+    let f = TensorFile::read(p).unwrap();
+    let (shape, pred) = f.f32("pred").unwrap();
+    (shape, pred, f.metadata.get("repr").cloned())
+}
+
+/// An official head (`safetensors.torch.save_file(model.state_dict())`, no metadata) is read
+/// as the representation stated with `--repr` and then equals the PyTorch module's forward;
+/// without `--repr`, or with the one its input contradicts, it is refused. The pair-t forward
+/// includes the + e3, which the comparison would catch if it were dropped.
+#[test]
+fn predict_reads_an_official_state_dict_as_the_stated_repr() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pred.safetensors");
+    for (stem, repr, other) in
+        [("official_pair_t", "pair-t", "relative-t"), ("official_relative_t", "relative-t", "pair-t")]
+    {
+        let sd = fixture(&format!("{stem}.state_dict.safetensors"));
+        let input = fixture(&format!("{stem}.batch.safetensors"));
+        let predict = |extra: &[&'static str]| {
+            let mut a = vec!["predict", "--checkpoint", s(&sd), "--input", s(&input), "--output", s(&out)];
+            a.extend_from_slice(extra);
+            a
+        };
+        assert!(TensorFile::read(&sd).unwrap().metadata.is_empty(), "{stem}: not a bare state_dict");
+
+        let text = stdout(&tgraph(&predict(&["--repr", repr])));
+        assert!(text.contains(&format!("{repr} rows")), "{text}");
+        let (shape, got, said) = read_pred(&out);
+        let (want_shape, want, _) = read_pred(&fixture(&format!("{stem}.pred.safetensors")));
+        assert_eq!(shape, want_shape, "{stem}: rows");
+        common::assert_close(stem, &got, &common::to_f64(&want), 1e-5);
+        assert_eq!(said.as_deref(), Some(repr));
+        std::fs::remove_file(&out).unwrap();
+
+        assert_clean_failure(&predict(&[]), "--repr");
+        assert_clean_failure(&predict(&["--repr", other]), "repr metadata");
+        assert!(!out.exists(), "{stem}: a refused predict wrote its output");
+    }
+}
+
+/// A tgraph checkpoint records its representation: `--repr` may repeat it but not contradict
+/// it, and an input whose `repr` metadata names the other one is refused.
+#[test]
+fn predict_checks_a_stated_repr_against_the_checkpoint_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ck, out) = (dir.path().join("ck.safetensors"), dir.path().join("pred.safetensors"));
+    let sd = fixture("official_pair_t.state_dict.safetensors");
+    tgraph::TGraphHead::load_as(common::engine(), &sd, Some(tgraph::Repr::PairT)).unwrap().save(&ck).unwrap();
+    let input = fixture("official_pair_t.batch.safetensors");
+    let (_, want, _) = read_pred(&fixture("official_pair_t.pred.safetensors"));
+    for extra in [&[][..], &["--repr", "pair-t"][..]] {
+        let mut a = vec!["predict", "--checkpoint", s(&ck), "--input", s(&input), "--output", s(&out)];
+        a.extend_from_slice(extra);
+        stdout(&tgraph(&a));
+        common::assert_close("pair-t checkpoint", &read_pred(&out).1, &common::to_f64(&want), 1e-5);
+    }
+    std::fs::remove_file(&out).unwrap();
+    assert_clean_failure(
+        &[
+            "predict",
+            "--checkpoint",
+            s(&ck),
+            "--input",
+            s(&input),
+            "--output",
+            s(&out),
+            "--repr",
+            "relative-t",
+        ],
+        "contradicts",
+    );
+    // Same D, relative-t input: the checkpoint's config decides, and disagrees.
+    let rel_input = fixture("official_relative_t.batch.safetensors");
+    assert_clean_failure(
+        &["predict", "--checkpoint", s(&ck), "--input", s(&rel_input), "--output", s(&out)],
+        "the checkpoint's config",
+    );
+    assert!(!out.exists(), "a refused predict wrote its output");
+}
+
+/// A replay input's parameters are an official state_dict: its `repr` metadata is required.
+#[test]
+fn replay_requires_the_input_to_state_its_repr() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = TensorFile::read(fixture("pair_t_mean_uniform.in.safetensors")).unwrap();
+    let mut w = TensorWriter::new();
+    for name in good.tensors.keys() {
+        if name == "offsets" {
+            let (shape, v) = good.i64(name).unwrap();
+            w.i64(name, &shape, &v);
+        } else {
+            let (shape, v) = good.f32(name).unwrap();
+            w.f32(name, &shape, &v);
+        }
+    }
+    for (k, v) in good.metadata.iter().filter(|(k, _)| k.as_str() != "repr") {
+        w.meta(k, v);
+    }
+    let (input, out) = (dir.path().join("in.safetensors"), dir.path().join("out.safetensors"));
+    w.write(&input).unwrap();
+    assert_clean_failure(&["replay", "--input", s(&input), "--output", s(&out)], "states its representation");
+    assert!(!out.exists());
+}
