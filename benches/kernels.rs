@@ -1,4 +1,4 @@
-//! Regression benchmarks of the kernels at the official head's shapes (SPEC §3, B = 22,
+//! Regression benchmarks of the kernels at the official head's shapes (docs/spec.md §3, B = 22,
 //! n = 8, pair-t), on the default adapter. `tgraph bench` reports the same kernels as a
 //! percentage of the adapter's peak; this tracks them over time.
 use criterion::{criterion_group, criterion_main, Criterion};

@@ -1,14 +1,14 @@
 """Times one T-Graph training step in PyTorch on the CPU (the baseline of tgraph's README ratio).
 
 The step is what tgraph runs: forward of the head on every pair row of a batch, the L1 loss
-(``mean`` reduction, SPEC §4), backward including the gradient with respect to the features
+(``mean`` reduction, docs/spec.md §4), backward including the gradient with respect to the features
 (they require grad, as when the head sits on a backbone), and one ``torch.optim.AdamW`` step
 on all parameters. fp32, official sizes D = 2096, H1 = 1024, H2 = 512, uniform n.
 
 Two forward paths:
 
 * naive: pair rows ``x = [F[a] ; F[b]]`` built with ``index_select`` + ``cat``, then the MLP;
-* factorised (SPEC §3): with ``embed_feature.weight = [W_a | W_b]``, ``A = F W_a^T`` and
+* factorised (docs/spec.md §3): with ``embed_feature.weight = [W_a | W_b]``, ``A = F W_a^T`` and
   ``Bm = F W_b^T`` once per camera, pair row ``e = A[a] + Bm[b] + bias``, then the rest of
   the MLP (autograd turns the gathers into scatter-adds).
 

@@ -1,6 +1,6 @@
 """PyTorch reference of the T-Graph head, its pair rows and its loss (shared by the tgraph scripts).
 
-This module is the PyTorch side of `tgraph`'s contract (SPEC §1, §3, §4):
+This module is the PyTorch side of `tgraph`'s contract (docs/spec.md §1, §3, §4):
 
 * ``TGraphHead`` is a plain ``nn.Module`` with the official module structure, so its
   ``state_dict`` names are exactly the ones a tgraph checkpoint uses
@@ -161,7 +161,7 @@ def predict(head: TGraphHead, features: torch.Tensor, offsets: Sequence[int], re
 
 
 def row_weights(offsets: Sequence[int], repr_: str, reduction: str, dtype=torch.float32) -> torch.Tensor:
-    """w [R] such that the loss is sum_r w_r * sum_xyz |pred - target| * mask_r (SPEC §4).
+    """w [R] such that the loss is sum_r w_r * sum_xyz |pred - target| * mask_r (docs/spec.md §4).
 
     k_s = n_s / P_s (relative-t) or n_s / (2 P_s) (pair-t), i.e. n_s / r_s.
     mean: w = k_s / (3 r_s B); sum: w = k_s.

@@ -1,4 +1,4 @@
-// Masked L1 loss of SPEC §4 with per-sequence scales (k_s, the reduction, the batch size),
+// Masked L1 loss of docs/spec.md §4 with per-sequence scales (k_s, the reduction, the batch size),
 // reduced in a fixed order — per sequence, then over sequences — so the loss is bitwise
 // reproducible. A dispatch may cover a chunk of rows: local row r is global row
 // row_start + r, and pred/tgt/mask hold the chunk only. Row offsets are offs[row_base + s], s = 0..=B; scale[s] multiplies sequence s.

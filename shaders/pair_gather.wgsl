@@ -1,4 +1,4 @@
-// Pair rows of a ragged batch (SPEC §1 pair order: for j in 1..n, for i in 0..j: (i, j)).
+// Pair rows of a ragged batch (docs/spec.md §1 pair order: for j in 1..n, for i in 0..j: (i, j)).
 // Modes: relative-t (row p = (i, j)), pair-t (rows 2p = (i, j), 2p+1 = (j, i)), anchor
 // (row k-1 = (0, k): camera 0 against every other camera).
 // Which cameras a row pairs, and which rows a camera appears in, are index tables built

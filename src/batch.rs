@@ -1,11 +1,11 @@
-//! The layout of a ragged batch (SPEC §1): CSR offsets over cameras, the official pair order,
+//! The layout of a ragged batch (docs/spec.md §1): CSR offsets over cameras, the official pair order,
 //! and how many loss rows each sequence contributes for a representation.
 //! Shared by the geometry (targets) and the GPU side (pair gather), so both agree by construction.
 use crate::error::{Error, Result};
 use std::fmt;
 use std::str::FromStr;
 
-/// Which pairwise translation the head regresses (SPEC §2–§3).
+/// Which pairwise translation the head regresses (docs/spec.md §2–§3).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Repr {
     /// Two rows per pair: the optical-axes meeting point in camera i's and j's frames.
@@ -165,7 +165,7 @@ impl BatchLayout {
         let n = self.n(s);
         n as f64 / (num_pairs(n) * repr.rows_per_pair()) as f64
     }
-    /// Global camera indices (a, b) of every loss row, in SPEC order:
+    /// Global camera indices (a, b) of every loss row, in the order of docs/spec.md §2:
     /// relative-t row p = (i, j); pair-t rows 2p = (i, j) → t_ki, 2p+1 = (j, i) → t_kj.
     pub fn row_cameras(&self, repr: Repr) -> Vec<(usize, usize)> {
         let mut rows = Vec::with_capacity(self.num_rows(repr));

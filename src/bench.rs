@@ -76,7 +76,7 @@ pub struct BenchReport {
     pub adapters: Vec<AdapterResult>,
 }
 
-/// Official sizes (SPEC §3).
+/// Official sizes (docs/spec.md §3).
 const D: usize = 2096;
 const H1: usize = 1024;
 

@@ -1,5 +1,5 @@
-//! The T-Graph head (SPEC §3): a shared 6-layer MLP on pairs of camera features regressing
-//! pairwise translations, trained with the L1 loss of SPEC §4 and AdamW (SPEC §5).
+//! The T-Graph head (docs/spec.md §3): a shared 6-layer MLP on pairs of camera features regressing
+//! pairwise translations, trained with the L1 loss of docs/spec.md §4 and AdamW (docs/spec.md §5).
 //!
 //! ```text
 //! e = embed(x)                     # Linear(2D, H1), x = [f_a ; f_b]  (factorised by default)
@@ -42,7 +42,7 @@ pub struct HeadConfig {
     pub adamw: AdamWConfig,
     /// Seed of the PyTorch-style uniform initialisation.
     pub seed: u64,
-    /// Compute the first layer per camera and gather (SPEC §3); `false` builds the 2P pair
+    /// Compute the first layer per camera and gather (docs/spec.md §3); `false` builds the 2P pair
     /// rows explicitly (the naive path, for checks and benchmarks). Results agree.
     pub factorized: bool,
 }
@@ -470,7 +470,7 @@ impl TGraphHead {
     /// recorded into one command encoder and submitted once. Batches too large for one
     /// binding are processed in chunks of rows, transparently.
     ///
-    /// `targets` is `[R, 3]` and `mask` `[R]` in SPEC row order (see
+    /// `targets` is `[R, 3]` and `mask` `[R]` in the row order of docs/spec.md §2 (see
     /// [`crate::geometry::targets`] to build them from poses). Bad input is an error and
     /// changes nothing.
     pub fn step(
@@ -543,7 +543,7 @@ impl TGraphHead {
         }
     }
 
-    /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of SPEC §3).
+    /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of docs/spec.md §3).
     pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
         let f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;

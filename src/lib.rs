@@ -19,7 +19,7 @@
 //! let engine = Engine::new()?; // WGPU_ADAPTER_NAME / WGPU_BACKEND, else the best adapter
 //! let mut head = TGraphHead::new(&engine, HeadConfig::new(16, 32, 16, Repr::PairT))?;
 //!
-//! // One sequence of 3 cameras around the origin, and its targets (SPEC row order).
+//! // One sequence of 3 cameras around the origin, and its targets (row order of docs/spec.md §2).
 //! let poses: Vec<Pose> = [0.0f64, 2.0, 4.0]
 //!     .iter()
 //!     .map(|a| Pose::look_at(DVec3::new(3.0 * a.cos(), 0.5, 3.0 * a.sin()), DVec3::ZERO, DVec3::Y).unwrap())

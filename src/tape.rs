@@ -188,7 +188,7 @@ impl Tape {
         Ok(y)
     }
 
-    /// The factorised first layer (SPEC §3): with `W = [W_a | W_b]` (`p.w` is `[H, 2D]`),
+    /// The factorised first layer (docs/spec.md §3): with `W = [W_a | W_b]` (`p.w` is `[H, 2D]`),
     /// `y[r] = W_a f_a + W_b f_b + b`, computed as per-camera projections `[A | B] = F [W_a; W_b]ᵀ`
     /// gathered per row. Equal to `linear(pair_gather(f))`, with Σn instead of 2P products.
     pub fn pair_embed(
@@ -235,7 +235,7 @@ impl Tape {
         Ok(y)
     }
 
-    /// The masked, scaled L1 loss of SPEC §4; returns the loss as a `1 × 1` value.
+    /// The masked, scaled L1 loss of docs/spec.md §4; returns the loss as a `1 × 1` value.
     pub fn l1_loss(&mut self, cmds: &mut Commands, pred: Var, spec: LossSpec) -> Result<Var> {
         let pt = self.values[pred.0].clone();
         if pt.cols != 3 {

@@ -1,4 +1,4 @@
-//! RelPose++ evaluation metrics (SPEC §6): rotation accuracy over ordered pairs, camera-centre
+//! RelPose++ evaluation metrics (docs/spec.md §6): rotation accuracy over ordered pairs, camera-centre
 //! accuracy after a Umeyama similarity alignment, translation accuracy after the optimal
 //! scale-and-offset alignment. All three are invariant to a similarity transform of the
 //! predicted world, which is what a pose estimator can only be expected to recover.
@@ -63,10 +63,10 @@ fn mean(points: &[DVec3]) -> DVec3 {
     points.iter().copied().sum::<DVec3>() / points.len() as f64
 }
 
-/// The least-squares similarity mapping `src` onto `dst` (Umeyama 1991, SPEC §6):
+/// The least-squares similarity mapping `src` onto `dst` (Umeyama 1991, docs/spec.md §6):
 /// minimises `Σ ‖dst_k − (s R src_k + t)‖²` with R a proper rotation.
 ///
-/// SPEC writes it for row vectors (`H = (B−B̄)ᵀ(A−Ā) = U S Vᵀ`, `R_row = U S' Vᵀ`,
+/// docs/spec.md §6 writes it for row vectors (`H = (B−B̄)ᵀ(A−Ā) = U S Vᵀ`, `R_row = U S' Vᵀ`,
 /// `t = Ā − s B̄ R_row`, A = dst, B = src); the column-vector rotation returned here is its
 /// transpose `V S' Uᵀ`. When all `src` points coincide there is no scale to recover; the
 /// optimum is then `s = 0`, mapping everything to the centroid of `dst`.
@@ -110,7 +110,7 @@ pub fn umeyama(src: &[DVec3], dst: &[DVec3]) -> Result<Similarity> {
 }
 
 /// The offset-and-scale alignment of translations: `(s, u)` minimising
-/// `Σ_k ‖t_k − (s t̂_k + R̂_k u)‖²` (SPEC §6), in closed form.
+/// `Σ_k ‖t_k − (s t̂_k + R̂_k u)‖²` (docs/spec.md §6), in closed form.
 ///
 /// With `R̂_kᵀ R̂_k = I`, write `x_k = R̂_kᵀ t̂_k` (= −Ĉ_k) and `y_k = R̂_kᵀ t_k`; the residual
 /// is `R̂_k (y_k − s x_k − u)`, so this is a 1-D regression of y on x:
@@ -202,7 +202,7 @@ pub fn scene_scale(gt: &[Pose]) -> f64 {
     centers.iter().map(|x| (*x - c).length()).fold(0.0, f64::max)
 }
 
-/// Metrics of one sequence of predicted vs ground-truth poses (SPEC §6).
+/// Metrics of one sequence of predicted vs ground-truth poses (docs/spec.md §6).
 ///
 /// `scene_scale_from`: the ground-truth poses of all frames of the sequence when available
 /// (the RelPose++ protocol); `None` uses the n evaluated cameras. Poses are validated first

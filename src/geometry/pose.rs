@@ -1,4 +1,4 @@
-//! Camera poses in the project's one convention (SPEC §1): world-to-camera, OpenCV axes
+//! Camera poses in the project's one convention (docs/spec.md §1): world-to-camera, OpenCV axes
 //! (+x right, +y down, +z forward), column vectors, `x_c = R x_w + t`.
 //!
 //! Everything is `f64`; conversions from other conventions (PyTorch3D/CO3D, NeRF/OpenGL
@@ -113,7 +113,7 @@ impl Pose {
     }
 
     /// The relative pose from this camera (i) to `other` (j): `R_ij = R_j R_iᵀ`,
-    /// `t_ij = t_j − R_ij t_i`, so that `x_cj = R_ij x_ci + t_ij` (SPEC §2).
+    /// `t_ij = t_j − R_ij t_i`, so that `x_cj = R_ij x_ci + t_ij` (docs/spec.md §2).
     pub fn relative_to(&self, other: &Pose) -> Pose {
         let r_ij = other.r * self.r.transpose();
         Pose { r: r_ij, t: other.t - r_ij * self.t }
@@ -121,7 +121,7 @@ impl Pose {
 
     /// Converts a PyTorch3D / CO3D camera (row vectors, +x left, +y up:
     /// `X_cam = X_world R_p3d + T_p3d`) into this convention: `R = F R_p3dᵀ`, `t = F T_p3d`,
-    /// `F = diag(-1, -1, 1)` (SPEC §1).
+    /// `F = diag(-1, -1, 1)` (docs/spec.md §1).
     ///
     /// `r_p3d` must hold the PyTorch3D matrix as printed, i.e. `r_p3d.row(k)` = row k of
     /// the tensor `R[k, :]`; build it with [`mat3_from_rows`] from a nested list.

@@ -1,4 +1,4 @@
-//! T-Graph regression targets (SPEC §2): relative-t and pair-t, per-sequence normalisation,
+//! T-Graph regression targets (docs/spec.md §2): relative-t and pair-t, per-sequence normalisation,
 //! masks, in the row layout the GPU side and the parity runner use.
 //!
 //! Rows follow [`BatchLayout::row_cameras`]: sequences concatenated, pairs in the official
@@ -9,7 +9,7 @@ use crate::batch::{pairs, BatchLayout, Repr};
 use crate::error::{Error, Result};
 use glam::DVec3;
 
-/// Below this maximum target norm a sequence counts as "all cameras coincide" (SPEC §2).
+/// Below this maximum target norm a sequence counts as "all cameras coincide" (docs/spec.md §2).
 pub const COINCIDENT_NORM: f64 = 1e-12;
 
 /// Options of the target construction.
@@ -48,7 +48,7 @@ impl TargetOptions {
     }
 }
 
-/// `t_ij = t_j − R_ij t_i` with `R_ij = R_j R_iᵀ`: `x_cj = R_ij x_ci + t_ij` (SPEC §2).
+/// `t_ij = t_j − R_ij t_i` with `R_ij = R_j R_iᵀ`: `x_cj = R_ij x_ci + t_ij` (docs/spec.md §2).
 pub fn relative_t(pi: &Pose, pj: &Pose) -> DVec3 {
     pi.relative_to(pj).t
 }
@@ -56,7 +56,7 @@ pub fn relative_t(pi: &Pose, pj: &Pose) -> DVec3 {
 /// The point W closest (summed squared distance) to the lines `c_i + s d_i` and
 /// `c_j + u d_j`, and whether the pair was degenerate (then W = ½(c_i + c_j)).
 ///
-/// The directions are normalised here, so the SPEC formula (which assumes unit vectors)
+/// The directions are normalised here, so the formula of docs/spec.md §2 (which assumes unit vectors)
 /// holds even for rotations that are only orthonormal within tolerance.
 pub fn meeting_point(ci: DVec3, di: DVec3, cj: DVec3, dj: DVec3, sin2_min: f64) -> (DVec3, bool) {
     let midpoint = 0.5 * (ci + cj);
@@ -92,7 +92,7 @@ pub struct PairT {
     pub valid: bool,
 }
 
-/// pair-t of cameras i and j (SPEC §2). Never NaN for finite poses.
+/// pair-t of cameras i and j (docs/spec.md §2). Never NaN for finite poses.
 pub fn pair_t(pi: &Pose, pj: &Pose, opts: &TargetOptions) -> PairT {
     let (w, degenerate) = meeting_point(pi.center(), pi.axis(), pj.center(), pj.axis(), opts.sin2_min());
     let t_ki = pi.transform_point(w);

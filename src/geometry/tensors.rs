@@ -2,7 +2,7 @@
 //! the parity runner.
 //!
 //! A pose batch holds `R` `[N, 3, 3]` (row-major world-to-camera rotations, f32 or f64),
-//! `t` `[N, 3]` (f32 or f64) and `offsets` `[B+1]` (i64, i32 accepted) — SPEC §1 layout.
+//! `t` `[N, 3]` (f32 or f64) and `offsets` `[B+1]` (i64, i32 accepted) — docs/spec.md §1 layout.
 //! A targets file adds `targets` f32 `[R, 3]`, `mask` f32 `[R]` and `frames` i64 `[N]` (the
 //! rig frame of every camera), with metadata `repr`.
 use super::pose::{mat3_from_rows, mat3_to_rows, Pose};

@@ -7,7 +7,7 @@ use crate::gpu::{grid_1d, Binding, Commands};
 
 const ADAMW: Kernel = Kernel::new("adamw", "adamw");
 
-/// Hyper-parameters (SPEC §5 defaults).
+/// Hyper-parameters (docs/spec.md §5 defaults).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AdamWConfig {
     pub lr: f64,
@@ -130,7 +130,7 @@ pub mod cpu {
             theta[i] = th + (-step_size) * (m[i] / denom);
         }
     }
-    /// The textbook formula of SPEC §5 in f64.
+    /// The textbook formula of docs/spec.md §5 in f64.
     pub fn step_f64(cfg: &AdamWConfig, t: u64, theta: &mut [f64], g: &[f64], m: &mut [f64], v: &mut [f64]) {
         let bc1 = 1.0 - cfg.beta1.powi(t as i32);
         let bc2 = 1.0 - cfg.beta2.powi(t as i32);

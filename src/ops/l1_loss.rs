@@ -1,4 +1,4 @@
-//! The masked L1 loss of SPEC §4 with the paper's per-sequence k scaling, its gradient
+//! The masked L1 loss of docs/spec.md §4 with the paper's per-sequence k scaling, its gradient
 //! `sign(pred − target)·mask·scale` (sign(0) = 0), and a fixed-order reduction
 //! (`shaders/l1_loss.wgsl`).
 use super::u32_of;
@@ -13,7 +13,7 @@ const BACKWARD: Kernel = Kernel::new("l1_loss", "l1_backward");
 const PARTIAL: Kernel = Kernel::new("l1_loss", "l1_partial");
 const TOTAL: Kernel = Kernel::new("l1_loss", "l1_total");
 
-/// How per-element errors become the loss (SPEC §4).
+/// How per-element errors become the loss (docs/spec.md §4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Reduction {
@@ -96,7 +96,7 @@ pub struct LossInputs {
     pub pred: Binding,
     pub target: Binding,
     pub mask: Binding,
-    /// Added to the z component of every prediction (1 for pair-t: the + e3 of SPEC §3).
+    /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
     pub z_offset: f32,
 }
 

@@ -1,5 +1,5 @@
-//! Pair rows of a ragged batch (SPEC §1 order) computed on the GPU from the CSR offsets,
-//! the factorised first layer's gather-add (SPEC §3), and their deterministic backward
+//! Pair rows of a ragged batch (docs/spec.md §1 order) computed on the GPU from the CSR offsets,
+//! the factorised first layer's gather-add (docs/spec.md §3), and their deterministic backward
 //! scatters (`shaders/pair_gather.wgsl`).
 use super::u32_of;
 use crate::batch::{BatchLayout, Repr};
@@ -252,7 +252,7 @@ pub mod cpu {
     use super::PairMode;
     use crate::batch::{pairs, BatchLayout};
 
-    /// Global (a, b) cameras of every row, in SPEC order.
+    /// Global (a, b) cameras of every row, in the order of docs/spec.md §2.
     pub fn row_cameras(layout: &BatchLayout, mode: PairMode) -> Vec<(usize, usize)> {
         let mut rows = Vec::new();
         for s in 0..layout.num_sequences() {
