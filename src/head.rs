@@ -1,5 +1,5 @@
-//! The T-Graph head (SPEC §3): a shared 6-layer MLP on pairs of camera features regressing
-//! pairwise translations, trained with the L1 loss of SPEC §4 and AdamW (SPEC §5).
+//! The T-Graph head (docs/spec.md §3): a shared 6-layer MLP on pairs of camera features regressing
+//! pairwise translations, trained with the L1 loss of docs/spec.md §4 and AdamW (docs/spec.md §5).
 //!
 //! ```text
 //! e = embed(x)                     # Linear(2D, H1), x = [f_a ; f_b]  (factorised by default)
@@ -42,7 +42,7 @@ pub struct HeadConfig {
     pub adamw: AdamWConfig,
     /// Seed of the PyTorch-style uniform initialisation.
     pub seed: u64,
-    /// Compute the first layer per camera and gather (SPEC §3); `false` builds the 2P pair
+    /// Compute the first layer per camera and gather (docs/spec.md §3); `false` builds the 2P pair
     /// rows explicitly (the naive path, for checks and benchmarks). Results agree.
     pub factorized: bool,
 }
@@ -95,21 +95,26 @@ impl HeadConfig {
 
     /// `(name, inp, out)` of the six linear layers.
     pub fn layers(&self) -> [(&'static str, usize, usize); 6] {
-        let (d, h1, h2) = (self.feature_dim, self.hidden1, self.hidden2);
-        [
-            (LAYER_NAMES[0], 2 * d, h1),
-            (LAYER_NAMES[1], h1, h1),
-            (LAYER_NAMES[2], h1, h2),
-            (LAYER_NAMES[3], h2, h2),
-            (LAYER_NAMES[4], h2, h2),
-            (LAYER_NAMES[5], h2, 3),
-        ]
+        layer_sizes(self.feature_dim, self.hidden1, self.hidden2)
     }
 
     /// Parameter count (6 394 883 at the official sizes).
     pub fn num_params(&self) -> usize {
         self.layers().iter().map(|(_, i, o)| i * o + o).sum()
     }
+}
+
+/// `(name, inp, out)` of the six linear layers of a head with sizes D, H1, H2: the same for
+/// both representations, so the shapes of a state_dict say nothing about which one it is.
+pub fn layer_sizes(d: usize, h1: usize, h2: usize) -> [(&'static str, usize, usize); 6] {
+    [
+        (LAYER_NAMES[0], 2 * d, h1),
+        (LAYER_NAMES[1], h1, h1),
+        (LAYER_NAMES[2], h1, h2),
+        (LAYER_NAMES[3], h2, h2),
+        (LAYER_NAMES[4], h2, h2),
+        (LAYER_NAMES[5], h2, 3),
+    ]
 }
 
 /// Features of a batch: a host matrix or a buffer on the engine's device (`[N, D]` f32).
@@ -465,7 +470,7 @@ impl TGraphHead {
     /// recorded into one command encoder and submitted once. Batches too large for one
     /// binding are processed in chunks of rows, transparently.
     ///
-    /// `targets` is `[R, 3]` and `mask` `[R]` in SPEC row order (see
+    /// `targets` is `[R, 3]` and `mask` `[R]` in the row order of docs/spec.md §2 (see
     /// [`crate::geometry::targets`] to build them from poses). Bad input is an error and
     /// changes nothing.
     pub fn step(
@@ -538,7 +543,7 @@ impl TGraphHead {
         }
     }
 
-    /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of SPEC §3).
+    /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of docs/spec.md §3).
     pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
         let f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;
