@@ -31,6 +31,8 @@ enum Command {
 }
 
 fn main() {
+    // SAFETY: the first thing the program does, before any thread exists.
+    unsafe { tgraph::gpu::context::quiet_device_select_without_display() };
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Adapters(a) => cli::adapters::run(a),

@@ -28,6 +28,34 @@ fn adapters_lists_the_test_adapter() {
     assert!(v.as_array().is_some_and(|a| !a.is_empty() && a[0]["max_storage_binding"].as_u64().is_some()));
 }
 
+/// Runs `tgraph` as on a headless machine: no display, no XDG_RUNTIME_DIR, no choice made
+/// for Mesa's Vulkan device-select layer.
+fn headless(args: &[&str], dir: &Path) -> std::process::Output {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_tgraph"));
+    for v in ["XDG_RUNTIME_DIR", "WAYLAND_DISPLAY", "WAYLAND_SOCKET", "DISPLAY", "NODEVICE_SELECT"] {
+        c.env_remove(v);
+    }
+    c.args(args).current_dir(dir).output().expect("the tgraph binary runs")
+}
+
+#[test]
+fn a_headless_machine_gets_no_error_lines_when_nothing_is_wrong() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs: [&[&str]; 3] = [
+        &["adapters"],
+        &["experiment", "--rig", "orbit", "--steps", "20", "--eval-sequences", "2", "--batch-size", "4"],
+        &["rig-stats", common::orbit_path()],
+    ];
+    for args in runs {
+        let o = headless(args, dir.path());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?} failed: {err}");
+        let bad: Vec<&str> =
+            err.lines().filter(|l| l.trim_start().to_lowercase().starts_with("error")).collect();
+        assert!(bad.is_empty(), "{args:?} printed error lines on a headless machine:\n{}", bad.join("\n"));
+    }
+}
+
 #[test]
 fn replay_checkpoint_predict_round_trip() {
     let dir = tempfile::tempdir().unwrap();

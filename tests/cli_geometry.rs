@@ -1,6 +1,6 @@
 //! End-to-end tests of `tgraph rig-stats`, `tgraph targets` and `tgraph metrics`.
 mod common;
-use common::{fox_path, one_line_error, stdout, tgraph, tum_path};
+use common::{one_line_error, orbit_path, stdout, tgraph, tum_path};
 use std::path::Path;
 
 use tgraph::geometry::pose::Pose;
@@ -9,7 +9,7 @@ use tgraph::BatchLayout;
 
 #[test]
 fn rig_stats_recommends_per_rig() {
-    let out = stdout(&tgraph(&["rig-stats", fox_path()]));
+    let out = stdout(&tgraph(&["rig-stats", orbit_path()]));
     assert!(out.contains("recommendation: pair-t"), "{out}");
     assert!(out.contains("reason: "), "{out}");
     assert!(out.contains('#'), "histogram: {out}");
@@ -18,8 +18,17 @@ fn rig_stats_recommends_per_rig() {
     assert_eq!(v["recommendation"], "relative-t");
     assert!(v["reason"].as_str().unwrap().contains("parallel"));
     assert!(v["axis_angle_deg"]["median"].as_f64().unwrap() < 15.0);
-    let out =
-        stdout(&tgraph(&["rig-stats", fox_path(), "--json", "--n", "5", "--sequences", "50", "--seed", "3"]));
+    let out = stdout(&tgraph(&[
+        "rig-stats",
+        orbit_path(),
+        "--json",
+        "--n",
+        "5",
+        "--sequences",
+        "50",
+        "--seed",
+        "3",
+    ]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["recommendation"], "pair-t");
     assert_eq!(v["n"], 5);
@@ -34,7 +43,7 @@ fn targets_writes_the_documented_tensors() {
         let f_s = f.to_str().unwrap();
         let out = stdout(&tgraph(&[
             "targets",
-            fox_path(),
+            orbit_path(),
             "--repr",
             repr,
             "--n",
@@ -111,7 +120,7 @@ fn metrics_of_perfect_predictions_print_the_documented_json() {
     let gt_f = dir.path().join("gt.safetensors");
     let out = stdout(&tgraph(&[
         "targets",
-        fox_path(),
+        orbit_path(),
         "--repr",
         "pair-t",
         "--n",
@@ -175,13 +184,13 @@ fn cli_errors_are_one_clear_line() {
     assert!(err.contains("groundtruth.txt:4:"), "{err}");
     // Unknown representation.
     let out = dir.path().join("o.safetensors");
-    let o = tgraph(&["targets", fox_path(), "--repr", "pairt", "--out", out.to_str().unwrap()]);
+    let o = tgraph(&["targets", orbit_path(), "--repr", "pairt", "--out", out.to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(!String::from_utf8_lossy(&o.stderr).contains("panicked"));
     // More cameras than the rig has.
     let err = one_line_error(&tgraph(&[
         "targets",
-        fox_path(),
+        orbit_path(),
         "--repr",
         "pair-t",
         "--n",

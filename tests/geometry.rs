@@ -1,7 +1,8 @@
 //! Tests of the CPU geometry (issue 3): conventions, targets, metrics, rig loaders,
-//! sampling and rig statistics, on synthetic and on the two real rigs.
+//! sampling and rig statistics, on synthetic rigs, the orbit rig the tests write and the TUM
+//! trajectory (the fox rig's checks are in tests/fox_rig.rs).
 mod common;
-use common::{fox_path, tum_path};
+use common::{frame_name, orbit_path, orbit_rig, tum_path, ORBIT_FRAMES};
 use glam::{DMat3, DQuat, DVec3, DVec4};
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
@@ -656,6 +657,41 @@ fn scene_scale_uses_all_frames_when_given() {
 }
 
 #[test]
+fn an_error_exactly_at_a_threshold_is_not_accurate() {
+    // SPEC §6 and RelPose++'s evaluation count an error as accurate when strictly below the
+    // threshold (`np.mean(errors < 15)`): one exactly at it is a miss.
+    assert_eq!(Thresholds::default(), Thresholds { rotation_deg: 15.0, center: 0.2, translation: 0.2 });
+    let mut rng = ChaCha8Rng::seed_from_u64(18);
+    let gt = centre_facing(&mut rng, 6);
+    let pred: Vec<Pose> = gt.iter().map(|p| perturb(&mut rng, p, 25.0, 0.8)).collect();
+    let base = sequence_metrics(&pred, &gt, &Thresholds::default(), None).unwrap();
+    type Pick = fn(&tgraph::geometry::metrics::SequenceMetrics) -> (&[f64], f64);
+    let metrics: [(&str, fn(&mut Thresholds, f64), Pick); 3] = [
+        ("rotation", |t, v| t.rotation_deg = v, |m| (&m.rotation_errors_deg, m.rotation_acc)),
+        ("camera centre", |t, v| t.center = v, |m| (&m.center_errors, m.camera_center_acc)),
+        ("translation", |t, v| t.translation = v, |m| (&m.translation_errors, m.translation_acc)),
+    ];
+    for (what, set, pick) in metrics {
+        let (errors, _) = pick(&base);
+        let mut sorted = errors.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let at = sorted[sorted.len() / 2];
+        let below = errors.iter().filter(|&&e| e < at).count();
+        let equal = errors.iter().filter(|&&e| e == at).count();
+        assert!(equal >= 1 && below >= 1, "{what}: {errors:?}");
+        let acc = |threshold: f64| {
+            let mut th = Thresholds::default();
+            set(&mut th, threshold);
+            pick(&sequence_metrics(&pred, &gt, &th, None).unwrap()).1
+        };
+        let k = errors.len() as f64;
+        assert_eq!(acc(at), below as f64 / k, "{what}: an error equal to the threshold counted");
+        assert_eq!(acc(at.next_up()), (below + equal) as f64 / k, "{what}: just above the threshold");
+        assert_eq!(acc(at.next_down()), below as f64 / k, "{what}: just below the threshold");
+    }
+}
+
+#[test]
 fn aggregation_averages_sequences_then_groups_by_n() {
     let mut rng = ChaCha8Rng::seed_from_u64(16);
     let mut gt = Vec::new();
@@ -680,35 +716,34 @@ fn aggregation_averages_sequences_then_groups_by_n() {
 // ---- rigs -----------------------------------------------------------------------------------
 
 #[test]
-fn fox_loader_matches_the_file() {
-    let rig = load_rig(fox_path()).unwrap();
-    assert_eq!((rig.format, rig.kind, rig.len()), (RigFormat::Nerf, RigKind::Unordered, 67));
-    assert_eq!(rig.names[0], "images/0001.jpg");
-    assert_eq!(rig.names[66], "images/0115.jpg");
-    // Frame 0001: transform_matrix typed in from the file (OpenGL camera-to-world). The
-    // centre is the last column; the OpenCV optical axis is minus the third column. The
-    // file's rotations are orthonormal to ~1e-6 only, and center() = −Rᵀt = RᵀR·C, hence
-    // the looser tolerance on centres; rows of R are taken verbatim.
-    let p = rig.poses[0];
-    assert!(close(p.center(), DVec3::new(3.168359405609479, -5.4794898611466945, -0.9791660699008925), 1e-5));
-    assert!(close(p.axis(), DVec3::new(-0.4420900262071262, 0.8940689141475064, 0.07209178487538156), 1e-12));
-    // OpenCV x axis = the first column, y = minus the second.
-    assert!(close(
-        p.r.row(0),
-        DVec3::new(0.8926439112348871, 0.4464189982715247, -0.062425682580756266),
-        1e-12
-    ));
-    assert!(close(
-        p.r.row(1),
-        DVec3::new(-0.08799600283226543, 0.03675452191179031, -0.995442519072023),
-        1e-12
-    ));
-    // Frame 0115 (the last one).
-    let p = rig.poses[66];
-    assert!(close(p.center(), DVec3::new(3.321342166848285, 0.8029906118159125, -1.8932756193951594), 1e-5));
-    assert!(close(p.axis(), DVec3::new(-0.93546759295429, -0.172507838095889, 0.30844995481346466), 1e-12));
-    for (k, p) in rig.poses.iter().enumerate() {
-        p.validate(k).unwrap();
+fn the_orbit_rig_reads_back_the_same_in_every_format() {
+    let rig = orbit_rig();
+    let cases = [
+        (&rig.colmap, RigFormat::Colmap, RigKind::Unordered),
+        (&rig.nerf, RigFormat::Nerf, RigKind::Unordered),
+        (&rig.tum, RigFormat::Tum, RigKind::Trajectory),
+        (&rig.kitti, RigFormat::Kitti, RigKind::Trajectory),
+    ];
+    for (path, format, kind) in cases {
+        let loaded = load_rig(path).unwrap();
+        assert_eq!((loaded.format, loaded.kind, loaded.len()), (format, kind, ORBIT_FRAMES), "{format}");
+        for (k, (a, b)) in loaded.poses.iter().zip(&rig.poses).enumerate() {
+            // Quaternion formats round-trip through a normalisation: ~1e-15, not bitwise.
+            assert!(a.r.abs_diff_eq(b.r, 1e-12), "{format} frame {k}: R {:?} vs {:?}", a.r, b.r);
+            assert!(close(a.center(), b.center(), 1e-12), "{format} frame {k}: centre");
+            a.validate(k).unwrap();
+        }
+        if matches!(format, RigFormat::Colmap | RigFormat::Nerf) {
+            assert_eq!(loaded.names[0], "images/0001.jpg", "{format}");
+            assert_eq!(loaded.names[ORBIT_FRAMES - 1], frame_name(ORBIT_FRAMES - 1), "{format}");
+        }
+    }
+    // Centre-facing: every camera looks at the object (within its 0.3 jitter) from 3.5–4.5.
+    for p in &rig.poses {
+        let c = p.center();
+        assert!((3.5..4.5).contains(&c.length()));
+        let miss = (c + p.axis() * p.axis().dot(-c) - DVec3::ZERO).length();
+        assert!(miss < 0.3 * 3f64.sqrt(), "the optical axis passes {miss} from the origin");
     }
 }
 
@@ -912,8 +947,8 @@ fn sampling_is_seeded_and_respects_the_frame_gap() {
         }
     }
     // Ragged n and an unordered rig (no gap).
-    let fox = load_rig(fox_path()).unwrap();
-    let r = sample_sequences(&fox, 2..=8, 200, 1, &opts).unwrap();
+    let orbit = load_rig(orbit_path()).unwrap();
+    let r = sample_sequences(&orbit, 2..=8, 200, 1, &opts).unwrap();
     assert!(r.iter().all(|s| (2..=8).contains(&s.len())));
     assert!(r.iter().any(|s| s.len() == 2) && r.iter().any(|s| s.len() == 8));
     for s in &r {
@@ -925,8 +960,9 @@ fn sampling_is_seeded_and_respects_the_frame_gap() {
     // Impossible requests are errors, not hangs.
     let tight = SampleOptions { min_gap: Some(1000), ..opts };
     assert!(sample_sequences(&tum, 8..=8, 1, 0, &tight).is_err());
-    assert!(sample_sequences(&fox, 1..=1, 1, 0, &opts).is_err());
-    assert!(sample_sequences(&fox, 68..=68, 1, 0, &opts).is_err());
+    assert!(sample_sequences(&orbit, 1..=1, 1, 0, &opts).is_err());
+    assert!(sample_sequences(&orbit, ORBIT_FRAMES..=ORBIT_FRAMES, 1, 0, &opts).is_ok());
+    assert!(sample_sequences(&orbit, ORBIT_FRAMES + 1..=ORBIT_FRAMES + 1, 1, 0, &opts).is_err());
 }
 
 #[test]
@@ -940,22 +976,24 @@ fn sampling_from_disjoint_frame_sets() {
     let te = sample_sequences_from(&tum, &test, 4..=4, 100, 0, &opts).unwrap();
     assert!(tr.iter().flatten().all(|f| train.contains(f)));
     assert!(te.iter().flatten().all(|f| test.contains(f)));
-    let fox = load_rig(fox_path()).unwrap();
-    let (a, b) = split_frames(&fox, 0.3, 1, 0).unwrap();
-    assert_eq!(b.len(), 20);
-    assert_eq!(a.len(), 47);
+    // An unordered rig splits frame by frame: round(0.3 · 60) = 18 test frames.
+    let orbit = load_rig(orbit_path()).unwrap();
+    let (a, b) = split_frames(&orbit, 0.3, 1, 0).unwrap();
+    assert_eq!((a.len(), b.len()), (42, 18));
+    assert!(a.iter().all(|f| !b.contains(f)));
 }
 
 // ---- rig statistics ---------------------------------------------------------------------------
 
 #[test]
-fn rig_stats_recommends_pair_t_for_fox_and_relative_t_for_tum() {
+fn rig_stats_recommends_pair_t_for_the_orbit_and_relative_t_for_tum() {
     let opts = RigStatsOptions::default();
-    let fox = rig_stats(&load_rig(fox_path()).unwrap(), &opts).unwrap();
-    assert_eq!(fox.recommendation, Repr::PairT, "{}", fox.reason);
-    assert!((30.0..55.0).contains(&fox.axis_angle_deg.median));
-    assert!(fox.sequence_in_front_share > 0.95);
-    assert!(fox.rig_meeting_point.in_front_share == 1.0);
+    let orbit = rig_stats(&load_rig(orbit_path()).unwrap(), &opts).unwrap();
+    assert_eq!(orbit.recommendation, Repr::PairT, "{}", orbit.reason);
+    // A 120° arc: pairs of frames are 0–120° apart in azimuth, with the elevations' spread.
+    assert!((25.0..70.0).contains(&orbit.axis_angle_deg.median), "{}", orbit.axis_angle_deg.median);
+    assert!(orbit.sequence_in_front_share > 0.95);
+    assert!(orbit.rig_meeting_point.in_front_share == 1.0);
     let tum = rig_stats(&load_rig(tum_path()).unwrap(), &opts).unwrap();
     assert_eq!(tum.recommendation, Repr::RelativeT, "{}", tum.reason);
     assert!(tum.axis_angle_deg.median < 15.0);
@@ -964,8 +1002,15 @@ fn rig_stats_recommends_pair_t_for_fox_and_relative_t_for_tum() {
     // Robust to the seed.
     for seed in 1..4 {
         let o = RigStatsOptions { seed, ..opts };
-        assert_eq!(rig_stats(&load_rig(fox_path()).unwrap(), &o).unwrap().recommendation, Repr::PairT);
+        assert_eq!(rig_stats(&load_rig(orbit_path()).unwrap(), &o).unwrap().recommendation, Repr::PairT);
         assert_eq!(rig_stats(&load_rig(tum_path()).unwrap(), &o).unwrap().recommendation, Repr::RelativeT);
+    }
+    // The same cameras read as a trajectory (TUM, KITTI files), sampled without a frame gap.
+    let rig = orbit_rig();
+    let no_gap = RigStatsOptions { sample: SampleOptions { min_gap: Some(1), ..Default::default() }, ..opts };
+    for path in [&rig.tum, &rig.kitti, &rig.colmap] {
+        let s = rig_stats(&load_rig(path).unwrap(), &no_gap).unwrap();
+        assert_eq!(s.recommendation, Repr::PairT, "{}: {}", path.display(), s.reason);
     }
 }
 

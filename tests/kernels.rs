@@ -136,6 +136,7 @@ fn linear_paths_and_tiers_match_cpu_and_each_other() {
     for path in [LinearPath::Portable, LinearPath::CpuSubgroup, LinearPath::CpuNoSubgroup] {
         let mut tiers = Vec::new();
         for tier in [KernelTier::Quick, KernelTier::Best] {
+            quiet_display_probe();
             let e = tgraph::Engine::with_options(EngineOptions {
                 linear: Some(path),
                 tier: Some(tier),

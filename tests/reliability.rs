@@ -267,6 +267,7 @@ fn replay_files_with_bad_metadata_name_the_key() {
 
 #[test]
 fn an_unknown_adapter_lists_the_available_ones() {
+    quiet_display_probe();
     let err = Engine::with_adapter_name("no-such-adapter-anywhere").unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, Error::AdapterNotFound { .. }), "{msg}");
@@ -275,7 +276,7 @@ fn an_unknown_adapter_lists_the_available_ones() {
 
 #[test]
 fn a_lost_device_is_an_error_from_the_next_call() {
-    let e = Engine::new().unwrap(); // its own device: this one is destroyed
+    let e = quiet_engine().unwrap(); // its own device: this one is destroyed
     let b = batch(BatchLayout::uniform(2, 3).unwrap(), 3);
     let mut h = TGraphHead::new(&e, config()).unwrap();
     h.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &StepOptions::default()).unwrap();

@@ -53,6 +53,29 @@ impl AdapterReport {
     }
 }
 
+/// Variables that give Mesa's Vulkan device-select layer something to select by: a display
+/// to ask for its GPU, or the user's own choice (and the layer's own switch).
+const DEVICE_SELECT_INPUTS: [&str; 6] =
+    ["WAYLAND_DISPLAY", "WAYLAND_SOCKET", "DISPLAY", "DRI_PRIME", "MESA_VK_DEVICE_SELECT", "NODEVICE_SELECT"];
+
+/// On a machine without a display, turns Mesa's Vulkan device-select layer off for this
+/// process (`NODEVICE_SELECT=1`); does nothing when any of its inputs is set.
+///
+/// The layer only reorders adapters so that the display's GPU comes first, which tgraph does
+/// not rely on (it ranks adapters itself). But Mesa releases before 23.1 ask libwayland for
+/// a compositor whenever a program enables Wayland surfaces, as wgpu's Vulkan backend does,
+/// and without one libwayland prints `error: XDG_RUNTIME_DIR is invalid or not set in the
+/// environment.` twice per adapter enumeration, which reads as a failure.
+///
+/// # Safety
+/// Sets an environment variable: call it before the program starts threads or anything that
+/// may read the environment concurrently (first thing in `main`).
+pub unsafe fn quiet_device_select_without_display() {
+    if DEVICE_SELECT_INPUTS.iter().all(|v| std::env::var_os(v).is_none()) {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
+}
+
 fn instance() -> wgpu::Instance {
     // Honours WGPU_BACKEND (and wgpu's debug/validation variables) like every wgpu program.
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
@@ -183,7 +206,8 @@ pub(crate) struct Inner {
     pub kernels: KernelCache,
     pub pool: BufferPool,
     pub params_arena: crate::gpu::commands::ParamArena,
-    /// Set by the device-lost callback; every later call fails with `DeviceLost`.
+    /// Set by the device-lost callback (only on devices the engine created itself); every
+    /// later call fails with `DeviceLost`.
     pub lost: Arc<Mutex<Option<String>>>,
     /// Errors no scope caught (only for devices the engine created itself).
     pub uncaptured: Arc<Mutex<Option<String>>>,
@@ -277,14 +301,33 @@ impl Engine {
                 slot.get_or_insert_with(|| e.to_string());
             }
         }));
-        Self::assemble(device, queue, info, features, limits, uncaptured, opts)
+        let lost = Arc::new(Mutex::new(None));
+        let sink = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            // wgpu 30 calls this for a lost device (Unknown) and after `destroy` (Destroyed),
+            // both the end of the engine. Older wgpu also called it with ReplacedCallback and
+            // Dropped, which are no loss: the match is exhaustive so that a reason a later
+            // wgpu adds is decided here rather than recorded as a loss unseen.
+            match reason {
+                wgpu::DeviceLostReason::Unknown | wgpu::DeviceLostReason::Destroyed => {
+                    if let Ok(mut slot) = sink.lock() {
+                        slot.get_or_insert_with(|| format!("{reason:?}: {msg}"));
+                    }
+                }
+            }
+        });
+        Self::assemble(device, queue, info, features, limits, uncaptured, lost, opts)
     }
 
     /// Wraps a device the host already owns, so that tgraph shares its buffers.
     ///
-    /// tgraph does not install an uncaptured-error handler on a host's device; all of its
-    /// own work runs inside error scopes, so its errors still come back as `Result`s.
-    /// Timestamp queries and subgroups are used only if the host enabled those features.
+    /// The device's callbacks stay the host's: tgraph installs neither an uncaptured-error
+    /// handler nor a device-lost callback (wgpu keeps one of each per device, and setting
+    /// one drops the host's). All of tgraph's work runs inside error scopes, so its errors
+    /// still come back as `Result`s; a device the host loses or destroys makes tgraph's
+    /// next call fail, and telling the host model about the loss is the host's callback's
+    /// job. Timestamp queries and subgroups are used only if the host enabled those features;
+    /// the default features and limits are enough.
     pub fn from_device(device: wgpu::Device, queue: wgpu::Queue) -> Result<Engine> {
         let info = device.adapter_info();
         let features = device.features();
@@ -296,10 +339,12 @@ impl Engine {
             features,
             limits,
             Arc::new(Mutex::new(None)),
+            Arc::new(Mutex::new(None)),
             &EngineOptions::default(),
         )
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn assemble(
         device: wgpu::Device,
         queue: wgpu::Queue,
@@ -307,15 +352,9 @@ impl Engine {
         features: wgpu::Features,
         limits: wgpu::Limits,
         uncaptured: Arc<Mutex<Option<String>>>,
+        lost: Arc<Mutex<Option<String>>>,
         opts: &EngineOptions,
     ) -> Result<Engine> {
-        let lost = Arc::new(Mutex::new(None));
-        let sink = lost.clone();
-        device.set_device_lost_callback(move |reason, msg| {
-            if let Ok(mut slot) = sink.lock() {
-                slot.get_or_insert_with(|| format!("{reason:?}: {msg}"));
-            }
-        });
         let report = AdapterReport::new(&info, &limits, features);
         let mut max_binding = (limits.max_storage_buffer_binding_size).min(limits.max_buffer_size);
         if let Some(cap) = opts.max_binding_override {

@@ -5,14 +5,34 @@ use rand_chacha::ChaCha8Rng;
 use std::sync::OnceLock;
 use tgraph::Engine;
 
+mod orbit;
+#[allow(unused_imports)]
+pub use orbit::*;
+
 /// The engine every test uses. No adapter is a failure, never a skip: a suite that passes
 /// without running its GPU tests proves nothing.
 pub fn engine() -> &'static Engine {
     static ENGINE: OnceLock<Engine> = OnceLock::new();
-    ENGINE.get_or_init(|| match Engine::new() {
+    ENGINE.get_or_init(|| match quiet_engine() {
         Ok(e) => e,
         Err(e) => panic!("no usable GPU adapter for the tests: {e}"),
     })
+}
+
+/// Turns off the Vulkan device-select layer's display probe on a machine without a
+/// display, as the `tgraph` binary does (the layer's libwayland prints an `error:` line there
+/// otherwise). Once per test process, before the first GPU is opened.
+pub fn quiet_display_probe() {
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    // SAFETY: every GPU the tests open is opened after this; the other test threads read the
+    // environment through std, which locks it against this write.
+    QUIET.call_once(|| unsafe { tgraph::gpu::context::quiet_device_select_without_display() });
+}
+
+/// `Engine::new` after [`quiet_display_probe`], for tests that need an engine of their own.
+pub fn quiet_engine() -> tgraph::Result<Engine> {
+    quiet_display_probe();
+    Engine::new()
 }
 
 pub fn rng(seed: u64) -> ChaCha8Rng {
@@ -43,14 +63,18 @@ pub fn assert_close(what: &str, a: &[f32], b: &[f64], tol: f64) {
     assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:.1e}");
 }
 
-/// The fox rig, read from the shared data folder (its licence forbids copying it here).
-pub fn fox_path() -> &'static str {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/rigs/fox/transforms.json");
-    assert!(
-        std::path::Path::new(p).exists(),
-        "the fox rig is missing at {p}; these tests read it from the shared data folder \
-         (shared/data/rigs/README.md) and it must not be copied into the project"
-    );
+/// The variable naming the instant-ngp fox rig's `transforms.json`.
+pub const FOX_RIG_VAR: &str = "TGRAPH_FOX_RIG";
+
+/// The fox rig, an extra check on a real capture (its licence forbids copying it into the
+/// project). Only the ignored tests of `tests/fox_rig.rs` read it, run with
+/// `TGRAPH_FOX_RIG=<path> cargo test --test fox_rig -- --ignored`; the variable unset or
+/// naming a missing file is a failure, never a skip.
+pub fn fox_path() -> String {
+    let p = std::env::var(FOX_RIG_VAR).unwrap_or_else(|_| {
+        panic!("{FOX_RIG_VAR} is not set: name the fox rig's transforms.json to run the fox-rig checks")
+    });
+    assert!(std::path::Path::new(&p).is_file(), "{FOX_RIG_VAR} names {p:?}, which is not a file");
     p
 }
 
@@ -68,13 +92,9 @@ pub fn tgraph(args: &[&str]) -> std::process::Output {
         .expect("the tgraph binary runs")
 }
 
-/// Text of a stream without the OpenGL loader's XDG_RUNTIME_DIR noise.
+/// Text of a stream.
 pub fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes)
-        .lines()
-        .filter(|l| !l.contains("XDG_RUNTIME_DIR"))
-        .collect::<Vec<_>>()
-        .join("\n")
+    String::from_utf8_lossy(bytes).into_owned()
 }
 
 /// stdout of a command that must succeed.
