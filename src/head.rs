@@ -116,7 +116,41 @@ impl HeadConfig {
 #[derive(Clone, Copy)]
 pub enum Features<'a> {
     Host(&'a [f32]),
-    Device(&'a wgpu::Buffer),
+    /// `[N, D]` f32 at byte `offset` of a buffer on the engine's device (a host model's
+    /// tensor, possibly a sub-allocation of a larger buffer). At offset 0 the kernels read
+    /// the buffer in place (it needs `BufferUsages::STORAGE`). Any other offset must be a
+    /// multiple of 4 and the buffer needs `BufferUsages::COPY_SRC`: the call first copies
+    /// the `N × D` features into a buffer of its own, in the same submission (per-camera
+    /// data only; the pair rows, which dominate a step, are never copied).
+    Device {
+        buffer: &'a wgpu::Buffer,
+        offset: u64,
+    },
+}
+
+impl<'a> Features<'a> {
+    /// The features at the start of a host buffer.
+    pub fn device(buffer: &'a wgpu::Buffer) -> Self {
+        Features::Device { buffer, offset: 0 }
+    }
+}
+
+/// The features of a call as the step records them: a tensor, and for a sub-range of a
+/// host buffer the copy that fills it.
+struct FeatureInput {
+    tensor: Tensor,
+    copy_from: Option<crate::gpu::commands::Binding>,
+}
+
+impl FeatureInput {
+    /// The tensor, after recording the copy of a sub-range into it on the first call (later
+    /// calls record into later submissions, which see the copy done).
+    fn record(&mut self, cmds: &mut Commands) -> Tensor {
+        if let Some(src) = self.copy_from.take() {
+            cmds.copy(src, self.tensor.exact_binding());
+        }
+        self.tensor.clone()
+    }
 }
 
 /// Where dL/dfeatures should go.
@@ -232,7 +266,7 @@ impl TGraphHead {
         Ok(e)
     }
 
-    fn check_features(&self, layout: &BatchLayout, features: Features) -> Result<Tensor> {
+    fn check_features(&self, layout: &BatchLayout, features: Features) -> Result<FeatureInput> {
         let (n, d) = (layout.num_cameras(), self.config.feature_dim);
         match features {
             Features::Host(x) => {
@@ -251,9 +285,36 @@ impl TGraphHead {
                     ));
                 }
                 check_finite_slice("features", x)?;
-                Tensor::from_host(&self.engine, x, n, d)
+                Ok(FeatureInput { tensor: Tensor::from_host(&self.engine, x, n, d)?, copy_from: None })
             }
-            Features::Device(buf) => Tensor::from_buffer(buf, n, d),
+            Features::Device { buffer, offset: 0 } => {
+                Ok(FeatureInput { tensor: Tensor::from_buffer(buffer, n, d)?, copy_from: None })
+            }
+            Features::Device { buffer, offset } => {
+                let bytes = (n * d * 4) as u64;
+                if offset % wgpu::COPY_BUFFER_ALIGNMENT != 0 {
+                    return Err(Error::InvalidInput(format!(
+                        "features offset {offset} is not a multiple of {} bytes",
+                        wgpu::COPY_BUFFER_ALIGNMENT
+                    )));
+                }
+                if offset.checked_add(bytes).is_none_or(|end| end > buffer.size()) {
+                    return Err(Error::shape(
+                        format!("features at byte offset {offset} ([{n}, {d}] f32 = {bytes} bytes)"),
+                        format!("a buffer of ≥ {} bytes", offset.saturating_add(bytes)),
+                        format!("{} bytes", buffer.size()),
+                    ));
+                }
+                if !buffer.usage().contains(wgpu::BufferUsages::COPY_SRC) {
+                    return Err(Error::InvalidInput(
+                        "features at a non-zero offset need a buffer with wgpu::BufferUsages::COPY_SRC"
+                            .into(),
+                    ));
+                }
+                let src = crate::gpu::pool::GpuBuffer::external(buffer.clone());
+                let copy_from = crate::gpu::commands::Binding { buf: Arc::new(src), offset, size: bytes };
+                Ok(FeatureInput { tensor: Tensor::empty(&self.engine, n, d)?, copy_from: Some(copy_from) })
+            }
         }
     }
 
@@ -476,10 +537,11 @@ impl TGraphHead {
         mask: &[f32],
         opts: &StepOptions,
     ) -> Result<StepOutput> {
-        let f = self.check_features(layout, features)?;
+        let mut f = self.check_features(layout, features)?;
         self.check_targets(layout, targets, mask)?;
         let steps_before = self.params.steps_submitted();
         let mut cmds = self.engine.commands("tgraph step");
+        let f = f.record(&mut cmds);
         let result = (|| {
             let want_df = opts.feature_grad != FeatureGrad::None;
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
@@ -540,14 +602,14 @@ impl TGraphHead {
 
     /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of SPEC §3).
     pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
-        let f = self.check_features(layout, features)?;
+        let mut f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;
         let mut out = Vec::with_capacity(3 * self.num_rows(layout));
         for (start, len) in self.plan_chunks(layout)? {
             let ix = Arc::new(entry.ix.chunk(start, len));
             let mut cmds = self.engine.commands("tgraph predict");
             let mut tape = Tape::new(&self.engine);
-            let fv = tape.input(f.clone(), false);
+            let fv = tape.input(f.record(&mut cmds), false);
             let y = self.record_forward(&mut tape, &mut cmds, fv, &ix)?;
             let id = cmds.readback(&tape.value(y).exact_binding())?;
             out.extend(cmds.submit()?.read_f32(id)?);
@@ -568,9 +630,10 @@ impl TGraphHead {
         targets: &[f32],
         mask: &[f32],
     ) -> Result<(f32, Vec<f32>, Vec<NamedTensor>)> {
-        let f = self.check_features(layout, features)?;
+        let mut f = self.check_features(layout, features)?;
         self.check_targets(layout, targets, mask)?;
         let mut cmds = self.engine.commands("tgraph gradients");
+        let f = f.record(&mut cmds);
         let (loss, df, _tapes) = self.record_batch(&mut cmds, f, true, layout, targets, mask)?;
         let df = df.ok_or_else(|| Error::Readback("no feature gradient".into()))?;
         let loss_rb = cmds.readback(&loss.exact_binding())?;

@@ -52,13 +52,86 @@ fn device_buffer_features_match_host_features_bitwise() {
             let oh = StepOptions { read_loss: true, feature_grad: FeatureGrad::Host, ..Default::default() };
             let od = StepOptions { read_loss: true, feature_grad: FeatureGrad::Device, ..Default::default() };
             let a = host.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &oh).unwrap();
-            let d = dev.step(&b.layout, Features::Device(&buf), &b.targets, &b.mask, &od).unwrap();
+            let d = dev.step(&b.layout, Features::device(&buf), &b.targets, &b.mask, &od).unwrap();
             assert_eq!(a.loss.unwrap().to_bits(), d.loss.unwrap().to_bits(), "{repr}: loss");
             let g_dev = d.grad_tensor.expect("device gradient").to_host(e).unwrap();
             assert_eq!(bits(a.grad_features.as_ref().unwrap()), bits(&g_dev), "{repr}: dL/dfeatures");
         }
         assert_eq!(bits(&host.params().flat_values().unwrap()), bits(&dev.params().flat_values().unwrap()));
     }
+}
+
+/// A host buffer holding `features` at byte `offset`, with other data around them (as a
+/// sub-allocation of a host library's larger buffer has).
+fn host_buffer(e: &tgraph::Engine, features: &[f32], offset: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    let size = offset + (features.len() * 4) as u64 + 64;
+    let mut words = vec![f32::NAN; (size / 4) as usize];
+    let at = (offset / 4) as usize;
+    words[at..at + features.len()].copy_from_slice(features);
+    let buf = e.device().create_buffer(&wgpu::BufferDescriptor {
+        label: Some("host arena"),
+        size,
+        usage: usage | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    e.queue().write_buffer(&buf, 0, bytemuck::cast_slice(&words));
+    buf
+}
+
+#[test]
+fn device_features_at_an_offset_match_host_features_bitwise() {
+    let e = engine();
+    let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
+    let b = batch(Repr::PairT, 5);
+    let step = StepOptions { read_loss: true, feature_grad: FeatureGrad::Host, ..Default::default() };
+    // 256: the usual sub-allocation alignment; 4: the smallest the copy allows. NaNs around
+    // the features catch a read from the wrong place.
+    for offset in [256u64, 4] {
+        let buf = host_buffer(e, &b.features, offset, usage);
+        let mut host = TGraphHead::new(e, config(Repr::PairT)).unwrap();
+        let mut dev = TGraphHead::new(e, config(Repr::PairT)).unwrap();
+        let f = Features::Device { buffer: &buf, offset };
+        for _ in 0..2 {
+            let a = host.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &step).unwrap();
+            let d = dev.step(&b.layout, f, &b.targets, &b.mask, &step).unwrap();
+            assert_eq!(a.loss.unwrap().to_bits(), d.loss.unwrap().to_bits(), "offset {offset}: loss");
+            assert_eq!(bits(&a.grad_features.unwrap()), bits(&d.grad_features.unwrap()), "offset {offset}");
+        }
+        assert_eq!(bits(&host.params().flat_values().unwrap()), bits(&dev.params().flat_values().unwrap()));
+        let p_host = host.predict(&b.layout, Features::Host(&b.features)).unwrap();
+        assert_eq!(bits(&p_host), bits(&dev.predict(&b.layout, f).unwrap()), "offset {offset}: predict");
+        let g_host = host.gradients(&b.layout, Features::Host(&b.features), &b.targets, &b.mask).unwrap();
+        let g_dev = dev.gradients(&b.layout, f, &b.targets, &b.mask).unwrap();
+        assert_eq!((g_host.0.to_bits(), bits(&g_host.1)), (g_dev.0.to_bits(), bits(&g_dev.1)));
+    }
+}
+
+#[test]
+fn bad_device_feature_offsets_are_clear_errors_that_change_nothing() {
+    let e = engine();
+    let b = batch(Repr::PairT, 6);
+    let bytes = (b.features.len() * 4) as u64;
+    let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
+    let buf = host_buffer(e, &b.features, 256, usage); // 256 + bytes + 64 bytes long
+    let mut head = TGraphHead::new(e, config(Repr::PairT)).unwrap();
+    let before = bits(&head.params().flat_values().unwrap());
+    let opts = StepOptions::default();
+    let mut err = |f: Features| head.step(&b.layout, f, &b.targets, &b.mask, &opts).unwrap_err().to_string();
+    let e1 = err(Features::Device { buffer: &buf, offset: 258 });
+    assert!(e1.contains("258") && e1.contains("multiple of 4"), "{e1}");
+    // Past the end by one word: 256 + 64 + 4 leaves 60 bytes after the features, not 64.
+    let end = 256 + 64 + 4;
+    let e2 = err(Features::Device { buffer: &buf, offset: end });
+    let need = format!("≥ {}", end + bytes);
+    assert!(e2.contains(&end.to_string()) && e2.contains(&need), "{e2}");
+    assert!(err(Features::Device { buffer: &buf, offset: u64::MAX - 3 }).contains("offset"));
+    let storage_only = host_buffer(e, &b.features, 256, wgpu::BufferUsages::STORAGE);
+    let e3 = err(Features::Device { buffer: &storage_only, offset: 256 });
+    assert!(e3.contains("COPY_SRC"), "{e3}");
+    // The last valid offset works.
+    let ok = Features::Device { buffer: &buf, offset: 256 + 64 };
+    head.predict(&b.layout, ok).unwrap();
+    assert_eq!(bits(&head.params().flat_values().unwrap()), before, "a rejected step changed the head");
 }
 
 #[test]
@@ -79,7 +152,7 @@ fn skipping_readbacks_changes_no_number() {
 
 #[test]
 fn a_warm_step_allocates_nothing_and_submits_once() {
-    let e = tgraph::Engine::new().unwrap(); // own engine: other tests must not disturb the counters
+    let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counters
     let b = batch(Repr::PairT, 3);
     let mut head = TGraphHead::new(&e, config(Repr::PairT)).unwrap();
     let opts = StepOptions { feature_grad: FeatureGrad::Device, ..Default::default() };
