@@ -12,17 +12,18 @@ use tgraph::geometry::targets::{build_targets, pair_t, relative_t, TargetOptions
 use tgraph::ops::pair_gather::{self, PairIndex};
 use tgraph::{BatchLayout, Repr, Tensor};
 
+/// Cameras 2–4 from the origin looking near it: every pair's meeting point and relative
+/// translation differ from the swapped pair's (looking exactly at one point from one
+/// distance would give every camera the same t and hide a swap).
 fn centre_facing(rng: &mut impl Rng, n: usize) -> Vec<Pose> {
+    let mut v =
+        |r: f64| DVec3::new(rng.random_range(-r..r), rng.random_range(-r..r), rng.random_range(-r..r));
     (0..n)
         .map(|_| loop {
-            let eye = DVec3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
+            let (eye, target, up) = (v(1.0), v(0.5), v(1.0) + DVec3::Z);
             if eye.length() > 0.2 {
-                let up = DVec3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), 1.0);
-                if let Some(p) = Pose::look_at(3.0 * eye.normalize(), DVec3::ZERO, up) {
+                let dist = 2.0 + 2.0 * (eye.length() / 3f64.sqrt());
+                if let Some(p) = Pose::look_at(dist * eye.normalize(), target, up) {
                     break p;
                 }
             }
