@@ -15,17 +15,6 @@ pub fn tum_path() -> &'static str {
     concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/tum_fr1_xyz_groundtruth.txt")
 }
 
-/// The fox rig, read from the shared data folder (its licence forbids copying it here).
-pub fn fox_path() -> &'static str {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/rigs/fox/transforms.json");
-    assert!(
-        std::path::Path::new(p).exists(),
-        "the fox rig is missing at {p}; these tests read it from the shared data folder \
-         (shared/data/rigs/README.md) and it must not be copied into the project"
-    );
-    p
-}
-
 /// Runs the `tgraph` binary.
 pub fn tgraph(args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_tgraph"))
@@ -35,13 +24,9 @@ pub fn tgraph(args: &[&str]) -> std::process::Output {
         .expect("the tgraph binary runs")
 }
 
-/// Text of a stream without the OpenGL loader's XDG_RUNTIME_DIR noise.
+/// Text of a stream.
 pub fn text(bytes: &[u8]) -> String {
-    String::from_utf8_lossy(bytes)
-        .lines()
-        .filter(|l| !l.contains("XDG_RUNTIME_DIR"))
-        .collect::<Vec<_>>()
-        .join("\n")
+    String::from_utf8_lossy(bytes).into_owned()
 }
 
 /// stdout of a command that must succeed.
