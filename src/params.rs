@@ -45,6 +45,17 @@ pub struct LinearParam {
     pub b: usize,
 }
 
+/// A LayerNorm's γ (`name.weight`) and β (`name.bias`), both `[d]`, inside a [`ParamSet`]:
+/// element offsets `g` and `b` into `values` (and the same offsets into `grads`).
+#[derive(Clone, Debug)]
+pub struct NormParam {
+    pub values: Arc<GpuBuffer>,
+    pub grads: Arc<GpuBuffer>,
+    pub d: usize,
+    pub g: usize,
+    pub b: usize,
+}
+
 /// The parameters of one model, with their gradients and AdamW state on the GPU.
 pub struct ParamSet {
     engine: Engine,
@@ -86,6 +97,14 @@ pub fn linear_tensors(layers: &[(&str, usize, usize)]) -> Vec<(String, Vec<usize
         .flat_map(|&(name, inp, out)| {
             [(format!("{name}.weight"), vec![out, inp]), (format!("{name}.bias"), vec![out])]
         })
+        .collect()
+}
+
+/// `(name.weight [d], name.bias [d])` for each LayerNorm (PyTorch's names and shapes).
+pub fn norm_tensors(norms: &[(&str, usize)]) -> Vec<(String, Vec<usize>)> {
+    norms
+        .iter()
+        .flat_map(|&(name, d)| [(format!("{name}.weight"), vec![d]), (format!("{name}.bias"), vec![d])])
         .collect()
 }
 
@@ -176,6 +195,33 @@ impl ParamSet {
             w: WeightView { off: w.offset, out: w.shape[0], inp: w.shape[1], ld: w.shape[1] },
             b: b.offset,
         })
+    }
+
+    /// The LayerNorm `name` (`name.weight` = γ, `name.bias` = β, both `[d]`).
+    pub fn norm(&self, name: &str) -> Result<NormParam> {
+        let g = self.spec(&format!("{name}.weight"))?;
+        let b = self.spec(&format!("{name}.bias"))?;
+        if g.shape.len() != 1 || b.shape != g.shape {
+            return Err(Error::shape(
+                format!("layer norm {name}"),
+                "weight [d] and bias [d]",
+                format!("{:?} and {:?}", g.shape, b.shape),
+            ));
+        }
+        Ok(NormParam {
+            values: self.values.clone(),
+            grads: self.grads.clone(),
+            d: g.shape[0],
+            g: g.offset,
+            b: b.offset,
+        })
+    }
+
+    /// PyTorch `nn.LayerNorm` initialisation of the LayerNorm `name`: γ = 1, β = 0.
+    pub fn init_norm(&self, name: &str) -> Result<()> {
+        let p = self.norm(name)?;
+        self.engine.write(&self.values, (p.g * 4) as u64, &vec![1.0f32; p.d])?;
+        self.engine.write(&self.values, (p.b * 4) as u64, &vec![0.0f32; p.d])
     }
 
     /// Records zeroing the gradients (every backward accumulates into them).

@@ -3,11 +3,13 @@
 //! backward into the same command recording, so a whole training step is one submission.
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Commands, Engine};
+use crate::ops::attention::{self, SeqIndex};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
+use crate::ops::layer_norm;
 use crate::ops::linear::{self, WeightView};
 use crate::ops::pair_gather::{self, PairIndex};
 use crate::ops::{activation, View};
-use crate::params::LinearParam;
+use crate::params::{LinearParam, NormParam};
 use crate::tensor::Tensor;
 use std::sync::Arc;
 
@@ -62,6 +64,8 @@ enum Op {
     PairEmbed { f: Var, y: Var, p: LinearParam, ix: Arc<PairIndex> },
     L1 { pred: Var, loss: Var, spec: LossSpec },
     Reshape { x: Var, y: Var },
+    LayerNorm { x: Var, y: Var, p: NormParam, eps: f32, stats: Tensor },
+    Attention { qkv: Var, y: Var, ix: Arc<SeqIndex>, heads: usize, probs: Tensor },
 }
 
 impl Op {
@@ -74,6 +78,8 @@ impl Op {
             Op::PairEmbed { .. } => "pair_embed",
             Op::L1 { .. } => "l1_loss",
             Op::Reshape { .. } => "reshape",
+            Op::LayerNorm { .. } => "layer_norm",
+            Op::Attention { .. } => "attention",
         }
     }
     fn output(&self) -> Var {
@@ -83,7 +89,9 @@ impl Op {
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
             | Op::PairEmbed { y, .. }
-            | Op::Reshape { y, .. } => *y,
+            | Op::Reshape { y, .. }
+            | Op::LayerNorm { y, .. }
+            | Op::Attention { y, .. } => *y,
             Op::L1 { loss, .. } => *loss,
         }
     }
@@ -132,6 +140,21 @@ impl Tape {
     /// The gradient of `v` after `backward` (None if nothing flowed into it).
     pub fn grad(&self, v: Var) -> Option<&Tensor> {
         self.grads[v.0].as_ref()
+    }
+
+    /// Seeds the gradient of `v` with `g` (same shape): `backward` then propagates it like a
+    /// loss's gradient, e.g. an upstream gradient computed outside this tape.
+    pub fn set_grad(&mut self, v: Var, g: Tensor) -> Result<()> {
+        let t = &self.values[v.0];
+        if (g.rows, g.cols) != (t.rows, t.cols) {
+            return Err(Error::shape(
+                "seeded gradient",
+                format!("{}×{}", t.rows, t.cols),
+                format!("{}×{}", g.rows, g.cols),
+            ));
+        }
+        self.grads[v.0] = Some(g);
+        Ok(())
     }
 
     fn new_value(&mut self, rows: usize, cols: usize, needs_grad: bool) -> Result<Var> {
@@ -221,6 +244,53 @@ impl Tape {
             &self.values[y.0].binding(),
         )?;
         self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        Ok(y)
+    }
+
+    /// LayerNorm over the columns of `x` (`[rows, d]`), as `torch.nn.LayerNorm(d, eps)`:
+    /// `y = (x − mean)/sqrt(var + eps)·γ + β`; γ, β's gradients go to `p`'s parameter set.
+    pub fn layer_norm(&mut self, cmds: &mut Commands, x: Var, p: &NormParam, eps: f32) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        if xt.cols != p.d {
+            return Err(Error::shape("layer norm input columns", p.d, xt.cols));
+        }
+        let stats = Tensor::empty(&self.engine, xt.rows, 2)?;
+        let y = self.new_value(xt.rows, xt.cols, true)?;
+        layer_norm::forward(
+            cmds,
+            xt.rows,
+            p,
+            eps,
+            &xt.binding(),
+            &stats.binding(),
+            &self.values[y.0].binding(),
+        )?;
+        self.ops.push(Op::LayerNorm { x, y, p: p.clone(), eps, stats });
+        Ok(y)
+    }
+
+    /// Multi-head self-attention within each sequence of `ix`: `qkv` is `[N, 3d]` with column
+    /// blocks q | k | v, the result `[N, d]` (heads concatenated, PyTorch's layout); the
+    /// softmax runs over the keys of the query's own sequence, scores scaled by `1/sqrt(d/heads)`.
+    pub fn attention(
+        &mut self,
+        cmds: &mut Commands,
+        qkv: Var,
+        ix: &Arc<SeqIndex>,
+        heads: usize,
+    ) -> Result<Var> {
+        let qt = self.values[qkv.0].clone();
+        if qt.rows != ix.rows {
+            return Err(Error::shape("attention input rows (cameras)", ix.rows, qt.rows));
+        }
+        if !qt.cols.is_multiple_of(3) {
+            return Err(Error::shape("attention input columns (q | k | v)", "a multiple of 3", qt.cols));
+        }
+        let d = qt.cols / 3;
+        let probs = Tensor::empty(&self.engine, ix.probs_len(heads).max(1), 1)?;
+        let y = self.new_value(qt.rows, d, self.needs_grad[qkv.0])?;
+        attention::forward(cmds, ix, d, heads, &qt.binding(), &probs.binding(), &self.values[y.0].binding())?;
+        self.ops.push(Op::Attention { qkv, y, ix: ix.clone(), heads, probs });
         Ok(y)
     }
 
@@ -399,6 +469,40 @@ impl Tape {
                     activation::accumulate(cmds, dy.len(), &dy.binding(), &dx.binding(), acc)?;
                 }
             }
+            Op::LayerNorm { x, p, eps, stats, .. } => {
+                let xt = self.values[x.0].clone();
+                let dx = if self.needs_grad[x.0] { Some(self.grad_slot(*x)?) } else { None };
+                let dx_binding = dx.as_ref().map(|(g, acc)| (g.binding(), *acc));
+                layer_norm::backward(
+                    cmds,
+                    xt.rows,
+                    p,
+                    *eps,
+                    &xt.binding(),
+                    &stats.binding(),
+                    &dy.binding(),
+                    dx_binding.as_ref().map(|(b, acc)| (b, *acc)),
+                )?;
+            }
+            Op::Attention { qkv, ix, heads, probs, .. } => {
+                if self.needs_grad[qkv.0] {
+                    let qt = self.values[qkv.0].clone();
+                    let ds = Tensor::empty(&self.engine, probs.rows, 1)?;
+                    let (dq, acc) = self.grad_slot(*qkv)?;
+                    attention::backward(
+                        cmds,
+                        ix,
+                        qt.cols / 3,
+                        *heads,
+                        &qt.binding(),
+                        &probs.binding(),
+                        &dy.binding(),
+                        &ds.binding(),
+                        &dq.binding(),
+                        acc,
+                    )?;
+                }
+            }
             Op::L1 { .. } => {}
         }
         Ok(())
@@ -420,7 +524,11 @@ impl Tape {
         }
         for op in self.ops.iter().rev() {
             let inputs: Vec<Var> = match op {
-                Op::Linear { x, .. } | Op::LeakyRelu { x, .. } | Op::Reshape { x, .. } => vec![*x],
+                Op::Linear { x, .. }
+                | Op::LeakyRelu { x, .. }
+                | Op::Reshape { x, .. }
+                | Op::LayerNorm { x, .. } => vec![*x],
+                Op::Attention { qkv, .. } => vec![*qkv],
                 Op::Add { a, b, .. } => vec![*a, *b],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
                 Op::L1 { pred, .. } => vec![*pred],

@@ -2,7 +2,9 @@
 //! and backward side by side, and an f64 CPU reference (`cpu`) the tests check them against.
 pub mod activation;
 pub mod adamw;
+pub mod attention;
 pub mod l1_loss;
+pub mod layer_norm;
 pub mod linear;
 pub mod pair_gather;
 
