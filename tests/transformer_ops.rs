@@ -14,6 +14,13 @@ use tgraph::Tensor;
 
 const EPS: f32 = 1e-5;
 
+/// `assert_close` that also fails on non-finite GPU values (its max-fold skips NaN).
+#[track_caller]
+fn close(what: &str, a: &[f32], b: &[f64], tol: f64) {
+    assert!(a.iter().all(|v| v.is_finite()), "{what}: non-finite values");
+    assert_close(what, a, b, tol);
+}
+
 /// γ and β in a flat buffer at unaligned offsets `[pad | γ | β]`, with a gradient buffer
 /// pre-filled with `grad0` (the backward must add to it).
 fn norm_param(gamma: &[f32], beta: &[f32], grad0: &[f32]) -> NormParam {
@@ -63,13 +70,13 @@ fn layer_norm_forward_and_backward_match_cpu() {
         c.submit().unwrap();
         let what = format!("{rows}×{d}");
         let want_y = layer_norm::cpu::forward(&x, &g, &b, d, EPS as f64);
-        assert_close(&format!("{what} y"), &y.to_host(e).unwrap(), &want_y, 2e-5);
+        close(&format!("{what} y"), &y.to_host(e).unwrap(), &want_y, 2e-5);
         let (wdx, wdg, wdb) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
         let wdx: Vec<f64> = wdx.iter().zip(&dx0).map(|(a, b)| a + b).collect();
-        assert_close(&format!("{what} dx (accumulated)"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
+        close(&format!("{what} dx (accumulated)"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
         let grads = e.read_f32(&p.grads, 3, 2 * d).unwrap();
         let want: Vec<f64> = wdg.iter().chain(&wdb).zip(&gr).map(|(a, b)| a + b).collect();
-        assert_close(&format!("{what} dγ, dβ (accumulated)"), &grads, &want, 2e-5);
+        close(&format!("{what} dγ, dβ (accumulated)"), &grads, &want, 2e-5);
         // Overwriting instead of accumulating.
         let mut c = e.commands("test");
         layer_norm::backward(
@@ -85,7 +92,7 @@ fn layer_norm_forward_and_backward_match_cpu() {
         .unwrap();
         c.submit().unwrap();
         let (wdx, _, _) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
-        assert_close(&format!("{what} dx"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
+        close(&format!("{what} dx"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
     }
 }
 
@@ -144,11 +151,11 @@ fn attention_forward_and_backward_match_cpu() {
             .unwrap();
             c.submit().unwrap();
             let (wy, wp) = attention::cpu::forward(&qkv, &offsets, d, heads);
-            assert_close(&format!("{what}: P"), &probs.to_host(e).unwrap(), &wp, 1e-5);
-            assert_close(&format!("{what}: y"), &y.to_host(e).unwrap(), &wy, 1e-5);
+            close(&format!("{what}: P"), &probs.to_host(e).unwrap(), &wp, 1e-5);
+            close(&format!("{what}: y"), &y.to_host(e).unwrap(), &wy, 1e-5);
             let wd = attention::cpu::backward(&qkv, &dy, &offsets, d, heads);
             let wacc: Vec<f64> = wd.iter().zip(&g0).map(|(a, b)| a + b).collect();
-            assert_close(&format!("{what}: dqkv (accumulated)"), &dq.to_host(e).unwrap(), &wacc, 1e-5);
+            close(&format!("{what}: dqkv (accumulated)"), &dq.to_host(e).unwrap(), &wacc, 1e-5);
             let mut c = e.commands("test");
             attention::backward(
                 &mut c,
@@ -164,7 +171,7 @@ fn attention_forward_and_backward_match_cpu() {
             )
             .unwrap();
             c.submit().unwrap();
-            assert_close(&format!("{what}: dqkv"), &dq.to_host(e).unwrap(), &wd, 1e-5);
+            close(&format!("{what}: dqkv"), &dq.to_host(e).unwrap(), &wd, 1e-5);
         }
     }
 }
@@ -336,15 +343,15 @@ fn transformer_layer_on_the_tape_matches_f64_model() {
         layer_norm::cpu::forward(&add(&h, &m), &ln[2].0, &ln[2].1, d, EPS as f64)
     };
     let want_y = model(&x, &flat);
-    assert_close("tape y", &tape.value(y).to_host(e).unwrap(), &want_y, 1e-4);
+    close("tape y", &tape.value(y).to_host(e).unwrap(), &want_y, 1e-4);
     let want_dx = numeric_grad(&|x| dot(&u, &model(x, &flat)), &x);
-    assert_close("tape dL/dx", &tape.grad(xv).unwrap().to_host(e).unwrap(), &want_dx, 1e-4);
+    close("tape dL/dx", &tape.grad(xv).unwrap().to_host(e).unwrap(), &want_dx, 1e-4);
     let want_dp = numeric_grad(&|p| dot(&u, &model(&x, p)), &flat);
     let mut at = 0;
     for (name, _, g) in ps.grads().unwrap() {
         let w = &want_dp[at..at + g.len()];
         at += g.len();
-        assert_close(&format!("tape d{name}"), &g, w, 1e-4);
+        close(&format!("tape d{name}"), &g, w, 1e-4);
     }
 }
 
@@ -380,8 +387,8 @@ fn layer_norm_matches_pytorch_fixtures() {
         tape.backward(&mut c).unwrap();
         c.submit().unwrap();
         let want = |k: &str| f.f64(k).unwrap().1;
-        assert_close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        assert_close(
+        close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
+        close(
             &format!("{name}: grad.x"),
             &tape.grad(xv).unwrap().to_host(e).unwrap(),
             &want("grad.x"),
@@ -389,8 +396,8 @@ fn layer_norm_matches_pytorch_fixtures() {
         );
         let g = e.read_f32(&p.grads, p.g, d).unwrap();
         let b = e.read_f32(&p.grads, p.b, d).unwrap();
-        assert_close(&format!("{name}: grad.weight"), &g, &want("grad.weight"), PARITY_TOL);
-        assert_close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
+        close(&format!("{name}: grad.weight"), &g, &want("grad.weight"), PARITY_TOL);
+        close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
     }
 }
 
@@ -413,8 +420,8 @@ fn attention_matches_pytorch_fixtures() {
         tape.backward(&mut c).unwrap();
         c.submit().unwrap();
         let want = |k: &str| f.f64(k).unwrap().1;
-        assert_close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        assert_close(
+        close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
+        close(
             &format!("{name}: grad.qkv"),
             &tape.grad(qv).unwrap().to_host(e).unwrap(),
             &want("grad.qkv"),
