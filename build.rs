@@ -1,6 +1,6 @@
 //! Generates the kernels that must be unrolled to be fast — the CPU-tuned dense layers
 //! (shaders/linear_cpu.rs says why) and the peak probe (shaders/peak.rs) — into $OUT_DIR,
-//! where src/gpu/kernels.rs includes them.
+//! where the op families (src/ops/linear.rs, src/ops/peak.rs) include them.
 #[path = "shaders/linear_cpu.rs"]
 mod linear_cpu;
 #[path = "shaders/peak.rs"]
@@ -12,7 +12,7 @@ use linear_cpu::{entry_name, module, Mode, OPS};
 /// runs faster and compiles in the background.
 pub const BLOCKS: [usize; 2] = [32, 128];
 
-/// The generated kernels' shapes and entry names, for the engine (src/gpu/kernels.rs), so
+/// The generated kernels' shapes and entry names, for the engine (src/ops/mod.rs), so
 /// that they cannot drift from the generators.
 fn kernel_shapes() -> String {
     let entries = |rb: usize| OPS.map(|op| format!("{:?}", entry_name(op, rb))).join(", ");

@@ -1,13 +1,13 @@
 // Element-wise ops of the head: LeakyReLU (PyTorch: x > 0 ? x : slope·x, so x = 0 takes
 // the slope branch), its backward, and the adds used by the residual block and by gradient
 // accumulation. Each invocation handles one vec4: on CPU implementations every buffer access
-// is a loop over the SIMD lanes, so fewer, wider accesses pay. `len` counts vec4s; a tensor
-// whose length is not a multiple of 4 computes its last vec4 into the buffer's padding
-// (bindings are rounded up to 16 bytes, inside the pooled allocation). Large tensors use a
-// 2-D grid: idx = (gid.y · groups_x + gid.x) · 256 + lane.
+// is a loop over the SIMD lanes, so fewer, wider accesses pay. `len` counts vec4s (the host
+// passes ceil(elements / 4) and dispatches that many invocations); a tensor whose length is
+// not a multiple of 4 computes its last vec4 into the bindings' padding, which the host
+// checks they cover. Large tensors use a 2-D grid: idx = (wg.y · groups_x + wg.x) · 256 + lane.
 
 struct Elt {
-    len: u32, flags: u32, slope: f32, _p0: u32,   // flags: 1 = accumulate into the output
+    len: u32, flags: u32, slope: f32, _p0: u32,   // len in vec4s; flags: 1 = accumulate into the output
 }
 
 @group(0) @binding(0) var<uniform> p: Elt;

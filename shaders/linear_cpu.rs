@@ -21,7 +21,8 @@
 //! - `dw`:  dW = dYᵀ X: A = dYᵀ packed by `linear::pack_blocks` into blocks of `rb`
 //!   reduction steps, B = X (rows).
 //!
-//! Parameters (binding 0): m, k, n, flags (1 = accumulate into C), lda, ldb, ldc, then the
+//! Parameters (binding 0): m, k, n, flags (1 = accumulate into C, 2 = add the bias: the
+//! forward only; a forward without it is a plain product), lda, ldb, ldc, then the
 //! element offsets of A, B, C and the bias.
 
 use std::fmt::Write;
@@ -91,6 +92,9 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     writeln!(w, "  let I = p.m; let J = p.n; let RD = p.k;   // C[I, J] += A[I, RD] B[RD, J]").unwrap();
     writeln!(w, "  let jl = wg.x * {}u + {}u * l;   // this lane's first output column", 8 * C, C).unwrap();
     writeln!(w, "  let acc_c = (p.flags & 1u) != 0u;").unwrap();
+    if with_bias {
+        writeln!(w, "  let add_bias = (p.flags & 2u) != 0u;").unwrap();
+    }
     writeln!(w, "  for (var r0 = 0u; r0 < RD; r0 += {rb}u) {{").unwrap();
     // B panel, loaded once per block: bval[(r, col)] names the scalar.
     let mut bval = vec![vec![String::new(); C]; rb];
@@ -170,9 +174,10 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     for rr in 0..RR {
         writeln!(w, "      let cb{rr} = p.c_off + min(i + {rr}u, I - 1u) * p.ldc;").unwrap();
         for q in 0..C / 4 {
-            let init =
-                if with_bias { format!("ld_bias(jl + {}u, J)", 4 * q) } else { "vec4<f32>(0.0)".into() };
-            writeln!(w, "      var acc{rr}_{q} = {init};").unwrap();
+            writeln!(w, "      var acc{rr}_{q} = vec4<f32>(0.0);").unwrap();
+            if with_bias {
+                writeln!(w, "      if (add_bias) {{ acc{rr}_{q} = ld_bias(jl + {}u, J); }}", 4 * q).unwrap();
+            }
             writeln!(w, "      if (r0 > 0u || acc_c) {{ acc{rr}_{q} = ld_c(cb{rr}, jl + {}u, J); }}", 4 * q)
                 .unwrap();
         }

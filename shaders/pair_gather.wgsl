@@ -74,8 +74,9 @@ fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Σ over camera c's rows in this chunk of src[row, ca] (role a) and src[row, cb] (role b),
-// for 4 consecutive column pairs; NONE skips a role.
-fn camera_sum(c: u32, ca: u32, cb: u32) -> vec4<f32> {
+// for the `n` (1 to 4) consecutive column pairs from there; NONE skips a role. Columns past
+// the `n` are never read, so the last quad of a row stays inside the row.
+fn camera_sum(c: u32, ca: u32, cb: u32, n: u32) -> vec4<f32> {
     var acc = vec4<f32>(0.0);
     let e0 = offs[p.ent_off_base + c];
     let e1 = offs[p.ent_off_base + c + 1u];
@@ -87,7 +88,10 @@ fn camera_sum(c: u32, ca: u32, cb: u32) -> vec4<f32> {
         if ((entry & 1u) == 1u) { col = cb; }
         if (col == NONE) { continue; }
         let base = (g - p.row_start) * p.src_rs + col;
-        acc += vec4<f32>(src[base], src[base + 1u], src[base + 2u], src[base + 3u]);
+        acc.x += src[base];
+        if (n > 1u) { acc.y += src[base + 1u]; }
+        if (n > 2u) { acc.z += src[base + 2u]; }
+        if (n > 3u) { acc.w += src[base + 3u]; }
     }
     return acc;
 }
@@ -100,13 +104,12 @@ fn store4(base: u32, first: u32, limit: u32, v: vec4<f32>) {
 }
 
 // Backward of `gather`: dF[c, d] = Σ_{rows with a = c} dX[r, d] + Σ_{rows with b = c} dX[r, width + d].
-// The last group of 4 may read past a half's width; those sums are not stored.
 @compute @workgroup_size(64, 4)
 fn scatter(@builtin(global_invocation_id) gid: vec3<u32>) {
     let d = 4u * gid.x;
     let c = gid.y;
     if (d >= p.width || c >= p.cams) { return; }
-    store4(c * p.out_cols, d, p.width, camera_sum(c, d, p.width + d));
+    store4(c * p.out_cols, d, p.width, camera_sum(c, d, p.width + d, min(4u, p.width - d)));
 }
 
 // Backward of `gather_add`: dA[c, h] = Σ_{a = c} de[r, h] in columns [0, width),
@@ -119,9 +122,9 @@ fn scatter_split(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= 2u * quads || c >= p.cams) { return; }
     if (gid.x < quads) {
         let h = 4u * gid.x;
-        store4(c * p.out_cols, h, p.width, camera_sum(c, h, NONE));
+        store4(c * p.out_cols, h, p.width, camera_sum(c, h, NONE, min(4u, p.width - h)));
     } else {
         let h = 4u * (gid.x - quads);
-        store4(c * p.out_cols + p.width, h, p.width, camera_sum(c, NONE, h));
+        store4(c * p.out_cols + p.width, h, p.width, camera_sum(c, NONE, h, min(4u, p.width - h)));
     }
 }

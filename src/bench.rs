@@ -3,8 +3,7 @@
 //! that peak, and the whole training step.
 use crate::batch::{BatchLayout, Repr};
 use crate::error::Result;
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands, Engine};
+use crate::gpu::{Binding, Commands, Engine};
 use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
 use crate::ops::linear::{self, WeightView};
 use crate::ops::pair_gather::{self, PairIndex};
@@ -163,18 +162,6 @@ fn time_kernel(
     Ok((wall, Timing::Wall))
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PeakParams {
-    len: u32,
-    iters: u32,
-    x: f32,
-    y: f32,
-}
-
-const FMA: Kernel = Kernel::new("peak", "fma_peak");
-const COPY: Kernel = Kernel::new("peak", "copy_peak");
-
 /// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
     let groups = 256usize;
@@ -184,14 +171,12 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
     let mut iters = 8u32;
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
-        let p = PeakParams { len: len as u32, iters, x: 0.999, y: 0.001 };
         let (ms, _) = time_kernel(engine, reps, &|c| {
-            c.dispatch(FMA, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(len, 64))
+            crate::ops::peak::fma(c, len, iters, 0.999, 0.001, &Binding::whole(&src), &Binding::whole(&dst))
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
-            let per_iter =
-                (crate::gpu::kernels::PEAK_CHAINS * crate::gpu::kernels::PEAK_UNROLL * 4 * 2) as f64;
+            let per_iter = crate::ops::peak::FMA_FLOPS_PER_ITERATION as f64;
             let flops = len as f64 * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
@@ -205,9 +190,8 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let n4 = bytes / 16;
     let src = engine.upload(&vec![1.0f32; bytes / 4])?;
     let dst = engine.storage(bytes as u64)?;
-    let p = PeakParams { len: n4 as u32, iters: 0, x: 0.0, y: 0.0 };
     let (ms, _) = time_kernel(engine, reps, &|c| {
-        c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4 / 4, 256))
+        crate::ops::peak::copy(c, n4, &Binding::whole(&src), &Binding::whole(&dst))
     })?;
     Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
 }

@@ -4,7 +4,8 @@
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Commands, Engine};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
-use crate::ops::linear::{self, WeightView};
+use crate::ops::linear;
+use crate::ops::pair_embed::{self, EmbedWeight};
 use crate::ops::pair_gather::{self, PairIndex};
 use crate::ops::{activation, View};
 use crate::params::LinearParam;
@@ -188,9 +189,8 @@ impl Tape {
         Ok(y)
     }
 
-    /// The factorised first layer (SPEC §3): with `W = [W_a | W_b]` (`p.w` is `[H, 2D]`),
-    /// `y[r] = W_a f_a + W_b f_b + b`, computed as per-camera projections `[A | B] = F [W_a; W_b]ᵀ`
-    /// gathered per row. Equal to `linear(pair_gather(f))`, with Σn instead of 2P products.
+    /// The factorised first layer (SPEC §3), fused: `y[r] = W_a f_a + W_b f_b + b` with
+    /// `W = [W_a | W_b]` (`p.w` is `[H, 2D]`); see [`pair_embed`].
     pub fn pair_embed(
         &mut self,
         cmds: &mut Commands,
@@ -200,26 +200,9 @@ impl Tape {
     ) -> Result<Var> {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
-        let (d, h) = (ft.cols, p.w.out);
-        if p.w.inp != 2 * d {
-            return Err(Error::shape("pair_embed input columns", p.w.inp, 2 * d));
-        }
-        let ab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
-        for (half, w) in halves(p.w).into_iter().enumerate() {
-            let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
-            let c = View { buf: ab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
-            linear::gemm(cmds, ft.rows, h, d, &rows_view(&ft), &wt, &c, None, false)?;
-        }
-        let y = self.new_value(ix.rows, h, true)?;
-        pair_gather::gather_add(
-            cmds,
-            ix,
-            &ab.binding(),
-            h,
-            &Binding::whole(&p.values),
-            p.b,
-            &self.values[y.0].binding(),
-        )?;
+        let y = self.new_value(ix.rows, p.w.out, true)?;
+        let w = EmbedWeight { w: p.w, bias_off: p.b };
+        pair_embed::forward(cmds, ix, &ft.buf, ft.cols, &p.values, w, &self.values[y.0].binding())?;
         self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
         Ok(y)
     }
@@ -371,27 +354,19 @@ impl Tape {
             }
             Op::PairEmbed { f, p, ix, .. } => {
                 let ft = self.values[f.0].clone();
-                let (d, h) = (ft.cols, p.w.out);
-                // dA, dB: per-camera sums of the rows' gradients; db: the column sum.
-                let dab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
-                pair_gather::gather_add_backward(cmds, ix, &dy.binding(), h, &dab.binding())?;
-                linear::col_sum(cmds, &rows_view(&dy), dy.rows, h, &p.grads, p.b, true)?;
-                let halves = halves(p.w);
-                for (half, w) in halves.iter().enumerate() {
-                    // dW_a = dAᵀ F, dW_b = dBᵀ F, written in place into [dW_a | dW_b].
-                    let dt = View { buf: dab.buf.clone(), off: half * h, rs: 1, cs: 2 * h };
-                    let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-                    linear::gemm(cmds, h, d, ft.rows, &dt, &rows_view(&ft), &dw, None, true)?;
-                }
-                if self.needs_grad[f.0] {
-                    // dF = dA W_a + dB W_b.
-                    let (df, acc) = self.grad_slot(*f)?;
-                    for (half, w) in halves.iter().enumerate() {
-                        let da = View { buf: dab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
-                        let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
-                        linear::gemm(cmds, ft.rows, d, h, &da, &wv, &rows_view(&df), None, acc || half == 1)?;
-                    }
-                }
+                let df = if self.needs_grad[f.0] { Some(self.grad_slot(*f)?) } else { None };
+                let w = EmbedWeight { w: p.w, bias_off: p.b };
+                pair_embed::backward(
+                    cmds,
+                    ix,
+                    &ft.buf,
+                    ft.cols,
+                    &dy.buf,
+                    &p.values,
+                    &p.grads,
+                    w,
+                    df.as_ref().map(|(g, acc)| (&g.buf, *acc)),
+                )?;
             }
             Op::Reshape { x, .. } => {
                 if self.needs_grad[x.0] {
@@ -443,15 +418,6 @@ impl Tape {
 
 fn has_non_finite(v: &[f32]) -> bool {
     v.iter().any(|x| !x.is_finite())
-}
-
-/// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight, as strided views.
-fn halves(w: WeightView) -> [WeightView; 2] {
-    let d = w.inp / 2;
-    [
-        WeightView { off: w.off, out: w.out, inp: d, ld: w.ld },
-        WeightView { off: w.off + d, out: w.out, inp: d, ld: w.ld },
-    ]
 }
 
 fn check_cameras(f: &Tensor, ix: &PairIndex) -> Result<()> {

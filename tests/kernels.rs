@@ -2,14 +2,14 @@
 mod common;
 use common::*;
 use tgraph::batch::BatchLayout;
-use tgraph::gpu::kernels::SHADERS;
 use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
+use tgraph::ops::FAMILIES;
 use tgraph::ops::{activation, adamw, l1_loss, linear, View};
 use tgraph::Tensor;
 
 #[test]
 fn every_shader_validates_with_naga() {
-    for fam in SHADERS {
+    for fam in FAMILIES {
         let module = naga::front::wgsl::parse_str(fam.source)
             .unwrap_or_else(|e| panic!("{}.wgsl: {}", fam.name, e.emit_to_string(fam.source)));
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
@@ -25,7 +25,7 @@ fn every_shader_validates_with_naga() {
             // Every entry point must compile into a pipeline on the test adapter.
             let name: &'static str = Box::leak(ep.name.clone().into_boxed_str());
             engine()
-                .compile(tgraph::gpu::kernels::Kernel::new(fam.name, name))
+                .compile(tgraph::gpu::Kernel::new(fam, name))
                 .unwrap_or_else(|e| panic!("{}::{}: {e}", fam.name, ep.name));
         }
     }
@@ -547,4 +547,152 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
     assert_close("theta after refused steps", &theta.to_host(e).unwrap(), &to_f64(&cth), 1e-6);
     let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
     assert_eq!(state, vec![2, 0]);
+}
+
+#[test]
+fn accumulate_copies_or_adds_into_its_output() {
+    let e = engine();
+    let mut r = rng(11);
+    for len in [1usize, 3, 4, 5, 1000, 70_001] {
+        let (src32, src) = rand_vec(&mut r, len);
+        let (old32, old) = rand_vec(&mut r, len);
+        let srct = Tensor::from_host(e, &src32, len, 1).unwrap();
+        let copy = Tensor::from_host(e, &old32, len, 1).unwrap();
+        let sum = Tensor::from_host(e, &old32, len, 1).unwrap();
+        let mut c = e.commands("test");
+        activation::accumulate(&mut c, len, &srct.binding(), &copy.binding(), false).unwrap();
+        activation::accumulate(&mut c, len, &srct.binding(), &sum.binding(), true).unwrap();
+        c.submit().unwrap();
+        assert_close(&format!("accumulate copy, {len}"), &copy.to_host(e).unwrap(), &src, 0.0);
+        let want: Vec<f64> = src.iter().zip(&old).map(|(a, b)| a + b).collect();
+        assert_close(&format!("accumulate add, {len}"), &sum.to_host(e).unwrap(), &want, 1e-7);
+        // Added exactly once: f32 addition, not a re-add of an earlier vec4.
+        let got = sum.to_host(e).unwrap();
+        assert!(
+            got.iter().zip(src32.iter().zip(&old32)).all(|(g, (a, b))| *g == a + b),
+            "accumulate add, {len}"
+        );
+    }
+}
+
+/// The recording-time reach check: a dispatch whose invocations could touch bytes past one
+/// of its bindings is refused (on lavapipe such an access would be silently dropped).
+#[test]
+fn dispatches_that_would_overrun_a_binding_are_refused() {
+    let e = engine();
+    // 7 elements are 2 vec4s: a binding of exactly 28 bytes leaves the second vec4 short.
+    let x = Tensor::from_host(e, &[1.0; 7], 7, 1).unwrap();
+    let y = Tensor::empty(e, 7, 1).unwrap();
+    let mut c = e.commands("test");
+    let err = activation::leaky_relu(&mut c, 7, 0.01, &x.exact_binding(), &y.binding()).unwrap_err();
+    assert!(err.to_string().contains("activation::leaky_relu"), "{err}");
+    assert!(err.to_string().contains("binding 1 covers 28 bytes"), "{err}");
+    // Rounded up to whole vec4s it runs.
+    activation::leaky_relu(&mut c, 7, 0.01, &x.binding(), &y.binding()).unwrap();
+    // A dense layer whose input view runs past its buffer: 4 rows of 8 in a 16-element buffer.
+    let a = e.upload(&[1.0f32; 16]).unwrap();
+    let b = e.upload(&[1.0f32; 64]).unwrap();
+    let out = e.storage(4 * 64).unwrap();
+    let err = linear::gemm(
+        &mut c,
+        4,
+        8,
+        8,
+        &View::rows(&a, 0, 8),
+        &View::rows(&b, 0, 8),
+        &View::rows(&out, 0, 8),
+        None,
+        false,
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("binding 1 covers 64 bytes"), "{err}");
+    assert_eq!(c.num_dispatches(), 1, "a refused dispatch is not recorded");
+}
+
+/// The Rust/WGSL seam of every kernel family: the params struct's size and field offsets
+/// equal the WGSL uniform struct's at binding 0, and the bind-group layout the engine builds
+/// declares each binding as the shader does (uniform, read-only storage, read-write storage).
+#[test]
+fn params_structs_and_binding_layouts_match_the_wgsl() {
+    use naga::{AddressSpace, StorageAccess, TypeInner};
+    use tgraph::gpu::Bind;
+    let mut names = std::collections::HashSet::new();
+    for fam in FAMILIES {
+        assert!(names.insert(fam.name), "two families named {}", fam.name);
+        let module = naga::front::wgsl::parse_str(fam.source).unwrap();
+        let mut declared = std::collections::BTreeMap::new();
+        for (_, var) in module.global_variables.iter() {
+            let Some(rb) = &var.binding else { continue };
+            assert_eq!(rb.group, 0, "{}: {:?} is outside group 0", fam.name, var.name);
+            let bind = match var.space {
+                AddressSpace::Uniform => Bind::Uniform,
+                AddressSpace::Storage { access } if access.contains(StorageAccess::STORE) => Bind::ReadWrite,
+                AddressSpace::Storage { .. } => Bind::Read,
+                other => panic!("{}: binding {} in {other:?}", fam.name, rb.binding),
+            };
+            assert!(
+                declared.insert(rb.binding, (bind, var.ty)).is_none(),
+                "{}: binding {} twice",
+                fam.name,
+                rb.binding
+            );
+        }
+        let want: Vec<(u32, Bind)> = declared.iter().map(|(&k, &(b, _))| (k, b)).collect();
+        let have: Vec<(u32, Bind)> = fam.layout.iter().enumerate().map(|(k, &b)| (k as u32, b)).collect();
+        assert_eq!(have, want, "{}: the engine's layout against the shader's bindings", fam.name);
+
+        let &(_, ty) = declared.get(&0).unwrap_or_else(|| panic!("{}: no uniform at binding 0", fam.name));
+        let TypeInner::Struct { members, span } = &module.types[ty].inner else {
+            panic!("{}: the uniform at binding 0 is not a struct", fam.name)
+        };
+        let wgsl: Vec<(String, usize)> =
+            members.iter().map(|m| (m.name.clone().unwrap_or_default(), m.offset as usize)).collect();
+        let rust: Vec<(String, usize)> = fam.params.fields.iter().map(|&(n, o)| (n.to_string(), o)).collect();
+        assert_eq!(rust, wgsl, "{}: {} fields against the WGSL struct's", fam.name, fam.params.rust_type);
+        assert_eq!(
+            fam.params.size, *span as usize,
+            "{}: {} size against the WGSL struct's",
+            fam.name, fam.params.rust_type
+        );
+    }
+}
+
+/// A product in the forward's shape with no bias (the fused pair embedding's per-camera
+/// projections) adds nothing, on every dense-layer path.
+#[test]
+fn forward_shaped_products_without_a_bias_add_none() {
+    use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
+    let (rows, inp, out) = (6, 8, 12);
+    let mut r = rng(12);
+    let (x32, x) = rand_vec(&mut r, rows * inp);
+    let (w32, w) = rand_vec(&mut r, out * inp);
+    for path in [LinearPath::Portable, LinearPath::CpuSubgroup, LinearPath::CpuNoSubgroup] {
+        let e = tgraph::Engine::with_options(EngineOptions {
+            linear: Some(path),
+            tier: Some(KernelTier::Quick),
+            ..Default::default()
+        })
+        .unwrap();
+        // W first in the buffer, so that a stray bias read would add its first row.
+        let wb = e.upload(&w32).unwrap();
+        let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
+        let y = Tensor::empty(&e, rows, out).unwrap();
+        let mut c = e.commands("test");
+        let wt = View::cols(&wb, 0, inp);
+        linear::gemm(
+            &mut c,
+            rows,
+            out,
+            inp,
+            &View::rows(&xt.buf_arc(), 0, inp),
+            &wt,
+            &View::rows(&y.buf_arc(), 0, out),
+            None,
+            false,
+        )
+        .unwrap();
+        c.submit().unwrap();
+        let want = linear::cpu::forward(&x, &w, &vec![0.0; out], rows, inp, out);
+        assert_close(&format!("{path:?}: X Wᵀ"), &y.to_host(&e).unwrap(), &want, 1e-5);
+    }
 }

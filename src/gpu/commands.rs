@@ -6,7 +6,7 @@ use crate::error::{Error, Result};
 use crate::gpu::context::Engine;
 use crate::gpu::kernels::Kernel;
 use crate::gpu::pool::GpuBuffer;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 /// A buffer range bound to one storage binding.
 #[derive(Clone)]
@@ -68,14 +68,6 @@ pub struct Submitted {
     timings: Option<(Arc<GpuBuffer>, Vec<String>)>,
 }
 
-/// The uniform buffer that holds every dispatch's parameters, reused across submissions.
-/// queue.write_buffer is ordered after all earlier submissions, so reuse is safe as long
-/// as the write and the submit that reads it happen under one lock.
-#[derive(Default)]
-pub(crate) struct ParamArena {
-    buf: Mutex<Option<Arc<GpuBuffer>>>,
-}
-
 const MAX_GROUPS: u32 = 65535;
 
 impl Engine {
@@ -89,47 +81,6 @@ impl Engine {
             readbacks: Vec::new(),
             profile: false,
         }
-    }
-
-    /// A pooled storage buffer of `bytes` bytes.
-    pub fn storage(&self, bytes: u64) -> Result<Arc<GpuBuffer>> {
-        self.buffer(
-            bytes,
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-        )
-    }
-
-    pub(crate) fn buffer(&self, bytes: u64, usage: wgpu::BufferUsages) -> Result<Arc<GpuBuffer>> {
-        if usage.contains(wgpu::BufferUsages::STORAGE) && bytes > self.max_binding() {
-            return Err(Error::TooLarge { what: "storage buffer".into(), bytes, limit: self.max_binding() });
-        }
-        let max = self.limits().max_buffer_size;
-        self.scoped("create buffer", || self.inner.pool.get(self.device(), bytes, usage, max))?
-    }
-
-    /// Uploads `data` into a pooled storage buffer.
-    pub fn upload<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Arc<GpuBuffer>> {
-        let bytes: &[u8] = bytemuck::cast_slice(data);
-        let buf = self.storage(bytes.len() as u64)?;
-        self.write(&buf, 0, data)?;
-        Ok(buf)
-    }
-
-    /// Writes `data` at byte `offset` of `buf` (ordered before the next submission).
-    pub fn write<T: bytemuck::Pod>(&self, buf: &GpuBuffer, offset: u64, data: &[T]) -> Result<()> {
-        let bytes: &[u8] = bytemuck::cast_slice(data);
-        if bytes.is_empty() {
-            return Ok(());
-        }
-        if offset + bytes.len() as u64 > buf.raw().size() {
-            return Err(Error::InvalidInput(format!(
-                "write of {} bytes at offset {offset} overflows a {}-byte buffer",
-                bytes.len(),
-                buf.raw().size()
-            )));
-        }
-        // write_buffer needs a multiple of 4 bytes; every tgraph element is 4 bytes wide.
-        self.scoped("write buffer", || self.queue().write_buffer(buf.raw(), offset, bytes))
     }
 
     /// Copies `count` f32s from element `offset` of `buf` back to the host (one submission,
@@ -168,20 +119,55 @@ impl Commands {
     }
 
     /// Records one dispatch of `kernel` with `params` at binding 0 and `bindings` at 1, 2, ….
-    /// `groups` beyond the per-dimension limit are an error (kernels tile large work in 2-D).
+    ///
+    /// `reach[k]` is how many bytes from the start of `bindings[k]` the dispatch's invocations
+    /// can touch, as the kernel's own index formulas give it for these `params` and `groups`
+    /// (each op derives it next to its params struct; 0 for a slot the entry point ignores).
+    /// A reach beyond its binding is an error: on lavapipe such an access would silently be
+    /// dropped, elsewhere it corrupts memory. So are a binding count or a params struct that
+    /// do not match the family, and `groups` beyond the per-dimension limit (kernels tile
+    /// large work in 2-D).
     pub fn dispatch<P: bytemuck::Pod>(
         &mut self,
         kernel: Kernel,
         params: &P,
         bindings: &[Binding],
+        reach: &[u64],
         groups: [u32; 3],
     ) -> Result<()> {
+        let fam = kernel.family;
+        let invalid = |msg: String| Error::Validation { op: kernel.label(), msg };
+        if bindings.len() + 1 != fam.layout.len() || reach.len() != bindings.len() {
+            return Err(invalid(format!(
+                "{} bindings with {} reaches for a family of {} storage bindings",
+                bindings.len(),
+                reach.len(),
+                fam.layout.len() - 1
+            )));
+        }
+        if std::mem::size_of::<P>() != fam.params.size {
+            return Err(invalid(format!(
+                "a {}-byte params struct where the family takes {} ({})",
+                std::mem::size_of::<P>(),
+                fam.params.size,
+                fam.params.rust_type
+            )));
+        }
         if groups.contains(&0) {
             return Ok(());
         }
+        for (k, (b, &r)) in bindings.iter().zip(reach).enumerate() {
+            if r > b.size {
+                return Err(invalid(format!(
+                    "binding {} covers {} bytes but {groups:?} workgroups can touch {r}",
+                    k + 1,
+                    b.size
+                )));
+            }
+        }
         if groups.iter().any(|&g| g > MAX_GROUPS) {
             return Err(Error::TooLarge {
-                what: format!("dispatch of {}::{} ({groups:?} workgroups)", kernel.family, kernel.entry),
+                what: format!("dispatch of {} ({groups:?} workgroups)", kernel.label()),
                 bytes: *groups.iter().max().unwrap_or(&0) as u64,
                 limit: MAX_GROUPS as u64,
             });
@@ -189,7 +175,7 @@ impl Commands {
         for b in bindings {
             if b.size > self.engine.max_binding() {
                 return Err(Error::TooLarge {
-                    what: format!("a binding of {}::{}", kernel.family, kernel.entry),
+                    what: format!("a binding of {}", kernel.label()),
                     bytes: b.size,
                     limit: self.engine.max_binding(),
                 });
@@ -211,7 +197,7 @@ impl Commands {
         };
         self.ops.push(Pending::Dispatch {
             pipeline,
-            label: format!("{}::{}", kernel.family, kernel.entry),
+            label: kernel.label(),
             params,
             bindings: bindings.to_vec(),
             groups,

@@ -1,8 +1,8 @@
 //! Adapter choice, device creation and the error scopes that turn wgpu's validation and
 //! out-of-memory errors into `Result`s. The only place that creates wgpu devices.
 use crate::error::{Error, Result};
-use crate::gpu::kernels::KernelCache;
-use crate::gpu::pool::BufferPool;
+use crate::gpu::kernels::{layout_entries, Kernel, KernelCache};
+use crate::gpu::pool::{BufferPool, GpuBuffer, ParamArena};
 use std::sync::{Arc, Mutex};
 
 /// How to get a Vulkan adapter on a machine without a GPU; shown whenever none is found.
@@ -182,7 +182,7 @@ pub(crate) struct Inner {
     pub tier: KernelTier,
     pub kernels: KernelCache,
     pub pool: BufferPool,
-    pub params_arena: crate::gpu::commands::ParamArena,
+    pub params_arena: ParamArena,
     /// Set by the device-lost callback; every later call fails with `DeviceLost`.
     pub lost: Arc<Mutex<Option<String>>>,
     /// Errors no scope caught (only for devices the engine created itself).
@@ -423,5 +423,156 @@ impl Engine {
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| Error::Readback(format!("waiting for the GPU: {e}")))?;
         self.check_alive()
+    }
+}
+
+// ---- buffers ---------------------------------------------------------------------------
+
+impl Engine {
+    /// A pooled storage buffer of `bytes` bytes.
+    pub fn storage(&self, bytes: u64) -> Result<Arc<GpuBuffer>> {
+        self.buffer(
+            bytes,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        )
+    }
+
+    pub(crate) fn buffer(&self, bytes: u64, usage: wgpu::BufferUsages) -> Result<Arc<GpuBuffer>> {
+        if usage.contains(wgpu::BufferUsages::STORAGE) && bytes > self.max_binding() {
+            return Err(Error::TooLarge { what: "storage buffer".into(), bytes, limit: self.max_binding() });
+        }
+        let max = self.limits().max_buffer_size;
+        self.scoped("create buffer", || self.inner.pool.get(self.device(), bytes, usage, max))?
+    }
+
+    /// Uploads `data` into a pooled storage buffer.
+    pub fn upload<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Arc<GpuBuffer>> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        let buf = self.storage(bytes.len() as u64)?;
+        self.write(&buf, 0, data)?;
+        Ok(buf)
+    }
+
+    /// Writes `data` at byte `offset` of `buf` (ordered before the next submission).
+    pub fn write<T: bytemuck::Pod>(&self, buf: &GpuBuffer, offset: u64, data: &[T]) -> Result<()> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        if bytes.is_empty() {
+            return Ok(());
+        }
+        if offset + bytes.len() as u64 > buf.raw().size() {
+            return Err(Error::InvalidInput(format!(
+                "write of {} bytes at offset {offset} overflows a {}-byte buffer",
+                bytes.len(),
+                buf.raw().size()
+            )));
+        }
+        // write_buffer needs a multiple of 4 bytes; every tgraph element is 4 bytes wide.
+        self.scoped("write buffer", || self.queue().write_buffer(buf.raw(), offset, bytes))
+    }
+}
+
+// ---- pipelines -------------------------------------------------------------------------
+
+impl Engine {
+    /// Compiles `k` now (normally done on first dispatch).
+    pub fn compile(&self, k: Kernel) -> Result<()> {
+        self.pipeline(k).map(|_| ())
+    }
+
+    /// Which of two equivalent kernels to run, by the engine's tier: with `Auto`, `best` if
+    /// it has been compiled, else `quick` — starting `best`'s compilation on a background
+    /// thread the first time, so that a slow-to-compile kernel never holds up a step.
+    pub(crate) fn choose_tier(&self, quick: Kernel, best: Kernel) -> Result<Kernel> {
+        match self.kernel_tier() {
+            KernelTier::Quick => return Ok(quick),
+            KernelTier::Best => return Ok(best),
+            KernelTier::Auto => {}
+        }
+        let cache = &self.inner.kernels;
+        if cache.pipelines.lock().map(|m| m.contains_key(&best)).unwrap_or(false) {
+            return Ok(best);
+        }
+        let start = cache.background.lock().map(|mut b| b.insert(best)).unwrap_or(false);
+        if start {
+            let engine = self.clone();
+            let spawned = std::thread::Builder::new().name("tgraph-compile".into()).spawn(move || {
+                // A failure here only means the quick kernel keeps serving.
+                let _ = engine.pipeline(best);
+            });
+            match spawned {
+                Ok(h) => {
+                    if let Ok(mut c) = cache.compilers.lock() {
+                        c.push(h);
+                    }
+                }
+                Err(_) => return Ok(best),
+            }
+        }
+        Ok(quick)
+    }
+
+    /// Waits until every background compilation started so far has finished (benchmarks
+    /// call this so they time the best kernels).
+    pub fn finish_background_compiles(&self) {
+        let handles: Vec<_> =
+            self.inner.kernels.compilers.lock().map(|mut c| c.drain(..).collect()).unwrap_or_default();
+        for h in handles {
+            let _ = h.join();
+        }
+    }
+
+    /// The compiled pipeline of `k`, compiling (and caching) it on first use.
+    pub(crate) fn pipeline(&self, k: Kernel) -> Result<Arc<wgpu::ComputePipeline>> {
+        let cache = &self.inner.kernels;
+        if let Some(p) = cache.pipelines.lock().ok().and_then(|m| m.get(&k).cloned()) {
+            return Ok(p);
+        }
+        let label = k.label();
+        let fam = k.family;
+        let device = self.device();
+        let (module, layout) = {
+            let mut modules = cache
+                .modules
+                .lock()
+                .map_err(|_| Error::Validation { op: label.clone(), msg: "poisoned".into() })?;
+            match modules.get(fam.name) {
+                Some(m) => m.clone(),
+                None => {
+                    let m = self.scoped(&label, || {
+                        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                            label: Some(fam.name),
+                            source: wgpu::ShaderSource::Wgsl(fam.source.into()),
+                        });
+                        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                            label: Some(fam.name),
+                            entries: &layout_entries(fam.layout),
+                        });
+                        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                            label: Some(fam.name),
+                            bind_group_layouts: &[Some(&bgl)],
+                            immediate_size: 0,
+                        });
+                        (module, layout)
+                    })?;
+                    modules.insert(fam.name, m.clone());
+                    m
+                }
+            }
+        };
+        let pipeline = self.scoped(&label, || {
+            device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(&label),
+                layout: Some(&layout),
+                module: &module,
+                entry_point: Some(k.entry),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+        })?;
+        let pipeline = Arc::new(pipeline);
+        if let Ok(mut m) = cache.pipelines.lock() {
+            m.insert(k, pipeline.clone());
+        }
+        Ok(pipeline)
     }
 }

@@ -1,4 +1,6 @@
 //! The only place that talks to wgpu: device, pipelines, buffers, command recording.
+//! Generic machinery only: the kernel families belong to their ops (`crate::ops`).
+//! Dependencies run one way: `commands` → `context` → `kernels`, `pool`.
 pub mod commands;
 pub mod context;
 pub mod kernels;
@@ -8,6 +10,7 @@ pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
     list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, LinearPath, LAVAPIPE_HINT,
 };
+pub use kernels::{Bind, Family, Kernel, ParamsLayout};
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D
 /// when it exceeds the 65 535-per-dimension limit (kernels rebuild the flat index).
@@ -15,4 +18,9 @@ pub fn grid_1d(len: usize, wg: usize) -> [u32; 3] {
     let groups = len.div_ceil(wg).max(1);
     let x = groups.min(65_535);
     [x as u32, groups.div_ceil(x) as u32, 1]
+}
+
+/// Invocations a dispatch of `groups` workgroups of `wg` invocations each runs.
+pub fn invocations(groups: [u32; 3], wg: u64) -> u64 {
+    groups.iter().map(|&g| g as u64).product::<u64>() * wg
 }

@@ -116,6 +116,14 @@ impl BufferPool {
     }
 }
 
+/// The uniform buffer that holds every dispatch's parameters, reused across submissions.
+/// queue.write_buffer is ordered after all earlier submissions, so reuse is safe as long
+/// as the write and the submit that reads it happen under one lock.
+#[derive(Default)]
+pub(crate) struct ParamArena {
+    pub buf: Mutex<Option<Arc<GpuBuffer>>>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::size_class;

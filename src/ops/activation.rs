@@ -1,22 +1,45 @@
 //! LeakyReLU forward/backward and the element-wise adds of the residual block and of
-//! gradient accumulation (`shaders/activation.wgsl`).
+//! gradient accumulation (`shaders/activation.wgsl`). The kernels work in vec4s: a length
+//! that is not a multiple of 4 computes its last vec4 into the padding of the bindings,
+//! which must therefore cover whole vec4s (`Tensor::binding` rounds up to 16 bytes inside
+//! pooled buffers; a binding without that room is refused, never overrun).
 use super::u32_of;
 use crate::error::Result;
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands};
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::{grid_1d, invocations, Binding, Commands};
 
-const LEAKY_RELU: Kernel = Kernel::new("activation", "leaky_relu");
-const LEAKY_RELU_BACKWARD: Kernel = Kernel::new("activation", "leaky_relu_backward");
-const ADD: Kernel = Kernel::new("activation", "add");
-const ACCUMULATE: Kernel = Kernel::new("activation", "accumulate");
+pub const FAMILY: Family = Family {
+    name: "activation",
+    source: include_str!("../../shaders/activation.wgsl"),
+    layout: &[Uniform, Read, Read, ReadWrite],
+    params: params_layout!(EltParams { len, flags, slope, _p0 }),
+    requires: wgpu::Features::empty(),
+};
+
+const LEAKY_RELU: Kernel = Kernel::new(&FAMILY, "leaky_relu");
+const LEAKY_RELU_BACKWARD: Kernel = Kernel::new(&FAMILY, "leaky_relu_backward");
+const ADD: Kernel = Kernel::new(&FAMILY, "add");
+const ACCUMULATE: Kernel = Kernel::new(&FAMILY, "accumulate");
+
+/// Invocations per workgroup (`@workgroup_size(256)`).
+const WG: usize = 256;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct EltParams {
+    /// vec4s, not elements.
     len: u32,
     flags: u32,
     slope: f32,
     _p0: u32,
+}
+
+/// What the invocations can touch of x, y_in and out: vec4 `i` for every
+/// `i < min(p.len, invocations)` of each binding the entry point reads (y_in only where
+/// `uses_y`).
+fn reach(p: &EltParams, groups: [u32; 3], uses_y: bool) -> [u64; 3] {
+    let n = 16 * (p.len as u64).min(invocations(groups, WG as u64));
+    [n, if uses_y { n } else { 0 }, n]
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -27,19 +50,23 @@ fn run(
     slope: f32,
     acc: bool,
     x: &Binding,
-    y: &Binding,
+    y: Option<&Binding>,
     out: &Binding,
 ) -> Result<()> {
-    let params = EltParams { len: u32_of("elements", len)?, flags: acc as u32, slope, _p0: 0 };
-    cmds.dispatch(k, &params, &[x.clone(), y.clone(), out.clone()], grid_1d(len, 256))
+    let vecs = len.div_ceil(4);
+    let params = EltParams { len: u32_of("elements", vecs)?, flags: acc as u32, slope, _p0: 0 };
+    let groups = grid_1d(vecs, WG);
+    // An unused y_in slot binds x again (read-only aliasing is allowed).
+    let bindings = [x.clone(), y.unwrap_or(x).clone(), out.clone()];
+    cmds.dispatch(k, &params, &bindings, &reach(&params, groups, y.is_some()), groups)
 }
 
-/// `out = x > 0 ? x : slope·x`.
+/// `out = x > 0 ? x : slope·x` over `len` elements.
 pub fn leaky_relu(cmds: &mut Commands, len: usize, slope: f32, x: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, LEAKY_RELU, len, slope, false, x, x, out)
+    run(cmds, LEAKY_RELU, len, slope, false, x, None, out)
 }
 
-/// `dx (+)= dy · (x > 0 ? 1 : slope)`.
+/// `dx (+)= dy · (x > 0 ? 1 : slope)` over `len` elements.
 pub fn leaky_relu_backward(
     cmds: &mut Commands,
     len: usize,
@@ -49,15 +76,16 @@ pub fn leaky_relu_backward(
     dx: &Binding,
     accumulate: bool,
 ) -> Result<()> {
-    run(cmds, LEAKY_RELU_BACKWARD, len, slope, accumulate, x, dy, dx)
+    run(cmds, LEAKY_RELU_BACKWARD, len, slope, accumulate, x, Some(dy), dx)
 }
 
-/// `out = a + b`.
+/// `out = a + b` over `len` elements.
 pub fn add(cmds: &mut Commands, len: usize, a: &Binding, b: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, ADD, len, 0.0, false, a, b, out)
+    run(cmds, ADD, len, 0.0, false, a, Some(b), out)
 }
 
-/// `out (+)= src`: copies a gradient, or adds it into one that already exists.
+/// `out (+)= src` over `len` elements: copies a gradient, or adds it into one that already
+/// exists.
 pub fn accumulate(
     cmds: &mut Commands,
     len: usize,
@@ -65,7 +93,7 @@ pub fn accumulate(
     out: &Binding,
     add_into: bool,
 ) -> Result<()> {
-    run(cmds, ACCUMULATE, len, 0.0, add_into, src, src, out)
+    run(cmds, ACCUMULATE, len, 0.0, add_into, src, None, out)
 }
 
 pub mod cpu {

@@ -2,10 +2,31 @@
 //! parameter buffer (`shaders/adamw.wgsl`).
 use super::u32_of;
 use crate::error::Result;
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands};
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::{grid_1d, invocations, Binding, Commands};
 
-const ADAMW: Kernel = Kernel::new("adamw", "adamw");
+pub const FAMILY: Family = Family {
+    name: "adamw",
+    source: include_str!("../../shaders/adamw.wgsl"),
+    layout: &[Uniform, ReadWrite, Read, ReadWrite, ReadWrite, ReadWrite, Read],
+    params: params_layout!(AdamWParams {
+        len,
+        table_len,
+        _p1,
+        _p2,
+        decay,
+        w1,
+        beta2,
+        w2,
+        eps,
+        _p3,
+        _p4,
+        _p5
+    }),
+    requires: wgpu::Features::empty(),
+};
+
+const ADAMW: Kernel = Kernel::new(&FAMILY, "adamw");
 
 /// Hyper-parameters (SPEC §5 defaults).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -23,9 +44,9 @@ impl Default for AdamWConfig {
     }
 }
 
-const CHECK_FINITE: Kernel = Kernel::new("adamw", "check_finite");
-const COMMIT: Kernel = Kernel::new("adamw", "commit");
-const RESET_FLAG: Kernel = Kernel::new("adamw", "reset_flag");
+const CHECK_FINITE: Kernel = Kernel::new(&FAMILY, "check_finite");
+const COMMIT: Kernel = Kernel::new(&FAMILY, "commit");
+const RESET_FLAG: Kernel = Kernel::new(&FAMILY, "reset_flag");
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -104,10 +125,33 @@ pub fn step(
         _p5: 0,
     };
     let b = [theta.clone(), grad.clone(), m.clone(), v.clone(), opt.state.clone(), opt.table.clone()];
-    cmds.dispatch(RESET_FLAG, &p, &b, [1, 1, 1])?;
-    cmds.dispatch(CHECK_FINITE, &p, &b, grid_1d(vecs, 256))?;
-    cmds.dispatch(ADAMW, &p, &b, grid_1d(vecs, 256))?;
-    cmds.dispatch(COMMIT, &p, &b, [1, 1, 1])
+    let one = [1, 1, 1];
+    let groups = grid_1d(vecs, 256);
+    cmds.dispatch(RESET_FLAG, &p, &b, &reach(&p, Entry::Flag, one), one)?;
+    cmds.dispatch(CHECK_FINITE, &p, &b, &reach(&p, Entry::CheckFinite, groups), groups)?;
+    cmds.dispatch(ADAMW, &p, &b, &reach(&p, Entry::Step, groups), groups)?;
+    cmds.dispatch(COMMIT, &p, &b, &reach(&p, Entry::Flag, one), one)
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Entry {
+    /// `reset_flag`, `commit`: the state words only.
+    Flag,
+    CheckFinite,
+    Step,
+}
+
+/// What the invocations can touch of theta, grad, m, v, state and table: vec4 `i` for
+/// `i < min(p.len, invocations)`, the two state words, and `table[2t + 1]` for
+/// `t < p.table_len`.
+fn reach(p: &AdamWParams, e: Entry, groups: [u32; 3]) -> [u64; 6] {
+    let n = 16 * (p.len as u64).min(invocations(groups, 256));
+    let state = 8;
+    match e {
+        Entry::Flag => [0, 0, 0, 0, state, 0],
+        Entry::CheckFinite => [0, n, 0, 0, state, 0],
+        Entry::Step => [n, n, n, n, state, 8 * p.table_len as u64],
+    }
 }
 
 pub mod cpu {

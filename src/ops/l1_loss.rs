@@ -1,17 +1,25 @@
 //! The masked L1 loss of SPEC §4 with the paper's per-sequence k scaling, its gradient
 //! `sign(pred − target)·mask·scale` (sign(0) = 0), and a fixed-order reduction
 //! (`shaders/l1_loss.wgsl`).
-use super::u32_of;
+use super::{f32_reach, u32_of};
 use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Result};
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands};
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::{grid_1d, invocations, Binding, Commands};
 use std::fmt;
 use std::str::FromStr;
 
-const BACKWARD: Kernel = Kernel::new("l1_loss", "l1_backward");
-const PARTIAL: Kernel = Kernel::new("l1_loss", "l1_partial");
-const TOTAL: Kernel = Kernel::new("l1_loss", "l1_total");
+pub const FAMILY: Family = Family {
+    name: "l1_loss",
+    source: include_str!("../../shaders/l1_loss.wgsl"),
+    layout: &[Uniform, Read, Read, Read, Read, Read, ReadWrite, ReadWrite],
+    params: params_layout!(L1Params { rows, b, flags, z_offset, grad_weight, row_base, row_start, _p2 }),
+    requires: wgpu::Features::empty(),
+};
+
+const BACKWARD: Kernel = Kernel::new(&FAMILY, "l1_backward");
+const PARTIAL: Kernel = Kernel::new(&FAMILY, "l1_partial");
+const TOTAL: Kernel = Kernel::new(&FAMILY, "l1_total");
 
 /// How per-element errors become the loss (SPEC §4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
@@ -136,7 +144,37 @@ pub fn backward(
     partial: &Binding,
 ) -> Result<()> {
     let p = params(rows, x.z_offset, grad_weight)?;
-    cmds.dispatch(BACKWARD, &p, &bindings(rows, x, dpred, partial), grid_1d(3 * rows.rows, 256))
+    let groups = grid_1d(3 * rows.rows, 256);
+    cmds.dispatch(BACKWARD, &p, &bindings(rows, x, dpred, partial), &reach_backward(&p, groups), groups)
+}
+
+/// `l1_backward` touches, for elements `e < min(3·rows, invocations)`: pred, tgt and out
+/// at `e`, mask at `e / 3`, and through the binary search over sequences `offs[row_base + s]`
+/// and `scale[s]` for `s < b`.
+fn reach_backward(p: &L1Params, groups: [u32; 3]) -> [u64; 7] {
+    let e = (3 * p.rows as u64).min(invocations(groups, 256));
+    let last = e.checked_sub(1);
+    let seqs = (p.b as u64).checked_sub(1);
+    [
+        f32_reach(seqs.map(|s| p.row_base as u64 + s).filter(|_| e > 0)),
+        f32_reach(last),
+        f32_reach(last),
+        f32_reach(last.map(|l| l / 3)),
+        f32_reach(seqs.filter(|_| e > 0)),
+        f32_reach(last),
+        0,
+    ]
+}
+
+/// `l1_partial` (one workgroup per sequence, `s < groups.x`) reads `offs[row_base + s + 1]`,
+/// the chunk's elements (`< 3·rows`) of pred, tgt and mask, `scale[s]`, and writes `aux[s]`;
+/// `l1_total` reads `aux[s]` for `s < b` and writes `out[0]`.
+fn reach_forward(p: &L1Params, partial_groups: u32) -> ([u64; 7], [u64; 7]) {
+    let s = partial_groups as u64;
+    let e = 3 * p.rows as u64;
+    let partial = [4 * (p.row_base as u64 + s + 1), 4 * e, 4 * e, 4 * p.rows as u64, 4 * s, 0, 4 * s];
+    let total = [0, 0, 0, 0, 0, 4, 4 * p.b as u64];
+    (partial, total)
 }
 
 /// `loss[0] = Σ_s scale_s Σ |pred + z − target|·mask`, via `partial[s]` (`[B]`).
@@ -156,8 +194,10 @@ pub fn forward(
     }
     let p = params(rows, x.z_offset, 1.0)?;
     let b = bindings(rows, x, loss, partial);
-    cmds.dispatch(PARTIAL, &p, &b, [rows.sequences as u32, 1, 1])?;
-    cmds.dispatch(TOTAL, &p, &b, [1, 1, 1])
+    let seqs = rows.sequences as u32;
+    let (partial_reach, total_reach) = reach_forward(&p, seqs);
+    cmds.dispatch(PARTIAL, &p, &b, &partial_reach, [seqs, 1, 1])?;
+    cmds.dispatch(TOTAL, &p, &b, &total_reach, [1, 1, 1])
 }
 
 pub mod cpu {

@@ -1,13 +1,40 @@
-//! One file per op family, mirroring `shaders/`: each holds the GPU dispatch of the forward
-//! and backward side by side, and an f64 CPU reference (`cpu`) the tests check them against.
+//! One file per op family, mirroring `shaders/`: each holds its kernel family (WGSL source,
+//! binding layout, params struct), the GPU dispatch of the forward and backward side by
+//! side, what each dispatch can touch of its bindings, and an f64 CPU reference (`cpu`) the
+//! tests check them against. A new op is one file here and one line in [`FAMILIES`].
 pub mod activation;
 pub mod adamw;
 pub mod l1_loss;
 pub mod linear;
+pub mod pair_embed;
 pub mod pair_gather;
+pub mod peak;
 
+use crate::gpu::kernels::Family;
 use crate::gpu::pool::GpuBuffer;
 use std::sync::Arc;
+
+/// Every kernel family of the engine (the tests validate, compile and check each one).
+pub const FAMILIES: &[Family] = &[
+    linear::FAMILY,
+    linear::CPU_FAMILY,
+    linear::CPU_NOSG_FAMILY,
+    activation::FAMILY,
+    pair_gather::FAMILY,
+    l1_loss::FAMILY,
+    adamw::FAMILY,
+    peak::FAMILY,
+];
+
+/// The family named `name`.
+pub fn family(name: &str) -> Option<&'static Family> {
+    FAMILIES.iter().find(|f| f.name == name)
+}
+
+/// Shapes and entry names of the generated kernels, written by build.rs from the generators.
+pub(crate) mod shapes {
+    include!(concat!(env!("OUT_DIR"), "/kernel_shapes.rs"));
+}
 
 /// A strided matrix view into a buffer: element (i, j) lives at `off + i·rs + j·cs` (f32s).
 #[derive(Clone, Debug)]
@@ -36,4 +63,10 @@ pub(crate) fn u32_of(what: &str, v: usize) -> crate::Result<u32> {
         bytes: v as u64,
         limit: u32::MAX as u64,
     })
+}
+
+/// Bytes up to and including f32 element `last` (0 when nothing is touched): the reach of
+/// a binding whose largest index is `last`.
+pub(crate) fn f32_reach(last: Option<u64>) -> u64 {
+    last.map(|l| 4 * (l + 1)).unwrap_or(0)
 }

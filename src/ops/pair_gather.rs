@@ -1,18 +1,39 @@
 //! Pair rows of a ragged batch (SPEC §1 order) computed on the GPU from the CSR offsets,
 //! the factorised first layer's gather-add (SPEC §3), and their deterministic backward
 //! scatters (`shaders/pair_gather.wgsl`).
-use super::u32_of;
+use super::{f32_reach, u32_of};
 use crate::batch::{BatchLayout, Repr};
 use crate::error::Result;
-use crate::gpu::kernels::Kernel;
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands, Engine};
 use std::sync::Arc;
 
-const GATHER: Kernel = Kernel::new("pair_gather", "gather");
-const GATHER_ADD: Kernel = Kernel::new("pair_gather", "gather_add");
-const SCATTER: Kernel = Kernel::new("pair_gather", "scatter");
-const SCATTER_SPLIT: Kernel = Kernel::new("pair_gather", "scatter_split");
+pub const FAMILY: Family = Family {
+    name: "pair_gather",
+    source: include_str!("../../shaders/pair_gather.wgsl"),
+    layout: &[Uniform, Read, Read, Read, ReadWrite],
+    params: params_layout!(PairParams {
+        b,
+        mode,
+        rows,
+        cams,
+        width,
+        out_cols,
+        src_rs,
+        bias_off,
+        row_start,
+        ab_base,
+        ent_off_base,
+        ent_base
+    }),
+    requires: wgpu::Features::empty(),
+};
+
+const GATHER: Kernel = Kernel::new(&FAMILY, "gather");
+const GATHER_ADD: Kernel = Kernel::new(&FAMILY, "gather_add");
+const SCATTER: Kernel = Kernel::new(&FAMILY, "scatter");
+const SCATTER_SPLIT: Kernel = Kernel::new(&FAMILY, "scatter_split");
 
 /// Which rows a batch expands to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -182,14 +203,81 @@ fn grid(cols: usize, rows: usize) -> [u32; 3] {
     [cols.div_ceil(4).div_ceil(64) as u32, rows.div_ceil(4) as u32, 1]
 }
 
+/// The (row or camera, column) pairs a `grid` covers: `gid.y < 4·groups.y`, and columns
+/// `4·gid.x .. 4·gid.x + 3` for `gid.x < 64·groups.x`.
+fn covered(groups: [u32; 3]) -> (u64, u64) {
+    (4 * groups[1] as u64, 4 * 64 * groups[0] as u64)
+}
+
+/// Which entry point a reach is for.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Entry {
+    Gather,
+    GatherAdd,
+    Scatter,
+    ScatterSplit,
+}
+
+/// What the invocations can touch of offs, src, bias and out, from the kernels' index
+/// formulas. Camera indices and entry lists are read from `offs` itself; `PairIndex::new`
+/// builds them in range (cameras `< cams`, `entries` entries in all), which this relies on.
+fn reach(p: &PairParams, e: Entry, groups: [u32; 3], entries: u64) -> [u64; 4] {
+    let (ys, xs) = covered(groups);
+    let (rows, cams, width, cols) = (p.rows as u64, p.cams as u64, p.width as u64, p.out_cols as u64);
+    let src_rs = p.src_rs as u64;
+    match e {
+        Entry::Gather | Entry::GatherAdd => {
+            let r = rows.min(ys);
+            let n = cols.min(xs);
+            if r == 0 || n == 0 || cams == 0 {
+                return [0; 4];
+            }
+            // offs[ab_base + 2g + 1] for global rows g < row_start + r.
+            let offs = 4 * (p.ab_base as u64 + 2 * (p.row_start as u64 + r));
+            let out = f32_reach(Some((r - 1) * cols + n - 1));
+            let last_cam = (cams - 1) * src_rs;
+            if e == Entry::Gather {
+                // Columns below `width` come from camera a, the rest from camera b.
+                let col = if n > width { (width - 1).max(n - 1 - width) } else { n - 1 };
+                [offs, f32_reach(Some(last_cam + col)), 0, out]
+            } else {
+                let src = f32_reach(Some(last_cam + width + n - 1));
+                [offs, src, f32_reach(Some(p.bias_off as u64 + n - 1)), out]
+            }
+        }
+        Entry::Scatter | Entry::ScatterSplit => {
+            let c = cams.min(ys);
+            if c == 0 || width == 0 {
+                return [0; 4];
+            }
+            // offs[ent_off_base + c + 1] and every entry of those cameras.
+            let offs = (4 * (p.ent_off_base as u64 + c + 1)).max(4 * (p.ent_base as u64 + entries));
+            // Role b reads columns up to 2·width − 1 (scatter) or width − 1 (scatter_split).
+            let src_cols = if e == Entry::Scatter { 2 * width } else { width };
+            let src = if rows == 0 { 0 } else { f32_reach(Some((rows - 1) * src_rs + src_cols - 1)) };
+            let out_cols = if e == Entry::Scatter { width } else { 2 * width };
+            [offs, src, 0, f32_reach(Some((c - 1) * cols + out_cols - 1))]
+        }
+    }
+}
+
+impl PairIndex {
+    /// Entries of the per-camera lists: two per row of the whole batch.
+    fn entries(&self) -> u64 {
+        2 * self.total_rows() as u64
+    }
+}
+
 /// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [rows, 2d]`.
 pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &Binding) -> Result<()> {
     let p = params(ix, d, 2 * d, d, 0)?;
+    let groups = grid(2 * d, ix.rows);
     cmds.dispatch(
         GATHER,
         &p,
         &[ix.offsets_binding(), f.clone(), f.clone(), out.clone()],
-        grid(2 * d, ix.rows),
+        &reach(&p, Entry::Gather, groups, ix.entries()),
+        groups,
     )
 }
 
@@ -202,11 +290,13 @@ pub fn gather_backward(
     df: &Binding,
 ) -> Result<()> {
     let p = params(ix, d, d, 2 * d, 0)?;
+    let groups = grid(d, ix.cameras);
     cmds.dispatch(
         SCATTER,
         &p,
         &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
-        grid(d, ix.cameras),
+        &reach(&p, Entry::Scatter, groups, ix.entries()),
+        groups,
     )
 }
 
@@ -221,11 +311,13 @@ pub fn gather_add(
     out: &Binding,
 ) -> Result<()> {
     let p = params(ix, h, h, 2 * h, bias_off)?;
+    let groups = grid(h, ix.rows);
     cmds.dispatch(
         GATHER_ADD,
         &p,
         &[ix.offsets_binding(), ab.clone(), bias.clone(), out.clone()],
-        grid(h, ix.rows),
+        &reach(&p, Entry::GatherAdd, groups, ix.entries()),
+        groups,
     )
 }
 
@@ -239,12 +331,14 @@ pub fn gather_add_backward(
     dab: &Binding,
 ) -> Result<()> {
     let p = params(ix, h, 2 * h, h, 0)?;
+    // The quads of each half separately, so that none straddles them.
+    let groups = grid(4 * 2 * h.div_ceil(4), ix.cameras);
     cmds.dispatch(
         SCATTER_SPLIT,
         &p,
         &[ix.offsets_binding(), de.clone(), de.clone(), dab.clone()],
-        // The quads of each half separately, so that none straddles them.
-        grid(4 * 2 * h.div_ceil(4), ix.cameras),
+        &reach(&p, Entry::ScatterSplit, groups, ix.entries()),
+        groups,
     )
 }
 
