@@ -173,70 +173,77 @@ impl CpuHead {
 fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
     let e = engine();
     let layout = BatchLayout::new(&[0, 3, 5, 9], 9).unwrap();
-    for repr in [Repr::PairT, Repr::RelativeT] {
-        for factorized in [true, false] {
-            let mut cfg = HeadConfig::new(4, 6, 5, repr);
-            cfg.reduction = Reduction::Sum;
-            cfg.negative_slope = 0.1;
-            cfg.factorized = factorized;
-            cfg.seed = 3;
-            let mut head = TGraphHead::new(e, cfg.clone()).unwrap();
-            let mut r = rng(14);
-            let n = layout.num_cameras();
-            let (f32s, f) = rand_vec(&mut r, n * 4);
-            let rows_n = layout.num_rows(repr);
-            let (t32, t) = rand_vec(&mut r, rows_n * 3);
-            let mask32: Vec<f32> = (0..rows_n).map(|k| (k % 5 != 2) as u8 as f32).collect();
-            let (loss, df, grads) = head.gradients(&layout, Features::Host(&f32s), &t32, &mask32).unwrap();
+    // Widths that are multiples of 4 take the CPU-tuned dense-layer kernels on CPU adapters.
+    for (d, h1, h2) in [(4, 6, 5), (8, 8, 4)] {
+        for repr in [Repr::PairT, Repr::RelativeT] {
+            for factorized in [true, false] {
+                let mut cfg = HeadConfig::new(d, h1, h2, repr);
+                cfg.reduction = Reduction::Sum;
+                cfg.negative_slope = 0.1;
+                cfg.factorized = factorized;
+                cfg.seed = 3;
+                let mut head = TGraphHead::new(e, cfg.clone()).unwrap();
+                let mut r = rng(14);
+                let n = layout.num_cameras();
+                let (f32s, f) = rand_vec(&mut r, n * d);
+                let rows_n = layout.num_rows(repr);
+                let (t32, t) = rand_vec(&mut r, rows_n * 3);
+                let mask32: Vec<f32> = (0..rows_n).map(|k| (k % 5 != 2) as u8 as f32).collect();
+                let (loss, df, grads) =
+                    head.gradients(&layout, Features::Host(&f32s), &t32, &mask32).unwrap();
 
-            let values = head.params().values().unwrap();
-            let cpu = CpuHead {
-                d: 4,
-                layers: cfg
-                    .layers()
+                let values = head.params().values().unwrap();
+                let cpu = CpuHead {
+                    d,
+                    layers: cfg
+                        .layers()
+                        .iter()
+                        .enumerate()
+                        .map(|(k, (_, i, o))| {
+                            (*i, *o, to_f64(&values[2 * k].2), to_f64(&values[2 * k + 1].2))
+                        })
+                        .collect(),
+                    slope: cfg.negative_slope as f32 as f64,
+                };
+                let rows = pg::row_cameras(&layout, repr.into());
+                let ro = layout.row_offsets(repr);
+                let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum)
                     .iter()
-                    .enumerate()
-                    .map(|(k, (_, i, o))| (*i, *o, to_f64(&values[2 * k].2), to_f64(&values[2 * k + 1].2)))
-                    .collect(),
-                slope: cfg.negative_slope as f32 as f64,
-            };
-            let rows = pg::row_cameras(&layout, repr.into());
-            let ro = layout.row_offsets(repr);
-            let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum)
-                .iter()
-                .map(|&v| v as f32 as f64)
-                .collect();
-            let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
-            let mask = to_f64(&mask32);
-            let g = cpu.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z);
+                    .map(|&v| v as f32 as f64)
+                    .collect();
+                let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
+                let mask = to_f64(&mask32);
+                let g = cpu.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z);
 
-            // The CPU model's own gradient against finite differences of its loss.
-            let fd = numeric_grad(&|f| cpu.forward_backward(f, &rows, &t, &mask, &ro, &scale, z).loss, &f);
-            assert_grad(&format!("{repr}: CPU head dF"), &g.df, &fd);
-            let fd_w5 = {
-                let w = cpu.layers[5].2.clone();
-                numeric_grad(
-                    &|w| {
-                        let mut c = CpuHead { d: 4, layers: cpu.layers.clone(), slope: cpu.slope };
-                        c.layers[5].2 = w.to_vec();
-                        c.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z).loss
-                    },
-                    &w,
-                )
-            };
-            assert_grad(&format!("{repr}: CPU head dW(decode)"), &g.dparams[5].0, &fd_w5);
+                // The CPU model's own gradient against finite differences of its loss.
+                let fd =
+                    numeric_grad(&|f| cpu.forward_backward(f, &rows, &t, &mask, &ro, &scale, z).loss, &f);
+                assert_grad(&format!("{repr}: CPU head dF"), &g.df, &fd);
+                let fd_w5 = {
+                    let w = cpu.layers[5].2.clone();
+                    numeric_grad(
+                        &|w| {
+                            let mut c = CpuHead { d, layers: cpu.layers.clone(), slope: cpu.slope };
+                            c.layers[5].2 = w.to_vec();
+                            c.forward_backward(&f, &rows, &t, &mask, &ro, &scale, z).loss
+                        },
+                        &w,
+                    )
+                };
+                assert_grad(&format!("{repr}: CPU head dW(decode)"), &g.dparams[5].0, &fd_w5);
 
-            // The GPU head against the CPU model.
-            let what = format!("{repr} factorized {factorized}");
-            assert!(
-                ((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(),
-                "{what}: loss {loss} vs {}",
-                g.loss
-            );
-            assert_close(&format!("{what}: dF"), &df, &g.df, 1e-5);
-            for k in 0..6 {
-                assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);
-                assert_close(&format!("{what}: db{k}"), &grads[2 * k + 1].2, &g.dparams[k].1, 1e-5);
+                // The GPU head against the CPU model.
+                let what = format!("{repr} factorized {factorized} D {d} H {h1}");
+                assert!(
+                    ((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(),
+                    "{what}: loss {loss} vs {}",
+                    g.loss
+                );
+                assert_close(&format!("{what}: dF"), &df, &g.df, 1e-5);
+                for k in 0..6 {
+                    assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);
+                    assert_close(&format!("{what}: db{k}"), &grads[2 * k + 1].2, &g.dparams[k].1, 1e-5);
+                }
             }
         }
     }

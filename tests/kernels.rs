@@ -616,45 +616,54 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
 fn params_structs_and_binding_layouts_match_the_wgsl() {
     use naga::{AddressSpace, StorageAccess, TypeInner};
     use tgraph::gpu::Bind;
+    // Every mismatch of every family, reported together.
+    let mut wrong = Vec::new();
     let mut names = std::collections::HashSet::new();
     for fam in FAMILIES {
-        assert!(names.insert(fam.name), "two families named {}", fam.name);
+        if !names.insert(fam.name) {
+            wrong.push(format!("two families named {}", fam.name));
+        }
         let module = naga::front::wgsl::parse_str(fam.source).unwrap();
         let mut declared = std::collections::BTreeMap::new();
         for (_, var) in module.global_variables.iter() {
             let Some(rb) = &var.binding else { continue };
-            assert_eq!(rb.group, 0, "{}: {:?} is outside group 0", fam.name, var.name);
             let bind = match var.space {
-                AddressSpace::Uniform => Bind::Uniform,
-                AddressSpace::Storage { access } if access.contains(StorageAccess::STORE) => Bind::ReadWrite,
-                AddressSpace::Storage { .. } => Bind::Read,
-                other => panic!("{}: binding {} in {other:?}", fam.name, rb.binding),
+                AddressSpace::Uniform => Some(Bind::Uniform),
+                AddressSpace::Storage { access } if access.contains(StorageAccess::STORE) => {
+                    Some(Bind::ReadWrite)
+                }
+                AddressSpace::Storage { .. } => Some(Bind::Read),
+                _ => None,
             };
-            assert!(
-                declared.insert(rb.binding, (bind, var.ty)).is_none(),
-                "{}: binding {} twice",
-                fam.name,
-                rb.binding
-            );
+            if rb.group != 0 || bind.is_none() || declared.insert(rb.binding, (bind, var.ty)).is_some() {
+                wrong.push(format!("{}: binding {:?} of {:?} in {:?}", fam.name, rb, var.name, var.space));
+            }
         }
-        let want: Vec<(u32, Bind)> = declared.iter().map(|(&k, &(b, _))| (k, b)).collect();
-        let have: Vec<(u32, Bind)> = fam.layout.iter().enumerate().map(|(k, &b)| (k as u32, b)).collect();
-        assert_eq!(have, want, "{}: the engine's layout against the shader's bindings", fam.name);
-
-        let &(_, ty) = declared.get(&0).unwrap_or_else(|| panic!("{}: no uniform at binding 0", fam.name));
+        let want: Vec<(u32, Option<Bind>)> = declared.iter().map(|(&k, &(b, _))| (k, b)).collect();
+        let have: Vec<(u32, Option<Bind>)> =
+            fam.layout.iter().enumerate().map(|(k, &b)| (k as u32, Some(b))).collect();
+        if have != want {
+            wrong.push(format!("{}: the engine's layout {have:?}, the shader's bindings {want:?}", fam.name));
+        }
+        let Some(&(_, ty)) = declared.get(&0) else {
+            wrong.push(format!("{}: no uniform at binding 0", fam.name));
+            continue;
+        };
         let TypeInner::Struct { members, span } = &module.types[ty].inner else {
-            panic!("{}: the uniform at binding 0 is not a struct", fam.name)
+            wrong.push(format!("{}: the uniform at binding 0 is not a struct", fam.name));
+            continue;
         };
         let wgsl: Vec<(String, usize)> =
             members.iter().map(|m| (m.name.clone().unwrap_or_default(), m.offset as usize)).collect();
         let rust: Vec<(String, usize)> = fam.params.fields.iter().map(|&(n, o)| (n.to_string(), o)).collect();
-        assert_eq!(rust, wgsl, "{}: {} fields against the WGSL struct's", fam.name, fam.params.rust_type);
-        assert_eq!(
-            fam.params.size, *span as usize,
-            "{}: {} size against the WGSL struct's",
-            fam.name, fam.params.rust_type
-        );
+        if rust != wgsl || fam.params.size != *span as usize {
+            wrong.push(format!(
+                "{}: {} is {} bytes {rust:?}, the WGSL struct {span} bytes {wgsl:?}",
+                fam.name, fam.params.rust_type, fam.params.size
+            ));
+        }
     }
+    assert!(wrong.is_empty(), "the Rust/WGSL seam:\n{}", wrong.join("\n"));
 }
 
 /// A product in the forward's shape with no bias (the fused pair embedding's per-camera
