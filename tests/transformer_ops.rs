@@ -429,3 +429,28 @@ fn attention_matches_pytorch_fixtures() {
         );
     }
 }
+
+/// A binding shorter than what the dispatch can touch is refused, never overrun.
+#[test]
+fn short_bindings_are_refused() {
+    let e = engine();
+    let layout = BatchLayout::new(&[0, 3, 8], 8).unwrap();
+    let ix = SeqIndex::new(e, &layout).unwrap();
+    let (d, heads) = (8, 2);
+    let qkv = Tensor::empty(e, 8, 3 * d).unwrap();
+    let y = Tensor::empty(e, 8, d).unwrap();
+    let probs = Tensor::empty(e, ix.probs_len(heads), 1).unwrap();
+    let short = Tensor::empty(e, ix.probs_len(heads) - 4, 1).unwrap();
+    let mut c = e.commands("test");
+    attention::forward(&mut c, &ix, d, heads, &qkv.binding(), &probs.binding(), &y.binding()).unwrap();
+    assert!(
+        attention::forward(&mut c, &ix, d, heads, &qkv.binding(), &short.binding(), &y.binding()).is_err()
+    );
+    let p = norm_param(&[1.0; 8], &[0.0; 8], &[0.0; 16]);
+    let stats = Tensor::empty(e, 8, 2).unwrap();
+    let short_y = Tensor::empty(e, 7, d).unwrap();
+    layer_norm::forward(&mut c, 8, &p, EPS, &y.binding(), &stats.binding(), &qkv.binding()).unwrap();
+    assert!(
+        layer_norm::forward(&mut c, 8, &p, EPS, &y.binding(), &stats.binding(), &short_y.binding()).is_err()
+    );
+}

@@ -4,18 +4,29 @@
 //! `h·dh..(h+1)·dh` of each block, the output `[N, d]` concatenates the heads; the scores
 //! are scaled by `1/sqrt(dh)` and the softmax runs over the keys of the query's own
 //! sequence (a block-diagonal mask).
-use super::u32_of;
+use super::{f32_reach, u32_of};
 use crate::batch::BatchLayout;
 use crate::error::{Error, Result};
-use crate::gpu::kernels::Kernel;
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
-use crate::gpu::{grid_1d, Binding, Commands, Engine};
+use crate::gpu::{grid_1d, invocations, Binding, Commands, Engine};
 use std::sync::Arc;
 
-const PROBS_FORWARD: Kernel = Kernel::new("attention", "probs_forward");
-const OUTPUT_FORWARD: Kernel = Kernel::new("attention", "output_forward");
-const SCORES_BACKWARD: Kernel = Kernel::new("attention", "scores_backward");
-const QKV_BACKWARD: Kernel = Kernel::new("attention", "qkv_backward");
+pub const FAMILY: Family = Family {
+    name: "attention",
+    source: include_str!("../../shaders/attention.wgsl"),
+    layout: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
+    params: params_layout!(AttnParams { rows, heads, dh, d, p_base, s_base, scale, flags }),
+    requires: wgpu::Features::empty(),
+};
+
+const PROBS_FORWARD: Kernel = Kernel::new(&FAMILY, "probs_forward");
+const OUTPUT_FORWARD: Kernel = Kernel::new(&FAMILY, "output_forward");
+const SCORES_BACKWARD: Kernel = Kernel::new(&FAMILY, "scores_backward");
+const QKV_BACKWARD: Kernel = Kernel::new(&FAMILY, "qkv_backward");
+
+/// Invocations per workgroup (`@workgroup_size(64)`).
+const WG: usize = 64;
 
 /// The longest sequence attention accepts: every (row, head) invocation loops over its
 /// sequence, so the work per invocation grows with n (and the stored probabilities with n²).
@@ -113,7 +124,45 @@ fn params(ix: &SeqIndex, d: usize, heads: usize, accumulate: bool) -> Result<Att
 }
 
 fn grid(ix: &SeqIndex, heads: usize) -> [u32; 3] {
-    grid_1d(ix.rows * heads, 64)
+    grid_1d(ix.rows * heads, WG)
+}
+
+/// What the invocations of `k` can touch of offs, qkv, probs, dy, ds and out (bytes).
+/// Invocation t works on row t / heads < rows, which reads offs up to its own entry of the
+/// row-to-sequence table (the sequence tables before it end there too), all 3d columns of
+/// the rows of its sequence, and the probabilities (and dS) of its sequence. Every row of
+/// the batch is covered, so the reach is the whole of each tensor the entry point uses.
+fn reach(k: Kernel, ix: &SeqIndex, p: &AttnParams, groups: [u32; 3]) -> [u64; 6] {
+    let rows = (p.rows as u64).min(invocations(groups, WG as u64).div_ceil(p.heads.max(1) as u64));
+    let n = |len: u64| f32_reach(if rows == 0 || len == 0 { None } else { Some(len - 1) });
+    // Rows reached are 0..rows, but a row's sequence spans rows up to the sequence's end,
+    // so the data reach is the whole batch whenever any row is reached.
+    let all = if rows == 0 { 0 } else { p.rows as u64 };
+    let offs = n(ix.s_base as u64 + rows);
+    let qkv = n(all * 3 * p.d as u64);
+    let pr = n(ix.probs_len(p.heads as usize) as u64);
+    let y = n(all * p.d as u64);
+    if k == PROBS_FORWARD {
+        [offs, qkv, 0, 0, 0, pr]
+    } else if k == OUTPUT_FORWARD {
+        [offs, qkv, pr, 0, 0, y]
+    } else if k == SCORES_BACKWARD {
+        [offs, qkv, pr, y, 0, pr]
+    } else {
+        [offs, qkv, pr, y, pr, qkv]
+    }
+}
+
+fn run(
+    cmds: &mut Commands,
+    k: Kernel,
+    ix: &SeqIndex,
+    p: &AttnParams,
+    b: [&Binding; 6],
+    groups: [u32; 3],
+) -> Result<()> {
+    let bindings: Vec<Binding> = b.into_iter().cloned().collect();
+    cmds.dispatch(k, p, &bindings, &reach(k, ix, p, groups), groups)
 }
 
 /// Shapes: qkv `[N, 3d]`, probs `[heads·Σn²]` (kept for the backward), y `[N, d]`.
@@ -130,18 +179,9 @@ pub fn forward(
     let p = params(ix, d, heads, false)?;
     let offs = Binding::whole(&ix.offs);
     let g = grid(ix, heads);
-    cmds.dispatch(
-        PROBS_FORWARD,
-        &p,
-        &[offs.clone(), qkv.clone(), qkv.clone(), qkv.clone(), qkv.clone(), probs.clone()],
-        g,
-    )?;
-    cmds.dispatch(
-        OUTPUT_FORWARD,
-        &p,
-        &[offs, qkv.clone(), probs.clone(), qkv.clone(), qkv.clone(), y.clone()],
-        g,
-    )
+    // Unused read slots bind qkv again (read-only aliasing is allowed).
+    run(cmds, PROBS_FORWARD, ix, &p, [&offs, qkv, qkv, qkv, qkv, probs], g)?;
+    run(cmds, OUTPUT_FORWARD, ix, &p, [&offs, qkv, probs, qkv, qkv, y], g)
 }
 
 /// Backward of [`forward`]: `dS = P ⊙ (dy vᵀ − rowsum(P ⊙ dy vᵀ))` into the scratch `ds`
@@ -163,19 +203,9 @@ pub fn backward(
     let p = params(ix, d, heads, false)?;
     let offs = Binding::whole(&ix.offs);
     let g = grid(ix, heads);
-    cmds.dispatch(
-        SCORES_BACKWARD,
-        &p,
-        &[offs.clone(), qkv.clone(), probs.clone(), dy.clone(), qkv.clone(), ds.clone()],
-        g,
-    )?;
+    run(cmds, SCORES_BACKWARD, ix, &p, [&offs, qkv, probs, dy, qkv, ds], g)?;
     let p = params(ix, d, heads, accumulate)?;
-    cmds.dispatch(
-        QKV_BACKWARD,
-        &p,
-        &[offs, qkv.clone(), probs.clone(), dy.clone(), ds.clone(), dqkv.clone()],
-        g,
-    )
+    run(cmds, QKV_BACKWARD, ix, &p, [&offs, qkv, probs, dy, ds, dqkv], g)
 }
 
 /// f64 references; `offsets` are the batch's CSR offsets, qkv is `[N, 3d]`.

@@ -1,16 +1,27 @@
 //! LayerNorm over the last dimension, as `torch.nn.LayerNorm` (biased variance), and its
 //! backward: dX, and dγ, dβ added into the parameter set's gradients
 //! (`shaders/layer_norm.wgsl`).
-use super::u32_of;
+use super::{f32_reach, u32_of};
 use crate::error::{Error, Result};
-use crate::gpu::kernels::Kernel;
-use crate::gpu::{grid_1d, Binding, Commands};
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::{grid_1d, invocations, Binding, Commands};
 use crate::params::NormParam;
 
-const STATS: Kernel = Kernel::new("layer_norm", "stats");
-const FORWARD: Kernel = Kernel::new("layer_norm", "forward");
-const BACKWARD_INPUT: Kernel = Kernel::new("layer_norm", "backward_input");
-const BACKWARD_PARAMS: Kernel = Kernel::new("layer_norm", "backward_params");
+pub const FAMILY: Family = Family {
+    name: "layer_norm",
+    source: include_str!("../../shaders/layer_norm.wgsl"),
+    layout: &[Uniform, Read, Read, Read, Read, ReadWrite],
+    params: params_layout!(NormParams { rows, d, g_off, b_off, eps, flags, _p0, _p1 }),
+    requires: wgpu::Features::empty(),
+};
+
+const STATS: Kernel = Kernel::new(&FAMILY, "stats");
+const FORWARD: Kernel = Kernel::new(&FAMILY, "forward");
+const BACKWARD_INPUT: Kernel = Kernel::new(&FAMILY, "backward_input");
+const BACKWARD_PARAMS: Kernel = Kernel::new(&FAMILY, "backward_params");
+
+/// Invocations per workgroup (`@workgroup_size(64)`).
+const WG: usize = 64;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -41,6 +52,39 @@ fn params(rows: usize, p: &NormParam, eps: f32, accumulate: bool) -> Result<Norm
     })
 }
 
+/// What the invocations of `k` can touch of x, prm, dy, stats and out (bytes): rows
+/// `r < min(rows, invocations)` (columns `j < min(d, invocations)` for the parameter pass),
+/// all d columns of each, γ and β up to the later of the two.
+fn reach(k: Kernel, p: &NormParams, groups: [u32; 3]) -> [u64; 5] {
+    let inv = invocations(groups, WG as u64);
+    let (rows, d) = (p.rows as u64, p.d as u64);
+    let (r, cols) = if k == BACKWARD_PARAMS { (rows, d.min(inv)) } else { (rows.min(inv), d) };
+    let last = |n: u64| if n == 0 || cols == 0 { None } else { Some(n - 1) };
+    let x = f32_reach(last(r * d));
+    let st = f32_reach(if r == 0 { None } else { Some(2 * r - 1) });
+    let prm = f32_reach(last(p.g_off.max(p.b_off) as u64 + cols));
+    if k == STATS {
+        [x, 0, 0, 0, st]
+    } else if k == FORWARD {
+        [x, prm, 0, st, x]
+    } else if k == BACKWARD_INPUT {
+        [x, prm, x, st, x]
+    } else {
+        [x, 0, x, st, prm]
+    }
+}
+
+fn run(
+    cmds: &mut Commands,
+    k: Kernel,
+    p: &NormParams,
+    bindings: [&Binding; 5],
+    groups: [u32; 3],
+) -> Result<()> {
+    let bindings: Vec<Binding> = bindings.into_iter().cloned().collect();
+    cmds.dispatch(k, p, &bindings, &reach(k, p, groups), groups)
+}
+
 /// Elements of the per-row statistics [`forward`] stores for the backward: `[rows, 2]` f32.
 pub fn stats_len(rows: usize) -> usize {
     2 * rows
@@ -59,9 +103,10 @@ pub fn forward(
 ) -> Result<()> {
     let prm = params(rows, p, eps, false)?;
     let vals = Binding::whole(&p.values);
-    let grid = grid_1d(rows, 64);
-    cmds.dispatch(STATS, &prm, &[x.clone(), x.clone(), x.clone(), x.clone(), stats.clone()], grid)?;
-    cmds.dispatch(FORWARD, &prm, &[x.clone(), vals, x.clone(), stats.clone(), y.clone()], grid)
+    let grid = grid_1d(rows, WG);
+    // Unused read slots bind x again (read-only aliasing is allowed).
+    run(cmds, STATS, &prm, [x, x, x, x, stats], grid)?;
+    run(cmds, FORWARD, &prm, [x, &vals, x, stats, y], grid)
 }
 
 /// Backward of [`forward`]: `dx (+)= rstd·(g − mean(g) − x̂·mean(g·x̂))` with `g = dy·γ`
@@ -79,21 +124,11 @@ pub fn backward(
 ) -> Result<()> {
     let prm = params(rows, p, eps, false)?;
     let grads = Binding::whole(&p.grads);
-    cmds.dispatch(
-        BACKWARD_PARAMS,
-        &prm,
-        &[x.clone(), x.clone(), dy.clone(), stats.clone(), grads],
-        grid_1d(p.d, 64),
-    )?;
+    run(cmds, BACKWARD_PARAMS, &prm, [x, x, dy, stats, &grads], grid_1d(p.d, WG))?;
     if let Some((dx, accumulate)) = dx {
         let prm = params(rows, p, eps, accumulate)?;
         let vals = Binding::whole(&p.values);
-        cmds.dispatch(
-            BACKWARD_INPUT,
-            &prm,
-            &[x.clone(), vals, dy.clone(), stats.clone(), dx.clone()],
-            grid_1d(rows, 64),
-        )?;
+        run(cmds, BACKWARD_INPUT, &prm, [x, &vals, dy, stats, dx], grid_1d(rows, WG))?;
     }
     Ok(())
 }
