@@ -5,10 +5,12 @@ use crate::batch::{BatchLayout, Repr};
 use crate::error::Result;
 use crate::gpu::{Binding, Commands, Engine};
 use crate::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use crate::ops::attention::{self, SeqIndex};
+use crate::ops::layer_norm;
 use crate::ops::linear::{self, WeightView};
 use crate::ops::pair_gather::{self, PairIndex};
 use crate::ops::{activation, l1_loss, View};
-use crate::params::{linear_tensors, ParamSet};
+use crate::params::{linear_tensors, norm_tensors, ParamSet};
 use crate::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
@@ -396,6 +398,52 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     )
 }
 
+/// The cross-view transformer host's LayerNorm (memory-bound) and attention (compute) at its
+/// default width (d = 128, 4 heads) over a batch of B = 22 sequences of n = 8 views.
+fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result<()> {
+    let (e, d, heads) = (ctx.engine, 128, 4);
+    let rows = layout.num_cameras();
+    let shape = format!("{rows}x{d}");
+    let params = ParamSet::zeros(e, &norm_tensors(&[("norm", d)]))?;
+    params.init_norm("norm")?;
+    let p = params.norm("norm")?;
+    let (x, dy) = (rand_tensor(e, rows, d, 12)?, rand_tensor(e, rows, d, 13)?);
+    let (y, dx, stats) = (Tensor::empty(e, rows, d)?, Tensor::empty(e, rows, d)?, Tensor::empty(e, rows, 2)?);
+    // Useful traffic: x in, y out; x and dy in, dx out (the per-column parameter pass
+    // re-reads x and dy).
+    ctx.memory("layer_norm forward", shape.clone(), (2 * rows * d * 4) as f64, &|c| {
+        layer_norm::forward(c, rows, &p, 1e-5, &x.binding(), &stats.binding(), &y.binding())
+    })?;
+    ctx.memory("layer_norm backward", shape, (3 * rows * d * 4) as f64, &|c| {
+        let dxb = dx.binding();
+        layer_norm::backward(
+            c,
+            rows,
+            &p,
+            1e-5,
+            &x.binding(),
+            &stats.binding(),
+            &dy.binding(),
+            Some((&dxb, false)),
+        )
+    })?;
+    let ix = SeqIndex::new(e, layout)?;
+    let qkv = rand_tensor(e, rows, 3 * d, 14)?;
+    let probs = Tensor::empty(e, ix.probs_len(heads), 1)?;
+    let ds = Tensor::empty(e, ix.probs_len(heads), 1)?;
+    let dqkv = Tensor::empty(e, rows, 3 * d)?;
+    // Per sequence and head: q kᵀ and P v forward (2 n² dh FLOPs each); dP, dq, dk, dv backward.
+    let flops = 2.0 * (ix.pairs * d) as f64;
+    let shape = format!("{rows}x{}->{d} h{heads}", 3 * d);
+    ctx.compute("attention forward", shape.clone(), 2.0 * flops, &|c| {
+        attention::forward(c, &ix, d, heads, &qkv.binding(), &probs.binding(), &y.binding())
+    })?;
+    ctx.compute("attention dX", shape, 4.0 * flops, &|c| {
+        let (q, pr, g, s, o) = (qkv.binding(), probs.binding(), dy.binding(), ds.binding(), dqkv.binding());
+        attention::backward(c, &ix, d, heads, &q, &pr, &g, &s, &o, false)
+    })
+}
+
 /// AdamW over all the head's parameters.
 fn adamw_kernel(ctx: &mut Ctx) -> Result<()> {
     let e = ctx.engine;
@@ -441,6 +489,8 @@ pub fn bench_adapter(
         progress(&format!("memory-bound kernels ({tag})"));
         memory_kernels(&mut ctx, &layout, repr)?;
     }
+    progress("transformer host kernels");
+    transformer_kernels(&mut ctx, &layout)?;
     progress("adamw");
     adamw_kernel(&mut ctx)?;
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
@@ -594,6 +644,7 @@ fn chart_group(name: &str) -> Option<(String, String)> {
         "embed_feature (factorised)" => "emb.f".to_string(),
         "embed_feature (naive)" => "emb.n".to_string(),
         "decode.1" => "dec".to_string(),
+        "attention" => "attn".to_string(),
         l => l.replace("block", "b"),
     };
     Some((short, op.to_string()))
@@ -634,6 +685,8 @@ pub fn chart(report: &BenchReport) -> crate::plot::Figure {
                     "leaky_relu backward" => "lrelu'",
                     "l1_loss forward+backward" => "L1",
                     "adamw (all parameters)" => "AdamW",
+                    "layer_norm forward" => "LN",
+                    "layer_norm backward" => "LN'",
                     other => other,
                 };
                 mem_groups.push(label.to_string());
