@@ -658,7 +658,7 @@ fn scene_scale_uses_all_frames_when_given() {
 
 #[test]
 fn an_error_exactly_at_a_threshold_is_not_accurate() {
-    // SPEC §6 and RelPose++'s evaluation count an error as accurate when strictly below the
+    // docs/spec.md §6 and RelPose++'s evaluation count an error as accurate when strictly below the
     // threshold (`np.mean(errors < 15)`): one exactly at it is a miss.
     assert_eq!(Thresholds::default(), Thresholds { rotation_deg: 15.0, center: 0.2, translation: 0.2 });
     let mut rng = ChaCha8Rng::seed_from_u64(18);

@@ -5,13 +5,14 @@ use rand::{Rng, SeedableRng};
 use std::time::Instant;
 use tgraph::batch::{BatchLayout, Repr};
 use tgraph::error::Result;
-use tgraph::gpu::kernels::Kernel;
-use tgraph::gpu::{grid_1d, Binding, Commands, Engine};
+use tgraph::gpu::{Binding, Commands, Engine};
 use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::ops::attention::{self, SeqIndex};
+use tgraph::ops::layer_norm;
 use tgraph::ops::linear::{self, WeightView};
 use tgraph::ops::pair_gather::{self, PairIndex};
 use tgraph::ops::{activation, l1_loss, View};
-use tgraph::params::{linear_tensors, ParamSet};
+use tgraph::params::{linear_tensors, norm_tensors, ParamSet};
 use tgraph::tensor::Tensor;
 
 /// What to run.
@@ -163,18 +164,6 @@ fn time_kernel(
     Ok((wall, Timing::Wall))
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PeakParams {
-    len: u32,
-    iters: u32,
-    x: f32,
-    y: f32,
-}
-
-const FMA: Kernel = Kernel::new("peak", "fma_peak");
-const COPY: Kernel = Kernel::new("peak", "copy_peak");
-
 /// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
     let groups = 256usize;
@@ -184,14 +173,12 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
     let mut iters = 8u32;
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
-        let p = PeakParams { len: len as u32, iters, x: 0.999, y: 0.001 };
         let (ms, _) = time_kernel(engine, reps, &|c| {
-            c.dispatch(FMA, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(len, 64))
+            tgraph::ops::peak::fma(c, len, iters, 0.999, 0.001, &Binding::whole(&src), &Binding::whole(&dst))
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
-            let per_iter =
-                (tgraph::gpu::kernels::PEAK_CHAINS * tgraph::gpu::kernels::PEAK_UNROLL * 4 * 2) as f64;
+            let per_iter = tgraph::ops::peak::FMA_FLOPS_PER_ITERATION as f64;
             let flops = len as f64 * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
@@ -205,9 +192,8 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let n4 = bytes / 16;
     let src = engine.upload(&vec![1.0f32; bytes / 4])?;
     let dst = engine.storage(bytes as u64)?;
-    let p = PeakParams { len: n4 as u32, iters: 0, x: 0.0, y: 0.0 };
     let (ms, _) = time_kernel(engine, reps, &|c| {
-        c.dispatch(COPY, &p, &[Binding::whole(&src), Binding::whole(&dst)], grid_1d(n4 / 4, 256))
+        tgraph::ops::peak::copy(c, n4, &Binding::whole(&src), &Binding::whole(&dst))
     })?;
     Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
 }
@@ -412,6 +398,52 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     )
 }
 
+/// The cross-view transformer host's LayerNorm (memory-bound) and attention (compute) at its
+/// default width (d = 128, 4 heads) over a batch of B = 22 sequences of n = 8 views.
+fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result<()> {
+    let (e, d, heads) = (ctx.engine, 128, 4);
+    let rows = layout.num_cameras();
+    let shape = format!("{rows}x{d}");
+    let params = ParamSet::zeros(e, &norm_tensors(&[("norm", d)]))?;
+    params.init_norm("norm")?;
+    let p = params.norm("norm")?;
+    let (x, dy) = (rand_tensor(e, rows, d, 12)?, rand_tensor(e, rows, d, 13)?);
+    let (y, dx, stats) = (Tensor::empty(e, rows, d)?, Tensor::empty(e, rows, d)?, Tensor::empty(e, rows, 2)?);
+    // Useful traffic: x in, y out; x and dy in, dx out (the per-column parameter pass
+    // re-reads x and dy).
+    ctx.memory("layer_norm forward", shape.clone(), (2 * rows * d * 4) as f64, &|c| {
+        layer_norm::forward(c, rows, &p, 1e-5, &x.binding(), &stats.binding(), &y.binding())
+    })?;
+    ctx.memory("layer_norm backward", shape, (3 * rows * d * 4) as f64, &|c| {
+        let dxb = dx.binding();
+        layer_norm::backward(
+            c,
+            rows,
+            &p,
+            1e-5,
+            &x.binding(),
+            &stats.binding(),
+            &dy.binding(),
+            Some((&dxb, false)),
+        )
+    })?;
+    let ix = SeqIndex::new(e, layout)?;
+    let qkv = rand_tensor(e, rows, 3 * d, 14)?;
+    let probs = Tensor::empty(e, ix.probs_len(heads), 1)?;
+    let ds = Tensor::empty(e, ix.probs_len(heads), 1)?;
+    let dqkv = Tensor::empty(e, rows, 3 * d)?;
+    // Per sequence and head: q kᵀ and P v forward (2 n² dh FLOPs each); dP, dq, dk, dv backward.
+    let flops = 2.0 * (ix.pairs * d) as f64;
+    let shape = format!("{rows}x{}->{d} h{heads}", 3 * d);
+    ctx.compute("attention forward", shape.clone(), 2.0 * flops, &|c| {
+        attention::forward(c, &ix, d, heads, &qkv.binding(), &probs.binding(), &y.binding())
+    })?;
+    ctx.compute("attention dX", shape, 4.0 * flops, &|c| {
+        let (q, pr, g, s, o) = (qkv.binding(), probs.binding(), dy.binding(), ds.binding(), dqkv.binding());
+        attention::backward(c, &ix, d, heads, &q, &pr, &g, &s, &o, false)
+    })
+}
+
 /// AdamW over all the head's parameters.
 fn adamw_kernel(ctx: &mut Ctx) -> Result<()> {
     let e = ctx.engine;
@@ -457,6 +489,8 @@ pub fn bench_adapter(
         progress(&format!("memory-bound kernels ({tag})"));
         memory_kernels(&mut ctx, &layout, repr)?;
     }
+    progress("transformer host kernels");
+    transformer_kernels(&mut ctx, &layout)?;
     progress("adamw");
     adamw_kernel(&mut ctx)?;
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
@@ -610,6 +644,7 @@ fn chart_group(name: &str) -> Option<(String, String)> {
         "embed_feature (factorised)" => "emb.f".to_string(),
         "embed_feature (naive)" => "emb.n".to_string(),
         "decode.1" => "dec".to_string(),
+        "attention" => "attn".to_string(),
         l => l.replace("block", "b"),
     };
     Some((short, op.to_string()))
@@ -650,6 +685,8 @@ pub fn chart(report: &BenchReport) -> crate::plot::Figure {
                     "leaky_relu backward" => "lrelu'",
                     "l1_loss forward+backward" => "L1",
                     "adamw (all parameters)" => "AdamW",
+                    "layer_norm forward" => "LN",
+                    "layer_norm backward" => "LN'",
                     other => other,
                 };
                 mem_groups.push(label.to_string());
