@@ -706,3 +706,12 @@ fn forward_shaped_products_without_a_bias_add_none() {
         assert_close(&format!("{path:?}: X Wᵀ"), &y.to_host(&e).unwrap(), &want, 1e-5);
     }
 }
+
+/// The comparison every kernel test relies on cannot be passed by a NaN output (a NaN never
+/// wins a max-fold, so without the check it would read as a zero error).
+#[test]
+fn a_non_finite_output_is_never_close() {
+    assert!(rel_err(&[1.0, f32::NAN], &[1.0, 2.0]).is_infinite());
+    assert!(rel_err(&[f32::INFINITY], &[1.0]).is_infinite());
+    assert_eq!(rel_err(&[1.0, 2.0], &[1.0, 2.0]), 0.0);
+}

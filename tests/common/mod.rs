@@ -53,6 +53,10 @@ pub fn to_f64(v: &[f32]) -> Vec<f64> {
 /// Max |a − b| relative to max |b| (or absolute when b is all zeros).
 pub fn rel_err(a: &[f32], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "length mismatch");
+    // A NaN never wins a max-fold, so a non-finite output must count as an infinite error.
+    if a.iter().any(|x| !x.is_finite()) {
+        return f64::INFINITY;
+    }
     let scale = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-30);
     a.iter().zip(b).fold(0.0f64, |m, (x, y)| m.max((*x as f64 - y).abs())) / scale
 }
