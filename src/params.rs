@@ -243,6 +243,31 @@ impl ParamSet {
         self.read(&self.values)
     }
 
+    /// The flat buffer image of per-name host tensors; every tensor must be present with its
+    /// exact shape and finite values.
+    fn flat_from(&self, get: TensorSource) -> Result<Vec<f32>> {
+        let mut flat = vec![0.0f32; self.len];
+        for s in &self.specs {
+            let data = get(s)?;
+            if data.len() != s.len() {
+                return Err(Error::shape(&s.name, format!("{:?}", s.shape), data.len()));
+            }
+            if let Some((k, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(Error::NonFinite { what: s.name.clone(), index: k, value: *v as f64 });
+            }
+            flat[s.offset..s.offset + s.len()].copy_from_slice(&data);
+        }
+        Ok(flat)
+    }
+
+    /// Replaces the values only, keeping the AdamW moments and step count: for a host
+    /// optimizer that owns the parameters and hands them back after each of its steps.
+    /// Nothing changes unless every tensor is present, well-shaped and finite.
+    pub fn set_values(&mut self, values: TensorSource) -> Result<()> {
+        let flat = self.flat_from(values)?;
+        self.engine.write(&self.values, 0, &flat)
+    }
+
     /// Replaces values (and optionally the AdamW state) from per-name host tensors; every
     /// tensor must be present with its exact shape. Nothing changes unless all checks pass.
     pub fn load(
@@ -250,20 +275,7 @@ impl ParamSet {
         values: TensorSource,
         moments: Option<(TensorSource, TensorSource, u64)>,
     ) -> Result<()> {
-        let fill = |get: TensorSource| -> Result<Vec<f32>> {
-            let mut flat = vec![0.0f32; self.len];
-            for s in &self.specs {
-                let data = get(s)?;
-                if data.len() != s.len() {
-                    return Err(Error::shape(&s.name, format!("{:?}", s.shape), data.len()));
-                }
-                if let Some((k, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                    return Err(Error::NonFinite { what: s.name.clone(), index: k, value: *v as f64 });
-                }
-                flat[s.offset..s.offset + s.len()].copy_from_slice(&data);
-            }
-            Ok(flat)
-        };
+        let fill = |get: TensorSource| self.flat_from(get);
         let v = fill(values)?;
         let mv = match moments {
             Some((m, vv, step)) => Some((fill(m)?, fill(vv)?, step)),
