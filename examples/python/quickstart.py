@@ -11,8 +11,8 @@ targets, mask = tgraph.build_targets(R, t, offsets, repr="pair-t")
 backbone = torch.nn.Sequential(torch.nn.Linear(2, 64), torch.nn.ReLU(), torch.nn.Linear(64, 32))
 head = TGraphHead(32, h1=64, h2=32, repr="pair-t")      # runs on the engine's GPU adapter
 opt = torch.optim.AdamW([*backbone.parameters(), *head.parameters()], lr=3e-3)
-for step in range(300):
+for step in range(150):
     features = backbone(torch.stack([c, s], 1).float())  # [N, D] per-camera features
     loss = head(features, offsets, targets, mask)        # add to your pose loss: L + λ·loss
     opt.zero_grad(); loss.backward(); opt.step()
-    if step % 100 == 0 or step == 299: print(f"step {step:3d}  T-Graph loss {loss.item():.4f}  ({head.adapter})")
+    if step % 50 == 0 or step == 149: print(f"step {step:3d}  T-Graph loss {loss.item():.4f}  ({head.adapter})")
