@@ -1,15 +1,16 @@
 //! The parity runner: replays a training run exported from PyTorch (features, offsets,
 //! targets, mask, initial parameters and hyper-parameters in one safetensors file) and
-//! writes what tgraph computes, in the same layout PyTorch's expected file uses.
-use crate::batch::{BatchLayout, Repr};
-use crate::checkpoint::{infer_sizes, load_params};
-use crate::error::{Error, Result};
-use crate::gpu::Engine;
-use crate::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
-use crate::io::{TensorFile, TensorWriter};
-use crate::ops::adamw::AdamWConfig;
-use crate::ops::l1_loss::Reduction;
-use crate::params::NamedTensor;
+//! writes what tgraph computes, in the same layout PyTorch's expected file uses. The input's
+//! `repr` metadata states the representation; it is required.
+use tgraph::batch::{BatchLayout, Repr};
+use tgraph::checkpoint::{infer_sizes, load_params};
+use tgraph::error::{Error, Result};
+use tgraph::gpu::Engine;
+use tgraph::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::io::{TensorFile, TensorWriter};
+use tgraph::ops::adamw::AdamWConfig;
+use tgraph::ops::l1_loss::Reduction;
+use tgraph::params::NamedTensor;
 
 /// A replay input, checked.
 pub struct ReplayInput {
@@ -41,6 +42,18 @@ impl ReplayInput {
     }
 
     pub fn from_file(file: TensorFile) -> Result<ReplayInput> {
+        // The parameters are an official state_dict, which does not record its
+        // representation: the file states it, and nothing is assumed when it does not.
+        if !file.metadata.contains_key("repr") {
+            return Err(Error::Metadata {
+                key: "repr".into(),
+                msg: format!(
+                    "missing from {}: a replay input states its representation (pair-t or relative-t), \
+                     which its parameters alone do not record",
+                    file.path.display()
+                ),
+            });
+        }
         let repr: Repr = file.meta_parse("repr")?;
         let reduction: Reduction = file.meta_parse("reduction")?;
         let steps: usize = file.meta_parse("steps")?;
