@@ -3,11 +3,14 @@
 //! backward into the same command recording, so a whole training step is one submission.
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Commands, Engine};
+use crate::ops::attention::{self, SeqIndex};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
-use crate::ops::linear::{self, WeightView};
+use crate::ops::layer_norm;
+use crate::ops::linear;
+use crate::ops::pair_embed::{self, EmbedWeight};
 use crate::ops::pair_gather::{self, PairIndex};
 use crate::ops::{activation, View};
-use crate::params::LinearParam;
+use crate::params::{LinearParam, NormParam};
 use crate::tensor::Tensor;
 use std::sync::Arc;
 
@@ -62,6 +65,8 @@ enum Op {
     PairEmbed { f: Var, y: Var, p: LinearParam, ix: Arc<PairIndex> },
     L1 { pred: Var, loss: Var, spec: LossSpec },
     Reshape { x: Var, y: Var },
+    LayerNorm { x: Var, y: Var, p: NormParam, eps: f32, stats: Tensor },
+    Attention { qkv: Var, y: Var, ix: Arc<SeqIndex>, heads: usize, probs: Tensor },
 }
 
 impl Op {
@@ -74,6 +79,8 @@ impl Op {
             Op::PairEmbed { .. } => "pair_embed",
             Op::L1 { .. } => "l1_loss",
             Op::Reshape { .. } => "reshape",
+            Op::LayerNorm { .. } => "layer_norm",
+            Op::Attention { .. } => "attention",
         }
     }
     fn output(&self) -> Var {
@@ -83,7 +90,9 @@ impl Op {
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
             | Op::PairEmbed { y, .. }
-            | Op::Reshape { y, .. } => *y,
+            | Op::Reshape { y, .. }
+            | Op::LayerNorm { y, .. }
+            | Op::Attention { y, .. } => *y,
             Op::L1 { loss, .. } => *loss,
         }
     }
@@ -132,6 +141,21 @@ impl Tape {
     /// The gradient of `v` after `backward` (None if nothing flowed into it).
     pub fn grad(&self, v: Var) -> Option<&Tensor> {
         self.grads[v.0].as_ref()
+    }
+
+    /// Seeds the gradient of `v` with `g` (same shape): `backward` then propagates it like a
+    /// loss's gradient, e.g. an upstream gradient computed outside this tape.
+    pub fn set_grad(&mut self, v: Var, g: Tensor) -> Result<()> {
+        let t = &self.values[v.0];
+        if (g.rows, g.cols) != (t.rows, t.cols) {
+            return Err(Error::shape(
+                "seeded gradient",
+                format!("{}×{}", t.rows, t.cols),
+                format!("{}×{}", g.rows, g.cols),
+            ));
+        }
+        self.grads[v.0] = Some(g);
+        Ok(())
     }
 
     fn new_value(&mut self, rows: usize, cols: usize, needs_grad: bool) -> Result<Var> {
@@ -188,9 +212,8 @@ impl Tape {
         Ok(y)
     }
 
-    /// The factorised first layer (docs/spec.md §3): with `W = [W_a | W_b]` (`p.w` is `[H, 2D]`),
-    /// `y[r] = W_a f_a + W_b f_b + b`, computed as per-camera projections `[A | B] = F [W_a; W_b]ᵀ`
-    /// gathered per row. Equal to `linear(pair_gather(f))`, with Σn instead of 2P products.
+    /// The factorised first layer (docs/spec.md §3), fused: `y[r] = W_a f_a + W_b f_b + b` with
+    /// `W = [W_a | W_b]` (`p.w` is `[H, 2D]`); see [`pair_embed`].
     pub fn pair_embed(
         &mut self,
         cmds: &mut Commands,
@@ -200,27 +223,57 @@ impl Tape {
     ) -> Result<Var> {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
-        let (d, h) = (ft.cols, p.w.out);
-        if p.w.inp != 2 * d {
-            return Err(Error::shape("pair_embed input columns", p.w.inp, 2 * d));
+        let y = self.new_value(ix.rows, p.w.out, true)?;
+        let w = EmbedWeight { w: p.w, bias_off: p.b };
+        pair_embed::forward(cmds, ix, &ft.buf, ft.cols, &p.values, w, &self.values[y.0].binding())?;
+        self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        Ok(y)
+    }
+
+    /// LayerNorm over the columns of `x` (`[rows, d]`), as `torch.nn.LayerNorm(d, eps)`:
+    /// `y = (x − mean)/sqrt(var + eps)·γ + β`; γ, β's gradients go to `p`'s parameter set.
+    pub fn layer_norm(&mut self, cmds: &mut Commands, x: Var, p: &NormParam, eps: f32) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        if xt.cols != p.d {
+            return Err(Error::shape("layer norm input columns", p.d, xt.cols));
         }
-        let ab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
-        for (half, w) in halves(p.w).into_iter().enumerate() {
-            let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
-            let c = View { buf: ab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
-            linear::gemm(cmds, ft.rows, h, d, &rows_view(&ft), &wt, &c, None, false)?;
-        }
-        let y = self.new_value(ix.rows, h, true)?;
-        pair_gather::gather_add(
+        let stats = Tensor::empty(&self.engine, xt.rows, 2)?;
+        let y = self.new_value(xt.rows, xt.cols, true)?;
+        layer_norm::forward(
             cmds,
-            ix,
-            &ab.binding(),
-            h,
-            &Binding::whole(&p.values),
-            p.b,
+            xt.rows,
+            p,
+            eps,
+            &xt.binding(),
+            &stats.binding(),
             &self.values[y.0].binding(),
         )?;
-        self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        self.ops.push(Op::LayerNorm { x, y, p: p.clone(), eps, stats });
+        Ok(y)
+    }
+
+    /// Multi-head self-attention within each sequence of `ix`: `qkv` is `[N, 3d]` with column
+    /// blocks q | k | v, the result `[N, d]` (heads concatenated, PyTorch's layout); the
+    /// softmax runs over the keys of the query's own sequence, scores scaled by `1/sqrt(d/heads)`.
+    pub fn attention(
+        &mut self,
+        cmds: &mut Commands,
+        qkv: Var,
+        ix: &Arc<SeqIndex>,
+        heads: usize,
+    ) -> Result<Var> {
+        let qt = self.values[qkv.0].clone();
+        if qt.rows != ix.rows {
+            return Err(Error::shape("attention input rows (cameras)", ix.rows, qt.rows));
+        }
+        if !qt.cols.is_multiple_of(3) {
+            return Err(Error::shape("attention input columns (q | k | v)", "a multiple of 3", qt.cols));
+        }
+        let d = qt.cols / 3;
+        let probs = Tensor::empty(&self.engine, ix.probs_len(heads).max(1), 1)?;
+        let y = self.new_value(qt.rows, d, self.needs_grad[qkv.0])?;
+        attention::forward(cmds, ix, d, heads, &qt.binding(), &probs.binding(), &self.values[y.0].binding())?;
+        self.ops.push(Op::Attention { qkv, y, ix: ix.clone(), heads, probs });
         Ok(y)
     }
 
@@ -371,32 +424,58 @@ impl Tape {
             }
             Op::PairEmbed { f, p, ix, .. } => {
                 let ft = self.values[f.0].clone();
-                let (d, h) = (ft.cols, p.w.out);
-                // dA, dB: per-camera sums of the rows' gradients; db: the column sum.
-                let dab = Tensor::empty(&self.engine, ft.rows, 2 * h)?;
-                pair_gather::gather_add_backward(cmds, ix, &dy.binding(), h, &dab.binding())?;
-                linear::col_sum(cmds, &rows_view(&dy), dy.rows, h, &p.grads, p.b, true)?;
-                let halves = halves(p.w);
-                for (half, w) in halves.iter().enumerate() {
-                    // dW_a = dAᵀ F, dW_b = dBᵀ F, written in place into [dW_a | dW_b].
-                    let dt = View { buf: dab.buf.clone(), off: half * h, rs: 1, cs: 2 * h };
-                    let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-                    linear::gemm(cmds, h, d, ft.rows, &dt, &rows_view(&ft), &dw, None, true)?;
-                }
-                if self.needs_grad[f.0] {
-                    // dF = dA W_a + dB W_b.
-                    let (df, acc) = self.grad_slot(*f)?;
-                    for (half, w) in halves.iter().enumerate() {
-                        let da = View { buf: dab.buf.clone(), off: half * h, rs: 2 * h, cs: 1 };
-                        let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
-                        linear::gemm(cmds, ft.rows, d, h, &da, &wv, &rows_view(&df), None, acc || half == 1)?;
-                    }
-                }
+                let df = if self.needs_grad[f.0] { Some(self.grad_slot(*f)?) } else { None };
+                let w = EmbedWeight { w: p.w, bias_off: p.b };
+                pair_embed::backward(
+                    cmds,
+                    ix,
+                    &ft.buf,
+                    ft.cols,
+                    &dy.buf,
+                    &p.values,
+                    &p.grads,
+                    w,
+                    df.as_ref().map(|(g, acc)| (&g.buf, *acc)),
+                )?;
             }
             Op::Reshape { x, .. } => {
                 if self.needs_grad[x.0] {
                     let (dx, acc) = self.grad_slot(*x)?;
                     activation::accumulate(cmds, dy.len(), &dy.binding(), &dx.binding(), acc)?;
+                }
+            }
+            Op::LayerNorm { x, p, eps, stats, .. } => {
+                let xt = self.values[x.0].clone();
+                let dx = if self.needs_grad[x.0] { Some(self.grad_slot(*x)?) } else { None };
+                let dx_binding = dx.as_ref().map(|(g, acc)| (g.binding(), *acc));
+                layer_norm::backward(
+                    cmds,
+                    xt.rows,
+                    p,
+                    *eps,
+                    &xt.binding(),
+                    &stats.binding(),
+                    &dy.binding(),
+                    dx_binding.as_ref().map(|(b, acc)| (b, *acc)),
+                )?;
+            }
+            Op::Attention { qkv, ix, heads, probs, .. } => {
+                if self.needs_grad[qkv.0] {
+                    let qt = self.values[qkv.0].clone();
+                    let ds = Tensor::empty(&self.engine, probs.rows, 1)?;
+                    let (dq, acc) = self.grad_slot(*qkv)?;
+                    attention::backward(
+                        cmds,
+                        ix,
+                        qt.cols / 3,
+                        *heads,
+                        &qt.binding(),
+                        &probs.binding(),
+                        &dy.binding(),
+                        &ds.binding(),
+                        &dq.binding(),
+                        acc,
+                    )?;
                 }
             }
             Op::L1 { .. } => {}
@@ -420,7 +499,11 @@ impl Tape {
         }
         for op in self.ops.iter().rev() {
             let inputs: Vec<Var> = match op {
-                Op::Linear { x, .. } | Op::LeakyRelu { x, .. } | Op::Reshape { x, .. } => vec![*x],
+                Op::Linear { x, .. }
+                | Op::LeakyRelu { x, .. }
+                | Op::Reshape { x, .. }
+                | Op::LayerNorm { x, .. } => vec![*x],
+                Op::Attention { qkv, .. } => vec![*qkv],
                 Op::Add { a, b, .. } => vec![*a, *b],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
                 Op::L1 { pred, .. } => vec![*pred],
@@ -443,15 +526,6 @@ impl Tape {
 
 fn has_non_finite(v: &[f32]) -> bool {
     v.iter().any(|x| !x.is_finite())
-}
-
-/// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight, as strided views.
-fn halves(w: WeightView) -> [WeightView; 2] {
-    let d = w.inp / 2;
-    [
-        WeightView { off: w.off, out: w.out, inp: d, ld: w.ld },
-        WeightView { off: w.off + d, out: w.out, inp: d, ld: w.ld },
-    ]
 }
 
 fn check_cameras(f: &Tensor, ix: &PairIndex) -> Result<()> {
