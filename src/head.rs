@@ -10,6 +10,7 @@
 use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Result};
 use crate::gpu::{Commands, Engine};
+use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
 use crate::ops::l1_loss::{self, Reduction};
@@ -18,7 +19,6 @@ use crate::params::{linear_tensors, NamedTensor, ParamSet};
 use crate::tape::{LossSpec, Tape, Var};
 use crate::tensor::Tensor;
 use rand::SeedableRng;
-use std::collections::VecDeque;
 use std::sync::Arc;
 
 /// The official module names, in order (a checkpoint must load into the PyTorch module).
@@ -195,19 +195,16 @@ pub struct StepOutput {
 
 /// The GPU-side index of a batch layout, built once per distinct layout and reused.
 pub(crate) struct LayoutEntry {
-    offsets: Vec<usize>,
     pub ix: Arc<PairIndex>,
     pub scale: Tensor,
 }
-
-const LAYOUT_CACHE: usize = 16;
 
 /// The T-Graph head: parameters, AdamW state and the per-layout caches.
 pub struct TGraphHead {
     engine: Engine,
     config: HeadConfig,
     params: ParamSet,
-    layouts: VecDeque<Arc<LayoutEntry>>,
+    layouts: LayoutCache<LayoutEntry>,
     last_loss: Option<Tensor>,
 }
 
@@ -224,7 +221,13 @@ impl TGraphHead {
         let mut params = ParamSet::zeros(engine, &linear_tensors(&config.layers()))?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
         params.init_linear_uniform(&mut rng)?;
-        Ok(TGraphHead { engine: engine.clone(), config, params, layouts: VecDeque::new(), last_loss: None })
+        Ok(TGraphHead {
+            engine: engine.clone(),
+            config,
+            params,
+            layouts: LayoutCache::default(),
+            last_loss: None,
+        })
     }
 
     pub fn config(&self) -> &HeadConfig {
@@ -254,21 +257,14 @@ impl TGraphHead {
     }
 
     pub(crate) fn layout_entry(&mut self, layout: &BatchLayout) -> Result<Arc<LayoutEntry>> {
-        if let Some(pos) = self.layouts.iter().position(|e| e.offsets == layout.offsets()) {
-            let e = self.layouts.remove(pos).ok_or_else(|| Error::Readback("layout cache".into()))?;
-            self.layouts.push_front(e.clone());
-            return Ok(e);
-        }
-        let ix = Arc::new(PairIndex::new(&self.engine, layout, self.config.repr.into())?);
-        let scale: Vec<f32> = l1_loss::tgraph_scales(layout, self.config.repr, self.config.reduction)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        let scale = Tensor::from_host(&self.engine, &scale, scale.len(), 1)?;
-        let e = Arc::new(LayoutEntry { offsets: layout.offsets().to_vec(), ix, scale });
-        self.layouts.push_front(e.clone());
-        self.layouts.truncate(LAYOUT_CACHE);
-        Ok(e)
+        let (engine, cfg) = (&self.engine, &self.config);
+        self.layouts.get_or_build(layout, |layout| {
+            let ix = Arc::new(PairIndex::new(engine, layout, cfg.repr.into())?);
+            let scale: Vec<f32> =
+                l1_loss::tgraph_scales(layout, cfg.repr, cfg.reduction).iter().map(|&v| v as f32).collect();
+            let scale = Tensor::from_host(engine, &scale, scale.len(), 1)?;
+            Ok(LayoutEntry { ix, scale })
+        })
     }
 
     fn check_features(&self, layout: &BatchLayout, features: Features) -> Result<FeatureInput> {

@@ -43,6 +43,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod head;
 pub mod io;
+pub mod layout_cache;
 pub mod ops;
 pub mod params;
 pub mod tape;

@@ -1,4 +1,5 @@
-//! The baseline pose estimator, in the spirit of Forge-2D: a shared per-camera encoder MLP
+//! The per-camera baseline (`--host mlp`, the ablation whose features never see the other
+//! views), in the spirit of Forge-2D: a shared per-camera encoder MLP
 //! turns camera k's observation into a feature f_k, and a pose head on `[f_0 ; f_k]`
 //! regresses camera k's pose relative to camera 0: its rotation `R_0k = R_k R_0ᵀ` as 9
 //! numbers (projected to SO(3) for evaluation) and its translation `t_0k = t_k − R_0k t_0`
@@ -10,24 +11,23 @@
 //! R̂   = Prot(h) (9),   t̂ = Ptrans(h) (3)
 //! ```
 //!
-//! The T-Graph head (tgraph::head) trains on the same `f`, so its gradient reaches the
+//! The T-Graph head (`tgraph::head`) trains on the same `f`, so its gradient reaches the
 //! encoder; it is a training-time branch only: predictions come from the pose head.
 use glam::DVec3;
 use nalgebra::Matrix3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::collections::VecDeque;
 use std::sync::Arc;
 use tgraph::batch::BatchLayout;
-use tgraph::error::{Error, Result};
 use tgraph::geometry::pose::{mat3_from_rows, Pose};
 use tgraph::gpu::pool::GpuBuffer;
 use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::layout_cache::LayoutCache;
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
 use tgraph::params::{linear_tensors, ParamSet};
 use tgraph::tape::{LossSpec, Tape, Var};
-use tgraph::tensor::Tensor;
+use tgraph::{Error, Result, Tensor};
 
 /// Sizes of the baseline.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -129,7 +129,6 @@ impl PoseTargets {
 /// The GPU index of one batch layout: anchor rows (0, k), and the row offsets and scales
 /// of the two losses.
 struct LayoutEntry {
-    offsets: Vec<usize>,
     ix: Arc<PairIndex>,
     /// `[row_off[0..=B]]` of the rotation loss (3 loss rows per anchor row).
     rot_offs: Arc<GpuBuffer>,
@@ -138,8 +137,6 @@ struct LayoutEntry {
     ones_rot: Tensor,
     ones_trans: Tensor,
 }
-
-const LAYOUT_CACHE: usize = 16;
 
 /// Outputs of one forward pass.
 #[derive(Clone, Copy, Debug)]
@@ -157,8 +154,11 @@ pub struct Forward {
 pub struct OriLoss {
     /// `L_rot`: mean L1 over the 9 rotation numbers.
     pub rotation: Var,
-    /// `L_trans`: mean L1 over the 3 normalised translation numbers.
+    /// `L_trans`: mean L1 over the 3 normalised translation numbers (for the transformer
+    /// host: the views j ≥ 1).
     pub translation: Var,
+    /// The transformer host's camera-0 part of `L_trans` (None for the mlp host).
+    pub translation0: Option<Var>,
 }
 
 /// Encoder and pose head with their AdamW state.
@@ -168,7 +168,7 @@ pub struct Baseline {
     encoder: ParamSet,
     pose: ParamSet,
     adamw: AdamWConfig,
-    layouts: VecDeque<Arc<LayoutEntry>>,
+    layouts: LayoutCache<LayoutEntry>,
 }
 
 impl std::fmt::Debug for Baseline {
@@ -186,12 +186,17 @@ impl Baseline {
         encoder.init_linear_uniform(&mut rng)?;
         let mut pose = ParamSet::zeros(engine, &linear_tensors(&cfg.pose_layers()))?;
         pose.init_linear_uniform(&mut rng)?;
-        Ok(Baseline { engine: engine.clone(), cfg, encoder, pose, adamw, layouts: VecDeque::new() })
+        Ok(Baseline { engine: engine.clone(), cfg, encoder, pose, adamw, layouts: LayoutCache::default() })
     }
 
     /// The sizes.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// The engine it runs on.
+    pub fn engine(&self) -> &Engine {
+        &self.engine
     }
 
     /// Changes the AdamW hyper-parameters (e.g. a learning-rate drop).
@@ -207,32 +212,26 @@ impl Baseline {
     }
 
     fn layout_entry(&mut self, layout: &BatchLayout) -> Result<Arc<LayoutEntry>> {
-        if let Some(pos) = self.layouts.iter().position(|e| e.offsets == layout.offsets()) {
-            let e = self.layouts.remove(pos).ok_or_else(|| Error::Readback("layout cache".into()))?;
-            self.layouts.push_front(e.clone());
-            return Ok(e);
-        }
-        let ix = Arc::new(PairIndex::new(&self.engine, layout, PairMode::Anchor)?);
-        let b = layout.num_sequences();
-        let rot_offs: Vec<u32> = ix.row_offsets.iter().map(|&r| (3 * r) as u32).collect();
-        // Mean reduction: every element of a loss weighs 1 / (elements of the batch), so
-        // L_rot is the mean |·| over the 9 rotation numbers and L_trans over the 3
-        // translation numbers (sequences of one batch share n, so this is also per sequence).
-        let rows = ix.rows as f32;
-        let rot_scale = vec![1.0 / (9.0 * rows); b];
-        let trans_scale = vec![1.0 / (3.0 * rows); b];
-        let e = Arc::new(LayoutEntry {
-            offsets: layout.offsets().to_vec(),
-            rot_offs: self.engine.upload(&rot_offs)?,
-            rot_scale: Tensor::from_host(&self.engine, &rot_scale, b, 1)?,
-            trans_scale: Tensor::from_host(&self.engine, &trans_scale, b, 1)?,
-            ones_rot: Tensor::from_host(&self.engine, &vec![1.0; 3 * ix.rows], 3 * ix.rows, 1)?,
-            ones_trans: Tensor::from_host(&self.engine, &vec![1.0; ix.rows], ix.rows, 1)?,
-            ix,
-        });
-        self.layouts.push_front(e.clone());
-        self.layouts.truncate(LAYOUT_CACHE);
-        Ok(e)
+        let engine = self.engine.clone();
+        self.layouts.get_or_build(layout, |layout| {
+            let ix = Arc::new(PairIndex::new(&engine, layout, PairMode::Anchor)?);
+            let b = layout.num_sequences();
+            let rot_offs: Vec<u32> = ix.row_offsets.iter().map(|&r| (3 * r) as u32).collect();
+            // Mean reduction: every element of a loss weighs 1 / (elements of the batch), so
+            // L_rot is the mean |·| over the 9 rotation numbers and L_trans over the 3
+            // translation numbers (sequences of one batch share n, so this is also per sequence).
+            let rows = ix.rows as f32;
+            let rot_scale = vec![1.0 / (9.0 * rows); b];
+            let trans_scale = vec![1.0 / (3.0 * rows); b];
+            Ok(LayoutEntry {
+                rot_offs: engine.upload(&rot_offs)?,
+                rot_scale: Tensor::from_host(&engine, &rot_scale, b, 1)?,
+                trans_scale: Tensor::from_host(&engine, &trans_scale, b, 1)?,
+                ones_rot: Tensor::from_host(&engine, &vec![1.0; 3 * ix.rows], 3 * ix.rows, 1)?,
+                ones_trans: Tensor::from_host(&engine, &vec![1.0; ix.rows], ix.rows, 1)?,
+                ix,
+            })
+        })
     }
 
     /// Records the forward pass on `tape` for observations `x` (`[N, D_in]`).
@@ -315,7 +314,7 @@ impl Baseline {
         };
         let rotation = tape.l1_loss(cmds, rot3, rot_spec)?;
         let translation = tape.l1_loss(cmds, fwd.translation, trans_spec)?;
-        Ok((fwd, OriLoss { rotation, translation }))
+        Ok((fwd, OriLoss { rotation, translation, translation0: None }))
     }
 
     /// Records the AdamW steps of encoder and pose head (after `tape.backward`).
