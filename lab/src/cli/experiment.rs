@@ -1,13 +1,20 @@
-//! `tgraph experiment`: train the baseline with and without a T-Graph branch on seeded
-//! synthetic rigs (or a real rig file), print the paper-style tables, write JSON and plots.
+//! `tgraph experiment`: train a host pose estimator with and without a T-Graph branch on
+//! finite synthetic data with unseen test templates (or a real rig file), print the
+//! paper-style tables and the pre-registered verdict, write JSON and plots.
 use super::gpu::{progress, GpuOpts};
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use tgraph_lab::experiment::report::{self, loss_path, with_suffix};
+use tgraph_lab::experiment::report::{self, loss_path, paired_path, with_suffix};
 use tgraph_lab::experiment::{
-    run_rig, ExperimentConfig, Progress, RigChoice, RigRun, SceneSource, TrainConfig, Variant,
+    run_rig, Dataset, ExperimentConfig, FeatureTap, HostKind, Progress, RigChoice, RigRun, TrainConfig,
+    Variant,
 };
+
+/// Seeds of the quick default and of `--full` (see docs/experiment.md for how they were sized).
+pub const QUICK_SEEDS: usize = 3;
+/// Seeds of `--full`.
+pub const FULL_SEEDS: usize = 8;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -18,38 +25,45 @@ pub struct Args {
     /// Comma-separated variants to train.
     #[arg(long, value_delimiter = ',', default_value = "none,pair-t,relative-t")]
     pub variants: Vec<String>,
-    /// Training steps per variant and seed [quick: 800, full: 3000].
+    /// The host: `transformer` (RelPose++ in miniature) or `mlp` (the per-camera baseline).
+    #[arg(long, default_value = "transformer")]
+    pub host: String,
+    /// What the T-Graph head reads: `post` (the transformer's output) or `pre` (its input tokens).
+    #[arg(long, default_value = "post")]
+    pub tgraph_features: String,
+    /// Training steps per variant and seed [quick and full: 600].
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Seeds per variant [quick: 1, full: 3].
+    /// Seeds per variant [quick: 3, full: 8].
     #[arg(long)]
     pub seeds: Option<usize>,
     /// The quick default (this is what runs without --full).
     #[arg(long, conflicts_with = "full")]
     pub quick: bool,
-    /// The longer run: 3000 steps, 3 seeds, 200 held-out sequences per n.
+    /// Enough seeds to resolve ±0.01 in the primary measure, more test sequences.
     #[arg(long)]
     pub full: bool,
     /// Write the results as JSON; with both synthetic rigs, one file per rig with the rig
     /// name inserted (OUT-orbit.json, OUT-facade.json).
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Accuracy-vs-n plot (PNG); the loss curves go next to it as OUT-loss.png.
+    /// Accuracy-vs-n plot (PNG); training curves go next to it as OUT-loss.png, the paired
+    /// differences as OUT-paired.png.
     #[arg(long, default_value = "tgraph-experiment.png")]
     pub plot: PathBuf,
     /// Sequences per batch.
     #[arg(long)]
     pub batch_size: Option<usize>,
-    /// Held-out sequences per n.
+    /// Test sequences per n (unseen templates).
     #[arg(long)]
     pub eval_sequences: Option<usize>,
-    /// λ of L_full = L_ori + λ·L_T-Graph.
-    #[arg(long)]
-    pub lambda: Option<f64>,
+    /// λ of L_full = L_ori + λ·L_T-Graph; a comma-separated list trains every value.
+    #[arg(long, value_delimiter = ',')]
+    pub lambda: Option<Vec<f64>>,
     /// AdamW learning rate.
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Landmarks per scene (the input has 3 numbers per landmark).
+    /// Landmarks per template (the input has 3 numbers per landmark).
     #[arg(long)]
     pub landmarks: Option<usize>,
     /// σ of the image-coordinate noise (normalised units; 0.01 ≈ 3 px at 640 px).
@@ -58,15 +72,23 @@ pub struct Args {
     /// Probability that a visible landmark is dropped.
     #[arg(long)]
     pub dropout: Option<f64>,
+    /// Transformer width d.
+    #[arg(long)]
+    pub width: Option<usize>,
+    /// Transformer layers.
+    #[arg(long)]
+    pub layers: Option<usize>,
     #[command(flatten)]
     pub gpu: GpuOpts,
 }
 
-fn config(args: &Args) -> ExperimentConfig {
+fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     let mut c = ExperimentConfig::quick();
     if args.full {
         c.train = TrainConfig::full();
     }
+    c.host = args.host.parse::<HostKind>()?;
+    c.tgraph_features = args.tgraph_features.parse::<FeatureTap>()?;
     let t = &mut c.train;
     if let Some(s) = args.steps {
         t.steps = s;
@@ -77,14 +99,15 @@ fn config(args: &Args) -> ExperimentConfig {
     if let Some(e) = args.eval_sequences {
         t.eval_sequences = e;
     }
-    if let Some(l) = args.lambda {
-        t.lambda = l;
+    if let Some(l) = &args.lambda {
+        t.lambdas = l.clone();
     }
     if let Some(lr) = args.lr {
         t.lr = lr;
     }
     if let Some(m) = args.landmarks {
         c.scene.landmarks = m;
+        c.sync_input_dim();
     }
     if let Some(p) = args.pixel_noise {
         c.observe.pixel_noise = p;
@@ -92,13 +115,20 @@ fn config(args: &Args) -> ExperimentConfig {
     if let Some(d) = args.dropout {
         c.observe.dropout = d;
     }
-    c
+    if let Some(w) = args.width {
+        c.transformer.width = w;
+        c.transformer.head_hidden = w;
+    }
+    if let Some(l) = args.layers {
+        c.transformer.layers = l;
+    }
+    Ok(c)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = config(&args);
+    let cfg = config(&args)?;
     cfg.validate()?;
-    let seeds = args.seeds.unwrap_or(if args.full { 3 } else { 1 });
+    let seeds = args.seeds.unwrap_or(if args.full { FULL_SEEDS } else { QUICK_SEEDS });
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
     let mut variants: Vec<Variant> = Vec::new();
     for v in &args.variants {
@@ -112,45 +142,63 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(r) => vec![r.parse()?],
         None => vec![RigChoice::Orbit, RigChoice::Facade],
     };
-    // Rig files are read before the adapter starts, so a bad path fails at once.
-    let sources = rigs
+    // The data (and rig files) are made before the adapter starts, so a bad path fails at once.
+    let datasets = rigs
         .iter()
-        .map(|rig| SceneSource::new(rig, &cfg.scene).with_context(|| format!("setting up rig {rig}")))
+        .map(|rig| {
+            Dataset::new(rig, &cfg.scene, &cfg.observe, &cfg.data)
+                .with_context(|| format!("setting up rig {rig}"))
+        })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let engine = args.gpu.engine()?;
-    let m = cfg.model();
+    let tr = &cfg.transformer;
     eprintln!(
-        "experiment on {}: rigs {}, variants {}, {} step(s) × {} seed(s), batch {}, n = {}..={}",
+        "experiment on {}: rigs {}, variants {}, λ {}, {} step(s) × {} seed(s), batch {}, n = {}..={}",
         engine.adapter().label(),
         rigs.iter().map(|r| r.name()).collect::<Vec<_>>().join(", "),
         variants.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", "),
+        cfg.train.lambdas.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", "),
         cfg.train.steps,
         seeds,
         cfg.train.batch_size,
         cfg.train.n_min,
         cfg.train.n_max
     );
-    eprintln!(
-        "model: encoder {} → {} → {}, pose head {} → {} → {} → 9 + 3 ({} parameters); T-Graph head H1 = {}, H2 = {}",
-        m.input_dim,
-        m.encoder_hidden,
-        m.feature_dim,
-        2 * m.feature_dim,
-        m.pose_hidden,
-        m.pose_hidden,
-        m.num_params(),
-        cfg.train.tgraph_hidden.0,
-        cfg.train.tgraph_hidden.1
-    );
+    match cfg.host {
+        HostKind::Transformer => eprintln!(
+            "host: transformer, d = {}, {} heads, {} layers, pose heads {} wide ({} parameters); T-Graph head reads {} features, H1 = {}, H2 = {}",
+            tr.width,
+            tr.heads,
+            tr.layers,
+            tr.head_hidden,
+            cfg.host_params(),
+            if cfg.tgraph_features == FeatureTap::Pre { "pre-transformer" } else { "post-transformer" },
+            cfg.train.tgraph_hidden.0,
+            cfg.train.tgraph_hidden.1
+        ),
+        HostKind::Mlp => eprintln!(
+            "host: per-camera mlp, encoder {} → {} → {}, pose head {} ({} parameters); T-Graph head H1 = {}, H2 = {}",
+            cfg.mlp.input_dim,
+            cfg.mlp.encoder_hidden,
+            cfg.mlp.feature_dim,
+            cfg.mlp.pose_hidden,
+            cfg.host_params(),
+            cfg.train.tgraph_hidden.0,
+            cfg.train.tgraph_hidden.1
+        ),
+    }
     let t_all = Instant::now();
     let mut runs: Vec<RigRun> = Vec::new();
-    for (rig, source) in rigs.iter().zip(&sources) {
+    let check_lambda_zero = variants.iter().any(|v| v.repr().is_some());
+    for (rig, data) in rigs.iter().zip(&datasets) {
+        let t_rig = Instant::now();
         let bar = std::cell::RefCell::new(None::<indicatif::ProgressBar>);
-        let mut on_start = |v: Variant, seed: u64| {
+        let mut on_start = |v: Variant, lambda: Option<f64>, seed: u64| {
             if let Some(b) = bar.borrow_mut().take() {
                 b.finish_and_clear();
             }
-            let b = progress(cfg.train.steps as u64, &format!("{} {} s{seed}", rig.slug(), v));
+            let l = lambda.map(|l| format!(" λ{l}")).unwrap_or_default();
+            let b = progress(cfg.train.steps as u64, &format!("{} {v}{l} s{seed}", rig.slug()));
             *bar.borrow_mut() = Some(b);
         };
         let mut on_step = |p: Progress| {
@@ -159,30 +207,42 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 b.set_position(step as u64);
             }
         };
-        let result = run_rig(&engine, source, &cfg, &variants, seeds, &mut on_start, &mut on_step);
+        let result =
+            run_rig(&engine, data, &cfg, &variants, seeds, check_lambda_zero, &mut on_start, &mut on_step);
         if let Some(b) = bar.borrow_mut().take() {
             b.finish_and_clear();
         }
         let result = result.with_context(|| format!("running the experiment on {rig}"))?;
-        for (v, seed_runs) in &result.runs {
-            for s in seed_runs {
-                let (first, last) = (s.losses.first(), s.losses.last());
-                eprintln!(
-                    "{} {v} seed {}: {} steps in {:.1} s, L_ori {:.4} → {:.4}{}",
-                    rig.slug(),
-                    s.seed,
-                    cfg.train.steps,
-                    s.train_seconds,
-                    first.map(|p| p.l_ori).unwrap_or(f32::NAN),
-                    last.map(|p| p.l_ori).unwrap_or(f32::NAN),
-                    match (first.and_then(|p| p.l_tgraph), last.and_then(|p| p.l_tgraph)) {
-                        (Some(a), Some(b)) => format!(", L_T-Graph {a:.4} → {b:.4}"),
-                        _ => String::new(),
-                    }
-                );
+        for (lambda, by_variant) in &result.by_lambda {
+            for (v, seed_runs) in by_variant {
+                if v.repr().is_none() && *lambda != result.by_lambda[0].0 {
+                    continue;
+                }
+                for s in seed_runs {
+                    let (first, last) = (s.losses.first(), s.losses.last());
+                    eprintln!(
+                        "{} {v}{} seed {}: {} steps in {:.1} s, early-stopped at {}, L_ori {:.4} → {:.4}{}",
+                        rig.slug(),
+                        s.lambda.map(|l| format!(" λ {l}")).unwrap_or_default(),
+                        s.seed,
+                        cfg.train.steps,
+                        s.train_seconds,
+                        s.best_step,
+                        first.map(|p| p.l_ori).unwrap_or(f32::NAN),
+                        last.map(|p| p.l_ori).unwrap_or(f32::NAN),
+                        match (s.tgraph_fit(), first.and_then(|p| p.l_tgraph), last.and_then(|p| p.l_tgraph))
+                        {
+                            (Some(f), Some(a), Some(b)) =>
+                                format!(", L_T-Graph {a:.4} → {b:.4} ({f:.2} of a constant's)"),
+                            _ => String::new(),
+                        }
+                    );
+                }
             }
         }
         println!("{}", report::table(&result));
+        println!("{}", report::verdict_text(&result));
+        eprintln!("{}: {:.1} s", rig.slug(), t_rig.elapsed().as_secs_f64());
         if let Some(out) = &args.json {
             let path = if rigs.len() > 1 { with_suffix(out, &rig.slug()) } else { out.clone() };
             report::write_json(&path, &report::json(&result)?)
@@ -200,6 +260,12 @@ fn write_plots(plot: &Path, runs: &[RigRun]) -> anyhow::Result<()> {
     report::accuracy_figure(runs).save_png(plot).with_context(|| format!("writing {}", plot.display()))?;
     let lp = loss_path(plot);
     report::loss_figure(runs).save_png(&lp).with_context(|| format!("writing {}", lp.display()))?;
-    eprintln!("wrote {} and {}", plot.display(), lp.display());
+    let pp = paired_path(plot);
+    if runs.iter().any(|r| r.runs().len() > 1) {
+        report::paired_figure(runs).save_png(&pp).with_context(|| format!("writing {}", pp.display()))?;
+        eprintln!("wrote {}, {} and {}", plot.display(), lp.display(), pp.display());
+    } else {
+        eprintln!("wrote {} and {}", plot.display(), lp.display());
+    }
     Ok(())
 }

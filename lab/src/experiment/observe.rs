@@ -9,7 +9,7 @@
 use super::scene::{Scene, SceneConfig};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-use tgraph::error::{Error, Result};
+use tgraph::{Error, Result};
 
 /// Noise of the observations.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]

@@ -1,14 +1,17 @@
-//! Paper-style tables, the JSON result and the plots of an experiment.
+//! Paper-style tables, the verdict, the JSON result and the plots of an experiment.
 //!
 //! Statistics over seeds: the mean and the sample standard deviation (n − 1 in the
-//! denominator; 0 for a single seed) of each per-n accuracy.
-use super::run::{RigRun, Variant};
-use crate::plot::{Chart, Color, Figure, LineChart, Series, PALETTE};
+//! denominator; 0 for a single seed) of each per-n accuracy; paired differences and their
+//! 95 % t-intervals in `super::verdict`.
+use super::run::{mean_3_8, RigRun, SeedRun, Variant, VariantRuns};
+use super::verdict::{self, Acc, Checks, Decision, Interval, Paired, Verdict};
+use crate::plot::{BarChart, Chart, Color, Figure, LineChart, Series, PALETTE};
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
-use tgraph::error::{Error, Result};
+use tgraph::geometry::metrics::NMetrics;
+use tgraph::{Error, Result};
 
 /// The three accuracies, in table order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -27,11 +30,7 @@ impl Metric {
 
     /// The JSON key.
     pub fn key(self) -> &'static str {
-        match self {
-            Metric::Rotation => "rotation_acc",
-            Metric::CameraCenter => "camera_center_acc",
-            Metric::Translation => "translation_acc",
-        }
+        self.acc().key()
     }
 
     /// The table heading.
@@ -43,12 +42,16 @@ impl Metric {
         }
     }
 
-    fn of(self, m: &tgraph::geometry::metrics::NMetrics) -> f64 {
+    fn acc(self) -> Acc {
         match self {
-            Metric::Rotation => m.rotation_acc,
-            Metric::CameraCenter => m.camera_center_acc,
-            Metric::Translation => m.translation_acc,
+            Metric::Rotation => Acc::Rotation,
+            Metric::CameraCenter => Acc::CameraCenter,
+            Metric::Translation => Acc::Translation,
         }
+    }
+
+    fn of(self, m: &NMetrics) -> f64 {
+        self.acc().of(m)
     }
 }
 
@@ -61,10 +64,12 @@ pub struct Stat {
     pub std: f64,
 }
 
+const NAN_STAT: Stat = Stat { mean: f64::NAN, std: f64::NAN };
+
 fn stat(values: &[f64]) -> Stat {
     let k = values.len();
     if k == 0 {
-        return Stat { mean: f64::NAN, std: f64::NAN };
+        return NAN_STAT;
     }
     let mean = values.iter().sum::<f64>() / k as f64;
     let std = if k > 1 {
@@ -78,16 +83,16 @@ fn stat(values: &[f64]) -> Stat {
 /// `summary[variant][n][metric]` over seeds.
 pub type Summary = BTreeMap<Variant, BTreeMap<usize, [Stat; 3]>>;
 
-/// Mean ± std over seeds of every accuracy, per variant and n.
-pub fn summarize(run: &RigRun) -> Summary {
+/// Mean ± std over seeds of every accuracy, per variant and n, of the metrics `pick` selects
+/// (test at the early-stopped step: `|r| &r.metrics`).
+pub fn summarize_by(runs: &VariantRuns, pick: impl Fn(&SeedRun) -> &BTreeMap<usize, NMetrics>) -> Summary {
     let mut out = Summary::new();
-    for (v, seeds) in &run.runs {
-        let ns: Vec<usize> = seeds.first().map(|s| s.metrics.keys().copied().collect()).unwrap_or_default();
+    for (v, seeds) in runs {
+        let ns: Vec<usize> = seeds.first().map(|s| pick(s).keys().copied().collect()).unwrap_or_default();
         let per_n = out.entry(*v).or_default();
         for n in ns {
             let stats = Metric::ALL.map(|m| {
-                let vals: Vec<f64> =
-                    seeds.iter().filter_map(|s| s.metrics.get(&n)).map(|x| m.of(x)).collect();
+                let vals: Vec<f64> = seeds.iter().filter_map(|s| pick(s).get(&n)).map(|x| m.of(x)).collect();
                 stat(&vals)
             });
             per_n.insert(n, stats);
@@ -96,13 +101,31 @@ pub fn summarize(run: &RigRun) -> Summary {
     out
 }
 
+/// Test accuracies at the early-stopped step.
+pub fn summarize(runs: &VariantRuns) -> Summary {
+    summarize_by(runs, |r| &r.metrics)
+}
+
 /// Values within this of the best count as tied (printed accuracies have 3 decimals).
 const TIE: f64 = 5e-4;
 
-/// The paper-style table: one block per metric, variants as rows, n = 2..8 as columns plus
-/// the mean over n; the best value of each column is marked with `*`.
-pub fn table(run: &RigRun) -> String {
-    let summary = summarize(run);
+/// The mean over n = 3..8 of one metric per seed, then mean ± std over seeds.
+fn mean_over_n(seeds: &[SeedRun], pick: impl Fn(&SeedRun) -> &BTreeMap<usize, NMetrics>, m: Metric) -> Stat {
+    stat(&seeds.iter().map(|s| mean_3_8(pick(s), |x| m.of(x))).collect::<Vec<_>>())
+}
+
+fn lambda_label(l: f64) -> String {
+    // "1", "0.3", "3": the shortest text that reads back as the same value.
+    let s = format!("{l}");
+    s
+}
+
+/// The paper-style table of one λ: one block per metric (unseen test templates, early-stopped
+/// step), variants as rows, n = 2..8 as columns plus the mean over n = 3..8; the best value of
+/// each column is marked with `*`. Then the last step, the training probe and the steps
+/// early stopping chose.
+pub fn table_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> String {
+    let summary = summarize(runs);
     let seeds = run.seeds.len();
     let ns: Vec<usize> = summary.values().next().map(|m| m.keys().copied().collect()).unwrap_or_default();
     let cell = |s: Stat| {
@@ -117,11 +140,19 @@ pub fn table(run: &RigRun) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{} — {} step(s), {} seed(s), batch {}, {} held-out sequences per n (mean{} over seeds; * = best in column)",
+        "{} — host {}, {} step(s), {} seed(s), batch {}, λ = {}, T-Graph reads {} features; {} training / {} unseen test templates, {} test sequences per n (unseen templates, early-stopped step; mean{} over seeds; * = best in column)",
         run.rig,
+        run.config.host.as_str(),
         t.steps,
         seeds,
         t.batch_size,
+        lambda_label(lambda),
+        match run.config.tgraph_features {
+            super::run::FeatureTap::Post => "post-transformer",
+            super::run::FeatureTap::Pre => "pre-transformer",
+        },
+        run.split.0,
+        run.split.1,
         t.eval_sequences,
         if seeds > 1 { " ± std" } else { "" }
     );
@@ -131,18 +162,21 @@ pub fn table(run: &RigRun) -> String {
         for n in &ns {
             let _ = write!(head, " {:>w$}", n, w = width + 1);
         }
-        let _ = write!(head, " {:>w$}", "mean", w = width + 1);
+        let _ = write!(head, " {:>w$}", "mean 3-8", w = width + 1);
         let _ = writeln!(out, "{head}");
-        // Column values (per n, then the mean over n) for every variant.
         let cols: Vec<Vec<(Variant, Stat)>> = (0..=ns.len())
             .map(|c| {
                 summary
                     .iter()
                     .map(|(v, per_n)| {
                         let s = if c < ns.len() {
-                            per_n.get(&ns[c]).map(|x| x[mi]).unwrap_or(Stat { mean: f64::NAN, std: f64::NAN })
+                            per_n.get(&ns[c]).map(|x| x[mi]).unwrap_or(NAN_STAT)
                         } else {
-                            mean_over_n(run, *v, *metric)
+                            mean_over_n(
+                                runs.get(v).map(Vec::as_slice).unwrap_or(&[]),
+                                |r| &r.metrics,
+                                *metric,
+                            )
                         };
                         (*v, s)
                     })
@@ -153,52 +187,142 @@ pub fn table(run: &RigRun) -> String {
             let mut line = format!("{:<12}", v.as_str());
             for col in &cols {
                 let best = col.iter().map(|(_, s)| s.mean).fold(f64::NEG_INFINITY, f64::max);
-                let s = col
-                    .iter()
-                    .find(|(w, _)| w == v)
-                    .map(|(_, s)| *s)
-                    .unwrap_or(Stat { mean: f64::NAN, std: 0.0 });
+                let s = col.iter().find(|(w, _)| w == v).map(|(_, s)| *s).unwrap_or(NAN_STAT);
                 let mark = if col.len() > 1 && s.mean >= best - TIE { "*" } else { " " };
                 let _ = write!(line, " {:>w$}{mark}", cell(s), w = width);
             }
             let _ = writeln!(out, "{line}");
         }
     }
-    let u = &run.untrained;
-    if !u.is_empty() {
-        let avg = |m: Metric| u.values().map(|x| m.of(x)).sum::<f64>() / u.len() as f64;
+    let _ = writeln!(
+        out,
+        "\nmeans over n = 3..8 (rotation / camera centre / translation): test at the early-stopped step | test at the last step | training probe at the early-stopped step; early-stopped steps"
+    );
+    for (v, seeds) in runs {
+        let f = |pick: &dyn Fn(&SeedRun) -> &BTreeMap<usize, NMetrics>| {
+            Metric::ALL.map(|m| mean_over_n(seeds, pick, m).mean).map(|x| format!("{x:.3}")).join(" / ")
+        };
+        let steps: Vec<String> = seeds.iter().map(|s| s.best_step.to_string()).collect();
         let _ = writeln!(
             out,
-            "\nuntrained model (mean over n): rotation {:.3}, camera centre {:.3}, translation {:.3}; visible landmarks {:.0}%",
-            avg(Metric::Rotation),
-            avg(Metric::CameraCenter),
-            avg(Metric::Translation),
+            "{:<12} {} | {} | {}; steps {}",
+            v.as_str(),
+            f(&|r| &r.metrics),
+            f(&|r| &r.last),
+            f(&|r| &r.train_metrics),
+            steps.join(", ")
+        );
+    }
+    let u = &run.untrained;
+    if !u.is_empty() {
+        let _ = writeln!(
+            out,
+            "untrained host (mean over n = 3..8): rotation {:.3}, camera centre {:.3}, translation {:.3}; visible landmarks {:.0}%",
+            mean_3_8(u, |x| x.rotation_acc),
+            mean_3_8(u, |x| x.camera_center_acc),
+            mean_3_8(u, |x| x.translation_acc),
             100.0 * run.visible_share
         );
     }
     out
 }
 
-/// The mean over n of one metric, then mean ± std over seeds.
-fn mean_over_n(run: &RigRun, v: Variant, m: Metric) -> Stat {
-    let per_seed: Vec<f64> = run
-        .runs
-        .get(&v)
-        .map(|seeds| {
-            seeds
-                .iter()
-                .map(|s| s.metrics.values().map(|x| m.of(x)).sum::<f64>() / s.metrics.len().max(1) as f64)
-                .collect()
-        })
-        .unwrap_or_default();
-    stat(&per_seed)
+/// Every λ's table.
+pub fn table(run: &RigRun) -> String {
+    run.by_lambda.iter().map(|(l, r)| table_of(run, *l, r)).collect::<Vec<_>>().join("\n")
 }
 
-/// The JSON of one rig: `{"rig", "steps", "seeds", "results": {VARIANT: {N: {…, "std":
-/// {…}}}}}` with N as strings "2".."8", plus `"details"` (configuration, per-seed metrics,
-/// loss curves, training times, the untrained model's accuracies).
-pub fn json(run: &RigRun) -> Result<Value> {
-    let summary = summarize(run);
+/// Paired statistics, checks and decisions of one λ.
+pub struct Judgement {
+    /// Per T-Graph variant.
+    pub paired: BTreeMap<Variant, Paired>,
+    /// The checks.
+    pub checks: Checks,
+    /// Per T-Graph variant.
+    pub decisions: BTreeMap<Variant, Decision>,
+}
+
+/// Applies the pre-registered rule to one λ's runs.
+pub fn judge(run: &RigRun, runs: &VariantRuns) -> Judgement {
+    let paired = verdict::paired(runs);
+    let checks = verdict::checks(runs, run.lambda_zero_bitwise);
+    let decisions = paired.iter().map(|(v, p)| (*v, verdict::decide(p, &checks, *v))).collect();
+    Judgement { paired, checks, decisions }
+}
+
+fn iv(i: &Interval) -> String {
+    format!("{:+.4} [{:+.4}, {:+.4}]", i.mean, i.ci95[0], i.ci95[1])
+}
+
+/// The verdict block printed after the tables: the rule, the paired differences with their
+/// intervals, the checks and each variant's verdict.
+pub fn verdict_text(run: &RigRun) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "verdict ({}; rule fixed in advance): same-seed difference to none, mean over n = 3..8, unseen test templates, early-stopped step, 95 % t-interval over {} seed(s).\n  reproduced: camera-centre interval above 0 and no significant rotation or translation loss; else refuted: interval below +{} and the checks hold; else inconclusive.",
+        run.rig,
+        run.seeds.len(),
+        verdict::MIN_EFFECT
+    );
+    for (lambda, runs) in &run.by_lambda {
+        let j = judge(run, runs);
+        let c = &j.checks;
+        let fits: Vec<String> = c.fit_ratio.iter().map(|(v, r)| format!("{v} {r:.2}")).collect();
+        let _ = writeln!(
+            out,
+            "  λ = {}: checks — baseline test {:.3}, training probe {:.3} (overfits: {}; not saturated: {}); L_T-Graph / constant {} (< {} needed); λ = 0 bitwise: {}",
+            lambda_label(*lambda),
+            c.baseline_test,
+            c.baseline_train,
+            yes(c.overfits),
+            yes(c.not_saturated),
+            if fits.is_empty() { "-".to_string() } else { fits.join(", ") },
+            verdict::FIT_RATIO,
+            c.lambda_zero_bitwise.map_or("not checked", |b| if b { "yes" } else { "no" })
+        );
+        for (v, p) in &j.paired {
+            let d = &j.decisions[v];
+            let _ = writeln!(
+                out,
+                "  {:<11} Δ camera centre {}  Δ rotation {}  Δ translation {}  → {}: {}",
+                v.as_str(),
+                iv(&p.camera_center),
+                iv(&p.rotation),
+                iv(&p.translation),
+                d.verdict.as_str().to_uppercase(),
+                d.reason
+            );
+        }
+    }
+    out
+}
+
+fn yes(b: bool) -> &'static str {
+    if b {
+        "yes"
+    } else {
+        "no"
+    }
+}
+
+fn interval_json(i: &Interval) -> Value {
+    json!({"mean": finite(i.mean), "ci95": [finite(i.ci95[0]), finite(i.ci95[1])]})
+}
+
+/// JSON numbers must be finite: an interval of one seed is unbounded and written as null.
+fn finite(x: f64) -> Value {
+    if x.is_finite() {
+        json!(x)
+    } else {
+        Value::Null
+    }
+}
+
+/// The JSON of one λ: `{"rig", "steps", "seeds", "host", "split", "results", "paired",
+/// "verdict", "details"}`.
+fn json_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> Value {
+    let summary = summarize(runs);
     let mut results = Map::new();
     for (v, per_n) in &summary {
         let mut by_n = Map::new();
@@ -214,33 +338,83 @@ pub fn json(run: &RigRun) -> Result<Value> {
         }
         results.insert(v.as_str().into(), Value::Object(by_n));
     }
+    let j = judge(run, runs);
+    let mut paired = Map::new();
+    let mut verdicts = Map::new();
+    let mut decisions = Map::new();
+    for (v, p) in &j.paired {
+        paired.insert(
+            v.as_str().into(),
+            json!({
+                "camera_center_acc": interval_json(&p.camera_center),
+                "rotation_acc": interval_json(&p.rotation),
+                "translation_acc": interval_json(&p.translation),
+            }),
+        );
+        let d = &j.decisions[v];
+        verdicts.insert(v.as_str().into(), json!(d.verdict.as_str()));
+        decisions.insert(
+            v.as_str().into(),
+            json!({"reason": d.reason, "seeds_needed": d.seeds_needed, "per_seed_camera_center": p.per_seed}),
+        );
+    }
     let details = json!({
+        "lambda": lambda,
         "config": run.config,
-        "runs": run.runs,
+        "runs": runs,
         "untrained": run.untrained.iter().map(|(n, m)| (n.to_string(), m)).collect::<BTreeMap<_, _>>(),
         "visible_share": run.visible_share,
+        "checks": j.checks,
+        "decisions": decisions,
     });
-    Ok(json!({
+    json!({
         "rig": run.rig,
         "steps": run.config.train.steps,
         "seeds": run.seeds.len(),
+        "host": run.config.host.as_str(),
+        "split": {"train_templates": run.split.0, "test_templates": run.split.1},
         "results": Value::Object(results),
+        "paired": Value::Object(paired),
+        "verdict": Value::Object(verdicts),
         "details": details,
-    }))
+    })
 }
 
-/// Writes `value` as pretty JSON (atomically, see [`tgraph::io::write_atomic`]).
+/// The JSON of one rig: the first λ's object (see `json_of`), and with several λ every λ's
+/// object under `"by_lambda"`, keyed by the λ as written ("0.3", "1", "3").
+pub fn json(run: &RigRun) -> Result<Value> {
+    let (l0, r0) = run.by_lambda.first().ok_or_else(|| Error::InvalidInput("no runs".into()))?;
+    let mut top = json_of(run, *l0, r0);
+    if run.by_lambda.len() > 1 {
+        let by: Map<String, Value> =
+            run.by_lambda.iter().map(|(l, r)| (lambda_label(*l), json_of(run, *l, r))).collect();
+        if let Value::Object(m) = &mut top {
+            m.insert("by_lambda".into(), Value::Object(by));
+        }
+    }
+    Ok(top)
+}
+
+/// The verdict strings of one rig's first λ (for summaries).
+pub fn verdicts(run: &RigRun) -> BTreeMap<Variant, Verdict> {
+    run.by_lambda
+        .first()
+        .map(|(_, r)| judge(run, r).decisions.into_iter().map(|(v, d)| (v, d.verdict)).collect())
+        .unwrap_or_default()
+}
+
+/// Writes `value` as pretty JSON (atomically).
 pub fn write_json(path: &Path, value: &Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value).map_err(|e| Error::InvalidInput(format!("JSON: {e}")))?;
     tgraph::io::write_file(path, (text + "\n").as_bytes())
 }
 
-/// Accuracy vs n: one row of three panels (rotation, camera centre, translation) per rig,
-/// a line per variant with ± std error bars.
+/// Accuracy vs n (unseen test templates, early-stopped step, first λ): one row of three
+/// panels per rig, a line per variant with ± std error bars.
 pub fn accuracy_figure(runs: &[RigRun]) -> Figure {
     let mut charts = Vec::new();
     for run in runs {
-        let summary = summarize(run);
+        let summary = summarize(run.runs());
         for (mi, m) in Metric::ALL.iter().enumerate() {
             let short = match m {
                 Metric::Rotation => "rotation acc @15°",
@@ -257,7 +431,42 @@ pub fn accuracy_figure(runs: &[RigRun]) -> Figure {
             charts.push(Chart::Line(chart));
         }
     }
-    Figure::new(charts).columns(3)
+    Figure::new(charts).columns(3).title("unseen test templates, early-stopped step (mean ± std over seeds)")
+}
+
+/// Same-seed differences to `none` with their 95 % intervals: per rig, one panel per
+/// accuracy, one group per T-Graph variant (and λ).
+pub fn paired_figure(runs: &[RigRun]) -> Figure {
+    let mut charts = Vec::new();
+    for run in runs {
+        let mut groups = Vec::new();
+        let mut vals: [Vec<f64>; 3] = Default::default();
+        let mut errs: [Vec<f64>; 3] = Default::default();
+        for (l, r) in &run.by_lambda {
+            for (v, p) in verdict::paired(r) {
+                groups.push(if run.by_lambda.len() > 1 {
+                    format!("{v} λ{}", lambda_label(*l))
+                } else {
+                    v.as_str().to_string()
+                });
+                for (k, i) in [&p.camera_center, &p.rotation, &p.translation].into_iter().enumerate() {
+                    vals[k].push(i.mean);
+                    errs[k].push(if i.ci95[1].is_finite() { i.ci95[1] - i.mean } else { 0.0 });
+                }
+            }
+        }
+        let mut chart = BarChart::new(
+            format!("{}: difference to none (95 % CI)", run.rig_label()),
+            "variant",
+            "Δ accuracy",
+            groups,
+        );
+        for (k, name) in ["camera centre", "rotation", "translation"].iter().enumerate() {
+            chart = chart.series(*name, vals[k].clone(), Some(errs[k].clone()));
+        }
+        charts.push(Chart::Bar(chart));
+    }
+    Figure::new(charts).columns(2).panel_size(600, 360)
 }
 
 /// Logged points averaged per window in the loss plots: n changes from batch to batch and
@@ -276,34 +485,35 @@ fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Training loss curves: per rig, `L_ori` of every variant and `L_T-Graph` of the T-Graph
-/// variants (seed 0), log scale, moving average of [`LOSS_SMOOTHING`] logged points.
+/// Training curves of seed 0 per rig: `L_ori` of every variant (log scale, moving average of
+/// [`LOSS_SMOOTHING`] logged points) and the validation score with the test camera-centre
+/// accuracy at every validation point (where early stopping looks).
 pub fn loss_figure(runs: &[RigRun]) -> Figure {
     let mut charts = Vec::new();
     for run in runs {
         let title = |what: &str| format!("{}: {what}", run.rig_label());
         let mut ori = LineChart::new(title("L_ori"), "step", "loss").log_y();
-        let mut tg = LineChart::new(title("L_T-Graph"), "step", "loss").log_y();
-        for (v, seeds) in &run.runs {
+        let mut val = LineChart::new(title("validation score / test centre acc"), "step", "accuracy");
+        for (v, seeds) in run.runs() {
             let Some(s) = seeds.first() else { continue };
             let pts: Vec<(f64, f64)> = s.losses.iter().map(|p| (p.step as f64, p.l_ori as f64)).collect();
-            let pts = smooth(&pts, LOSS_SMOOTHING);
-            ori = ori.series(Series::new(v.as_str(), pts).without_markers().color(color(*v)));
-            let tpts: Vec<(f64, f64)> =
-                s.losses.iter().filter_map(|p| p.l_tgraph.map(|l| (p.step as f64, l as f64))).collect();
-            let tpts = smooth(&tpts, LOSS_SMOOTHING);
-            if !tpts.is_empty() {
-                tg = tg.series(Series::new(v.as_str(), tpts).without_markers().color(color(*v)));
-            }
+            ori = ori.series(
+                Series::new(v.as_str(), smooth(&pts, LOSS_SMOOTHING)).without_markers().color(color(*v)),
+            );
+            let vs: Vec<(f64, f64)> = s.evals.iter().map(|e| (e.step as f64, e.val_score)).collect();
+            let ts: Vec<(f64, f64)> =
+                s.evals.iter().map(|e| (e.step as f64, mean_3_8(&e.test, |x| x.camera_center_acc))).collect();
+            val = val.series(Series::new(format!("{v} val"), vs).color(color(*v)));
+            val = val.series(Series::new(format!("{v} test cc"), ts).without_markers().color(color(*v)));
         }
         charts.push(Chart::Line(ori));
-        charts.push(Chart::Line(tg));
+        charts.push(Chart::Line(val));
     }
     let every = runs.first().map(|r| r.config.train.log_every * LOSS_SMOOTHING).unwrap_or(0);
     Figure::new(charts)
         .columns(2)
         .panel_size(600, 360)
-        .title(format!("training losses, seed 0 (moving mean over {every} steps)"))
+        .title(format!("training, seed 0 (L_ori: moving mean over {every} steps)"))
 }
 
 /// One colour per variant in every plot.
@@ -325,9 +535,14 @@ impl RigRun {
     }
 }
 
-/// `OUT.png` → `OUT-loss.png` (the loss curves next to the accuracy plot).
+/// `OUT.png` → `OUT-loss.png` (the training curves next to the accuracy plot).
 pub fn loss_path(plot: &Path) -> std::path::PathBuf {
     with_suffix(plot, "loss")
+}
+
+/// `OUT.png` → `OUT-paired.png` (the paired differences).
+pub fn paired_path(plot: &Path) -> std::path::PathBuf {
+    with_suffix(plot, "paired")
 }
 
 /// `OUT.ext` → `OUT-suffix.ext`.

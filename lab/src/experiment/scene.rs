@@ -1,29 +1,31 @@
-//! Seeded camera rigs and scene instances for the experiment.
+//! Seeded scene families, camera rules and scene instances for the experiment.
 //!
-//! Every sequence is its own scene: a landmark set (a fixed *template*, the stand-in for an
-//! object category or a kind of landmark, deformed per scene), n cameras placed by the rig's
-//! rule, and finally a random similarity of the whole world, so neither absolute poses nor
-//! landmark positions can be memorised; only the geometry relating views is learnable.
+//! A *template* is the stand-in for an object category (orbit) or a landmark scene (facade):
+//! a seeded shape with M landmarks. Templates come in a family, split once into training
+//! templates and unseen test templates (`super::data`). Cameras are placed by the rig's rule:
 //!
-//! - `orbit` (CO3D-like): an object at the origin, cameras around it at varied radius and
-//!   elevation, looking at it with a few degrees of jitter and roll. Optical axes meet near
-//!   the object: the setting where the paper finds pair-t helps most.
+//! - `orbit` (CO3D-like): an object at the origin, cameras along a trajectory around it
+//!   (a video's arc at varied radius and elevation), looking at it with a few degrees of
+//!   jitter and roll. Optical axes meet near the object: where the paper finds pair-t
+//!   helps most.
 //! - `facade` (IMC-like): a large, roughly planar landmark, cameras in front of it at varied
 //!   distances, optical axes nearly parallel or converging at small angles: where pair-t's
 //!   meeting point is unstable and the paper prefers relative-t.
-//! - a rig file: the file's camera layouts (sequences drawn from disjoint train / test frame
-//!   sets), with a landmark cloud placed where the rig's optical axes meet (see
-//!   `rig_source` in this file).
+//! - a rig file: the file's camera layouts, with a landmark cloud placed where the rig's
+//!   optical axes meet (see `rig_source` in this file).
+//!
+//! A random similarity of the whole world is applied to every sequence, so neither absolute
+//! poses nor landmark positions can be memorised; observations do not depend on it.
 use glam::{DMat3, DQuat, DVec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
-use tgraph::error::{Error, Result};
 use tgraph::geometry::pose::Pose;
-use tgraph::geometry::rigs::{load_rig, Rig};
-use tgraph::geometry::sample::{sample_sequences_from, split_frames, SampleOptions, DEFAULT_MIN_GAP};
+use tgraph::geometry::rigs::Rig;
+use tgraph::geometry::sample::{split_frames, DEFAULT_MIN_GAP};
+use tgraph::{Error, Result};
 
 /// Which rig the experiment runs on (`--rig orbit|facade|FILE`).
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -84,16 +86,16 @@ impl FromStr for RigChoice {
     }
 }
 
-/// Parameters of the scenes (all rigs). Defaults are documented in
-/// `docs/README-experiment.md`; they were chosen on the baseline alone.
+/// Parameters of the scenes (all rigs). Defaults are documented in `docs/experiment.md`;
+/// they were chosen on the baseline alone.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct SceneConfig {
-    /// Landmarks per scene, M (the input vector has 3M numbers).
+    /// Landmarks per template, M (the observation vector has 3M numbers).
     pub landmarks: usize,
-    /// Per-scene jitter of each landmark around its template position, in units of the
+    /// Per-instance jitter of each landmark around its template position, in units of the
     /// object / facade size (σ of a Gaussian).
     pub landmark_jitter: f64,
-    /// Per-scene, per-axis scale of the template, drawn uniformly from this range.
+    /// Per-instance, per-axis scale of the template, drawn uniformly from this range.
     pub shape_scale: (f64, f64),
     /// Horizontal field of view in degrees (the vertical one follows a 4:3 image).
     pub fov_deg: f64,
@@ -103,7 +105,9 @@ pub struct SceneConfig {
     pub orbit_radius: (f64, f64),
     /// Orbit: camera elevation above the object's equator, degrees.
     pub orbit_elevation_deg: (f64, f64),
-    /// Orbit: aim jitter (yaw / pitch away from the object centre) and roll, degrees.
+    /// Orbit: share of a full circle one trajectory covers, drawn from this range.
+    pub orbit_arc: (f64, f64),
+    /// Orbit: aim jitter (yaw / pitch away from the object centre), degrees.
     pub orbit_jitter_deg: f64,
     /// Orbit: roll about the optical axis, uniform in ± this many degrees.
     pub orbit_roll_deg: f64,
@@ -114,11 +118,11 @@ pub struct SceneConfig {
     /// Facade: share of cameras whose axis is (nearly) perpendicular to the facade; the rest
     /// aim at a random point on it (axes converging at small angles).
     pub facade_parallel_share: f64,
-    /// Facade: aim jitter and roll, degrees.
+    /// Facade: aim jitter, degrees.
     pub facade_jitter_deg: f64,
     /// Facade: roll, uniform in ± this many degrees.
     pub facade_roll_deg: f64,
-    /// Apply a random similarity (rotation, translation, scale) to every scene's world.
+    /// Apply a random similarity (rotation, translation, scale) to every sequence's world.
     pub random_world: bool,
 }
 
@@ -132,6 +136,7 @@ impl Default for SceneConfig {
             self_occlusion: true,
             orbit_radius: (2.5, 4.0),
             orbit_elevation_deg: (-10.0, 50.0),
+            orbit_arc: (0.6, 1.0),
             orbit_jitter_deg: 3.0,
             orbit_roll_deg: 5.0,
             facade_distance: (2.0, 5.0),
@@ -154,6 +159,7 @@ impl SceneConfig {
             ("shape_scale", self.shape_scale),
             ("orbit_radius", self.orbit_radius),
             ("orbit_elevation_deg", self.orbit_elevation_deg),
+            ("orbit_arc", self.orbit_arc),
             ("facade_distance", self.facade_distance),
         ];
         for (what, (lo, hi)) in ranges {
@@ -163,10 +169,13 @@ impl SceneConfig {
                 )));
             }
         }
-        if self.shape_scale.0 <= 0.0 || self.orbit_radius.0 <= 1.0 || self.facade_distance.0 <= 0.0 {
+        if self.shape_scale.0 <= 0.0 || self.orbit_radius.0 <= 2.0 || self.facade_distance.0 <= 0.0 {
             return Err(Error::InvalidInput(
-                "shape scale and facade distance must be > 0, orbit radius > 1 (outside the object)".into(),
+                "shape scale and facade distance must be > 0, orbit radius > 2 (outside every object: at most 1.9 object radii)".into(),
             ));
+        }
+        if !(self.orbit_arc.0 > 0.0 && self.orbit_arc.1 <= 1.0) {
+            return Err(Error::InvalidInput("orbit arc must lie in (0, 1]".into()));
         }
         if !(self.fov_deg > 1.0 && self.fov_deg < 170.0) {
             return Err(Error::InvalidInput(format!(
@@ -198,224 +207,243 @@ impl SceneConfig {
     }
 }
 
-/// One scene instance: a sequence of cameras and the landmarks they observe.
+/// Cameras and the landmarks they observe (one trajectory, one facade's camera set, or one
+/// sequence).
 #[derive(Clone, Debug)]
 pub struct Scene {
-    /// Ground-truth poses in the scene's (random) world frame.
+    /// Ground-truth poses.
     pub poses: Vec<Pose>,
     /// Landmark positions in the same frame.
     pub landmarks: Vec<DVec3>,
     /// Outward surface normals, when landmarks sit on an opaque surface (back-face test).
     pub normals: Option<Vec<DVec3>>,
-    /// The scene centre: translations are normalised by camera 0's distance to it.
+    /// The scene centre (the `--host mlp` baseline normalises translations by camera 0's
+    /// distance to it).
     pub anchor: DVec3,
 }
 
-impl Scene {
-    /// Camera 0's distance to the scene centre (the translation normaliser).
-    pub fn scale(&self) -> f64 {
-        (self.poses[0].center() - self.anchor).length()
-    }
-}
-
-/// Which frames of a real rig a scene may use.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Split {
-    /// Training scenes (for a rig file: the train frames).
-    Train,
-    /// Held-out scenes (for a rig file: the disjoint test frames).
-    Test,
-}
-
+/// One template: a shape with M landmarks (and normals for the orbit objects).
 #[derive(Clone, Debug)]
-enum Source {
-    Orbit,
-    Facade,
-    Rig { rig: Box<Rig>, train: Vec<usize>, test: Vec<usize>, center: DVec3, size: f64, gap: usize },
+pub struct Template {
+    /// Landmark positions, object / facade frame.
+    pub points: Vec<DVec3>,
+    /// Outward normals (orbit only).
+    pub normals: Option<Vec<DVec3>>,
+    /// Facade height (the facade spans x ∈ [−1, 1], z ∈ [0, height]); 0 for objects.
+    pub height: f64,
 }
 
-/// Draws scene instances of one rig.
-#[derive(Clone, Debug)]
-pub struct SceneSource {
-    choice: RigChoice,
-    source: Source,
-    cfg: SceneConfig,
-    /// Template landmark positions (unit-sized), fixed for the whole experiment.
-    template: Vec<DVec3>,
-    /// Template normals (orbit only).
-    normals: Option<Vec<DVec3>>,
-}
-
-/// Seed of the landmark templates: the same "object category" for every model seed.
-const TEMPLATE_SEED: u64 = 0x7e3a_11d0;
-
-/// Largest n a scene may have (RelPose++ evaluates n = 2..8).
-pub const MAX_VIEWS: usize = 8;
-
-/// Share of a rig file's frames held out for testing.
-pub const RIG_TEST_FRACTION: f64 = 0.25;
-
-impl SceneSource {
-    /// A source for `choice` (loads and splits a rig file).
-    pub fn new(choice: &RigChoice, cfg: &SceneConfig) -> Result<SceneSource> {
-        cfg.validate()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(TEMPLATE_SEED);
-        let m = cfg.landmarks;
-        let (source, template, normals) = match choice {
-            RigChoice::Orbit => {
-                let (p, n) = object_template(m, &mut rng);
-                (Source::Orbit, p, Some(n))
-            }
-            RigChoice::Facade => (Source::Facade, facade_template(m, &mut rng), None),
-            RigChoice::File(path) => {
-                let rig = load_rig(path)?;
-                let source = rig_source(rig)?;
-                (source, cloud_template(m, &mut rng), None)
-            }
-        };
-        Ok(SceneSource { choice: choice.clone(), source, cfg: cfg.clone(), template, normals })
-    }
-
-    /// The rig this source draws from.
-    pub fn choice(&self) -> &RigChoice {
-        &self.choice
-    }
-
-    /// The scene parameters.
-    pub fn config(&self) -> &SceneConfig {
-        &self.cfg
-    }
-
-    /// A new scene with `n` cameras (2 ≤ n ≤ [`MAX_VIEWS`]).
-    pub fn scene(&self, n: usize, split: Split, rng: &mut ChaCha8Rng) -> Result<Scene> {
-        if !(2..=MAX_VIEWS).contains(&n) {
-            return Err(Error::InvalidInput(format!("scenes have 2..={MAX_VIEWS} cameras, asked for {n}")));
-        }
-        let mut scene = match &self.source {
-            Source::Orbit => self.orbit(n, rng),
-            Source::Facade => self.facade(n, rng),
-            Source::Rig { rig, train, test, center, size, gap } => {
-                let frames = if split == Split::Train { train } else { test };
-                let opts = SampleOptions { min_gap: Some(*gap), ..Default::default() };
-                let seqs = sample_sequences_from(rig, frames, n..=n, 1, rng.random(), &opts)?;
-                let poses = seqs[0].iter().map(|&f| rig.poses[f]).collect();
-                let landmarks = self.deformed(rng).0.into_iter().map(|p| *center + *size * p).collect();
-                Ok(Scene { poses, landmarks, normals: None, anchor: *center })
-            }
-        }?;
-        if self.cfg.random_world {
-            randomise_world(&mut scene, rng);
-        }
-        Ok(scene)
-    }
-
-    /// The template with this scene's per-axis scale and per-landmark jitter (and the
-    /// normals transformed to match).
-    fn deformed(&self, rng: &mut ChaCha8Rng) -> (Vec<DVec3>, Option<Vec<DVec3>>) {
-        let (lo, hi) = self.cfg.shape_scale;
+impl Template {
+    /// The template with one instance's per-axis scale and per-landmark jitter (normals
+    /// transformed to match): a CO3D object of the category.
+    pub fn instance(&self, cfg: &SceneConfig, rng: &mut ChaCha8Rng) -> (Vec<DVec3>, Option<Vec<DVec3>>) {
+        let (lo, hi) = cfg.shape_scale;
         let s = DVec3::new(rng.random_range(lo..=hi), rng.random_range(lo..=hi), rng.random_range(lo..=hi));
-        let j = self.cfg.landmark_jitter;
-        let pts = self.template.iter().map(|p| *p * s + j * gaussian3(rng)).collect();
+        let j = cfg.landmark_jitter;
+        let pts = self.points.iter().map(|p| *p * s + j * gaussian3(rng)).collect();
         // Scaling points by S maps surface normals by S⁻¹ (then renormalised).
         let normals = self.normals.as_ref().map(|ns| ns.iter().map(|v| (*v / s).normalize_or(*v)).collect());
         (pts, normals)
     }
-
-    fn orbit(&self, n: usize, rng: &mut ChaCha8Rng) -> Result<Scene> {
-        let c = &self.cfg;
-        let (landmarks, normals) = self.deformed(rng);
-        let normals = if c.self_occlusion { normals } else { None };
-        // The object's own orientation: upright (CO3D objects stand on the ground), random yaw.
-        let yaw = DMat3::from_rotation_z(rng.random_range(0.0..std::f64::consts::TAU));
-        let landmarks: Vec<DVec3> = landmarks.into_iter().map(|p| yaw * p).collect();
-        let normals = normals.map(|ns| ns.into_iter().map(|v| yaw * v).collect());
-        let mut poses = Vec::with_capacity(n);
-        for _ in 0..n {
-            let az = rng.random_range(0.0..std::f64::consts::TAU);
-            let el = rng.random_range(c.orbit_elevation_deg.0..=c.orbit_elevation_deg.1).to_radians();
-            let r = rng.random_range(c.orbit_radius.0..=c.orbit_radius.1);
-            let eye = r * DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
-            poses.push(aimed(eye, DVec3::ZERO, DVec3::Z, c.orbit_jitter_deg, c.orbit_roll_deg, rng)?);
-        }
-        Ok(Scene { poses, landmarks, normals, anchor: DVec3::ZERO })
-    }
-
-    fn facade(&self, n: usize, rng: &mut ChaCha8Rng) -> Result<Scene> {
-        let c = &self.cfg;
-        // The facade spans x ∈ [−1, 1] (half-width 1), z ∈ [0, 1.2], in the plane y ≈ 0;
-        // cameras stand at y < 0 looking towards +y.
-        let (landmarks, _) = self.deformed(rng);
-        let anchor = DVec3::new(0.0, 0.0, 0.6);
-        let mut poses = Vec::with_capacity(n);
-        for _ in 0..n {
-            let d = rng.random_range(c.facade_distance.0..=c.facade_distance.1);
-            let x = rng.random_range(-c.facade_spread..=c.facade_spread);
-            let z = rng.random_range(0.1..=0.6);
-            let eye = DVec3::new(x, -d, z);
-            let target = if rng.random_bool(c.facade_parallel_share.clamp(0.0, 1.0)) {
-                // Axis perpendicular to the facade (parallel to every other such axis).
-                eye + DVec3::new(0.0, d, 0.0)
-            } else {
-                DVec3::new(rng.random_range(-0.6..=0.6), 0.0, rng.random_range(0.3..=0.9))
-            };
-            poses.push(aimed(eye, target, DVec3::Z, c.facade_jitter_deg, c.facade_roll_deg, rng)?);
-        }
-        Ok(Scene { poses, landmarks, normals: None, anchor })
-    }
 }
 
-/// Builds the source of a real rig: a seeded train / test split of its frames, and the
-/// point where its optical axes meet best (least squares over all frames), which is where
-/// the landmark cloud goes. For nearly parallel axes the least-squares point is ill-posed;
-/// then the cloud goes in front of the mean camera, at a distance of twice the rig's extent.
-fn rig_source(rig: Rig) -> Result<Source> {
-    if rig.len() < 2 * MAX_VIEWS {
-        return Err(Error::InvalidInput(format!(
-            "the rig has {} frames; the experiment needs at least {} (n up to {MAX_VIEWS} in train and test)",
-            rig.len(),
-            2 * MAX_VIEWS
-        )));
+/// Seed of template `index` of a family (`salt` tells the families apart).
+fn template_rng(salt: u64, index: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(salt ^ (index as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15))
+}
+
+const ORBIT_SALT: u64 = 0x7e3a_11d0;
+const FACADE_SALT: u64 = 0xfa_cade;
+const CLOUD_SALT: u64 = 0xc1_0d;
+
+/// Orbit template `index`: M points on a lumpy, upright ellipsoid — semi-axes, overall size
+/// and three radial bumps (frequency, direction, phase, amplitude) all drawn per template —
+/// with outward normals for the back-face test.
+pub fn object_template(index: usize, m: usize) -> Template {
+    let mut rng = template_rng(ORBIT_SALT, index);
+    let size = rng.random_range(0.7..=1.1);
+    let axes = size * DVec3::new(1.0, rng.random_range(0.5..=1.0), rng.random_range(0.4..=0.9));
+    let bumps: Vec<(DVec3, f64, f64)> = (0..3)
+        .map(|_| {
+            let k = unit(&mut rng) * rng.random_range(1.0..=4.0);
+            (k, rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.0..=0.12))
+        })
+        .collect();
+    let bump = |d: DVec3| 1.0 + bumps.iter().map(|(k, ph, a)| a * (k.dot(d) + ph).sin()).sum::<f64>();
+    let mut points = Vec::with_capacity(m);
+    let mut normals = Vec::with_capacity(m);
+    for _ in 0..m {
+        let d = unit(&mut rng);
+        let p = d * axes * bump(d);
+        // Normal of the unbumped ellipsoid at p; the bumps are gentle enough that it points
+        // outwards everywhere.
+        normals.push((p / (axes * axes)).normalize_or(d));
+        points.push(p);
     }
-    let (train, test) = split_frames(&rig, RIG_TEST_FRACTION, DEFAULT_MIN_GAP, 0x5eed)?;
+    Template { points, normals: Some(normals), height: 0.0 }
+}
+
+/// Facade template `index`: M points on x ∈ [−1, 1], z ∈ [0, h] (h drawn per scene) with a
+/// per-scene relief (bays and a cornice: y offsets up to ±0.15).
+pub fn facade_template(index: usize, m: usize) -> Template {
+    let mut rng = template_rng(FACADE_SALT, index);
+    let height = rng.random_range(0.8..=1.6);
+    let bays = rng.random_range(2..=6) as f64;
+    let depth = rng.random_range(0.02..=0.15);
+    let cornice = rng.random_range(0.6..=0.95) * height;
+    let points = (0..m)
+        .map(|_| {
+            let x: f64 = rng.random_range(-1.0..=1.0);
+            let z: f64 = rng.random_range(0.0..=height);
+            let bay = depth * (std::f64::consts::PI * bays * (x + 1.0) / 2.0).sin().signum();
+            let y = if z > cornice { -depth } else { bay } + rng.random_range(-0.02..=0.02);
+            DVec3::new(x, y, z)
+        })
+        .collect();
+    Template { points, normals: None, height }
+}
+
+/// A real rig's landmarks: a unit Gaussian cloud (σ = 0.5, so about 95 % within the unit
+/// radius the rig scales it to).
+pub fn cloud_template(m: usize) -> Template {
+    let mut rng = template_rng(CLOUD_SALT, 0);
+    Template { points: (0..m).map(|_| 0.5 * gaussian3(&mut rng)).collect(), normals: None, height: 0.0 }
+}
+
+/// One orbit trajectory of `frames` cameras around an instance of `template` (upright,
+/// random yaw): an arc of `orbit_arc` of a circle at a base elevation with a slow wobble,
+/// the radius varying slowly, aim jitter and roll per frame.
+pub fn orbit_track(
+    template: &Template,
+    cfg: &SceneConfig,
+    frames: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Scene> {
+    let (points, normals) = template.instance(cfg, rng);
+    let normals = if cfg.self_occlusion { normals } else { None };
+    // The object's own orientation: upright (CO3D objects stand on the ground), random yaw.
+    let yaw = DMat3::from_rotation_z(rng.random_range(0.0..std::f64::consts::TAU));
+    let landmarks: Vec<DVec3> = points.into_iter().map(|p| yaw * p).collect();
+    let normals = normals.map(|ns| ns.into_iter().map(|v| yaw * v).collect());
+    let tau = std::f64::consts::TAU;
+    let az0 = rng.random_range(0.0..tau);
+    let arc = tau * rng.random_range(cfg.orbit_arc.0..=cfg.orbit_arc.1);
+    let (elo, ehi) = cfg.orbit_elevation_deg;
+    let el0 = rng.random_range(elo..=ehi);
+    let el_amp = 0.25 * (ehi - elo) * rng.random::<f64>();
+    let (rlo, rhi) = cfg.orbit_radius;
+    let r0 = rng.random_range(rlo..=rhi);
+    let r_amp = 0.15 * (rhi - rlo) * rng.random::<f64>();
+    let phase = rng.random_range(0.0..tau);
+    let mut poses = Vec::with_capacity(frames);
+    for f in 0..frames {
+        let u = f as f64 / frames.max(1) as f64;
+        let az = az0 + arc * u;
+        let el = (el0 + el_amp * (tau * u + phase).sin()).clamp(elo, ehi).to_radians();
+        let r = (r0 + r_amp * (2.0 * tau * u + phase).cos()).clamp(rlo, rhi);
+        let eye = r * DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+        poses.push(aimed(eye, DVec3::ZERO, DVec3::Z, cfg.orbit_jitter_deg, cfg.orbit_roll_deg, rng)?);
+    }
+    Ok(Scene { poses, landmarks, normals, anchor: DVec3::ZERO })
+}
+
+/// A facade scene's fixed camera set: `cameras` cameras in front of the facade (y < 0,
+/// looking towards +y), at varied distance, offset and height; a share of them perpendicular
+/// to the facade, the rest aimed at a random point of it.
+pub fn facade_cameras(
+    template: &Template,
+    cfg: &SceneConfig,
+    cameras: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Scene> {
+    let h = template.height;
+    let anchor = DVec3::new(0.0, 0.0, 0.5 * h);
+    let mut poses = Vec::with_capacity(cameras);
+    for _ in 0..cameras {
+        let d = rng.random_range(cfg.facade_distance.0..=cfg.facade_distance.1);
+        let x = rng.random_range(-cfg.facade_spread..=cfg.facade_spread);
+        let z = rng.random_range(0.1..=0.5) * h;
+        let eye = DVec3::new(x, -d, z);
+        let target = if rng.random_bool(cfg.facade_parallel_share.clamp(0.0, 1.0)) {
+            // Axis perpendicular to the facade (parallel to every other such axis).
+            eye + DVec3::new(0.0, d, 0.0)
+        } else {
+            DVec3::new(rng.random_range(-0.6..=0.6), 0.0, rng.random_range(0.25..=0.75) * h)
+        };
+        poses.push(aimed(eye, target, DVec3::Z, cfg.facade_jitter_deg, cfg.facade_roll_deg, rng)?);
+    }
+    Ok(Scene { poses, landmarks: template.points.clone(), normals: None, anchor })
+}
+
+/// Where a real rig's landmark cloud goes and how large it is: the point where the rig's
+/// optical axes meet best (least squares over all frames), radius a third of the median
+/// camera distance to it. For nearly parallel axes the least-squares point is ill-posed;
+/// then (or when it lies behind most cameras) the cloud goes in front of the mean camera,
+/// at a distance of twice the rig's extent.
+pub fn rig_cloud(rig: &Rig) -> (DVec3, f64) {
     let centers: Vec<DVec3> = rig.poses.iter().map(Pose::center).collect();
-    let mean_c = centers.iter().copied().sum::<DVec3>() / centers.len() as f64;
+    let mean_c = centers.iter().copied().sum::<DVec3>() / centers.len().max(1) as f64;
     let extent = centers.iter().map(|c| (*c - mean_c).length()).fold(0.0, f64::max).max(1e-6);
-    // Σ (I − d dᵀ) x = Σ (I − d dᵀ) C: the point nearest to all axes.
+    let mean_axis = rig.poses.iter().map(Pose::axis).sum::<DVec3>().normalize_or(DVec3::Z);
+    let fallback = mean_c + 2.0 * extent * mean_axis;
+    let center = match nearest_to_axes(&rig.poses, 1e-6) {
+        Some(x) if 2 * rig.poses.iter().filter(|p| p.transform_point(x).z > 0.0).count() > rig.len() => x,
+        _ => fallback,
+    };
+    let mut dist: Vec<f64> = centers.iter().map(|c| (*c - center).length()).collect();
+    dist.sort_by(f64::total_cmp);
+    let median = dist.get(dist.len() / 2).copied().unwrap_or(1.0).max(1e-6);
+    (center, median / 3.0)
+}
+
+/// The point nearest to all optical axes, `Σ (I − d dᵀ) x = Σ (I − d dᵀ) C`, or `None`
+/// when the system's smallest eigenvalue per camera is below `min_eig` (nearly parallel
+/// axes: the point is ill-posed).
+pub fn nearest_to_axes(poses: &[Pose], min_eig: f64) -> Option<DVec3> {
     let mut a = DMat3::ZERO;
     let mut b = DVec3::ZERO;
-    for p in &rig.poses {
+    for p in poses {
         let d = p.axis();
         let proj = DMat3::IDENTITY - outer(d, d);
         a += proj;
         b += proj * p.center();
     }
-    let mean_axis = rig.poses.iter().map(Pose::axis).sum::<DVec3>().normalize_or(DVec3::Z);
-    let fallback = mean_c + 2.0 * extent * mean_axis;
-    let center = if a.determinant() / (rig.len() as f64).powi(3) > 1e-6 {
-        let x = a.inverse() * b;
-        // Behind the cameras on average (diverging axes): the fallback is the better guess.
-        let in_front = rig.poses.iter().filter(|p| p.transform_point(x).z > 0.0).count();
-        if x.is_finite() && 2 * in_front > rig.len() {
-            x
-        } else {
-            fallback
-        }
-    } else {
-        fallback
-    };
-    let dist: Vec<f64> = {
-        let mut d: Vec<f64> = centers.iter().map(|c| (*c - center).length()).collect();
-        d.sort_by(f64::total_cmp);
-        d
-    };
-    let median = dist[dist.len() / 2].max(1e-6);
-    // The cloud's radius: a third of the median viewing distance keeps it inside a
-    // typical field of view from most frames.
-    let size = median / 3.0;
-    // Frames far apart in a trajectory; the default gap unless the test part is too small.
-    let gap = DEFAULT_MIN_GAP.min((test.len() / (2 * MAX_VIEWS)).max(1));
-    Ok(Source::Rig { rig: Box::new(rig), train, test, center, size, gap })
+    let n = poses.len().max(1) as f64;
+    let m = nalgebra::Matrix3::from_fn(|r, c| a.col(c)[r] / n);
+    let eig = nalgebra::SymmetricEigen::new(m).eigenvalues;
+    let lo = eig.iter().copied().fold(f64::INFINITY, f64::min);
+    if !(lo.is_finite() && lo >= min_eig) {
+        return None;
+    }
+    let x = a.inverse() * b;
+    x.is_finite().then_some(x)
 }
+
+/// Train and test frames of a rig file (as `geometry::sample::split_frames`, 25 % test),
+/// the test part split again into validation and test halves (blocks kept whole), and the
+/// minimum frame gap of a sequence.
+pub fn rig_frames(rig: &Rig) -> Result<(Vec<usize>, Vec<usize>, Vec<usize>, usize)> {
+    if rig.len() < 4 * MAX_VIEWS {
+        return Err(Error::InvalidInput(format!(
+            "the rig has {} frames; the experiment needs at least {} (n up to {MAX_VIEWS} in train, validation and test)",
+            rig.len(),
+            4 * MAX_VIEWS
+        )));
+    }
+    let (train, mut held) = split_frames(rig, RIG_TEST_FRACTION, DEFAULT_MIN_GAP, 0x5eed)?;
+    held.sort_unstable();
+    let test = held.split_off(held.len() / 2);
+    let val = held;
+    // Frames far apart in a trajectory; the default gap unless a held-out part is too small.
+    let gap = DEFAULT_MIN_GAP.min((val.len().min(test.len()) / (2 * MAX_VIEWS)).max(1));
+    Ok((train, val, test, gap))
+}
+
+/// Largest n a sequence may have (RelPose++ evaluates n = 2..8).
+pub const MAX_VIEWS: usize = 8;
+
+/// Share of a rig file's frames held out (half for validation, half for testing).
+pub const RIG_TEST_FRACTION: f64 = 0.25;
 
 fn outer(a: DVec3, b: DVec3) -> DMat3 {
     DMat3::from_cols(a * b.x, a * b.y, a * b.z)
@@ -441,24 +469,16 @@ fn aimed(
     Ok(Pose::from_center(j * base.r, eye))
 }
 
-/// Applies a random similarity `x' = s Q x + q` to the whole scene (poses, landmarks,
-/// normals, anchor); the observations do not change, the coordinates all do.
-fn randomise_world(scene: &mut Scene, rng: &mut ChaCha8Rng) {
+/// A random similarity `x' = s Q x + q` of a sequence's world, applied to its poses and
+/// scene centre: the observations do not change, the coordinates all do.
+pub fn randomise_world(poses: &mut [Pose], anchor: &mut DVec3, rng: &mut ChaCha8Rng) {
     let q_rot = random_rotation(rng);
     let s = (rng.random_range(-1.0..=1.0) * std::f64::consts::LN_2).exp();
     let q = 3.0 * gaussian3(rng);
-    for p in &mut scene.poses {
+    for p in poses.iter_mut() {
         *p = p.transformed_world(s, q_rot, q);
     }
-    for x in &mut scene.landmarks {
-        *x = s * (q_rot * *x) + q;
-    }
-    if let Some(ns) = &mut scene.normals {
-        for v in ns.iter_mut() {
-            *v = q_rot * *v;
-        }
-    }
-    scene.anchor = s * (q_rot * scene.anchor) + q;
+    *anchor = s * (q_rot * *anchor) + q;
 }
 
 /// A uniformly distributed rotation (Shoemake's method).
@@ -486,46 +506,10 @@ fn gaussian3(rng: &mut ChaCha8Rng) -> DVec3 {
     DVec3::new(gaussian(rng), gaussian(rng), gaussian(rng))
 }
 
-/// The orbit object: M points on a lumpy, upright ellipsoid (semi-axes 1, 0.75, 0.6 with a
-/// low-frequency radial bump, so no symmetry makes two views look alike), with outward
-/// normals for the back-face test.
-fn object_template(m: usize, rng: &mut ChaCha8Rng) -> (Vec<DVec3>, Vec<DVec3>) {
-    let axes = DVec3::new(1.0, 0.75, 0.6);
-    let bump = |d: DVec3| 1.0 + 0.15 * (2.0 * d.x + d.z).sin() + 0.1 * (3.0 * d.y - d.x).cos();
-    let mut pts = Vec::with_capacity(m);
-    let mut normals = Vec::with_capacity(m);
-    for _ in 0..m {
-        let d = loop {
-            let v = gaussian3(rng);
-            if let Some(u) = v.try_normalize() {
-                break u;
-            }
-        };
-        let p = d * axes * bump(d);
-        // Normal of the (unbumped) ellipsoid at p; the bump is gentle enough that it
-        // points outwards everywhere.
-        let nrm = (p / (axes * axes)).normalize_or(d);
-        pts.push(p);
-        normals.push(nrm);
+fn unit(rng: &mut ChaCha8Rng) -> DVec3 {
+    loop {
+        if let Some(u) = gaussian3(rng).try_normalize() {
+            return u;
+        }
     }
-    (pts, normals)
-}
-
-/// The facade: M points on x ∈ [−1, 1], z ∈ [0, 1.2] with up to ±0.05 of relief (y).
-fn facade_template(m: usize, rng: &mut ChaCha8Rng) -> Vec<DVec3> {
-    (0..m)
-        .map(|_| {
-            DVec3::new(
-                rng.random_range(-1.0..=1.0),
-                rng.random_range(-0.05..=0.05),
-                rng.random_range(0.0..=1.2),
-            )
-        })
-        .collect()
-}
-
-/// A real rig's landmarks: a unit Gaussian cloud (σ = 0.5, so about 95 % within the unit
-/// radius the rig scales it to).
-fn cloud_template(m: usize, rng: &mut ChaCha8Rng) -> Vec<DVec3> {
-    (0..m).map(|_| 0.5 * gaussian3(rng)).collect()
 }
