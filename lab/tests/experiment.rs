@@ -46,7 +46,7 @@ fn tiny() -> ExperimentConfig {
     c.transformer.head_hidden = 16;
     c.data.orbit_split = (6, 3);
     c.data.facade_split = (4, 2);
-    c.data.facade_cameras = 24;
+    c.data.facade_cameras = 32;
     let t = &mut c.train;
     t.steps = 120;
     t.batch_size = 8;
@@ -141,11 +141,12 @@ fn lambda_zero_gives_a_table_bitwise_identical_to_none() {
     let table = report::table(&run);
     let rows: Vec<&str> =
         table.lines().filter(|l| l.starts_with("none") || l.starts_with("pair-t")).collect();
-    let strip = |l: &str| l.split_once(' ').map(|x| x.1.replace('*', " ")).unwrap_or_default();
+    let strip = |l: &str| {
+        l.split_whitespace().skip(1).map(|t| t.trim_end_matches('*').to_string()).collect::<Vec<_>>()
+    };
+    assert_eq!(rows.len(), 8, "{table}");
     for pair in rows.chunks(2) {
-        if pair.len() == 2 && !pair[0].contains('|') {
-            assert_eq!(strip(pair[0]), strip(pair[1]), "{table}");
-        }
+        assert_eq!(strip(pair[0]), strip(pair[1]), "{table}");
     }
 }
 
@@ -405,7 +406,8 @@ fn the_rule_is_applied_in_order() {
     let d = verdict::decide(&p(iv(0.004, -0.006, 0.014), iv(0.0, -0.01, 0.01)), &good, v);
     assert_eq!(d.verdict, Verdict::Inconclusive);
     assert!(d.seeds_needed.unwrap() > 5, "{d:?}");
-    assert_eq!(verdict::seeds_for(0.012, 0.01), Some(8));
+    // t(7) · 0.012 / √8 = 0.01003, t(8) · 0.012 / 3 = 0.0092.
+    assert_eq!(verdict::seeds_for(0.012, 0.01), Some(9));
 }
 
 #[test]
