@@ -31,7 +31,7 @@ pub struct Args {
     /// What the T-Graph head reads: `post` (the transformer's output) or `pre` (its input tokens).
     #[arg(long, default_value = "post")]
     pub tgraph_features: String,
-    /// Training steps per variant and seed [quick and full: 600].
+    /// Training steps per variant and seed [quick and full: 300].
     #[arg(long)]
     pub steps: Option<usize>,
     /// Seeds per variant [quick: 3, full: 8].

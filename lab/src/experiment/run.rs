@@ -172,7 +172,7 @@ impl TrainConfig {
     /// The quick default (both rigs within minutes on lavapipe; see `docs/experiment.md`).
     pub fn quick() -> Self {
         TrainConfig {
-            steps: 600,
+            steps: 300,
             batch_size: 16,
             n_min: 2,
             n_max: MAX_VIEWS,
