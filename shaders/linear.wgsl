@@ -6,11 +6,16 @@
 // first layer can use the two halves [W_a | W_b] of embed_feature.weight in place.
 // Each invocation owns a 4×4 tile of C: 16 FMAs per 8 loads, no workgroup memory (barriers
 // are expensive on CPU Vulkan implementations).
+// Fused epilogues (so that no element-wise pass follows a dense layer):
+//   flags & 4: leaky ReLU of the result, y = v > 0 ? v : slope·v (a forward LinearAct);
+//   flags & 8: the result times lrelu'(g) with g the gate read through the bias binding at
+//              C's index (dX of a layer whose input was a LinearAct's output: lrelu' from the
+//              output's sign is exact for slope ≥ 0). The host never combines 8 with 1 or 2.
 
 struct Gemm {
-    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias
+    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4/8 epilogues
     a_off: u32, a_rs: u32, a_cs: u32, bias_off: u32,
-    b_off: u32, b_rs: u32, b_cs: u32, _p1: u32,
+    b_off: u32, b_rs: u32, b_cs: u32, slope: f32,
     c_off: u32, c_rs: u32, _p2: u32, _p3: u32,
 }
 
@@ -19,6 +24,18 @@ struct Gemm {
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+
+// The epilogue of one output element at C index idx (before any accumulation into C).
+fn epilogue(v: f32, idx: u32) -> f32 {
+    var r = v;
+    if ((p.flags & 4u) != 0u) {
+        r = select(p.slope * r, r, r > 0.0);
+    }
+    if ((p.flags & 8u) != 0u) {
+        r = r * select(p.slope, 1.0, bias[idx] > 0.0);
+    }
+    return r;
+}
 
 @compute @workgroup_size(8, 8)
 fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -63,7 +80,7 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
             let n = n0 + j;
             if (n < p.n) {
                 let idx = p.c_off + m * p.c_rs + n;
-                var v = accs[i][j];
+                var v = epilogue(accs[i][j], idx);
                 if ((p.flags & 1u) != 0u) {
                     v += c[idx];
                 }
@@ -97,6 +114,7 @@ fn gemm_skinny(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
             v += bias[p.bias_off + j];
         }
         let idx = p.c_off + m * p.c_rs + j;
+        v = epilogue(v, idx);
         if ((p.flags & 1u) != 0u) {
             v += c[idx];
         }

@@ -22,8 +22,11 @@
 //!   reduction steps, B = X (rows).
 //!
 //! Parameters (binding 0): m, k, n, flags (1 = accumulate into C, 2 = add the bias: the
-//! forward only; a forward without it is a plain product), lda, ldb, ldc, then the
-//! element offsets of A, B, C and the bias.
+//! forward only; a forward without it is a plain product; 4 = leaky ReLU of the result: the
+//! forward only; 8 = the result times lrelu'(gate), the gate read through the bias binding
+//! at C's index: dX only, never with 1), lda, ldb, ldc, then the element offsets of A, B, C
+//! and the bias, and the leaky ReLU's slope. The epilogues (4, 8) apply once, at the last
+//! reduction block, to the complete sum.
 
 use std::fmt::Write;
 
@@ -50,7 +53,7 @@ pub fn header() -> String {
 struct Params {
     m: u32, k: u32, n: u32, flags: u32,
     lda: u32, ldb: u32, ldc: u32, a_off: u32,
-    b_off: u32, c_off: u32, bias_off: u32, _p0: u32,
+    b_off: u32, c_off: u32, bias_off: u32, slope: f32,
 }
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
@@ -63,6 +66,7 @@ struct Params {
 fn ld_a(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), a[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_b(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_c(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), c[(base + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_g(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 ",
     );
@@ -81,6 +85,7 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     };
     let packed_a = op == "dw";
     let with_bias = op == "fwd";
+    let with_gate = op == "dx";
     let mut s = String::new();
     let w = &mut s;
     let lane = match mode {
@@ -94,6 +99,10 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     writeln!(w, "  let acc_c = (p.flags & 1u) != 0u;").unwrap();
     if with_bias {
         writeln!(w, "  let add_bias = (p.flags & 2u) != 0u;").unwrap();
+        writeln!(w, "  let act = (p.flags & 4u) != 0u;").unwrap();
+    }
+    if with_gate {
+        writeln!(w, "  let gate = (p.flags & 8u) != 0u;").unwrap();
     }
     writeln!(w, "  for (var r0 = 0u; r0 < RD; r0 += {rb}u) {{").unwrap();
     // B panel, loaded once per block: bval[(r, col)] names the scalar.
@@ -203,6 +212,27 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
             );
             for rr in 0..RR {
                 writeln!(w, "      acc{rr}_{q} = fma(vec4<f32>(s{rr}_{r}), {bv}, acc{rr}_{q});").unwrap();
+            }
+        }
+    }
+    // Epilogues on the complete sum (the last block).
+    writeln!(w, "      let last = r0 + {rb}u >= RD;").unwrap();
+    for rr in 0..RR {
+        for q in 0..C / 4 {
+            if with_bias {
+                writeln!(
+                    w,
+                    "      if (act && last) {{ acc{rr}_{q} = select(p.slope * acc{rr}_{q}, acc{rr}_{q}, acc{rr}_{q} > vec4<f32>(0.0)); }}"
+                )
+                .unwrap();
+            }
+            if with_gate {
+                writeln!(
+                    w,
+                    "      if (gate && last) {{ acc{rr}_{q} = acc{rr}_{q} * select(vec4<f32>(p.slope), vec4<f32>(1.0), ld_g(cb{rr}, jl + {}u, J) > vec4<f32>(0.0)); }}",
+                    4 * q
+                )
+                .unwrap();
             }
         }
     }

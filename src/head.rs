@@ -193,6 +193,11 @@ pub struct StepOutput {
     pub grad_tensor: Option<Tensor>,
 }
 
+/// Fused activations unless `TGRAPH_FUSED=0` (to measure the unfused step).
+fn fused_default() -> bool {
+    std::env::var("TGRAPH_FUSED").map(|v| v.trim() != "0").unwrap_or(true)
+}
+
 /// The GPU-side index of a batch layout, built once per distinct layout and reused.
 pub(crate) struct LayoutEntry {
     offsets: Vec<usize>,
@@ -209,6 +214,8 @@ pub struct TGraphHead {
     params: ParamSet,
     layouts: VecDeque<Arc<LayoutEntry>>,
     last_loss: Option<Tensor>,
+    /// Leaky ReLUs fused into the dense layers' epilogues (see [`TGraphHead::set_fused`]).
+    fused: bool,
 }
 
 impl std::fmt::Debug for TGraphHead {
@@ -224,7 +231,14 @@ impl TGraphHead {
         let mut params = ParamSet::zeros(engine, &linear_tensors(&config.layers()))?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
         params.init_linear_uniform(&mut rng)?;
-        Ok(TGraphHead { engine: engine.clone(), config, params, layouts: VecDeque::new(), last_loss: None })
+        Ok(TGraphHead {
+            engine: engine.clone(),
+            config,
+            params,
+            layouts: VecDeque::new(),
+            last_loss: None,
+            fused: fused_default(),
+        })
     }
 
     pub fn config(&self) -> &HeadConfig {
@@ -242,6 +256,16 @@ impl TGraphHead {
     /// Switches between the factorised and the naive first layer (same parameters).
     pub fn set_factorized(&mut self, on: bool) {
         self.config.factorized = on;
+    }
+    /// Fuses each leaky ReLU that follows a dense layer alone into that layer's kernels
+    /// (forward epilogue, derivative in the next layer's dX), or records them as separate
+    /// element-wise passes. Results agree to rounding; the default is fused unless the
+    /// environment sets `TGRAPH_FUSED=0`.
+    pub fn set_fused(&mut self, on: bool) {
+        self.fused = on;
+    }
+    pub fn fused(&self) -> bool {
+        self.fused
     }
     /// Changes the AdamW hyper-parameters (e.g. a learning-rate schedule).
     pub fn set_adamw(&mut self, cfg: AdamWConfig) {
@@ -385,20 +409,28 @@ impl TGraphHead {
     ) -> Result<Var> {
         let slope = self.config.negative_slope as f32;
         let p = &self.params;
-        let embed = p.linear(LAYER_NAMES[0])?;
-        let e = if self.config.factorized {
-            tape.pair_embed(cmds, f, &embed, ix)?
+        // A dense layer whose output only feeds a leaky ReLU: one fused op (slope ≥ 0).
+        let fused = self.fused && slope >= 0.0;
+        let linear_lrelu = |tape: &mut Tape, cmds: &mut Commands, x: Var, name: &str| -> Result<Var> {
+            let lp = p.linear(name)?;
+            if fused {
+                tape.linear_act(cmds, x, &lp, slope)
+            } else {
+                let y = tape.linear(cmds, x, &lp)?;
+                tape.leaky_relu(cmds, y, slope)
+            }
+        };
+        let x = if self.config.factorized {
+            let e = tape.pair_embed(cmds, f, &p.linear(LAYER_NAMES[0])?, ix)?;
+            tape.leaky_relu(cmds, e, slope)?
         } else {
             let x = tape.pair_gather(cmds, f, ix)?;
-            tape.linear(cmds, x, &embed)?
+            linear_lrelu(tape, cmds, x, LAYER_NAMES[0])?
         };
-        let x = tape.leaky_relu(cmds, e, slope)?;
-        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[1])?)?;
-        let x = tape.leaky_relu(cmds, x, slope)?;
+        let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[1])?;
         let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
         let x = tape.leaky_relu(cmds, h, slope)?;
-        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[3])?)?;
-        let x = tape.leaky_relu(cmds, x, slope)?;
+        let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
         let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
         let h = tape.add(cmds, h, x)?;
         let x = tape.leaky_relu(cmds, h, slope)?;

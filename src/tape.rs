@@ -58,21 +58,69 @@ impl LossSpec {
 }
 
 enum Op {
-    Linear { x: Var, y: Var, p: LinearParam },
-    LeakyRelu { x: Var, y: Var, slope: f32 },
-    Add { a: Var, b: Var, y: Var },
-    PairGather { f: Var, y: Var, ix: Arc<PairIndex> },
-    PairEmbed { f: Var, y: Var, p: LinearParam, ix: Arc<PairIndex> },
-    L1 { pred: Var, loss: Var, spec: LossSpec },
-    Reshape { x: Var, y: Var },
-    LayerNorm { x: Var, y: Var, p: NormParam, eps: f32, stats: Tensor },
-    Attention { qkv: Var, y: Var, ix: Arc<SeqIndex>, heads: usize, probs: Tensor },
+    Linear {
+        x: Var,
+        y: Var,
+        p: LinearParam,
+    },
+    /// `y = lrelu(x Wᵀ + b)` in one kernel (slope ≥ 0).
+    LinearAct {
+        x: Var,
+        y: Var,
+        p: LinearParam,
+        slope: f32,
+    },
+    LeakyRelu {
+        x: Var,
+        y: Var,
+        slope: f32,
+    },
+    Add {
+        a: Var,
+        b: Var,
+        y: Var,
+    },
+    PairGather {
+        f: Var,
+        y: Var,
+        ix: Arc<PairIndex>,
+    },
+    PairEmbed {
+        f: Var,
+        y: Var,
+        p: LinearParam,
+        ix: Arc<PairIndex>,
+    },
+    L1 {
+        pred: Var,
+        loss: Var,
+        spec: LossSpec,
+    },
+    Reshape {
+        x: Var,
+        y: Var,
+    },
+    LayerNorm {
+        x: Var,
+        y: Var,
+        p: NormParam,
+        eps: f32,
+        stats: Tensor,
+    },
+    Attention {
+        qkv: Var,
+        y: Var,
+        ix: Arc<SeqIndex>,
+        heads: usize,
+        probs: Tensor,
+    },
 }
 
 impl Op {
     fn name(&self) -> &'static str {
         match self {
             Op::Linear { .. } => "linear",
+            Op::LinearAct { .. } => "linear_act",
             Op::LeakyRelu { .. } => "leaky_relu",
             Op::Add { .. } => "add",
             Op::PairGather { .. } => "pair_gather",
@@ -86,6 +134,7 @@ impl Op {
     fn output(&self) -> Var {
         match self {
             Op::Linear { y, .. }
+            | Op::LinearAct { y, .. }
             | Op::LeakyRelu { y, .. }
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
@@ -105,6 +154,13 @@ pub struct Tape {
     needs_grad: Vec<bool>,
     grads: Vec<Option<Tensor>>,
     ops: Vec<Op>,
+    /// How many recorded ops read each value.
+    uses: Vec<usize>,
+    /// The slope of the leaky ReLU that produced a value in a fused `linear_act`.
+    act: Vec<Option<f32>>,
+    /// The gradient stored for the value is already w.r.t. its activation's input (the
+    /// derivative was applied in the consumer's dX epilogue).
+    pre_act: Vec<bool>,
 }
 
 fn rows_view(t: &Tensor) -> View {
@@ -119,6 +175,9 @@ impl Tape {
             needs_grad: Vec::new(),
             grads: Vec::new(),
             ops: Vec::new(),
+            uses: Vec::new(),
+            act: Vec::new(),
+            pre_act: Vec::new(),
         }
     }
 
@@ -131,6 +190,9 @@ impl Tape {
         self.values.push(t);
         self.needs_grad.push(needs_grad);
         self.grads.push(None);
+        self.uses.push(0);
+        self.act.push(None);
+        self.pre_act.push(false);
         Var(self.values.len() - 1)
     }
 
@@ -138,7 +200,9 @@ impl Tape {
         &self.values[v.0]
     }
 
-    /// The gradient of `v` after `backward` (None if nothing flowed into it).
+    /// The gradient of `v` after `backward` (None if nothing flowed into it). For the output
+    /// of a [`Tape::linear_act`] read only by one dense layer, this is the gradient w.r.t. the
+    /// activation's input (the fused backward never forms the other).
     pub fn grad(&self, v: Var) -> Option<&Tensor> {
         self.grads[v.0].as_ref()
     }
@@ -167,13 +231,37 @@ impl Tape {
 
     /// `y = x Wᵀ + b`.
     pub fn linear(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam) -> Result<Var> {
+        let y = self.dense(cmds, x, p, None)?;
+        self.ops.push(Op::Linear { x, y, p: p.clone() });
+        Ok(y)
+    }
+
+    /// `y = lrelu(x Wᵀ + b)` with the activation in the dense layer's epilogue, recorded as
+    /// one op; its backward applies the derivative in the dX kernel of the layer reading `y`
+    /// where that is the only reader, else in its own element-wise pass. `slope ≥ 0` (the
+    /// derivative is taken from the output's sign).
+    pub fn linear_act(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: f32) -> Result<Var> {
+        if !(slope >= 0.0) {
+            return Err(Error::Validation {
+                op: "linear_act".into(),
+                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
+            });
+        }
+        let y = self.dense(cmds, x, p, Some(slope))?;
+        self.act[y.0] = Some(slope);
+        self.ops.push(Op::LinearAct { x, y, p: p.clone(), slope });
+        Ok(y)
+    }
+
+    fn dense(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: Option<f32>) -> Result<Var> {
         let xt = self.values[x.0].clone();
         if xt.cols != p.w.inp {
             return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
         }
         let y = self.new_value(xt.rows, p.w.out, true)?;
-        linear::forward(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &rows_view(&self.values[y.0]))?;
-        self.ops.push(Op::Linear { x, y, p: p.clone() });
+        let yv = rows_view(&self.values[y.0]);
+        linear::forward_act(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &yv, slope)?;
+        self.uses[x.0] += 1;
         Ok(y)
     }
 
@@ -182,6 +270,7 @@ impl Tape {
         let xt = self.values[x.0].clone();
         let y = self.new_value(xt.rows, xt.cols, self.needs_grad[x.0])?;
         activation::leaky_relu(cmds, xt.len(), slope, &xt.binding(), &self.values[y.0].binding())?;
+        self.uses[x.0] += 1;
         self.ops.push(Op::LeakyRelu { x, y, slope });
         Ok(y)
     }
@@ -198,6 +287,8 @@ impl Tape {
         }
         let y = self.new_value(at.rows, at.cols, self.needs_grad[a.0] || self.needs_grad[b.0])?;
         activation::add(cmds, at.len(), &at.binding(), &bt.binding(), &self.values[y.0].binding())?;
+        self.uses[a.0] += 1;
+        self.uses[b.0] += 1;
         self.ops.push(Op::Add { a, b, y });
         Ok(y)
     }
@@ -208,6 +299,7 @@ impl Tape {
         check_cameras(&ft, ix)?;
         let y = self.new_value(ix.rows, 2 * ft.cols, self.needs_grad[f.0])?;
         pair_gather::gather(cmds, ix, &ft.binding(), ft.cols, &self.values[y.0].binding())?;
+        self.uses[f.0] += 1;
         self.ops.push(Op::PairGather { f, y, ix: ix.clone() });
         Ok(y)
     }
@@ -226,6 +318,7 @@ impl Tape {
         let y = self.new_value(ix.rows, p.w.out, true)?;
         let w = EmbedWeight { w: p.w, bias_off: p.b };
         pair_embed::forward(cmds, ix, &ft.buf, ft.cols, &p.values, w, &self.values[y.0].binding())?;
+        self.uses[f.0] += 1;
         self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
         Ok(y)
     }
@@ -248,6 +341,7 @@ impl Tape {
             &stats.binding(),
             &self.values[y.0].binding(),
         )?;
+        self.uses[x.0] += 1;
         self.ops.push(Op::LayerNorm { x, y, p: p.clone(), eps, stats });
         Ok(y)
     }
@@ -273,6 +367,7 @@ impl Tape {
         let probs = Tensor::empty(&self.engine, ix.probs_len(heads).max(1), 1)?;
         let y = self.new_value(qt.rows, d, self.needs_grad[qkv.0])?;
         attention::forward(cmds, ix, d, heads, &qt.binding(), &probs.binding(), &self.values[y.0].binding())?;
+        self.uses[qkv.0] += 1;
         self.ops.push(Op::Attention { qkv, y, ix: ix.clone(), heads, probs });
         Ok(y)
     }
@@ -284,6 +379,7 @@ impl Tape {
             return Err(Error::shape("reshape", xt.len(), format!("{rows}×{cols}")));
         }
         let y = self.push(Tensor { buf: xt.buf.clone(), rows, cols }, self.needs_grad[x.0]);
+        self.uses[x.0] += 1;
         self.ops.push(Op::Reshape { x, y });
         Ok(y)
     }
@@ -305,6 +401,7 @@ impl Tape {
         let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
         let (rows, inputs) = spec.bind(&pt);
         l1_loss::forward(cmds, &rows, &inputs, &partial.binding(), &self.values[loss.0].binding())?;
+        self.uses[pred.0] += 1;
         self.ops.push(Op::L1 { pred, loss, spec });
         Ok(loss)
     }
@@ -366,29 +463,26 @@ impl Tape {
         }
         let Some(dy) = self.grads[op.output().0].clone() else { return Ok(()) };
         match op {
-            Op::Linear { x, p, .. } => {
-                let xt = self.values[x.0].clone();
-                linear::backward_weight(
-                    cmds,
-                    &rows_view(&dy),
-                    &rows_view(&xt),
-                    xt.rows,
-                    &p.grads,
-                    p.w,
-                    Some(p.b),
-                )?;
-                if self.needs_grad[x.0] {
-                    let (dx, acc) = self.grad_slot(*x)?;
-                    linear::backward_input(
+            Op::Linear { x, p, .. } => self.dense_backward(cmds, *x, p, &dy)?,
+            Op::LinearAct { x, y, p, slope } => {
+                // dZ = dY ⊙ lrelu'(y): already applied by the reader's dX, else here.
+                let dz = if self.pre_act[y.0] {
+                    dy
+                } else {
+                    let yt = self.values[y.0].clone();
+                    let dz = Tensor::empty(&self.engine, yt.rows, yt.cols)?;
+                    activation::leaky_relu_backward(
                         cmds,
-                        &rows_view(&dy),
-                        xt.rows,
-                        &p.values,
-                        p.w,
-                        &rows_view(&dx),
-                        acc,
+                        yt.len(),
+                        *slope,
+                        &yt.binding(),
+                        &dy.binding(),
+                        &dz.binding(),
+                        false,
                     )?;
-                }
+                    dz
+                };
+                self.dense_backward(cmds, *x, p, &dz)?
             }
             Op::LeakyRelu { x, slope, .. } => {
                 if self.needs_grad[x.0] {
@@ -483,6 +577,31 @@ impl Tape {
         Ok(())
     }
 
+    /// dW, db and (where needed) dX of a dense layer with input `x` and output gradient `dy`.
+    /// Where `x` is a fused `linear_act`'s output read by this layer alone, dX carries the
+    /// activation's derivative in its epilogue and is stored as that value's pre-activation
+    /// gradient.
+    fn dense_backward(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, dy: &Tensor) -> Result<()> {
+        let xt = self.values[x.0].clone();
+        linear::backward_weight(cmds, &rows_view(dy), &rows_view(&xt), xt.rows, &p.grads, p.w, Some(p.b))?;
+        if !self.needs_grad[x.0] {
+            return Ok(());
+        }
+        match self.act[x.0] {
+            Some(slope) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
+                let (dz, _) = self.grad_slot(x)?;
+                let (xv, dzv) = (rows_view(&xt), rows_view(&dz));
+                linear::backward_input_act(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &xv, slope, &dzv)?;
+                self.pre_act[x.0] = true;
+            }
+            _ => {
+                let (dx, acc) = self.grad_slot(x)?;
+                linear::backward_input(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &rows_view(&dx), acc)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Reads every recorded value and gradient back (after submission) and names the first
     /// op whose output is not finite: the forward outputs in order, then the gradients in
     /// the order backward produced them. For anomaly detection; it stalls the queue.
@@ -500,6 +619,7 @@ impl Tape {
         for op in self.ops.iter().rev() {
             let inputs: Vec<Var> = match op {
                 Op::Linear { x, .. }
+                | Op::LinearAct { x, .. }
                 | Op::LeakyRelu { x, .. }
                 | Op::Reshape { x, .. }
                 | Op::LayerNorm { x, .. } => vec![*x],

@@ -1,5 +1,7 @@
 //! Dense layers: `Y = X Wᵀ + b` and its backward `dX = dY W`, `dW = dYᵀ X`, `db = Σ dY`,
-//! all through one strided GEMM kernel (`shaders/linear.wgsl`).
+//! all through one strided GEMM kernel (`shaders/linear.wgsl`) or the CPU-tuned kernels;
+//! with a leaky ReLU fused into the forward's epilogue (`Y = lrelu(X Wᵀ + b)`) and its
+//! derivative into the epilogue of the dX that feeds it (`dZ = (dY W) ⊙ lrelu'(Y)`).
 use super::{f32_reach, shapes, u32_of, View};
 use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
@@ -25,7 +27,7 @@ pub const FAMILY: Family = Family {
         b_off,
         b_rs,
         b_cs,
-        _p1,
+        slope,
         c_off,
         c_rs,
         _p2,
@@ -53,7 +55,7 @@ pub const CPU_NOSG_FAMILY: Family = Family {
 };
 
 const CPU_PARAMS: crate::gpu::ParamsLayout =
-    params_layout!(CpuParams { m, k, n, flags, lda, ldb, ldc, a_off, b_off, c_off, bias_off, _p0 });
+    params_layout!(CpuParams { m, k, n, flags, lda, ldb, ldc, a_off, b_off, c_off, bias_off, slope });
 
 const GEMM: Kernel = Kernel::new(&FAMILY, "gemm");
 const COL_SUM: Kernel = Kernel::new(&FAMILY, "col_sum");
@@ -76,7 +78,7 @@ struct GemmParams {
     b_off: u32,
     b_rs: u32,
     b_cs: u32,
-    _p1: u32,
+    slope: f32,
     c_off: u32,
     c_rs: u32,
     _p2: u32,
@@ -85,6 +87,42 @@ struct GemmParams {
 
 const ACCUMULATE: u32 = 1;
 const BIAS: u32 = 2;
+/// Leaky ReLU of the result.
+const ACT: u32 = 4;
+/// The result times lrelu'(gate), the gate read at C's index through the bias binding.
+const GATE: u32 = 8;
+
+/// What the kernel applies to each complete output element before storing it.
+#[derive(Clone, Copy, Debug)]
+pub enum Epilogue<'a> {
+    None,
+    /// `y = v > 0 ? v : slope·v` (a forward layer with its activation).
+    LeakyRelu(f32),
+    /// `v · (g > 0 ? 1 : slope)` with `g` the element of `gate` at the output's position
+    /// (`gate` has C's offset and row stride): the dX of a layer whose input is a leaky
+    /// ReLU's output `g`, which for `slope ≥ 0` has the sign of the activation's input, so
+    /// the derivative is exact. Not with accumulation or a bias.
+    LeakyReluGrad {
+        slope: f32,
+        gate: &'a View,
+    },
+}
+
+impl Epilogue<'_> {
+    fn flag(&self) -> u32 {
+        match self {
+            Epilogue::None => 0,
+            Epilogue::LeakyRelu(_) => ACT,
+            Epilogue::LeakyReluGrad { .. } => GATE,
+        }
+    }
+    fn slope(&self) -> f32 {
+        match self {
+            Epilogue::None => 0.0,
+            Epilogue::LeakyRelu(s) | Epilogue::LeakyReluGrad { slope: s, .. } => *s,
+        }
+    }
+}
 
 /// A weight matrix `[out, inp]` inside a flat buffer: row `o` starts at `off + o·ld`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -136,7 +174,15 @@ fn aligned(v: usize) -> bool {
 }
 
 /// The CPU kernel that computes this product, if the views fit its vec4 layout.
-fn cpu_op(n: usize, k: usize, a: &View, b: &View, c: &View, bias: Option<usize>) -> Option<CpuOp> {
+fn cpu_op(
+    n: usize,
+    k: usize,
+    a: &View,
+    b: &View,
+    c: &View,
+    bias: Option<usize>,
+    epi: &Epilogue,
+) -> Option<CpuOp> {
     let out_ok = aligned(n) && aligned(c.rs) && aligned(c.off) && c.cs == 1;
     let a_rows = a.cs == 1 && aligned(a.rs) && aligned(a.off) && aligned(k);
     let op = if a_rows && b.rs == 1 && aligned(b.cs) && aligned(b.off) {
@@ -148,8 +194,15 @@ fn cpu_op(n: usize, k: usize, a: &View, b: &View, c: &View, bias: Option<usize>)
     } else {
         return None;
     };
-    // Only the forward adds a bias; its offset must be vec4-aligned too.
+    // Only the forward adds a bias (offset vec4-aligned too) and applies the activation; only
+    // dX applies its derivative.
+    let epi_ok = match epi {
+        Epilogue::None => true,
+        Epilogue::LeakyRelu(_) => op == CpuOp::Fwd,
+        Epilogue::LeakyReluGrad { .. } => op == CpuOp::Dx,
+    };
     match bias {
+        _ if !epi_ok => None,
         Some(off) if op != CpuOp::Fwd || !aligned(off) => None,
         _ if out_ok => Some(op),
         _ => None,
@@ -169,6 +222,7 @@ fn gemm_cpu(
     c: &View,
     bias: Option<(&Arc<GpuBuffer>, usize)>,
     accumulate: bool,
+    epi: &Epilogue,
 ) -> Result<()> {
     let engine = cmds.engine().clone();
     let family = match engine.linear_path() {
@@ -204,7 +258,7 @@ fn gemm_cpu(
         m: u32_of("gemm rows", m)?,
         k: u32_of("gemm depth", k)?,
         n: u32_of("gemm columns", n)?,
-        flags: if accumulate { ACCUMULATE } else { 0 } | if bias.is_some() { BIAS } else { 0 },
+        flags: if accumulate { ACCUMULATE } else { 0 } | if bias.is_some() { BIAS } else { 0 } | epi.flag(),
         lda: u32_of("stride", lda)?,
         ldb: u32_of("stride", ldb)?,
         ldc: u32_of("stride", c.rs)?,
@@ -212,9 +266,13 @@ fn gemm_cpu(
         b_off: u32_of("offset", b_off)?,
         c_off: u32_of("offset", c.off)?,
         bias_off: u32_of("offset", bias.map(|x| x.1).unwrap_or(0))?,
-        _p0: 0,
+        slope: epi.slope(),
     };
-    let bias_buf = bias.map(|x| x.0.clone()).unwrap_or_else(|| b.buf.clone());
+    let bias_buf = match (bias, epi) {
+        (Some(x), _) => x.0.clone(),
+        (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buf.clone(),
+        (None, _) => b.buf.clone(),
+    };
     // One workgroup (one SIMD vector) per 64 output columns, streaming every row.
     cmds.dispatch(
         kernel,
@@ -225,9 +283,9 @@ fn gemm_cpu(
     )
 }
 
-/// What a CPU-tuned kernel can touch of A, B, the bias and C (shaders/linear_cpu.rs): its
-/// vec4 loads clamp every index into the views, so the reach is the views' last elements
-/// — with A the packed blocks for dW — whatever the grid.
+/// What a CPU-tuned kernel can touch of A, B, the bias (or the gate, at C's indices) and C
+/// (shaders/linear_cpu.rs): its vec4 loads clamp every index into the views, so the reach
+/// is the views' last elements — with A the packed blocks for dW — whatever the grid.
 fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 4] {
     let (m, n, k) = (p.m as u64, p.n as u64, p.k as u64);
     if n == 0 || k == 0 {
@@ -242,9 +300,14 @@ fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 4] {
         CpuOp::Fwd => p.b_off as u64 + (n - 1) * p.ldb as u64 + k - 1,
         _ => p.b_off as u64 + (k - 1) * p.ldb as u64 + n - 1,
     };
-    let bias =
-        if op == CpuOp::Fwd && p.flags & BIAS != 0 { f32_reach(Some(p.bias_off as u64 + n - 1)) } else { 0 };
     let c = rows.map(|i| p.c_off as u64 + i * p.ldc as u64 + n - 1);
+    let bias = if op == CpuOp::Fwd && p.flags & BIAS != 0 {
+        f32_reach(Some(p.bias_off as u64 + n - 1))
+    } else if op == CpuOp::Dx && p.flags & GATE != 0 {
+        f32_reach(c)
+    } else {
+        0
+    };
     [f32_reach(a), f32_reach(Some(b)), bias, f32_reach(c)]
 }
 
@@ -262,7 +325,7 @@ struct CpuParams {
     b_off: u32,
     c_off: u32,
     bias_off: u32,
-    _p0: u32,
+    slope: f32,
 }
 
 /// `C[m, n] (+)= Σ_k A[m, k] B[k, n] (+ bias[n])`; C must be row-major (`c.cs == 1`).
@@ -280,18 +343,45 @@ pub fn gemm(
     bias: Option<(&Arc<GpuBuffer>, usize)>,
     accumulate: bool,
 ) -> Result<()> {
+    gemm_with(cmds, m, n, k, a, b, c, bias, accumulate, &Epilogue::None)
+}
+
+/// [`gemm`] with an epilogue applied to each complete output element.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_with(
+    cmds: &mut Commands,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &View,
+    b: &View,
+    c: &View,
+    bias: Option<(&Arc<GpuBuffer>, usize)>,
+    accumulate: bool,
+    epi: &Epilogue,
+) -> Result<()> {
     debug_assert_eq!(c.cs, 1);
+    if let Epilogue::LeakyReluGrad { gate, .. } = epi {
+        if accumulate || bias.is_some() || gate.off != c.off || gate.rs != c.rs || gate.cs != 1 {
+            return Err(crate::error::Error::Validation {
+                op: "linear".into(),
+                msg: "a fused activation derivative needs a fresh output without a bias, and a gate \
+                      laid out like it"
+                    .into(),
+            });
+        }
+    }
     if cmds.engine().linear_path() != LinearPath::Portable {
-        if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1)) {
+        if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1), epi) {
             // dW packs dYᵀ into a scratch buffer first; where that would not fit in one
             // binding (checked for the best tier, whose blocks pad the most), the portable
             // kernel reads dY in place instead.
             if op != CpuOp::Dw || packed_bytes(m, k, BEST_RB) <= cmds.engine().max_binding() {
-                return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate);
+                return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate, epi);
             }
         }
     }
-    let mut flags = if accumulate { ACCUMULATE } else { 0 };
+    let mut flags = if accumulate { ACCUMULATE } else { 0 } | epi.flag();
     if bias.is_some() {
         flags |= BIAS;
     }
@@ -317,14 +407,18 @@ pub fn gemm(
         b_off: u32_of("offset", b.off)?,
         b_rs: u32_of("stride", b.rs)?,
         b_cs: u32_of("stride", b.cs)?,
-        _p1: 0,
+        slope: epi.slope(),
         c_off: u32_of("offset", c.off)?,
         c_rs: u32_of("stride", c.rs)?,
         _p2: 0,
         _p3: 0,
     };
-    // Unused bias slot: bind A again (read-only aliasing is allowed).
-    let bias_buf = bias.map(|b| b.0).unwrap_or(&a.buf);
+    // Unused bias slot: bind A again (read-only aliasing is allowed); the gate takes it.
+    let bias_buf = match (bias, epi) {
+        (Some(b), _) => b.0,
+        (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buf,
+        (None, _) => &a.buf,
+    };
     let reach = if kernel == SKINNY { reach_skinny(&params, groups) } else { reach_gemm(&params, groups) };
     cmds.dispatch(
         kernel,
@@ -346,13 +440,9 @@ fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
     let m = (p.m as u64).min(32 * groups[1] as u64);
     let n = (p.n as u64).min(32 * groups[0] as u64);
     let k = p.k as u64;
-    let bias = if p.flags & BIAS != 0 { f32_reach(last(p.bias_off, 1, 0, n, 1)) } else { 0 };
-    [
-        f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)),
-        f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)),
-        bias,
-        f32_reach(last(p.c_off, m, p.c_rs, n, 1)),
-    ]
+    let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
+    let bias = bias_reach(p, n, c);
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)), bias, c]
 }
 
 /// `gemm_skinny`: one invocation per row below `min(m, invocations)`, the first
@@ -360,14 +450,21 @@ fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
 fn reach_skinny(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
     let m = (p.m as u64).min(invocations(groups, 64));
     let (n, k) = (p.n as u64, p.k as u64);
-    let bias = if p.flags & BIAS != 0 { f32_reach(last(p.bias_off, 1, 0, n, 1)) } else { 0 };
     let b = if m == 0 { None } else { last(p.b_off, k, p.b_rs, n.min(4), p.b_cs) };
-    [
-        f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)),
-        f32_reach(b),
-        bias,
-        f32_reach(last(p.c_off, m, p.c_rs, n, 1)),
-    ]
+    let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), f32_reach(b), bias_reach(p, n, c), c]
+}
+
+/// The bias binding's reach: the bias's `n` elements, or the gate read at C's indices
+/// (`c`, C's own reach).
+fn bias_reach(p: &GemmParams, n: u64, c: u64) -> u64 {
+    if p.flags & BIAS != 0 {
+        f32_reach(last(p.bias_off, 1, 0, n, 1))
+    } else if p.flags & GATE != 0 {
+        c
+    } else {
+        0
+    }
 }
 
 /// `pack_blocks`: output elements below `min(blocks·m·rb, invocations)`, all of the A view.
@@ -395,8 +492,24 @@ pub fn forward(
     bias_off: usize,
     y: &View,
 ) -> Result<()> {
+    forward_act(cmds, x, rows, params, w, bias_off, y, None)
+}
+
+/// `Y = X Wᵀ + b`, or with `slope` given `Y = lrelu(X Wᵀ + b)` in the same kernel.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_act(
+    cmds: &mut Commands,
+    x: &View,
+    rows: usize,
+    params: &Arc<GpuBuffer>,
+    w: WeightView,
+    bias_off: usize,
+    y: &View,
+    slope: Option<f32>,
+) -> Result<()> {
     let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
-    gemm(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false)
+    let epi = slope.map(Epilogue::LeakyRelu).unwrap_or(Epilogue::None);
+    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
 }
 
 /// `dX (+)= dY W` for `dy: [rows, w.out]`, `dx: [rows, w.inp]`.
@@ -411,6 +524,25 @@ pub fn backward_input(
 ) -> Result<()> {
     let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
     gemm(cmds, rows, w.inp, w.out, dy, &wv, dx, None, accumulate)
+}
+
+/// `dZ = (dY W) ⊙ lrelu'(X)` for a layer whose input `x` is a leaky ReLU's output (slope
+/// ≥ 0): the gradient w.r.t. the activation's input, in the dX kernel's epilogue. `dz` is
+/// written (never accumulated) and laid out like `x`.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_input_act(
+    cmds: &mut Commands,
+    dy: &View,
+    rows: usize,
+    params: &Arc<GpuBuffer>,
+    w: WeightView,
+    x: &View,
+    slope: f32,
+    dz: &View,
+) -> Result<()> {
+    let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
+    let epi = Epilogue::LeakyReluGrad { slope, gate: x };
+    gemm_with(cmds, rows, w.inp, w.out, dy, &wv, dz, None, false, &epi)
 }
 
 /// `dW += dYᵀ X` into the gradient buffer at `w`'s layout, and `db += Σ_rows dY` if given.
@@ -456,7 +588,7 @@ pub fn col_sum(
         b_off: 0,
         b_rs: 0,
         b_cs: 0,
-        _p1: 0,
+        slope: 0.0,
         c_off: u32_of("offset", dst_off)?,
         c_rs: 0,
         _p2: 0,
@@ -487,6 +619,19 @@ pub mod cpu {
             }
         }
         y
+    }
+
+    /// `y = lrelu(x wᵀ + b)`.
+    pub fn forward_act(
+        x: &[f64],
+        w: &[f64],
+        b: &[f64],
+        rows: usize,
+        inp: usize,
+        out: usize,
+        slope: f64,
+    ) -> Vec<f64> {
+        crate::ops::activation::cpu::leaky_relu(&forward(x, w, b, rows, inp, out), slope)
     }
 
     /// `dx[m, k] = Σ_n dy[m, n] w[n, k]`.
