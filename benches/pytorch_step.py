@@ -30,6 +30,12 @@ Usage::
     python benches/pytorch_step.py [--threads 2] [--json OUT.json] [--quick]
 
 ``--quick`` runs only (B, n) = (22, 8) pair-t, both paths, with fewer repetitions.
+
+``--serve`` (used by ``tgraph bench --pytorch``, which interleaves these steps with its own so
+that both are measured under the same load): prints ``ready``, then reads one request per
+line from stdin, ``step REPR B N naive|factorised`` (answered with the milliseconds of one
+timed step, the configuration built and warmed up on first use) or ``peak`` (the GFLOP/s of
+one 2048³ sgemm), until end of input.
 Requirements: a CPU build of PyTorch >= 2.0 with the ``safetensors`` and ``numpy`` packages.
 """
 
@@ -86,8 +92,8 @@ def make_optimizer(params, impl: str) -> torch.optim.AdamW:
     return torch.optim.AdamW(params, lr=1e-4, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01, **kwargs)
 
 
-def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: int,
-              adamw: str) -> Dict[str, object]:
+def make_step(repr_: str, b: int, n: int, factorized: bool, adamw: str):
+    """The step of one configuration (a closure returning the loss) and its row count."""
     torch.manual_seed(0)
     head = TGraphHead(D, H1, H2)
     offsets = [s * n for s in range(b + 1)]
@@ -119,6 +125,12 @@ def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: 
         opt.step()
         return loss.item()
 
+    return step, rows
+
+
+def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: int,
+              adamw: str) -> Dict[str, object]:
+    step, rows = make_step(repr_, b, n, factorized, adamw)
     losses = [step() for _ in range(warmup)]
     times = []
     for _ in range(iters):
@@ -133,6 +145,34 @@ def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: 
             "ms_median": statistics.median(times) * 1e3, "losses": losses}
 
 
+def serve(adamw: str) -> int:
+    """The request loop of ``--serve`` (see the module docstring)."""
+    steps = {}
+    x = torch.randn(2048, 2048)
+    y = torch.randn(2048, 2048)
+    torch.mm(x, y)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if words == ["peak"]:
+            t0 = time.perf_counter()
+            torch.mm(x, y)
+            print(f"{2.0 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9:.6f}", flush=True)
+        elif len(words) == 5 and words[0] == "step" and words[4] in ("naive", "factorised"):
+            key = (words[1], int(words[2]), int(words[3]), words[4] == "factorised")
+            if key not in steps:
+                steps[key] = make_step(*key, adamw)[0]
+                for _ in range(2):
+                    steps[key]()
+            t0 = time.perf_counter()
+            steps[key]()
+            print(f"{(time.perf_counter() - t0) * 1e3:.6f}", flush=True)
+        else:
+            print(f"error: unknown request {line.strip()!r}", flush=True)
+            return 1
+    return 0
+
+
 def main(argv: List[str] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (2)")
@@ -142,9 +182,13 @@ def main(argv: List[str] = None) -> int:
     parser.add_argument("--iters", type=int, help="timed steps (15; 5 with --quick)")
     parser.add_argument("--adamw", choices=("default", "loop", "foreach", "fused"), default="default",
                         help="torch AdamW implementation (default: what torch picks on the CPU)")
+    parser.add_argument("--serve", action="store_true",
+                        help="answer step/peak requests on stdin (for tgraph bench --pytorch)")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
+    if args.serve:
+        return serve(args.adamw)
     warmup = args.warmup if args.warmup is not None else 3
     iters = args.iters if args.iters is not None else (5 if args.quick else 15)
     if warmup < 1 or iters < 1:

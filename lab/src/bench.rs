@@ -20,6 +20,9 @@ use tgraph::tensor::Tensor;
 pub struct BenchOptions {
     /// Fewer repetitions, pair-t kernels only, and the (22, 8) steps only.
     pub quick: bool,
+    /// A Python with torch: its steps (benches/pytorch_step.py) are timed interleaved with
+    /// tgraph's, under the same load.
+    pub pytorch: Option<std::path::PathBuf>,
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -40,6 +43,14 @@ pub struct StepResult {
     pub b: usize,
     pub n: usize,
     pub factorized: bool,
+    /// Leaky ReLUs fused into the dense layers (`TGraphHead::set_fused`).
+    #[serde(default = "yes")]
+    pub fused: bool,
+    /// The same step in PyTorch on the CPU, timed interleaved with tgraph's (fastest, median).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_ms_median: Option<f64>,
     /// Wall-clock time of a warmed-up step (submission to completion): the fastest of the
     /// repetitions, since other load on a shared machine only ever adds time.
     pub ms: f64,
@@ -63,7 +74,14 @@ pub struct AdapterResult {
     pub driver: String,
     /// "gpu-timestamps" or "wall": how kernel times were taken.
     pub timing: String,
+    /// The best of the FMA peak probes: one before the kernels, one per round of steps.
     pub peak_gflops: f64,
+    /// Their median (how far one probe can be off on a loaded machine).
+    #[serde(default)]
+    pub peak_gflops_median: f64,
+    /// PyTorch's sgemm peak (2048³, best of its probes, interleaved with the steps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_peak_gflops: Option<f64>,
     pub peak_gbps: f64,
     /// Engine creation, head creation and the first official pair-t step (B = 22, n = 8),
     /// pipeline compilation included.
@@ -75,6 +93,96 @@ pub struct AdapterResult {
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
 pub struct BenchReport {
     pub adapters: Vec<AdapterResult>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// A PyTorch step server (`benches/pytorch_step.py --serve`): one request, one answer.
+pub struct PyTorch {
+    child: std::process::Child,
+    out: std::io::BufReader<std::process::ChildStdout>,
+}
+
+impl PyTorch {
+    /// Where the step script is: `TGRAPH_PYTORCH_SCRIPT`, else the source tree's.
+    fn script() -> std::path::PathBuf {
+        std::env::var_os("TGRAPH_PYTORCH_SCRIPT").map(Into::into).unwrap_or_else(|| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/pytorch_step.py")
+        })
+    }
+
+    /// Starts the server and waits for it to be ready.
+    pub fn start(python: &std::path::Path) -> std::result::Result<PyTorch, String> {
+        use std::io::BufRead;
+        use std::process::{Command, Stdio};
+        let script = Self::script();
+        let mut child = Command::new(python)
+            .arg(&script)
+            .args(["--serve", "--threads", "2"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| format!("starting {} {}: {e}", python.display(), script.display()))?;
+        let out =
+            std::io::BufReader::new(child.stdout.take().ok_or("no stdout from the PyTorch step server")?);
+        let mut py = PyTorch { child, out };
+        let mut line = String::new();
+        py.out.read_line(&mut line).map_err(|e| e.to_string())?;
+        if line.trim() != "ready" {
+            return Err(format!("the PyTorch step server did not start ({:?})", line.trim()));
+        }
+        Ok(py)
+    }
+
+    fn ask(&mut self, request: &str) -> Result<f64> {
+        use std::io::{BufRead, Write};
+        let fail = |msg: String| tgraph::Error::Validation { op: "pytorch step server".into(), msg };
+        let stdin = self.child.stdin.as_mut().ok_or_else(|| fail("closed".into()))?;
+        writeln!(stdin, "{request}").and_then(|_| stdin.flush()).map_err(|e| fail(e.to_string()))?;
+        let mut line = String::new();
+        self.out.read_line(&mut line).map_err(|e| fail(e.to_string()))?;
+        line.trim().parse().map_err(|_| fail(format!("{request:?} answered {:?}", line.trim())))
+    }
+
+    /// Milliseconds of one step of the configuration (built and warmed up on first use).
+    pub fn step(&mut self, repr: Repr, b: usize, n: usize, factorized: bool) -> Result<f64> {
+        let path = if factorized { "factorised" } else { "naive" };
+        self.ask(&format!("step {} {b} {n} {path}", repr.as_str()))
+    }
+
+    /// GFLOP/s of one 2048³ sgemm.
+    pub fn peak(&mut self) -> Result<f64> {
+        self.ask("peak")
+    }
+}
+
+impl Drop for PyTorch {
+    fn drop(&mut self) {
+        // End of input ends the server.
+        drop(self.child.stdin.take());
+        let _ = self.child.wait();
+    }
+}
+
+/// A Python with torch: `TGRAPH_PYTHON`, else `python3`; `Err` says what was tried.
+pub fn find_pytorch() -> std::result::Result<std::path::PathBuf, String> {
+    let candidates: Vec<std::path::PathBuf> =
+        std::env::var_os("TGRAPH_PYTHON").map(Into::into).into_iter().chain(["python3".into()]).collect();
+    for py in &candidates {
+        let ok = std::process::Command::new(py)
+            .args(["-c", "import torch"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        if ok {
+            return Ok(py.clone());
+        }
+    }
+    let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+    Err(format!("no Python with torch found (tried {}; set TGRAPH_PYTHON)", tried.join(", ")))
 }
 
 /// Official sizes (docs/spec.md §3).
@@ -496,20 +604,36 @@ pub fn bench_adapter(
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
     let kernels = ctx.out;
 
-    let configs: Vec<(Repr, usize, usize, bool)> = if opts.quick {
-        vec![(Repr::PairT, 22, 8, true), (Repr::PairT, 22, 8, false)]
+    // (repr, B, n, factorised, fused): the fused step next to the unfused one.
+    let configs: Vec<(Repr, usize, usize, bool, bool)> = if opts.quick {
+        vec![
+            (Repr::PairT, 22, 8, true, true),
+            (Repr::PairT, 22, 8, true, false),
+            (Repr::PairT, 22, 8, false, true),
+        ]
     } else {
         let mut v = Vec::new();
         for repr in [Repr::PairT, Repr::RelativeT] {
             for (b, n) in [(22, 8), (22, 4), (8, 8), (16, 8)] {
                 for fact in [true, false] {
-                    v.push((repr, b, n, fact));
+                    v.push((repr, b, n, fact, true));
                 }
             }
+            v.push((repr, 22, 8, true, false));
         }
         v
     };
-    let steps = bench_steps(engine, &configs, peak_gflops, reps, progress)?;
+    let mut pytorch = match &opts.pytorch {
+        Some(py) => {
+            progress("starting PyTorch");
+            Some(PyTorch::start(py).map_err(|msg| tgraph::Error::Validation { op: "pytorch".into(), msg })?)
+        }
+        None => None,
+    };
+    let mut peaks = vec![peak_gflops];
+    let (steps, torch_peak) = bench_steps(engine, &configs, &mut peaks, reps, pytorch.as_mut(), progress)?;
+    let peak_gflops_median = median(peaks.clone());
+    let peak_gflops = peaks.iter().copied().fold(f64::NAN, f64::max);
     progress("cold start");
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
@@ -520,6 +644,8 @@ pub fn bench_adapter(
         driver: format!("{} {}", a.driver, a.driver_info).trim().to_string(),
         timing: timing.into(),
         peak_gflops,
+        peak_gflops_median,
+        pytorch_peak_gflops: torch_peak,
         peak_gbps,
         cold_start_ms,
         kernels,
@@ -537,49 +663,58 @@ fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32
 
 /// One step configuration being timed.
 struct StepRun {
-    /// (repr, B, n, factorised), as given.
-    config: (Repr, usize, usize, bool),
+    /// (repr, B, n, factorised, fused), as given.
+    config: (Repr, usize, usize, bool, bool),
     layout: BatchLayout,
     head: TGraphHead,
     inputs: (Vec<f32>, Vec<f32>, Vec<f32>),
     samples: Vec<f64>,
+    torch_samples: Vec<f64>,
     buffers: u64,
     submissions: u64,
 }
 
 /// Times every configuration's warmed-up step `reps` times, round-robin: a burst of other
 /// load on a shared machine then lengthens one sample of several configurations instead of
-/// every sample of one, and the fastest sample of each stays clean.
+/// every sample of one, and the fastest sample of each stays clean. Each tgraph step is
+/// followed by the same step in PyTorch where given, and each round by a peak probe (into
+/// `peaks`; PyTorch's sgemm peak too), so ratios and shares of peak are taken under the same
+/// load. Returns the steps and PyTorch's best peak.
 fn bench_steps(
     engine: &Engine,
-    configs: &[(Repr, usize, usize, bool)],
-    peak: f64,
+    configs: &[(Repr, usize, usize, bool, bool)],
+    peaks: &mut Vec<f64>,
     reps: usize,
+    mut pytorch: Option<&mut PyTorch>,
     progress: &mut dyn FnMut(&str),
-) -> Result<Vec<StepResult>> {
+) -> Result<(Vec<StepResult>, Option<f64>)> {
     // The loss readback makes each step wait for the GPU, so the wall clock is the step.
     let opts = StepOptions { read_loss: true, ..Default::default() };
     let mut runs = Vec::with_capacity(configs.len());
-    for &(repr, b, n, factorized) in configs {
+    let mut torch_peaks = Vec::new();
+    for &(repr, b, n, factorized, fused) in configs {
         progress(&format!(
-            "step {repr} B={b} n={n} {} (warm-up)",
-            if factorized { "factorised" } else { "naive" }
+            "step {repr} B={b} n={n} {} {} (warm-up)",
+            if factorized { "factorised" } else { "naive" },
+            if fused { "fused" } else { "unfused" }
         ));
         let mut cfg = HeadConfig::official(repr);
         cfg.factorized = factorized;
         let layout = BatchLayout::uniform(b, n)?;
         let inputs = step_inputs(&layout, repr);
         let mut head = TGraphHead::new(engine, cfg)?;
+        head.set_fused(fused);
         for _ in 0..2 {
             head.step(&layout, Features::Host(&inputs.0), &inputs.1, &inputs.2, &opts)?;
             engine.finish_background_compiles();
         }
         runs.push(StepRun {
-            config: (repr, b, n, factorized),
+            config: (repr, b, n, factorized, fused),
             layout,
             head,
             inputs,
             samples: Vec::with_capacity(reps),
+            torch_samples: Vec::with_capacity(reps),
             buffers: 0,
             submissions: 0,
         });
@@ -594,19 +729,34 @@ fn bench_steps(
             r.samples.push(t0.elapsed().as_secs_f64() * 1e3);
             r.buffers += engine.buffers_created() - buf0;
             r.submissions += engine.submissions() - sub0;
+            if let Some(py) = pytorch.as_deref_mut() {
+                let (repr, b, n, factorized, _) = r.config;
+                r.torch_samples.push(py.step(repr, b, n, factorized)?);
+            }
+        }
+        progress(&format!("peak probe, round {} of {reps}", k + 1));
+        peaks.push(peak_gflops(engine, 1)?);
+        if let Some(py) = pytorch.as_deref_mut() {
+            torch_peaks.push(py.peak()?);
         }
     }
-    Ok(runs
+    let peak = peaks.iter().copied().fold(f64::NAN, f64::max);
+    let torch_peak = (!torch_peaks.is_empty()).then(|| torch_peaks.iter().copied().fold(f64::NAN, f64::max));
+    let steps = runs
         .into_iter()
         .map(|r| {
-            let (repr, b, n, factorized) = r.config;
+            let (repr, b, n, factorized, fused) = r.config;
             let ms = fastest(&r.samples);
+            let torch = !r.torch_samples.is_empty();
             let flops = step_flops(r.head.config(), r.layout.num_cameras(), r.layout.num_rows(repr));
             StepResult {
                 repr: repr.as_str().into(),
                 b,
                 n,
                 factorized,
+                fused,
+                pytorch_ms: torch.then(|| fastest(&r.torch_samples)),
+                pytorch_ms_median: torch.then(|| median(r.torch_samples)),
                 ms,
                 ms_median: median(r.samples),
                 gflop: flops / 1e9,
@@ -615,7 +765,8 @@ fn bench_steps(
                 submissions_per_step: r.submissions as f64 / reps as f64,
             }
         })
-        .collect())
+        .collect();
+    Ok((steps, torch_peak))
 }
 
 /// A fresh engine on the same adapter, a new head and its first official pair-t step.

@@ -1,5 +1,6 @@
-//! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick]`: peak, kernels and steps on
-//! every adapter, as absolute figures and as a percentage of the adapter's measured peak.
+//! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick] [--pytorch]`: peak, kernels and
+//! steps on every adapter, as absolute figures and as a percentage of the adapter's measured
+//! peak; with `--pytorch` the same steps in PyTorch on the CPU, interleaved, and the ratio.
 use anyhow::Context;
 use std::path::PathBuf;
 use tgraph::gpu::{list_adapters, AdapterChoice, EngineOptions};
@@ -17,6 +18,10 @@ pub struct Args {
     /// A short run: pair-t kernels and the (22, 8) steps only, fewer repetitions.
     #[arg(long)]
     pub quick: bool,
+    /// Time PyTorch-CPU's step (benches/pytorch_step.py) interleaved with tgraph's and print
+    /// the ratio; the Python is `TGRAPH_PYTHON`, else `python3`.
+    #[arg(long)]
+    pub pytorch: bool,
     /// Write a PNG chart of every kernel's share of the adapter's peak.
     #[arg(long)]
     pub chart: Option<PathBuf>,
@@ -28,11 +33,15 @@ pub struct Args {
 fn print(a: &AdapterResult) {
     println!("\n{} ({}, {}), timing: {}", a.name, a.backend, a.device_type, a.timing);
     println!(
-        "  peak: {:.1} GFLOP/s FMA, {:.1} GB/s copy; cold start {:.2} s",
+        "  peak: {:.1} GFLOP/s FMA (best of the probes; median {:.1}), {:.1} GB/s copy; cold start {:.2} s",
         a.peak_gflops,
+        a.peak_gflops_median,
         a.peak_gbps,
         a.cold_start_ms / 1e3
     );
+    if let Some(p) = a.pytorch_peak_gflops {
+        println!("  PyTorch sgemm peak (same run, interleaved): {p:.1} GFLOP/s");
+    }
     println!("  {:<44} {:>18} {:>9} {:>10} {:>8}", "kernel", "shape", "ms", "rate", "% peak");
     for k in &a.kernels {
         let rate = match (k.gflops, k.gbps) {
@@ -44,23 +53,47 @@ fn print(a: &AdapterResult) {
     }
     println!("  (times: the fastest repetition; kernels {}, steps wall clock)", a.timing);
     println!(
-        "  {:<12} {:>3} {:>2} {:<11} {:>10} {:>10} {:>8} {:>11}",
-        "step", "B", "n", "first layer", "ms", "median ms", "GFLOP", "efficiency"
+        "  {:<12} {:>3} {:>2} {:<11} {:<8} {:>10} {:>10} {:>8} {:>11} {:>11} {:>11} {:>8}",
+        "step",
+        "B",
+        "n",
+        "first layer",
+        "epilogue",
+        "ms",
+        "median ms",
+        "GFLOP",
+        "efficiency",
+        "PyTorch ms",
+        "(median)",
+        "÷ PyTorch"
     );
     for s in &a.steps {
         let fl = if s.factorized { "factorised" } else { "naive" };
+        let ep = if s.fused { "fused" } else { "unfused" };
+        let (torch, torch_median, ratio) = match (s.pytorch_ms, s.pytorch_ms_median) {
+            (Some(t), m) => (
+                format!("{t:.1}"),
+                m.map(|m| format!("{m:.1}")).unwrap_or_default(),
+                format!("{:.2}×", s.ms / t),
+            ),
+            _ => ("-".into(), "-".into(), "-".into()),
+        };
         // Files from before the median was recorded read 0 there.
         let median = if s.ms_median > 0.0 { format!("{:.1}", s.ms_median) } else { "-".into() };
         println!(
-            "  {:<12} {:>3} {:>2} {:<11} {:>10.1} {:>10} {:>8.2} {:>10.1}%",
+            "  {:<12} {:>3} {:>2} {:<11} {:<8} {:>10.1} {:>10} {:>8.2} {:>10.1}% {:>11} {:>11} {:>8}",
             s.repr,
             s.b,
             s.n,
             fl,
+            ep,
             s.ms,
             median,
             s.gflop,
-            100.0 * s.efficiency
+            100.0 * s.efficiency,
+            torch,
+            torch_median,
+            ratio
         );
     }
 }
@@ -89,7 +122,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         v
     };
-    let opts = BenchOptions { quick: args.quick };
+    let pytorch = if args.pytorch {
+        match tgraph_lab::bench::find_pytorch() {
+            Ok(py) => Some(py),
+            Err(msg) => {
+                eprintln!("--pytorch: {msg}; timing tgraph alone");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let opts = BenchOptions { quick: args.quick, pytorch };
     let mut report = BenchReport::default();
     for k in chosen {
         let label = adapters[k].label();
