@@ -464,6 +464,14 @@ pub fn paired_figure(runs: &[RigRun]) -> Figure {
         for (k, name) in ["camera centre", "rotation", "translation"].iter().enumerate() {
             chart = chart.series(*name, vals[k].clone(), Some(errs[k].clone()));
         }
+        // The y range holds the whole error bars (and 0), not only the bars.
+        let ends = (0..3).flat_map(|k| vals[k].iter().zip(&errs[k]).flat_map(|(v, e)| [v - e, v + e]));
+        let (lo, hi) =
+            ends.filter(|x| x.is_finite()).fold((0.0f64, 0.0f64), |(a, b), x| (a.min(x), b.max(x)));
+        if hi > lo {
+            let pad = 0.05 * (hi - lo);
+            chart = chart.y_range(lo - pad, hi + pad);
+        }
         charts.push(Chart::Bar(chart));
     }
     Figure::new(charts).columns(2).panel_size(600, 360)
