@@ -81,7 +81,7 @@ mod tests {
             BatchLayout::uniform(3, 3).unwrap(),
         );
         let mut builds = 0;
-        let mut get = |c: &mut LayoutCache<usize>, l: &BatchLayout, builds: &mut usize| {
+        let get = |c: &mut LayoutCache<usize>, l: &BatchLayout, builds: &mut usize| {
             *c.get_or_build(l, |l| {
                 *builds += 1;
                 Ok(l.num_cameras())

@@ -3,43 +3,10 @@
 //! (tests/kernels.rs ties each GPU kernel to these CPU references.)
 mod common;
 use common::*;
-use rand::Rng;
 use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::{cpu as pg, PairMode};
 use tgraph::ops::{activation, l1_loss, linear};
 use tgraph::{Features, HeadConfig, Reduction, Repr, TGraphHead};
-
-/// d/dx_k of f by central differences, for every k.
-fn numeric_grad(f: &dyn Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
-    let h = 1e-6;
-    let mut x = x.to_vec();
-    (0..x.len())
-        .map(|k| {
-            let x0 = x[k];
-            x[k] = x0 + h;
-            let fp = f(&x);
-            x[k] = x0 - h;
-            let fm = f(&x);
-            x[k] = x0;
-            (fp - fm) / (2.0 * h)
-        })
-        .collect()
-}
-
-#[track_caller]
-fn assert_grad(what: &str, analytic: &[f64], numeric: &[f64]) {
-    let scale = numeric.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
-    let err = analytic.iter().zip(numeric).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
-    assert!(err < 1e-6, "{what}: analytic vs finite differences differ by {err:.2e} (relative)");
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
-fn randv(r: &mut impl Rng, n: usize) -> Vec<f64> {
-    (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
-}
 
 #[test]
 fn linear_backward_matches_finite_differences() {

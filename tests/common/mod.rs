@@ -86,3 +86,36 @@ pub fn fox_path() -> String {
 pub fn tum_path() -> &'static str {
     concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/tum_fr1_xyz_groundtruth.txt")
 }
+
+/// d/dx_k of f by central differences, for every k.
+pub fn numeric_grad(f: &dyn Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
+    let h = 1e-6;
+    let mut x = x.to_vec();
+    (0..x.len())
+        .map(|k| {
+            let x0 = x[k];
+            x[k] = x0 + h;
+            let fp = f(&x);
+            x[k] = x0 - h;
+            let fm = f(&x);
+            x[k] = x0;
+            (fp - fm) / (2.0 * h)
+        })
+        .collect()
+}
+
+#[track_caller]
+pub fn assert_grad(what: &str, analytic: &[f64], numeric: &[f64]) {
+    let scale = numeric.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
+    let err = analytic.iter().zip(numeric).fold(0.0f64, |m, (a, b)| m.max((a - b).abs())) / scale;
+    assert!(err < 1e-6, "{what}: analytic vs finite differences differ by {err:.2e} (relative)");
+}
+
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// Uniform values in [-1, 1).
+pub fn randv(r: &mut impl Rng, n: usize) -> Vec<f64> {
+    (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
+}
