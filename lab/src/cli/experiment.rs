@@ -69,6 +69,11 @@ pub struct Args {
     /// σ of the image-coordinate noise (normalised units; 0.01 ≈ 3 px at 640 px).
     #[arg(long)]
     pub pixel_noise: Option<f64>,
+    /// How the landmark slots of a family's templates relate: σ (template-size units) of
+    /// each template's displacement from the family's canonical slot, or `independent`
+    /// (unrelated slots).
+    #[arg(long)]
+    pub slot_jitter: Option<String>,
     /// Probability that a visible landmark is dropped.
     #[arg(long)]
     pub dropout: Option<f64>,
@@ -111,6 +116,14 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     }
     if let Some(p) = args.pixel_noise {
         c.observe.pixel_noise = p;
+    }
+    if let Some(s) = &args.slot_jitter {
+        c.scene.slot_jitter = match s.as_str() {
+            "independent" => None,
+            v => Some(v.parse::<f64>().with_context(|| {
+                format!("--slot-jitter takes a number ≥ 0 or `independent`, got `{v}`")
+            })?),
+        };
     }
     if let Some(d) = args.dropout {
         c.observe.dropout = d;

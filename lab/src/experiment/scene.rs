@@ -95,6 +95,14 @@ pub struct SceneConfig {
     /// Per-instance jitter of each landmark around its template position, in units of the
     /// object / facade size (σ of a Gaussian).
     pub landmark_jitter: f64,
+    /// How the landmark slots of a family's templates relate. `Some(σ)`: slot k of every
+    /// template sits at the family's canonical place k (orbit: a direction on the object,
+    /// facade: a point of the facade in relative width and height), displaced per template
+    /// by a Gaussian of σ (in template-size units: the unit sphere of the orbit objects, the
+    /// facade's half-width) — like category-level keypoints, a single view suggests its pose
+    /// and an unseen template makes that suggestion inexact. `None`: every template draws
+    /// its slots independently (slot k of two templates are unrelated points).
+    pub slot_jitter: Option<f64>,
     /// Per-instance, per-axis scale of the template, drawn uniformly from this range.
     pub shape_scale: (f64, f64),
     /// Horizontal field of view in degrees (the vertical one follows a 4:3 image).
@@ -131,6 +139,7 @@ impl Default for SceneConfig {
         SceneConfig {
             landmarks: 48,
             landmark_jitter: 0.03,
+            slot_jitter: DEFAULT_SLOT_JITTER,
             shape_scale: (0.8, 1.25),
             fov_deg: 55.0,
             self_occlusion: true,
@@ -182,6 +191,11 @@ impl SceneConfig {
                 "field of view must lie in (1°, 170°), got {}",
                 self.fov_deg
             )));
+        }
+        if let Some(s) = self.slot_jitter {
+            if !(s.is_finite() && s >= 0.0) {
+                return Err(Error::InvalidInput(format!("the slot jitter must be finite and ≥ 0, got {s}")));
+            }
         }
         let finite = [
             self.landmark_jitter,
@@ -255,11 +269,18 @@ fn template_rng(salt: u64, index: usize) -> ChaCha8Rng {
 const ORBIT_SALT: u64 = 0x7e3a_11d0;
 const FACADE_SALT: u64 = 0xfa_cade;
 const CLOUD_SALT: u64 = 0xc1_0d;
+const FACADE_FAMILY_SALT: u64 = 0xfa_ca11;
+
+/// The default [`SceneConfig::slot_jitter`] (chosen on the baseline alone; see
+/// docs/experiment.md, calibration).
+pub const DEFAULT_SLOT_JITTER: Option<f64> = Some(0.25);
 
 /// Orbit template `index`: M points on a lumpy, upright ellipsoid — semi-axes, overall size
 /// and three radial bumps (frequency, direction, phase, amplitude) all drawn per template —
-/// with outward normals for the back-face test.
-pub fn object_template(index: usize, m: usize) -> Template {
+/// with outward normals for the back-face test. Slot k's direction is the family's
+/// direction k displaced by `slot_jitter` (see [`SceneConfig::slot_jitter`]), or drawn
+/// independently.
+pub fn object_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Template {
     let mut rng = template_rng(ORBIT_SALT, index);
     let size = rng.random_range(0.7..=1.1);
     let axes = size * DVec3::new(1.0, rng.random_range(0.5..=1.0), rng.random_range(0.4..=0.9));
@@ -272,8 +293,11 @@ pub fn object_template(index: usize, m: usize) -> Template {
     let bump = |d: DVec3| 1.0 + bumps.iter().map(|(k, ph, a)| a * (k.dot(d) + ph).sin()).sum::<f64>();
     let mut points = Vec::with_capacity(m);
     let mut normals = Vec::with_capacity(m);
-    for _ in 0..m {
-        let d = unit(&mut rng);
+    for k in 0..m {
+        let d = match slot_jitter {
+            Some(s) => (fibonacci_direction(k, m) + s * gaussian3(&mut rng)).normalize_or(DVec3::Z),
+            None => unit(&mut rng),
+        };
         let p = d * axes * bump(d);
         // Normal of the unbumped ellipsoid at p; the bumps are gentle enough that it points
         // outwards everywhere.
@@ -283,18 +307,37 @@ pub fn object_template(index: usize, m: usize) -> Template {
     Template { points, normals: Some(normals), height: 0.0 }
 }
 
+/// Direction k of M spread evenly over the sphere (the golden-angle spiral): the orbit
+/// family's canonical slot directions.
+fn fibonacci_direction(k: usize, m: usize) -> DVec3 {
+    let z = 1.0 - (2.0 * k as f64 + 1.0) / m.max(1) as f64;
+    let r = (1.0 - z * z).max(0.0).sqrt();
+    let phi = k as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    DVec3::new(r * phi.cos(), r * phi.sin(), z)
+}
+
 /// Facade template `index`: M points on x ∈ [−1, 1], z ∈ [0, h] (h drawn per scene) with a
-/// per-scene relief (bays and a cornice: y offsets up to ±0.15).
-pub fn facade_template(index: usize, m: usize) -> Template {
+/// per-scene relief (bays and a cornice: y offsets up to ±0.15). Slot k sits at the family's
+/// place k (relative width and height, fixed for the family) displaced by `slot_jitter`
+/// half-widths, or is drawn independently.
+pub fn facade_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Template {
     let mut rng = template_rng(FACADE_SALT, index);
     let height = rng.random_range(0.8..=1.6);
     let bays = rng.random_range(2..=6) as f64;
     let depth = rng.random_range(0.02..=0.15);
     let cornice = rng.random_range(0.6..=0.95) * height;
+    let mut family = template_rng(FACADE_FAMILY_SALT, 0);
     let points = (0..m)
         .map(|_| {
-            let x: f64 = rng.random_range(-1.0..=1.0);
-            let z: f64 = rng.random_range(0.0..=height);
+            let (x, z) = match slot_jitter {
+                Some(s) => {
+                    let (x0, t0): (f64, f64) = (family.random_range(-1.0..=1.0), family.random_range(0.0..=1.0));
+                    let x = (x0 + s * gaussian(&mut rng)).clamp(-1.0, 1.0);
+                    let z = (t0 * height + s * gaussian(&mut rng)).clamp(0.0, height);
+                    (x, z)
+                }
+                None => (rng.random_range(-1.0..=1.0), rng.random_range(0.0..=height)),
+            };
             let bay = depth * (std::f64::consts::PI * bays * (x + 1.0) / 2.0).sin().signum();
             let y = if z > cornice { -depth } else { bay } + rng.random_range(-0.02..=0.02);
             DVec3::new(x, y, z)
