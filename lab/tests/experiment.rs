@@ -443,7 +443,7 @@ fn scenes_are_valid_and_rigs_differ_as_intended() {
 #[test]
 fn observations_do_not_depend_on_the_world_frame_and_mark_invisible_landmarks() {
     let cfg = SceneConfig { random_world: false, ..Default::default() };
-    let tpl = tgraph_lab::experiment::scene::object_template(0, cfg.landmarks, cfg.slot_jitter);
+    let tpl = tgraph_lab::experiment::scene::object_template(0, cfg.landmarks, cfg.orbit_slot_jitter);
     let mut scene = tgraph_lab::experiment::scene::orbit_track(&tpl, &cfg, 3, &mut rng(2)).unwrap();
     let ocfg = ObserveConfig { pixel_noise: 0.0, dropout: 0.0 };
     let mut a = Vec::new();

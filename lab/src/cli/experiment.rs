@@ -31,7 +31,7 @@ pub struct Args {
     /// What the T-Graph head reads: `post` (the transformer's output) or `pre` (its input tokens).
     #[arg(long, default_value = "post")]
     pub tgraph_features: String,
-    /// Training steps per variant and seed [quick and full: 300].
+    /// Training steps per variant and seed [quick and full: 600].
     #[arg(long)]
     pub steps: Option<usize>,
     /// Seeds per variant [quick: 3, full: 8].
@@ -63,6 +63,9 @@ pub struct Args {
     /// AdamW learning rate.
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Linear learning-rate warm-up steps.
+    #[arg(long)]
+    pub warmup: Option<usize>,
     /// Landmarks per template (the input has 3 numbers per landmark).
     #[arg(long)]
     pub landmarks: Option<usize>,
@@ -71,7 +74,7 @@ pub struct Args {
     pub pixel_noise: Option<f64>,
     /// How the landmark slots of a family's templates relate: σ (template-size units) of
     /// each template's displacement from the family's canonical slot, or `independent`
-    /// (unrelated slots).
+    /// (unrelated slots) [default: orbit 0.5, facade 0.05].
     #[arg(long)]
     pub slot_jitter: Option<String>,
     /// Probability that a visible landmark is dropped.
@@ -110,6 +113,9 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     if let Some(lr) = args.lr {
         t.lr = lr;
     }
+    if let Some(w) = args.warmup {
+        t.warmup_steps = w;
+    }
     if let Some(m) = args.landmarks {
         c.scene.landmarks = m;
         c.sync_input_dim();
@@ -118,12 +124,14 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
         c.observe.pixel_noise = p;
     }
     if let Some(s) = &args.slot_jitter {
-        c.scene.slot_jitter = match s.as_str() {
+        let jitter = match s.as_str() {
             "independent" => None,
             v => Some(v.parse::<f64>().with_context(|| {
                 format!("--slot-jitter takes a number ≥ 0 or `independent`, got `{v}`")
             })?),
         };
+        c.scene.orbit_slot_jitter = jitter;
+        c.scene.facade_slot_jitter = jitter;
     }
     if let Some(d) = args.dropout {
         c.observe.dropout = d;

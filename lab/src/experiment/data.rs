@@ -199,7 +199,7 @@ impl Dataset {
                 let (nt, ne) = data.orbit_split;
                 let (mut tr, mut va, mut te) = (Vec::new(), Vec::new(), Vec::new());
                 for t in 0..nt + ne {
-                    let tpl = object_template(t, m, scene.slot_jitter);
+                    let tpl = object_template(t, m, scene.orbit_slot_jitter);
                     let parts: [(&mut Vec<Track>, u64, usize); 2] = if t < nt {
                         [(&mut tr, 0, data.orbit_train_tracks), (&mut va, 1, data.orbit_val_tracks)]
                     } else {
@@ -220,7 +220,7 @@ impl Dataset {
                 let (mut tr, mut va, mut te) = (Vec::new(), Vec::new(), Vec::new());
                 let n_val = (data.facade_cameras as f64 * data.facade_val_share).round() as usize;
                 for t in 0..nt + ne {
-                    let tpl = facade_template(t, m, scene.slot_jitter);
+                    let tpl = facade_template(t, m, scene.facade_slot_jitter);
                     let mut rng = track_rng(t, 4, 0);
                     let s = facade_cameras(&tpl, scene, data.facade_cameras, &mut rng)?;
                     let track = track_of(t, s, scene, ocfg, &mut rng);

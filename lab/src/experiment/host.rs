@@ -64,7 +64,7 @@ impl TransformerConfig {
             input_dim,
             width: 64,
             heads: 4,
-            layers: 2,
+            layers: 1,
             head_hidden: 64,
             negative_slope: 0.01,
             eps: 1e-5,
@@ -107,9 +107,8 @@ impl TransformerConfig {
     }
 
     fn norms(&self) -> Vec<String> {
-        let mut v: Vec<String> = (0..self.layers)
-            .flat_map(|l| [format!("layers.{l}.norm1"), format!("layers.{l}.norm2")])
-            .collect();
+        let mut v: Vec<String> = vec!["tok.norm".into()];
+        v.extend((0..self.layers).flat_map(|l| [format!("layers.{l}.norm1"), format!("layers.{l}.norm2")]));
         v.push("norm".into());
         v
     }
@@ -290,7 +289,14 @@ impl TransformerHost {
             let h = tape.leaky_relu(cmds, h, slope)?;
             tape.linear(cmds, h, &p.linear(b)?)
         };
+        // The embedding's LayerNorm (as BERT's): at PyTorch's init the token MLP's output is
+        // an order of magnitude smaller than what each residual branch adds, and a branch's
+        // first contribution is nearly the same for every view of a sequence (attention is
+        // uniform at init). Without it the per-view signal is swamped and training sits on a
+        // plateau (predicting the mean pose) for hundreds of steps, ending at a seed-dependent
+        // step; with it the views stay distinguishable from the first step.
         let tokens = mlp(tape, cmds, x, "tok.0", "tok.2")?;
+        let tokens = tape.layer_norm(cmds, tokens, &p.norm("tok.norm")?, eps)?;
         let mut h = tokens;
         for l in 0..self.cfg.layers {
             let a = tape.layer_norm(cmds, h, &p.norm(&format!("layers.{l}.norm1"))?, eps)?;

@@ -153,6 +153,8 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// The learning rate is multiplied by 0.1 after this share of the steps.
     pub lr_drop_at: f64,
+    /// Linear learning-rate warm-up over the first this many steps (0: none).
+    pub warmup_steps: usize,
     /// λ of `L_full = L_ori + λ L_T-Graph` (one training run per value).
     pub lambdas: Vec<f64>,
     /// The T-Graph head's H1 and H2 (official 1024 and 512).
@@ -172,13 +174,14 @@ impl TrainConfig {
     /// The quick default (both rigs within minutes on lavapipe; see `docs/experiment.md`).
     pub fn quick() -> Self {
         TrainConfig {
-            steps: 300,
+            steps: 600,
             batch_size: 16,
             n_min: 2,
             n_max: MAX_VIEWS,
-            lr: 1e-3,
+            lr: 5e-4,
             weight_decay: 0.01,
             lr_drop_at: 0.8,
+            warmup_steps: 100,
             lambdas: vec![1.0],
             tgraph_hidden: (128, 64),
             log_every: 10,
@@ -225,8 +228,11 @@ impl TrainConfig {
 
     fn adamw(&self, step: usize) -> AdamWConfig {
         let drop = (step as f64) >= self.lr_drop_at * self.steps as f64;
+        // Warm-up: a transformer trained with AdamW at its full rate from the first step
+        // sat on a mean-pose plateau for a seed-dependent number of steps (docs/experiment.md).
+        let warm = if step < self.warmup_steps { (step + 1) as f64 / self.warmup_steps as f64 } else { 1.0 };
         AdamWConfig {
-            lr: if drop { 0.1 * self.lr } else { self.lr },
+            lr: warm * if drop { 0.1 * self.lr } else { self.lr },
             weight_decay: self.weight_decay,
             ..Default::default()
         }

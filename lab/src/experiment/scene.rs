@@ -102,7 +102,10 @@ pub struct SceneConfig {
     /// facade's half-width) — like category-level keypoints, a single view suggests its pose
     /// and an unseen template makes that suggestion inexact. `None`: every template draws
     /// its slots independently (slot k of two templates are unrelated points).
-    pub slot_jitter: Option<f64>,
+    /// This value is the orbit family's.
+    pub orbit_slot_jitter: Option<f64>,
+    /// The facade family's slot jitter (as [`SceneConfig::orbit_slot_jitter`]).
+    pub facade_slot_jitter: Option<f64>,
     /// Per-instance, per-axis scale of the template, drawn uniformly from this range.
     pub shape_scale: (f64, f64),
     /// Horizontal field of view in degrees (the vertical one follows a 4:3 image).
@@ -139,7 +142,8 @@ impl Default for SceneConfig {
         SceneConfig {
             landmarks: 48,
             landmark_jitter: 0.03,
-            slot_jitter: DEFAULT_SLOT_JITTER,
+            orbit_slot_jitter: DEFAULT_ORBIT_SLOT_JITTER,
+            facade_slot_jitter: DEFAULT_FACADE_SLOT_JITTER,
             shape_scale: (0.8, 1.25),
             fov_deg: 55.0,
             self_occlusion: true,
@@ -192,7 +196,7 @@ impl SceneConfig {
                 self.fov_deg
             )));
         }
-        if let Some(s) = self.slot_jitter {
+        for s in [self.orbit_slot_jitter, self.facade_slot_jitter].into_iter().flatten() {
             if !(s.is_finite() && s >= 0.0) {
                 return Err(Error::InvalidInput(format!("the slot jitter must be finite and ≥ 0, got {s}")));
             }
@@ -271,14 +275,16 @@ const FACADE_SALT: u64 = 0xfa_cade;
 const CLOUD_SALT: u64 = 0xc1_0d;
 const FACADE_FAMILY_SALT: u64 = 0xfa_ca11;
 
-/// The default [`SceneConfig::slot_jitter`] (chosen on the baseline alone; see
-/// docs/experiment.md, calibration).
-pub const DEFAULT_SLOT_JITTER: Option<f64> = Some(0.25);
+/// The defaults of [`SceneConfig::orbit_slot_jitter`] per family (chosen on the baseline alone;
+/// see docs/experiment.md, calibration).
+pub const DEFAULT_ORBIT_SLOT_JITTER: Option<f64> = Some(0.5);
+/// See [`DEFAULT_ORBIT_SLOT_JITTER`].
+pub const DEFAULT_FACADE_SLOT_JITTER: Option<f64> = Some(0.05);
 
 /// Orbit template `index`: M points on a lumpy, upright ellipsoid — semi-axes, overall size
 /// and three radial bumps (frequency, direction, phase, amplitude) all drawn per template —
 /// with outward normals for the back-face test. Slot k's direction is the family's
-/// direction k displaced by `slot_jitter` (see [`SceneConfig::slot_jitter`]), or drawn
+/// direction k displaced by `slot_jitter` (see [`SceneConfig::orbit_slot_jitter`]), or drawn
 /// independently.
 pub fn object_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Template {
     let mut rng = template_rng(ORBIT_SALT, index);
