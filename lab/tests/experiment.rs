@@ -57,6 +57,7 @@ fn tiny() -> ExperimentConfig {
     t.eval_sequences = 8;
     t.val_sequences = 6;
     t.lr = 3e-3;
+    t.warmup_steps = 0;
     c
 }
 
@@ -615,4 +616,56 @@ fn cli_runs_the_mlp_host_and_rejects_bad_names_in_one_line() {
         assert_eq!(err.trim_end().lines().count(), 1, "{err}");
         assert!(err.starts_with("error: "), "{err}");
     }
+}
+
+#[test]
+fn landmark_slots_are_shared_by_the_family_unless_independent() {
+    use tgraph_lab::experiment::scene::{facade_template, object_template};
+    let m = 48;
+    // Median angle between slot k of two orbit templates (directions from the centre).
+    let orbit_angle = |jitter: Option<f64>| {
+        let (a, b) = (object_template(3, m, jitter), object_template(17, m, jitter));
+        let mut v: Vec<f64> =
+            a.points.iter().zip(&b.points).map(|(p, q)| p.angle_between(*q).to_degrees()).collect();
+        v.sort_by(f64::total_cmp);
+        v[m / 2]
+    };
+    let (shared, loose, independent) = (orbit_angle(Some(0.0)), orbit_angle(Some(0.5)), orbit_angle(None));
+    // σ = 0: slot k lies in the same direction on every template, seen through each
+    // template's own ellipsoid axes (a few degrees).
+    assert!(shared < 10.0, "σ = 0: slot k where the family puts it ({shared}°)");
+    assert!(loose > shared + 5.0 && loose < 70.0, "σ = 0.5: slots displaced, still related ({loose}°)");
+    assert!(independent > 75.0, "independent slots are unrelated ({independent}°)");
+    // Facade: slot k at the same relative place (x, z / height) for σ = 0.
+    let rel = |t: &tgraph_lab::experiment::scene::Template| -> Vec<(f64, f64)> {
+        t.points.iter().map(|p| (p.x, p.z / t.height)).collect()
+    };
+    let (a, b) = (facade_template(1, m, Some(0.0)), facade_template(12, m, Some(0.0)));
+    assert!(a.height != b.height);
+    for ((xa, za), (xb, zb)) in rel(&a).into_iter().zip(rel(&b)) {
+        assert!(
+            (xa - xb).abs() < 1e-12 && (za - zb).abs() < 1e-9,
+            "facade slot moved: {xa},{za} vs {xb},{zb}"
+        );
+    }
+    let (a, b) = (facade_template(1, m, None), facade_template(12, m, None));
+    let moved = rel(&a).into_iter().zip(rel(&b)).filter(|((xa, _), (xb, _))| (xa - xb).abs() > 0.1).count();
+    assert!(moved > m / 2, "independent facade slots are unrelated ({moved} of {m} moved)");
+}
+
+#[test]
+fn the_learning_rate_warms_up_then_drops() {
+    let t = tgraph_lab::experiment::TrainConfig {
+        steps: 1000,
+        warmup_steps: 100,
+        ..tgraph_lab::experiment::TrainConfig::quick()
+    };
+    let lr = |s| t.lr_at(s);
+    assert!((lr(0) - t.lr / 100.0).abs() < 1e-15);
+    assert!((lr(49) - t.lr / 2.0).abs() < 1e-15);
+    assert_eq!(lr(99), t.lr);
+    assert_eq!(lr(500), t.lr);
+    assert!((lr(800) - 0.1 * t.lr).abs() < 1e-15);
+    let none = tgraph_lab::experiment::TrainConfig { warmup_steps: 0, ..t.clone() };
+    assert_eq!(none.lr_at(0), t.lr);
 }

@@ -124,12 +124,13 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
         c.observe.pixel_noise = p;
     }
     if let Some(s) = &args.slot_jitter {
-        let jitter = match s.as_str() {
-            "independent" => None,
-            v => Some(v.parse::<f64>().with_context(|| {
-                format!("--slot-jitter takes a number ≥ 0 or `independent`, got `{v}`")
-            })?),
-        };
+        let jitter =
+            match s.as_str() {
+                "independent" => None,
+                v => Some(v.parse::<f64>().with_context(|| {
+                    format!("--slot-jitter takes a number ≥ 0 or `independent`, got `{v}`")
+                })?),
+            };
         c.scene.orbit_slot_jitter = jitter;
         c.scene.facade_slot_jitter = jitter;
     }

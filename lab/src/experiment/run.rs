@@ -226,16 +226,18 @@ impl TrainConfig {
         Ok(())
     }
 
-    fn adamw(&self, step: usize) -> AdamWConfig {
+    /// The learning rate of `step` (0-based): the linear warm-up, then `lr`, then 0.1 `lr`
+    /// from `lr_drop_at` of the steps on.
+    pub fn lr_at(&self, step: usize) -> f64 {
         let drop = (step as f64) >= self.lr_drop_at * self.steps as f64;
         // Warm-up: a transformer trained with AdamW at its full rate from the first step
         // sat on a mean-pose plateau for a seed-dependent number of steps (docs/experiment.md).
         let warm = if step < self.warmup_steps { (step + 1) as f64 / self.warmup_steps as f64 } else { 1.0 };
-        AdamWConfig {
-            lr: warm * if drop { 0.1 * self.lr } else { self.lr },
-            weight_decay: self.weight_decay,
-            ..Default::default()
-        }
+        warm * if drop { 0.1 * self.lr } else { self.lr }
+    }
+
+    fn adamw(&self, step: usize) -> AdamWConfig {
+        AdamWConfig { lr: self.lr_at(step), weight_decay: self.weight_decay, ..Default::default() }
     }
 
     /// The steps after which validation and test are scored: `evals` points evenly spread,

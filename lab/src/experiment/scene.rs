@@ -337,7 +337,8 @@ pub fn facade_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Temp
         .map(|_| {
             let (x, z) = match slot_jitter {
                 Some(s) => {
-                    let (x0, t0): (f64, f64) = (family.random_range(-1.0..=1.0), family.random_range(0.0..=1.0));
+                    let (x0, t0): (f64, f64) =
+                        (family.random_range(-1.0..=1.0), family.random_range(0.0..=1.0));
                     let x = (x0 + s * gaussian(&mut rng)).clamp(-1.0, 1.0);
                     let z = (t0 * height + s * gaussian(&mut rng)).clamp(0.0, height);
                     (x, z)
