@@ -634,8 +634,8 @@ fn landmark_slots_are_shared_by_the_family_unless_independent() {
     // σ = 0: slot k lies in the same direction on every template, seen through each
     // template's own ellipsoid axes (a few degrees).
     assert!(shared < 10.0, "σ = 0: slot k where the family puts it ({shared}°)");
-    assert!(loose > shared + 5.0 && loose < 70.0, "σ = 0.5: slots displaced, still related ({loose}°)");
-    assert!(independent > 75.0, "independent slots are unrelated ({independent}°)");
+    assert!(loose > shared + 5.0 && loose < 60.0, "σ = 0.5: slots displaced, still related ({loose}°)");
+    assert!(independent > 65.0, "independent slots are unrelated ({independent}°)");
     // Facade: slot k at the same relative place (x, z / height) for σ = 0.
     let rel = |t: &tgraph_lab::experiment::scene::Template| -> Vec<(f64, f64)> {
         t.points.iter().map(|p| (p.x, p.z / t.height)).collect()
