@@ -11,6 +11,9 @@
 //   flags & 8: the result times lrelu'(g) with g the gate read through the bias binding at
 //              C's index (dX of a layer whose input was a LinearAct's output: lrelu' from the
 //              output's sign is exact for slope ≥ 0). The host never combines 8 with 1 or 2.
+//   flags & 16: the residual, read through the bias binding at C's index, added to the result
+//              before flag 4's leaky ReLU (the residual block's last layer); the bias is then
+//              read through the B binding (the weights' buffer). Never with 1.
 
 struct Gemm {
     m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4/8 epilogues
@@ -25,9 +28,21 @@ struct Gemm {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 
+// The bias element at i: through the bias binding, or with a residual there (flag 16)
+// through the B binding.
+fn bias_at(i: u32) -> f32 {
+    if ((p.flags & 16u) != 0u) {
+        return b[i];
+    }
+    return bias[i];
+}
+
 // The epilogue of one output element at C index idx (before any accumulation into C).
 fn epilogue(v: f32, idx: u32) -> f32 {
     var r = v;
+    if ((p.flags & 16u) != 0u) {
+        r = r + bias[idx];
+    }
     if ((p.flags & 4u) != 0u) {
         r = select(p.slope * r, r, r > 0.0);
     }
@@ -67,7 +82,7 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
     var bv = vec4<f32>(0.0);
     if ((p.flags & 2u) != 0u) {
         for (var j = 0u; j < 4u; j++) {
-            bv[j] = bias[p.bias_off + min(n0 + j, p.n - 1u)];
+            bv[j] = bias_at(p.bias_off + min(n0 + j, p.n - 1u));
         }
     }
     let accs = array<vec4<f32>, 4>(acc0 + bv, acc1 + bv, acc2 + bv, acc3 + bv);
@@ -111,7 +126,7 @@ fn gemm_skinny(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
     for (var j = 0u; j < p.n; j++) {
         var v = acc[j];
         if ((p.flags & 2u) != 0u) {
-            v += bias[p.bias_off + j];
+            v += bias_at(p.bias_off + j);
         }
         let idx = p.c_off + m * p.c_rs + j;
         v = epilogue(v, idx);

@@ -24,9 +24,11 @@
 //! Parameters (binding 0): m, k, n, flags (1 = accumulate into C, 2 = add the bias: the
 //! forward only; a forward without it is a plain product; 4 = leaky ReLU of the result: the
 //! forward only; 8 = the result times lrelu'(gate), the gate read through the bias binding
-//! at C's index: dX only, never with 1), lda, ldb, ldc, then the element offsets of A, B, C
-//! and the bias, and the leaky ReLU's slope. The epilogues (4, 8) apply once, at the last
-//! reduction block, to the complete sum.
+//! at C's index: dX only, never with 1; 16 = the residual, read through the bias binding at
+//! C's index, added to the result before the leaky ReLU, the bias then read through the B
+//! binding (the weights' buffer): the forward only, never with 1), lda, ldb, ldc, then the
+//! element offsets of A, B, C and the bias, and the leaky ReLU's slope. The epilogues (4, 8,
+//! 16) apply once, at the last reduction block, to the complete sum.
 
 use std::fmt::Write;
 
@@ -68,6 +70,7 @@ fn ld_b(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0)
 fn ld_c(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), c[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_g(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_bias_b(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 ",
     );
     s
@@ -100,6 +103,7 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     if with_bias {
         writeln!(w, "  let add_bias = (p.flags & 2u) != 0u;").unwrap();
         writeln!(w, "  let act = (p.flags & 4u) != 0u;").unwrap();
+        writeln!(w, "  let resid = (p.flags & 16u) != 0u;").unwrap();
     }
     if with_gate {
         writeln!(w, "  let gate = (p.flags & 8u) != 0u;").unwrap();
@@ -185,7 +189,12 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
         for q in 0..C / 4 {
             writeln!(w, "      var acc{rr}_{q} = vec4<f32>(0.0);").unwrap();
             if with_bias {
-                writeln!(w, "      if (add_bias) {{ acc{rr}_{q} = ld_bias(jl + {}u, J); }}", 4 * q).unwrap();
+                writeln!(
+                    w,
+                    "      if (add_bias && resid) {{ acc{rr}_{q} = ld_bias_b(jl + {o}u, J); }} else if (add_bias) {{ acc{rr}_{q} = ld_bias(jl + {o}u, J); }}",
+                    o = 4 * q
+                )
+                .unwrap();
             }
             writeln!(w, "      if (r0 > 0u || acc_c) {{ acc{rr}_{q} = ld_c(cb{rr}, jl + {}u, J); }}", 4 * q)
                 .unwrap();
@@ -220,6 +229,12 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     for rr in 0..RR {
         for q in 0..C / 4 {
             if with_bias {
+                writeln!(
+                    w,
+                    "      if (resid && last) {{ acc{rr}_{q} = acc{rr}_{q} + ld_g(cb{rr}, jl + {}u, J); }}",
+                    4 * q
+                )
+                .unwrap();
                 writeln!(
                     w,
                     "      if (act && last) {{ acc{rr}_{q} = select(p.slope * acc{rr}_{q}, acc{rr}_{q}, acc{rr}_{q} > vec4<f32>(0.0)); }}"

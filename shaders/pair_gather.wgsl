@@ -21,6 +21,9 @@ struct Pairs {
     ab_base: u32,   // offs index of the (a, b) table
     ent_off_base: u32,
     ent_base: u32,
+    flags: u32,     // gather_add: 1 = leaky ReLU of the sum (the activation's epilogue)
+    slope: f32,
+    _p0: u32, _p1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Pairs;
@@ -58,7 +61,8 @@ fn gather(@builtin(global_invocation_id) gid: vec3<u32>) {
 }
 
 // Factorised first layer: out[r, h] = A[a, h] + B[b, h] + bias[h], with src = [A | B] per
-// camera (src_rs = 2·width) and out_cols = width.
+// camera (src_rs = 2·width) and out_cols = width; with flags & 1 the leaky ReLU of that sum
+// (v · (v > 0 ? 1 : slope), the element-wise kernel's arithmetic, so results agree bitwise).
 @compute @workgroup_size(64, 4)
 fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
     let r = gid.y;
@@ -67,8 +71,11 @@ fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var q = 0u; q < 4u; q++) {
         let h = 4u * gid.x + q;
         if (h < p.out_cols) {
-            out[r * p.out_cols + h] =
-                src[ab.x * p.src_rs + h] + src[ab.y * p.src_rs + p.width + h] + bias[p.bias_off + h];
+            var v = src[ab.x * p.src_rs + h] + src[ab.y * p.src_rs + p.width + h] + bias[p.bias_off + h];
+            if ((p.flags & 1u) != 0u) {
+                v = v * select(p.slope, 1.0, v > 0.0);
+            }
+            out[r * p.out_cols + h] = v;
         }
     }
 }

@@ -254,10 +254,12 @@ impl TGraphHead {
     pub fn set_factorized(&mut self, on: bool) {
         self.config.factorized = on;
     }
-    /// Fuses each leaky ReLU that follows a dense layer alone into that layer's kernels
-    /// (forward epilogue, derivative in the next layer's dX), or records them as separate
-    /// element-wise passes. Results agree to rounding; the default is fused unless the
-    /// environment sets `TGRAPH_FUSED=0`.
+    /// Fuses the element-wise passes into the kernels around them — each leaky ReLU that
+    /// follows a dense layer or the factorised embedding (forward epilogue, derivative in the
+    /// next layer's dX), and the residual add with the activation after it (block2.3's
+    /// epilogue) — or records them as separate element-wise passes. Both do the same float
+    /// operations in the same order, so results agree bitwise; the default is fused unless
+    /// the environment sets `TGRAPH_FUSED=0`.
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }
@@ -411,8 +413,14 @@ impl TGraphHead {
             }
         };
         let x = if self.config.factorized {
-            let e = tape.pair_embed(cmds, f, &p.linear(LAYER_NAMES[0])?, ix)?;
-            tape.leaky_relu(cmds, e, slope)?
+            let lp = p.linear(LAYER_NAMES[0])?;
+            if fused {
+                // The activation in the pair gather-add's epilogue.
+                tape.pair_embed_act(cmds, f, &lp, ix, slope)?
+            } else {
+                let e = tape.pair_embed(cmds, f, &lp, ix)?;
+                tape.leaky_relu(cmds, e, slope)?
+            }
         } else {
             let x = tape.pair_gather(cmds, f, ix)?;
             linear_lrelu(tape, cmds, x, LAYER_NAMES[0])?
@@ -421,9 +429,14 @@ impl TGraphHead {
         let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
         let x = tape.leaky_relu(cmds, h, slope)?;
         let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
-        let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
-        let h = tape.add(cmds, h, x)?;
-        let x = tape.leaky_relu(cmds, h, slope)?;
+        let x = if fused {
+            // The residual add and the activation after it in block2.3's epilogue.
+            tape.linear_res_act(cmds, x, h, &p.linear(LAYER_NAMES[4])?, slope)?
+        } else {
+            let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
+            let h = tape.add(cmds, h, x)?;
+            tape.leaky_relu(cmds, h, slope)?
+        };
         tape.linear(cmds, x, &p.linear(LAYER_NAMES[5])?)
     }
 

@@ -85,11 +85,21 @@ enum Op {
         y: Var,
         ix: Arc<PairIndex>,
     },
+    /// With `slope`, `y = lrelu(embed(f))` (the activation in the gather-add's epilogue).
     PairEmbed {
         f: Var,
         y: Var,
         p: LinearParam,
         ix: Arc<PairIndex>,
+        slope: Option<f32>,
+    },
+    /// `y = lrelu(x Wᵀ + b + res)` in one kernel (the residual block's last layer, slope ≥ 0).
+    LinearResAct {
+        x: Var,
+        res: Var,
+        y: Var,
+        p: LinearParam,
+        slope: f32,
     },
     L1 {
         pred: Var,
@@ -121,6 +131,7 @@ impl Op {
         match self {
             Op::Linear { .. } => "linear",
             Op::LinearAct { .. } => "linear_act",
+            Op::LinearResAct { .. } => "linear_res_act",
             Op::LeakyRelu { .. } => "leaky_relu",
             Op::Add { .. } => "add",
             Op::PairGather { .. } => "pair_gather",
@@ -135,6 +146,7 @@ impl Op {
         match self {
             Op::Linear { y, .. }
             | Op::LinearAct { y, .. }
+            | Op::LinearResAct { y, .. }
             | Op::LeakyRelu { y, .. }
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
@@ -253,6 +265,45 @@ impl Tape {
         Ok(y)
     }
 
+    /// `y = lrelu(x Wᵀ + b + res)` in one kernel: the residual add and the activation after
+    /// it in the dense layer's epilogue (`res` read at the output's index). Its backward
+    /// applies the derivative like [`Tape::linear_act`]'s and passes the result to `res` too.
+    pub fn linear_res_act(
+        &mut self,
+        cmds: &mut Commands,
+        x: Var,
+        res: Var,
+        p: &LinearParam,
+        slope: f32,
+    ) -> Result<Var> {
+        if !(slope >= 0.0) {
+            return Err(Error::Validation {
+                op: "linear_res_act".into(),
+                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
+            });
+        }
+        let (xt, rt) = (self.values[x.0].clone(), self.values[res.0].clone());
+        if xt.cols != p.w.inp {
+            return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
+        }
+        if (rt.rows, rt.cols) != (xt.rows, p.w.out) {
+            return Err(Error::shape(
+                "residual",
+                format!("{}×{}", xt.rows, p.w.out),
+                format!("{}×{}", rt.rows, rt.cols),
+            ));
+        }
+        let y = self.new_value(xt.rows, p.w.out, true)?;
+        let yv = rows_view(&self.values[y.0]);
+        let rv = rows_view(&rt);
+        linear::forward_res_act(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &rv, slope, &yv)?;
+        self.uses[x.0] += 1;
+        self.uses[res.0] += 1;
+        self.act[y.0] = Some(slope);
+        self.ops.push(Op::LinearResAct { x, res, y, p: p.clone(), slope });
+        Ok(y)
+    }
+
     fn dense(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: Option<f32>) -> Result<Var> {
         let xt = self.values[x.0].clone();
         if xt.cols != p.w.inp {
@@ -313,13 +364,55 @@ impl Tape {
         p: &LinearParam,
         ix: &Arc<PairIndex>,
     ) -> Result<Var> {
+        self.embed(cmds, f, p, ix, None)
+    }
+
+    /// `y = lrelu(pair_embed(f))` with the activation in the gather-add's epilogue; its
+    /// derivative is applied in the dX kernel of the dense layer reading `y` where that is
+    /// the only reader, else in its own pass (as for [`Tape::linear_act`]). `slope ≥ 0`.
+    pub fn pair_embed_act(
+        &mut self,
+        cmds: &mut Commands,
+        f: Var,
+        p: &LinearParam,
+        ix: &Arc<PairIndex>,
+        slope: f32,
+    ) -> Result<Var> {
+        if !(slope >= 0.0) {
+            return Err(Error::Validation {
+                op: "pair_embed_act".into(),
+                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
+            });
+        }
+        let y = self.embed(cmds, f, p, ix, Some(slope))?;
+        self.act[y.0] = Some(slope);
+        Ok(y)
+    }
+
+    fn embed(
+        &mut self,
+        cmds: &mut Commands,
+        f: Var,
+        p: &LinearParam,
+        ix: &Arc<PairIndex>,
+        slope: Option<f32>,
+    ) -> Result<Var> {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
         let y = self.new_value(ix.rows, p.w.out, true)?;
         let w = EmbedWeight { w: p.w, bias_off: p.b };
-        pair_embed::forward(cmds, ix, &ft.buf, ft.cols, &p.values, w, &self.values[y.0].binding())?;
+        pair_embed::forward_act(
+            cmds,
+            ix,
+            &ft.buf,
+            ft.cols,
+            &p.values,
+            w,
+            &self.values[y.0].binding(),
+            slope,
+        )?;
         self.uses[f.0] += 1;
-        self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
+        self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone(), slope });
         Ok(y)
     }
 
@@ -465,24 +558,23 @@ impl Tape {
         match op {
             Op::Linear { x, p, .. } => self.dense_backward(cmds, *x, p, &dy)?,
             Op::LinearAct { x, y, p, slope } => {
-                // dZ = dY ⊙ lrelu'(y): already applied by the reader's dX, else here.
-                let dz = if self.pre_act[y.0] {
-                    dy
-                } else {
-                    let yt = self.values[y.0].clone();
-                    let dz = Tensor::empty(&self.engine, yt.rows, yt.cols)?;
-                    activation::leaky_relu_backward(
-                        cmds,
-                        yt.len(),
-                        *slope,
-                        &yt.binding(),
-                        &dy.binding(),
-                        &dz.binding(),
-                        false,
-                    )?;
-                    dz
-                };
+                let dz = self.act_grad(cmds, *y, *slope, dy)?;
                 self.dense_backward(cmds, *x, p, &dz)?
+            }
+            Op::LinearResAct { x, res, y, p, slope } => {
+                let dz = self.act_grad(cmds, *y, *slope, dy)?;
+                self.dense_backward(cmds, *x, p, &dz)?;
+                if self.needs_grad[res.0] {
+                    // The residual's share of dZ: a copy (no kernel) into a fresh gradient,
+                    // an add into one that exists.
+                    match self.grads[res.0].clone() {
+                        Some(g) => activation::accumulate(cmds, dz.len(), &dz.binding(), &g.binding(), true)?,
+                        None => {
+                            let (g, _) = self.grad_slot(*res)?;
+                            cmds.copy(dz.exact_binding(), g.exact_binding());
+                        }
+                    }
+                }
             }
             Op::LeakyRelu { x, slope, .. } => {
                 if self.needs_grad[x.0] {
@@ -516,7 +608,11 @@ impl Tape {
                     })?;
                 }
             }
-            Op::PairEmbed { f, p, ix, .. } => {
+            Op::PairEmbed { f, y, p, ix, slope } => {
+                let dy = match slope {
+                    Some(s) => self.act_grad(cmds, *y, *s, dy)?,
+                    None => dy,
+                };
                 let ft = self.values[f.0].clone();
                 let df = if self.needs_grad[f.0] { Some(self.grad_slot(*f)?) } else { None };
                 let w = EmbedWeight { w: p.w, bias_off: p.b };
@@ -577,6 +673,26 @@ impl Tape {
         Ok(())
     }
 
+    /// dZ = dY ⊙ lrelu'(y) for a fused activation's output `y`: already applied by the
+    /// reader's dX (the gradient is then w.r.t. the activation's input), else here.
+    fn act_grad(&mut self, cmds: &mut Commands, y: Var, slope: f32, dy: Tensor) -> Result<Tensor> {
+        if self.pre_act[y.0] {
+            return Ok(dy);
+        }
+        let yt = self.values[y.0].clone();
+        let dz = Tensor::empty(&self.engine, yt.rows, yt.cols)?;
+        activation::leaky_relu_backward(
+            cmds,
+            yt.len(),
+            slope,
+            &yt.binding(),
+            &dy.binding(),
+            &dz.binding(),
+            false,
+        )?;
+        Ok(dz)
+    }
+
     /// dW, db and (where needed) dX of a dense layer with input `x` and output gradient `dy`.
     /// Where `x` is a fused `linear_act`'s output read by this layer alone, dX carries the
     /// activation's derivative in its epilogue and is stored as that value's pre-activation
@@ -625,6 +741,7 @@ impl Tape {
                 | Op::LayerNorm { x, .. } => vec![*x],
                 Op::Attention { qkv, .. } => vec![*qkv],
                 Op::Add { a, b, .. } => vec![*a, *b],
+                Op::LinearResAct { x, res, .. } => vec![*x, *res],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
                 Op::L1 { pred, .. } => vec![*pred],
             };

@@ -157,13 +157,15 @@ fn fused_and_unfused_steps_agree_bitwise() {
     }
 }
 
-/// The fused step leaves out the element-wise passes of the fused layers: two per layer
-/// (forward, backward), two layers with the factorised first layer, three with the naive.
+/// The fused step leaves out every element-wise pass outside the decode layer and the loss:
+/// two per fused leaky ReLU (forward, backward; block1.1, block2.1 and the first layer's),
+/// and five for the residual (the add and the activation after it, the activation's
+/// backward and the add's two gradient copies; the copy that remains is a buffer copy).
 #[test]
 fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
     let e = engine();
     let (layout, f, t, m) = head_batch();
-    for (factorized, fused_layers) in [(true, 2), (false, 3)] {
+    for (factorized, passes) in [(true, 11), (false, 11)] {
         let mut counts = Vec::new();
         for fused in [true, false] {
             let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
@@ -176,6 +178,200 @@ fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
             tape.backward(&mut c).unwrap();
             counts.push(c.num_dispatches());
         }
-        assert_eq!(counts[1] - counts[0], 2 * fused_layers, "factorised {factorized}: dispatches {counts:?}");
+        assert_eq!(counts[1] - counts[0], passes, "factorised {factorized}: dispatches {counts:?}");
+    }
+}
+
+/// The residual block's last layer with its add and activation in the epilogue
+/// (`lrelu(X Wᵀ + b + R)`) against f64 on every dense-layer path, and bitwise equal there to
+/// the separate passes it replaces (dense layer, add, leaky ReLU).
+#[test]
+fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
+    // Aligned shapes take the CPU kernels (k = 132, 256: several reduction blocks), the
+    // others the portable ones; n = 3 the skinny one.
+    let shapes: &[(usize, usize, usize)] =
+        &[(12, 8, 16), (70, 132, 68), (129, 256, 64), (5, 17, 3), (9, 6, 10), (7, 13, 5)];
+    let runs = PATHS
+        .map(|p| (p, KernelTier::Quick))
+        .into_iter()
+        .chain([(LinearPath::CpuSubgroup, KernelTier::Best)]);
+    for (path, tier) in runs {
+        let e = path_engine(path, tier);
+        let mut r = rng(23);
+        for &(rows, inp, out) in shapes {
+            for slope in [0.01f32, 0.0] {
+                let (x32, x) = rand_vec(&mut r, rows * inp);
+                let (w32, w) = rand_vec(&mut r, out * inp);
+                let (b32, b) = rand_vec(&mut r, out);
+                let (res32, res) = gate_values(&mut r, rows * out);
+                let pad = 4;
+                let mut flat = vec![0.5f32; pad];
+                flat.extend(&w32);
+                flat.extend(&b32);
+                let params = e.upload(&flat).unwrap();
+                let wv = linear::WeightView { off: pad, out, inp, ld: inp };
+                let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
+                let rt = Tensor::from_host(&e, &res32, rows, out).unwrap();
+                let t = || Tensor::empty(&e, rows, out).unwrap();
+                let (y, z, sum, act) = (t(), t(), t(), t());
+                let mut c = e.commands("test");
+                let xv = View::rows(&xt.buf_arc(), 0, inp);
+                let (rv, yv) = (View::rows(&rt.buf_arc(), 0, out), View::rows(&y.buf_arc(), 0, out));
+                linear::forward_res_act(&mut c, &xv, rows, &params, wv, pad + out * inp, &rv, slope, &yv)
+                    .unwrap();
+                // The unfused passes: the same products, then the element-wise kernels.
+                let zv = View::rows(&z.buf_arc(), 0, out);
+                linear::forward(&mut c, &xv, rows, &params, wv, pad + out * inp, &zv).unwrap();
+                let n = rows * out;
+                tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
+                tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
+                    .unwrap();
+                c.submit().unwrap();
+                let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
+                let got = y.to_host(&e).unwrap();
+                let want = linear::cpu::forward_res_act(&x, &w, &b, &res, rows, inp, out, slope as f64);
+                assert_close(&format!("residual forward {what}"), &got, &want, 1e-5);
+                assert!(bits(&got) == bits(&act.to_host(&e).unwrap()), "{what}: fused ≠ separate passes");
+            }
+        }
+    }
+}
+
+/// A fused residual refuses accumulation, a bias outside the weights' buffer and a residual
+/// laid out unlike the output; one whose binding is too short is refused by the reach check.
+#[test]
+fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
+    let e = engine();
+    let (rows, inp, out) = (4, 8, 8);
+    let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
+    let wv = linear::WeightView { off: 0, out, inp, ld: inp };
+    let x = Tensor::empty(e, rows, inp).unwrap();
+    let y = Tensor::empty(e, rows, out).unwrap();
+    let (xv, yv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&y.buf_arc(), 0, out));
+    let mut c = e.commands("test");
+    // Another row stride than the output.
+    let wide = Tensor::empty(e, rows, 2 * out).unwrap();
+    let err = linear::forward_res_act(
+        &mut c,
+        &xv,
+        rows,
+        &params,
+        wv,
+        out * inp,
+        &View::rows(&wide.buf_arc(), 0, 2 * out),
+        0.01,
+        &yv,
+    );
+    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    // The bias in another buffer than the weights.
+    let other = e.upload(&vec![0.0f32; out]).unwrap();
+    let rv = View::rows(&y.buf_arc(), 0, out);
+    let wt = View { buf: params.clone(), off: 0, rs: 1, cs: inp };
+    let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
+    let err = linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&other, 0)), false, &epi);
+    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    let err =
+        linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&params, out * inp)), true, &epi);
+    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    assert_eq!(c.num_dispatches(), 0);
+    // A residual of 3 rows for a 4-row output: its binding is a row short.
+    for path in PATHS {
+        let e = path_engine(path, KernelTier::Quick);
+        let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
+        let x = Tensor::empty(&e, rows, inp).unwrap();
+        let y = Tensor::empty(&e, rows, out).unwrap();
+        let short = e.storage((3 * out * 4) as u64).unwrap();
+        let mut c = e.commands("test");
+        let (xv, yv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&y.buf_arc(), 0, out));
+        let rv = View::rows(&short, 0, out);
+        let err =
+            linear::forward_res_act(&mut c, &xv, rows, &params, wv, out * inp, &rv, 0.01, &yv).unwrap_err();
+        assert!(err.to_string().contains("binding 3 covers 96 bytes"), "{path:?}: {err}");
+        // The bias read through B: a weights' buffer without room for it is refused too.
+        let no_bias = e.upload(&vec![0.0f32; out * inp]).unwrap();
+        let rv = View::rows(&y.buf_arc(), 0, out);
+        let err =
+            linear::forward_res_act(&mut c, &xv, rows, &no_bias, wv, out * inp, &rv, 0.01, &yv).unwrap_err();
+        assert!(err.to_string().contains("binding 2 covers"), "{path:?}: {err}");
+        assert_eq!(c.num_dispatches(), 0, "{path:?}");
+    }
+}
+
+/// The factorised first layer with its leaky ReLU in the gather-add's epilogue, against f64
+/// on ragged batches (n = 2..8) and widths that are not multiples of 4, both representations,
+/// and bitwise equal to the gather-add followed by the element-wise pass.
+#[test]
+fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
+    use tgraph::ops::pair_embed::{self, EmbedWeight};
+    use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
+    let e = engine();
+    let mut r = rng(31);
+    let layouts = [
+        BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(),
+        BatchLayout::new(&[0, 8, 10], 10).unwrap(),
+    ];
+    for layout in &layouts {
+        for mode in [PairMode::PairT, PairMode::RelativeT] {
+            for (d, h) in [(5, 7), (3, 13), (8, 6), (4, 8)] {
+                for slope in [0.01f32, 0.0] {
+                    let cams = layout.num_cameras();
+                    let ix = PairIndex::new(e, layout, mode).unwrap();
+                    let rows = pair_gather::cpu::row_cameras(layout, mode);
+                    let (f32s, f) = rand_vec(&mut r, cams * d);
+                    let (w32, w) = rand_vec(&mut r, h * 2 * d);
+                    let (b32, b) = rand_vec(&mut r, h);
+                    let mut flat = w32.clone();
+                    flat.extend(&b32);
+                    let params = e.upload(&flat).unwrap();
+                    let p = EmbedWeight {
+                        w: linear::WeightView { off: 0, out: h, inp: 2 * d, ld: 2 * d },
+                        bias_off: h * 2 * d,
+                    };
+                    let ft = Tensor::from_host(e, &f32s, cams, d).unwrap();
+                    let (y, e0, e1) = (
+                        Tensor::empty(e, rows.len(), h).unwrap(),
+                        Tensor::empty(e, rows.len(), h).unwrap(),
+                        Tensor::empty(e, rows.len(), h).unwrap(),
+                    );
+                    let mut c = e.commands("test");
+                    pair_embed::forward_act(
+                        &mut c,
+                        &ix,
+                        &ft.buf_arc(),
+                        d,
+                        &params,
+                        p,
+                        &y.binding(),
+                        Some(slope),
+                    )
+                    .unwrap();
+                    pair_embed::forward(&mut c, &ix, &ft.buf_arc(), d, &params, p, &e0.binding()).unwrap();
+                    tgraph::ops::activation::leaky_relu(
+                        &mut c,
+                        e0.len(),
+                        slope,
+                        &e0.binding(),
+                        &e1.binding(),
+                    )
+                    .unwrap();
+                    c.submit().unwrap();
+                    // [A | B] per camera in f64, then the gather-add with its activation.
+                    let mut ab = vec![0.0; cams * 2 * h];
+                    for cam in 0..cams {
+                        for k in 0..h {
+                            for half in 0..2 {
+                                ab[cam * 2 * h + half * h + k] =
+                                    (0..d).map(|j| f[cam * d + j] * w[k * 2 * d + half * d + j]).sum();
+                            }
+                        }
+                    }
+                    let want = pair_gather::cpu::gather_add(&rows, &ab, h, &b, Some(slope as f64));
+                    let what = format!("{mode:?} n {:?} D {d} H {h} slope {slope}", layout.offsets());
+                    let got = y.to_host(e).unwrap();
+                    assert_close(&format!("embed act {what}"), &got, &want, 1e-5);
+                    assert!(bits(&got) == bits(&e1.to_host(e).unwrap()), "{what}: fused ≠ separate passes");
+                }
+            }
+        }
     }
 }

@@ -199,17 +199,23 @@ fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
                 };
                 assert_grad(&format!("{repr}: CPU head dW(decode)"), &g.dparams[5].0, &fd_w5);
 
-                // The GPU head against the CPU model.
-                let what = format!("{repr} factorized {factorized} D {d} H {h1}");
-                assert!(
-                    ((loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(),
-                    "{what}: loss {loss} vs {}",
-                    g.loss
-                );
-                assert_close(&format!("{what}: dF"), &df, &g.df, 1e-5);
-                for k in 0..6 {
-                    assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);
-                    assert_close(&format!("{what}: db{k}"), &grads[2 * k + 1].2, &g.dparams[k].1, 1e-5);
+                // The GPU head against the CPU model: the fused step, then the unfused one.
+                let first = head.fused();
+                let mut gpu = vec![(first, (loss, df, grads))];
+                head.set_fused(!first);
+                gpu.push((!first, head.gradients(&layout, Features::Host(&f32s), &t32, &mask32).unwrap()));
+                for (fused, (loss, df, grads)) in &gpu {
+                    let what = format!("{repr} factorized {factorized} fused {fused} D {d} H {h1}");
+                    assert!(
+                        ((*loss as f64) - g.loss).abs() <= 1e-5 * g.loss.abs(),
+                        "{what}: loss {loss} vs {}",
+                        g.loss
+                    );
+                    assert_close(&format!("{what}: dF"), df, &g.df, 1e-5);
+                    for k in 0..6 {
+                        assert_close(&format!("{what}: dW{k}"), &grads[2 * k].2, &g.dparams[k].0, 1e-5);
+                        assert_close(&format!("{what}: db{k}"), &grads[2 * k + 1].2, &g.dparams[k].1, 1e-5);
+                    }
                 }
             }
         }

@@ -1,7 +1,9 @@
 //! Dense layers: `Y = X Wᵀ + b` and its backward `dX = dY W`, `dW = dYᵀ X`, `db = Σ dY`,
 //! all through one strided GEMM kernel (`shaders/linear.wgsl`) or the CPU-tuned kernels;
 //! with a leaky ReLU fused into the forward's epilogue (`Y = lrelu(X Wᵀ + b)`) and its
-//! derivative into the epilogue of the dX that feeds it (`dZ = (dY W) ⊙ lrelu'(Y)`).
+//! derivative into the epilogue of the dX that feeds it (`dZ = (dY W) ⊙ lrelu'(Y)`); and the
+//! residual block's last layer with its residual add and activation in the epilogue
+//! (`Y = lrelu(X Wᵀ + b + R)`).
 use super::{f32_reach, shapes, u32_of, View};
 use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
@@ -91,6 +93,9 @@ const BIAS: u32 = 2;
 const ACT: u32 = 4;
 /// The result times lrelu'(gate), the gate read at C's index through the bias binding.
 const GATE: u32 = 8;
+/// The residual added before the activation, read at C's index through the bias binding (the
+/// bias then through B's).
+const RESIDUAL: u32 = 16;
 
 /// What the kernel applies to each complete output element before storing it.
 #[derive(Clone, Copy, Debug)]
@@ -106,6 +111,14 @@ pub enum Epilogue<'a> {
         slope: f32,
         gate: &'a View,
     },
+    /// `y = lrelu(v + r)` with `r` the element of `res` at the output's position (`res`
+    /// has C's offset and row stride): the residual block's add and activation. Needs the
+    /// bias in B's buffer (a forward's weights and bias in one parameter buffer); not with
+    /// accumulation. `v + r` is the element-wise add's arithmetic, so results agree bitwise.
+    ResidualLeakyRelu {
+        slope: f32,
+        res: &'a View,
+    },
 }
 
 impl Epilogue<'_> {
@@ -114,12 +127,15 @@ impl Epilogue<'_> {
             Epilogue::None => 0,
             Epilogue::LeakyRelu(_) => ACT,
             Epilogue::LeakyReluGrad { .. } => GATE,
+            Epilogue::ResidualLeakyRelu { .. } => RESIDUAL | ACT,
         }
     }
     fn slope(&self) -> f32 {
         match self {
             Epilogue::None => 0.0,
-            Epilogue::LeakyRelu(s) | Epilogue::LeakyReluGrad { slope: s, .. } => *s,
+            Epilogue::LeakyRelu(s)
+            | Epilogue::LeakyReluGrad { slope: s, .. }
+            | Epilogue::ResidualLeakyRelu { slope: s, .. } => *s,
         }
     }
 }
@@ -198,7 +214,7 @@ fn cpu_op(
     // dX applies its derivative.
     let epi_ok = match epi {
         Epilogue::None => true,
-        Epilogue::LeakyRelu(_) => op == CpuOp::Fwd,
+        Epilogue::LeakyRelu(_) | Epilogue::ResidualLeakyRelu { .. } => op == CpuOp::Fwd,
         Epilogue::LeakyReluGrad { .. } => op == CpuOp::Dx,
     };
     match bias {
@@ -269,6 +285,7 @@ fn gemm_cpu(
         slope: epi.slope(),
     };
     let bias_buf = match (bias, epi) {
+        (_, Epilogue::ResidualLeakyRelu { res, .. }) => res.buf.clone(),
         (Some(x), _) => x.0.clone(),
         (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buf.clone(),
         (None, _) => b.buf.clone(),
@@ -296,12 +313,19 @@ fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 4] {
         CpuOp::Dw => rows.map(|_| p.a_off as u64 + k.div_ceil(rb as u64) * m * rb as u64 - 1),
         _ => rows.map(|i| p.a_off as u64 + i * p.lda as u64 + k - 1),
     };
-    let b = match op {
+    let mut b = match op {
         CpuOp::Fwd => p.b_off as u64 + (n - 1) * p.ldb as u64 + k - 1,
         _ => p.b_off as u64 + (k - 1) * p.ldb as u64 + n - 1,
     };
     let c = rows.map(|i| p.c_off as u64 + i * p.ldc as u64 + n - 1);
-    let bias = if op == CpuOp::Fwd && p.flags & BIAS != 0 {
+    let residual = op == CpuOp::Fwd && p.flags & RESIDUAL != 0;
+    if residual && p.flags & BIAS != 0 {
+        // The bias, through B.
+        b = b.max(p.bias_off as u64 + n - 1);
+    }
+    let bias = if residual {
+        f32_reach(c)
+    } else if op == CpuOp::Fwd && p.flags & BIAS != 0 {
         f32_reach(Some(p.bias_off as u64 + n - 1))
     } else if op == CpuOp::Dx && p.flags & GATE != 0 {
         f32_reach(c)
@@ -361,6 +385,17 @@ pub fn gemm_with(
     epi: &Epilogue,
 ) -> Result<()> {
     debug_assert_eq!(c.cs, 1);
+    if let Epilogue::ResidualLeakyRelu { res, .. } = epi {
+        let bias_in_b = bias.is_none_or(|(buf, _)| Arc::ptr_eq(buf, &b.buf));
+        if accumulate || !bias_in_b || res.off != c.off || res.rs != c.rs || res.cs != 1 {
+            return Err(crate::error::Error::Validation {
+                op: "linear".into(),
+                msg: "a fused residual needs a fresh output, the bias in the weights' buffer, and a \
+                      residual laid out like the output"
+                    .into(),
+            });
+        }
+    }
     if let Epilogue::LeakyReluGrad { gate, .. } = epi {
         if accumulate || bias.is_some() || gate.off != c.off || gate.rs != c.rs || gate.cs != 1 {
             return Err(crate::error::Error::Validation {
@@ -413,8 +448,10 @@ pub fn gemm_with(
         _p2: 0,
         _p3: 0,
     };
-    // Unused bias slot: bind A again (read-only aliasing is allowed); the gate takes it.
+    // Unused bias slot: bind A again (read-only aliasing is allowed); the gate or the
+    // residual takes it.
     let bias_buf = match (bias, epi) {
+        (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buf,
         (Some(b), _) => b.0,
         (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buf,
         (None, _) => &a.buf,
@@ -442,7 +479,8 @@ fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
     let k = p.k as u64;
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
     let bias = bias_reach(p, n, c);
-    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)), bias, c]
+    let b = f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)).max(bias_in_b(p, n));
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias, c]
 }
 
 /// `gemm_skinny`: one invocation per row below `min(m, invocations)`, the first
@@ -452,13 +490,25 @@ fn reach_skinny(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
     let (n, k) = (p.n as u64, p.k as u64);
     let b = if m == 0 { None } else { last(p.b_off, k, p.b_rs, n.min(4), p.b_cs) };
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
-    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), f32_reach(b), bias_reach(p, n, c), c]
+    let b = if m == 0 { 0 } else { f32_reach(b).max(bias_in_b(p, n)) };
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias_reach(p, n, c), c]
+}
+
+/// With a residual in the bias binding, the bias's `n` elements are read through B.
+fn bias_in_b(p: &GemmParams, n: u64) -> u64 {
+    if p.flags & RESIDUAL != 0 && p.flags & BIAS != 0 {
+        f32_reach(last(p.bias_off, 1, 0, n, 1))
+    } else {
+        0
+    }
 }
 
 /// The bias binding's reach: the bias's `n` elements, or the gate read at C's indices
 /// (`c`, C's own reach).
 fn bias_reach(p: &GemmParams, n: u64, c: u64) -> u64 {
-    if p.flags & BIAS != 0 {
+    if p.flags & RESIDUAL != 0 {
+        c
+    } else if p.flags & BIAS != 0 {
         f32_reach(last(p.bias_off, 1, 0, n, 1))
     } else if p.flags & GATE != 0 {
         c
@@ -509,6 +559,25 @@ pub fn forward_act(
 ) -> Result<()> {
     let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
     let epi = slope.map(Epilogue::LeakyRelu).unwrap_or(Epilogue::None);
+    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
+}
+
+/// `Y = lrelu(X Wᵀ + b + R)` in one kernel, for a residual `res` laid out like `y`
+/// (`[rows, w.out]`): the residual block's last layer with its add and activation.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_res_act(
+    cmds: &mut Commands,
+    x: &View,
+    rows: usize,
+    params: &Arc<GpuBuffer>,
+    w: WeightView,
+    bias_off: usize,
+    res: &View,
+    slope: f32,
+    y: &View,
+) -> Result<()> {
+    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
+    let epi = Epilogue::ResidualLeakyRelu { slope, res };
     gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
 }
 
@@ -632,6 +701,22 @@ pub mod cpu {
         slope: f64,
     ) -> Vec<f64> {
         crate::ops::activation::cpu::leaky_relu(&forward(x, w, b, rows, inp, out), slope)
+    }
+
+    /// `y = lrelu(x wᵀ + b + res)`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_res_act(
+        x: &[f64],
+        w: &[f64],
+        b: &[f64],
+        res: &[f64],
+        rows: usize,
+        inp: usize,
+        out: usize,
+        slope: f64,
+    ) -> Vec<f64> {
+        let v: Vec<f64> = forward(x, w, b, rows, inp, out).iter().zip(res).map(|(v, r)| v + r).collect();
+        crate::ops::activation::cpu::leaky_relu(&v, slope)
     }
 
     /// `dx[m, k] = Σ_n dy[m, n] w[n, k]`.

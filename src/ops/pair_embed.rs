@@ -45,6 +45,24 @@ pub fn forward(
     p: EmbedWeight,
     y: &Binding,
 ) -> Result<()> {
+    forward_act(cmds, ix, f, d, params, p, y, None)
+}
+
+/// [`forward`], with `slope` given followed by the leaky ReLU in the gather-add's epilogue:
+/// `y = lrelu(embed(x))`. Its derivative is applied where the gradient w.r.t. `y` is
+/// produced (the dX of the dense layer reading `y`), so [`backward`] takes `dy` w.r.t. the
+/// activation's input either way.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_act(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    f: &Arc<GpuBuffer>,
+    d: usize,
+    params: &Arc<GpuBuffer>,
+    p: EmbedWeight,
+    y: &Binding,
+    slope: Option<f32>,
+) -> Result<()> {
     check(&p, d)?;
     let (cams, h) = (ix.cameras, p.w.out);
     // [A | B] = F [W_a; W_b]ᵀ: [cams, 2H], a scratch buffer that lives until the submission.
@@ -54,7 +72,16 @@ pub fn forward(
         let c = View { buf: ab.clone(), off: half * h, rs: 2 * h, cs: 1 };
         linear::gemm(cmds, cams, h, d, &View::rows(f, 0, d), &wt, &c, None, false)?;
     }
-    pair_gather::gather_add(cmds, ix, &Binding::whole(&ab), h, &Binding::whole(params), p.bias_off, y)
+    pair_gather::gather_add_act(
+        cmds,
+        ix,
+        &Binding::whole(&ab),
+        h,
+        &Binding::whole(params),
+        p.bias_off,
+        y,
+        slope,
+    )
 }
 
 /// Backward of [`forward`] for `dy: [ix.rows, H]`: `dW += [dAᵀ F | dBᵀ F]` and `db += Σ dy`

@@ -25,7 +25,11 @@ pub const FAMILY: Family = Family {
         row_start,
         ab_base,
         ent_off_base,
-        ent_base
+        ent_base,
+        flags,
+        slope,
+        _p0,
+        _p1
     }),
     requires: wgpu::Features::empty(),
 };
@@ -173,6 +177,10 @@ struct PairParams {
     ab_base: u32,
     ent_off_base: u32,
     ent_base: u32,
+    flags: u32,
+    slope: f32,
+    _p0: u32,
+    _p1: u32,
 }
 
 fn params(
@@ -195,6 +203,10 @@ fn params(
         ab_base: u32_of("offset", ix.bases[0])?,
         ent_off_base: u32_of("offset", ix.bases[1])?,
         ent_base: u32_of("offset", ix.bases[2])?,
+        flags: 0,
+        slope: 0.0,
+        _p0: 0,
+        _p1: 0,
     })
 }
 
@@ -310,7 +322,27 @@ pub fn gather_add(
     bias_off: usize,
     out: &Binding,
 ) -> Result<()> {
-    let p = params(ix, h, h, 2 * h, bias_off)?;
+    gather_add_act(cmds, ix, ab, h, bias, bias_off, out, None)
+}
+
+/// [`gather_add`], with `slope` given followed by the leaky ReLU in the same kernel:
+/// `out[r] = lrelu(ab[a, :h] + ab[b, h:] + bias)`.
+#[allow(clippy::too_many_arguments)]
+pub fn gather_add_act(
+    cmds: &mut Commands,
+    ix: &PairIndex,
+    ab: &Binding,
+    h: usize,
+    bias: &Binding,
+    bias_off: usize,
+    out: &Binding,
+    slope: Option<f32>,
+) -> Result<()> {
+    let mut p = params(ix, h, h, 2 * h, bias_off)?;
+    if let Some(s) = slope {
+        p.flags = 1;
+        p.slope = s;
+    }
     let groups = grid(h, ix.rows);
     cmds.dispatch(
         GATHER_ADD,
@@ -371,6 +403,27 @@ pub mod cpu {
         for &(a, b) in rows {
             out.extend_from_slice(&f[a * d..(a + 1) * d]);
             out.extend_from_slice(&f[b * d..(b + 1) * d]);
+        }
+        out
+    }
+
+    /// `out[r] = ab[a, :h] + ab[b, h:] + bias`, then the leaky ReLU where `slope` is given.
+    pub fn gather_add(
+        rows: &[(usize, usize)],
+        ab: &[f64],
+        h: usize,
+        bias: &[f64],
+        slope: Option<f64>,
+    ) -> Vec<f64> {
+        let mut out = Vec::with_capacity(rows.len() * h);
+        for &(a, b) in rows {
+            for k in 0..h {
+                let v = ab[a * 2 * h + k] + ab[b * 2 * h + h + k] + bias[k];
+                out.push(match slope {
+                    Some(s) if v <= 0.0 => s * v,
+                    _ => v,
+                });
+            }
         }
         out
     }
