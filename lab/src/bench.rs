@@ -32,8 +32,28 @@ pub struct KernelResult {
     pub ms: f64,
     pub gflops: Option<f64>,
     pub gbps: Option<f64>,
-    /// Of the FMA peak for compute kernels, of the copy bandwidth for memory-bound ones.
+    /// Of the FMA peak for compute kernels (the best probe of the whole run), of the copy
+    /// bandwidth for memory-bound ones.
     pub pct_of_peak: f64,
+    /// The median of the same repetitions (`ms` is the fastest), to show the noise.
+    #[serde(default)]
+    pub ms_median: f64,
+}
+
+/// One training step of the experiment (host and, for the T-Graph variants, the head, one
+/// submission) at the experiment's default sizes.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct ExperimentStepResult {
+    /// `none`, `pair-t` or `relative-t`.
+    pub variant: String,
+    /// The host (`transformer`).
+    pub host: String,
+    #[serde(rename = "B")]
+    pub b: usize,
+    pub n: usize,
+    /// Fastest and median wall clock of the warmed-up steps.
+    pub ms: f64,
+    pub ms_median: f64,
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -83,11 +103,18 @@ pub struct AdapterResult {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pytorch_peak_gflops: Option<f64>,
     pub peak_gbps: f64,
+    /// Every FMA peak probe of the run, in order: one before the kernels, one after each
+    /// group of kernels, one per round of steps (`peak_gflops` is their best).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub peak_probes: Vec<f64>,
     /// Engine creation, head creation and the first official pair-t step (B = 22, n = 8),
     /// pipeline compilation included.
     pub cold_start_ms: f64,
     pub kernels: Vec<KernelResult>,
     pub steps: Vec<StepResult>,
+    /// The experiment's own training step per variant (see [`experiment_steps`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub experiment_steps: Vec<ExperimentStepResult>,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
@@ -238,6 +265,16 @@ fn time_kernel(
     reps: usize,
     record: &dyn Fn(&mut Commands) -> Result<()>,
 ) -> Result<(f64, Timing)> {
+    let (ms, _, how) = time_kernel_spread(engine, reps, record)?;
+    Ok((ms, how))
+}
+
+/// [`time_kernel`] with the median of the same samples: `(fastest, median, timing)`.
+fn time_kernel_spread(
+    engine: &Engine,
+    reps: usize,
+    record: &dyn Fn(&mut Commands) -> Result<()>,
+) -> Result<(f64, f64, Timing)> {
     // Warm-up: compiles the pipelines (and lets slow-compiling tiers finish), settles the pool.
     for _ in 0..2 {
         let mut c = engine.commands("bench warm-up");
@@ -266,10 +303,10 @@ fn time_kernel(
         let sums: Vec<f64> = t.chunks(per_rep.max(1)).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
         let gpu = fastest(&sums);
         if gpu.is_finite() && gpu > 0.5 * wall && gpu < 1.5 * wall {
-            return Ok((gpu, Timing::GpuTimestamps));
+            return Ok((gpu, median(sums), Timing::GpuTimestamps));
         }
     }
-    Ok((wall, Timing::Wall))
+    Ok((wall, median(walls), Timing::Wall))
 }
 
 /// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
@@ -320,14 +357,22 @@ struct Ctx<'a> {
     out: Vec<KernelResult>,
     /// Whether every kernel time came from GPU timestamps.
     all_timestamps: bool,
+    /// The FMA peak probes so far (the first before any kernel).
+    peaks: Vec<f64>,
 }
 
 impl Ctx<'_> {
     /// Times `record`, noting whether GPU timestamps timed it.
-    fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
-        let (ms, how) = time_kernel(self.engine, self.reps, record)?;
+    fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<(f64, f64)> {
+        let (ms, med, how) = time_kernel_spread(self.engine, self.reps, record)?;
         self.all_timestamps &= how == Timing::GpuTimestamps;
-        Ok(ms)
+        Ok((ms, med))
+    }
+
+    /// One more FMA peak probe, between two groups of kernels.
+    fn probe(&mut self) -> Result<()> {
+        self.peaks.push(peak_gflops(self.engine, 1)?);
+        Ok(())
     }
     fn compute(
         &mut self,
@@ -336,8 +381,9 @@ impl Ctx<'_> {
         flops: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let ms = self.timed(record)?;
+        let (ms, ms_median) = self.timed(record)?;
         let gflops = flops / (ms * 1e-3) / 1e9;
+        // Provisional: `rescale_to_best_peak` redoes it over every probe of the run.
         self.out.push(KernelResult {
             name: name.into(),
             shape,
@@ -345,6 +391,7 @@ impl Ctx<'_> {
             gflops: Some(gflops),
             gbps: None,
             pct_of_peak: 100.0 * gflops / self.peak_gflops,
+            ms_median,
         });
         Ok(())
     }
@@ -355,7 +402,7 @@ impl Ctx<'_> {
         bytes: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let ms = self.timed(record)?;
+        let (ms, ms_median) = self.timed(record)?;
         let gbps = bytes / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),
@@ -364,6 +411,7 @@ impl Ctx<'_> {
             gflops: None,
             gbps: Some(gbps),
             pct_of_peak: 100.0 * gbps / self.peak_gbps,
+            ms_median,
         });
         Ok(())
     }
@@ -577,11 +625,21 @@ pub fn bench_adapter(
     let peak_gflops = peak_gflops(engine, reps)?;
     progress("peak copy");
     let peak_gbps = peak_gbps(engine, reps)?;
-    let mut ctx = Ctx { engine, reps, peak_gflops, peak_gbps, out: Vec::new(), all_timestamps: true };
+    let mut ctx = Ctx {
+        engine,
+        reps,
+        peak_gflops,
+        peak_gbps,
+        out: Vec::new(),
+        all_timestamps: true,
+        peaks: vec![peak_gflops],
+    };
     let reprs: &[Repr] = if opts.quick { &[Repr::PairT] } else { &[Repr::PairT, Repr::RelativeT] };
     let layout = BatchLayout::uniform(22, 8)?;
     progress("embed_feature");
     factorised_embed(&mut ctx, layout.num_cameras())?;
+    progress("peak probe");
+    ctx.probe()?;
     for &repr in reprs {
         let m = layout.num_rows(repr);
         let tag = repr.as_str();
@@ -594,15 +652,21 @@ pub fn bench_adapter(
             };
             ctx.layer(&label, m, inp, out)?;
         }
+        progress("peak probe");
+        ctx.probe()?;
         progress(&format!("memory-bound kernels ({tag})"));
         memory_kernels(&mut ctx, &layout, repr)?;
+        progress("peak probe");
+        ctx.probe()?;
     }
     progress("transformer host kernels");
     transformer_kernels(&mut ctx, &layout)?;
     progress("adamw");
     adamw_kernel(&mut ctx)?;
+    progress("peak probe");
+    ctx.probe()?;
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
-    let kernels = ctx.out;
+    let mut kernels = ctx.out;
 
     // (repr, B, n, factorised, fused): the fused step next to the unfused one.
     let configs: Vec<(Repr, usize, usize, bool, bool)> = if opts.quick {
@@ -630,10 +694,12 @@ pub fn bench_adapter(
         }
         None => None,
     };
-    let mut peaks = vec![peak_gflops];
+    let mut peaks = ctx.peaks;
     let (steps, torch_peak) = bench_steps(engine, &configs, &mut peaks, reps, pytorch.as_mut(), progress)?;
+    let experiment_steps = experiment_steps(engine, reps, &mut peaks, progress)?;
     let peak_gflops_median = median(peaks.clone());
     let peak_gflops = peaks.iter().copied().fold(f64::NAN, f64::max);
+    rescale_to_best_peak(&mut kernels, peak_gflops);
     progress("cold start");
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
@@ -647,10 +713,75 @@ pub fn bench_adapter(
         peak_gflops_median,
         pytorch_peak_gflops: torch_peak,
         peak_gbps,
+        peak_probes: peaks,
         cold_start_ms,
         kernels,
         steps,
+        experiment_steps,
     })
+}
+
+/// Every compute kernel's share of the FMA peak over `peak`, the best probe of the whole run
+/// (probes taken later, under less load, can only raise it).
+fn rescale_to_best_peak(kernels: &mut [KernelResult], peak: f64) {
+    for k in kernels {
+        if let Some(g) = k.gflops {
+            k.pct_of_peak = 100.0 * g / peak;
+        }
+    }
+}
+
+/// The experiment's training step (`Trainer::step`: the transformer host at its default sizes
+/// and, for `pair-t` and `relative-t`, the T-Graph head, forward, backward and AdamW in one
+/// submission) per variant at B = 16, n = 8, timed round-robin like the head's steps, each
+/// round followed by a peak probe (into `peaks`).
+pub fn experiment_steps(
+    engine: &Engine,
+    reps: usize,
+    peaks: &mut Vec<f64>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Vec<ExperimentStepResult>> {
+    use crate::experiment::data::Dataset;
+    use crate::experiment::run::{Trainer, Variant};
+    use crate::experiment::scene::RigChoice;
+    let (b, n) = (16, 8);
+    progress("experiment data (orbit rig)");
+    let cfg = crate::experiment::run::ExperimentConfig::quick();
+    let data = Dataset::new(&RigChoice::Orbit, &cfg.scene, &cfg.observe, &cfg.data)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let batch = data.train.batch(n, b, cfg.scene.random_world, &mut rng)?;
+    let lambda = cfg.train.lambdas.first().copied().unwrap_or(1.0);
+    let mut runs = Vec::new();
+    for variant in Variant::ALL {
+        progress(&format!("experiment step {variant} (warm-up)"));
+        let mut trainer = Trainer::new(engine, &cfg, variant, lambda, 0)?;
+        for step in 0..2 {
+            trainer.step(&batch, step, true)?;
+            engine.finish_background_compiles();
+        }
+        runs.push((variant, trainer, Vec::with_capacity(reps)));
+    }
+    for k in 0..reps {
+        progress(&format!("experiment steps, round {} of {reps}", k + 1));
+        for (_, trainer, samples) in &mut runs {
+            // Reading the losses back waits for the GPU, so the wall clock is the step.
+            let t0 = Instant::now();
+            trainer.step(&batch, 2 + k, true)?;
+            samples.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        peaks.push(peak_gflops(engine, 1)?);
+    }
+    Ok(runs
+        .into_iter()
+        .map(|(variant, _, samples)| ExperimentStepResult {
+            variant: variant.as_str().into(),
+            host: cfg.host.as_str().into(),
+            b,
+            n,
+            ms: fastest(&samples),
+            ms_median: median(samples),
+        })
+        .collect())
 }
 
 fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32>) {

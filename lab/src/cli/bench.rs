@@ -42,15 +42,28 @@ fn print(a: &AdapterResult) {
     if let Some(p) = a.pytorch_peak_gflops {
         println!("  PyTorch sgemm peak (same run, interleaved): {p:.1} GFLOP/s");
     }
-    println!("  {:<44} {:>18} {:>9} {:>10} {:>8}", "kernel", "shape", "ms", "rate", "% peak");
+    if !a.peak_probes.is_empty() {
+        let probes: Vec<String> = a.peak_probes.iter().map(|p| format!("{p:.1}")).collect();
+        println!("  FMA peak probes (GFLOP/s, in order): {}", probes.join(", "));
+    }
+    println!(
+        "  {:<44} {:>18} {:>9} {:>10} {:>10} {:>8}",
+        "kernel", "shape", "ms", "median ms", "rate", "% peak"
+    );
     for k in &a.kernels {
         let rate = match (k.gflops, k.gbps) {
             (Some(g), _) => format!("{g:.1} GF/s"),
             (_, Some(b)) => format!("{b:.1} GB/s"),
             _ => String::new(),
         };
-        println!("  {:<44} {:>18} {:>9.3} {:>10} {:>7.1}%", k.name, k.shape, k.ms, rate, k.pct_of_peak);
+        // Files from before the median was recorded read 0 there.
+        let med = if k.ms_median > 0.0 { format!("{:.3}", k.ms_median) } else { "-".into() };
+        println!(
+            "  {:<44} {:>18} {:>9.3} {:>10} {:>10} {:>7.1}%",
+            k.name, k.shape, k.ms, med, rate, k.pct_of_peak
+        );
     }
+    println!("  (% peak: of the best FMA probe of the run, or of the copy bandwidth)");
     println!("  (times: the fastest repetition; kernels {}, steps wall clock)", a.timing);
     println!(
         "  {:<12} {:>3} {:>2} {:<11} {:<8} {:>10} {:>10} {:>8} {:>11} {:>11} {:>11} {:>8}",
@@ -94,6 +107,24 @@ fn print(a: &AdapterResult) {
             torch,
             torch_median,
             ratio
+        );
+    }
+    print_experiment_steps(a);
+}
+
+/// The experiment's own training step per variant.
+fn print_experiment_steps(a: &AdapterResult) {
+    if a.experiment_steps.is_empty() {
+        return;
+    }
+    println!(
+        "  {:<26} {:<12} {:>3} {:>2} {:>10} {:>10}",
+        "experiment step", "host", "B", "n", "ms", "median ms"
+    );
+    for s in &a.experiment_steps {
+        println!(
+            "  {:<26} {:<12} {:>3} {:>2} {:>10.1} {:>10.1}",
+            s.variant, s.host, s.b, s.n, s.ms, s.ms_median
         );
     }
 }
