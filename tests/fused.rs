@@ -375,3 +375,62 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
         }
     }
 }
+
+/// The fused ops' own derivative passes (no dense layer reads their output, so nothing takes
+/// the derivative into its dX) and the residual's gradient added into one that exists: the
+/// tape's fused ops against the separate passes, bitwise, with the output's gradient seeded.
+#[test]
+fn fused_ops_backward_on_their_own_match_the_separate_passes_bitwise() {
+    use tgraph::ops::pair_gather::{PairIndex, PairMode};
+    use tgraph::params::{linear_tensors, ParamSet};
+    let e = engine();
+    let layout = BatchLayout::new(&[0, 2, 5, 9], 9).unwrap();
+    let ix = std::sync::Arc::new(PairIndex::new(e, &layout, PairMode::PairT).unwrap());
+    let (d, h) = (5, 7);
+    let rows = ix.rows;
+    let mut r = rng(41);
+    let (f32s, _) = rand_vec(&mut r, 9 * d);
+    let (dy32, _) = rand_vec(&mut r, rows * h);
+    let (x32, _) = rand_vec(&mut r, rows * h);
+    let (res32, _) = gate_values(&mut r, rows * h);
+    let (g0, _) = rand_vec(&mut r, rows * h);
+    let slope = 0.1f32;
+    let mut results = Vec::new();
+    for fused in [true, false] {
+        let mut params = ParamSet::zeros(e, &linear_tensors(&[("embed", 2 * d, h), ("l", h, h)])).unwrap();
+        params.init_linear_uniform(&mut rng(9)).unwrap();
+        let (pe, pl) = (params.linear("embed").unwrap(), params.linear("l").unwrap());
+        let mut tape = Tape::new(e);
+        let mut c = e.commands("test");
+        params.zero_grads(&mut c);
+        let f = tape.input(Tensor::from_host(e, &f32s, 9, d).unwrap(), true);
+        let x = tape.input(Tensor::from_host(e, &x32, rows, h).unwrap(), true);
+        let res = tape.input(Tensor::from_host(e, &res32, rows, h).unwrap(), true);
+        let (y1, y2) = if fused {
+            (
+                tape.pair_embed_act(&mut c, f, &pe, &ix, slope).unwrap(),
+                tape.linear_res_act(&mut c, x, res, &pl, slope).unwrap(),
+            )
+        } else {
+            let emb = tape.pair_embed(&mut c, f, &pe, &ix).unwrap();
+            let z = tape.linear(&mut c, x, &pl).unwrap();
+            let s = tape.add(&mut c, res, z).unwrap();
+            (tape.leaky_relu(&mut c, emb, slope).unwrap(), tape.leaky_relu(&mut c, s, slope).unwrap())
+        };
+        tape.set_grad(y1, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
+        tape.set_grad(y2, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
+        // The residual already has a gradient: its share is added into it.
+        tape.set_grad(res, Tensor::from_host(e, &g0, rows, h).unwrap()).unwrap();
+        tape.backward(&mut c).unwrap();
+        c.submit().unwrap();
+        let host = |v| bits(&tape.grad(v).unwrap().to_host(e).unwrap());
+        let values = [y1, y2].map(|v| bits(&tape.value(v).to_host(e).unwrap()));
+        let grads: Vec<Vec<u32>> = params.grads().unwrap().iter().map(|g| bits(&g.2)).collect();
+        results.push((values, host(f), host(x), host(res), grads));
+    }
+    assert!(results[0].0 == results[1].0, "forward values differ");
+    assert!(results[0].1 == results[1].1, "dF differs");
+    assert!(results[0].2 == results[1].2, "dX differs");
+    assert!(results[0].3 == results[1].3, "d(residual) differs");
+    assert!(results[0].4 == results[1].4, "parameter gradients differ");
+}
