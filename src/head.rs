@@ -213,6 +213,8 @@ pub struct TGraphHead {
     last_loss: Option<Tensor>,
     /// Leaky ReLUs fused into the dense layers' epilogues (see [`TGraphHead::set_fused`]).
     fused: bool,
+    /// With `fused`, decode and loss in one op (see [`TGraphHead::set_fused_decode`]).
+    fused_decode: bool,
 }
 
 impl std::fmt::Debug for TGraphHead {
@@ -235,6 +237,7 @@ impl TGraphHead {
             layouts: LayoutCache::default(),
             last_loss: None,
             fused: fused_default(),
+            fused_decode: true,
         })
     }
 
@@ -255,14 +258,21 @@ impl TGraphHead {
         self.config.factorized = on;
     }
     /// Fuses each leaky ReLU that follows a dense layer alone into that layer's kernels
-    /// (forward epilogue, derivative in the next layer's dX), or records them as separate
-    /// element-wise passes. Results agree to rounding; the default is fused unless the
+    /// (forward epilogue, derivative in the next layer's dX), and the decode layer, the + e3
+    /// and the loss into one op (see [`crate::ops::decode_loss`]), or records them all as
+    /// separate passes. Results agree to rounding; the default is fused unless the
     /// environment sets `TGRAPH_FUSED=0`.
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }
     pub fn fused(&self) -> bool {
         self.fused
+    }
+    /// With [`TGraphHead::set_fused`] on, whether the decode layer and the loss run as one op
+    /// (the default) or as the separate passes. The other fusions repeat the unfused step's
+    /// float operations exactly; this one sums in another order, so it agrees to rounding.
+    pub fn set_fused_decode(&mut self, on: bool) {
+        self.fused_decode = on;
     }
     /// Changes the AdamW hyper-parameters (e.g. a learning-rate schedule).
     pub fn set_adamw(&mut self, cfg: AdamWConfig) {
@@ -397,6 +407,20 @@ impl TGraphHead {
         f: Var,
         ix: &Arc<PairIndex>,
     ) -> Result<Var> {
+        let h = self.record_hidden(tape, cmds, f, ix)?;
+        let x = tape.leaky_relu(cmds, h, self.config.negative_slope as f32)?;
+        tape.linear(cmds, x, &self.params.linear(LAYER_NAMES[5])?)
+    }
+
+    /// Records the layers before the decode: the residual block's output `h` `[rows, H2]`,
+    /// before the leaky ReLU that feeds the decode.
+    fn record_hidden(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+    ) -> Result<Var> {
         let slope = self.config.negative_slope as f32;
         let p = &self.params;
         // A dense layer whose output only feeds a leaky ReLU: one fused op (slope ≥ 0).
@@ -422,9 +446,7 @@ impl TGraphHead {
         let x = tape.leaky_relu(cmds, h, slope)?;
         let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
         let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
-        let h = tape.add(cmds, h, x)?;
-        let x = tape.leaky_relu(cmds, h, slope)?;
-        tape.linear(cmds, x, &p.linear(LAYER_NAMES[5])?)
+        tape.add(cmds, h, x)
     }
 
     fn z_offset(&self) -> f32 {
@@ -450,7 +472,6 @@ impl TGraphHead {
         let (a, n) = (ix.row_start, ix.rows);
         let target = Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?;
         let mask = Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?;
-        let pred = self.record_forward(tape, cmds, f, ix)?;
         let spec = LossSpec {
             target,
             mask,
@@ -462,6 +483,13 @@ impl TGraphHead {
             z_offset: self.z_offset(),
             weight: self.config.loss_weight as f32,
         };
+        if self.fused && self.fused_decode {
+            // Decode, + e3 and loss (forward and backward) in one pass over the rows.
+            let h = self.record_hidden(tape, cmds, f, ix)?;
+            let decode = self.params.linear(LAYER_NAMES[5])?;
+            return tape.decode_l1_loss(cmds, h, &decode, self.config.negative_slope as f32, spec);
+        }
+        let pred = self.record_forward(tape, cmds, f, ix)?;
         tape.l1_loss(cmds, pred, spec)
     }
 

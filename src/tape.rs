@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Commands, Engine};
 use crate::ops::attention::{self, SeqIndex};
+use crate::ops::decode_loss::{self, DecodeInputs, DecodeWeight};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
 use crate::ops::layer_norm;
 use crate::ops::linear;
@@ -37,16 +38,21 @@ pub struct LossSpec {
 }
 
 impl LossSpec {
-    /// The loss kernels' view of this spec for prediction `pred`.
-    fn bind(&self, pred: &Tensor) -> (LossRows, LossInputs) {
-        let rows = LossRows {
+    /// Where the loss kernels find the sequences of `rows` prediction rows.
+    fn rows(&self, rows: usize) -> LossRows {
+        LossRows {
             offs: self.offs.clone(),
             row_base: self.row_base,
             sequences: self.sequences,
-            rows: pred.rows,
+            rows,
             row_start: self.row_start,
             scale: self.scale.binding(),
-        };
+        }
+    }
+
+    /// The loss kernels' view of this spec for prediction `pred`.
+    fn bind(&self, pred: &Tensor) -> (LossRows, LossInputs) {
+        let rows = self.rows(pred.rows);
         let inputs = LossInputs {
             pred: pred.binding(),
             target: self.target.binding(),
@@ -96,6 +102,16 @@ enum Op {
         loss: Var,
         spec: LossSpec,
     },
+    /// The decode layer `lrelu(x) Wᵀ + b` and the L1 loss in one pass: its forward already
+    /// produced dL/dx (`dx`) and the dW / db partials (`part`, whose element 0 is the loss).
+    DecodeL1 {
+        x: Var,
+        loss: Var,
+        p: LinearParam,
+        slope: f32,
+        dx: Tensor,
+        part: Tensor,
+    },
     Reshape {
         x: Var,
         y: Var,
@@ -126,6 +142,7 @@ impl Op {
             Op::PairGather { .. } => "pair_gather",
             Op::PairEmbed { .. } => "pair_embed",
             Op::L1 { .. } => "l1_loss",
+            Op::DecodeL1 { .. } => "decode_l1_loss",
             Op::Reshape { .. } => "reshape",
             Op::LayerNorm { .. } => "layer_norm",
             Op::Attention { .. } => "attention",
@@ -142,7 +159,7 @@ impl Op {
             | Op::Reshape { y, .. }
             | Op::LayerNorm { y, .. }
             | Op::Attention { y, .. } => *y,
-            Op::L1 { loss, .. } => *loss,
+            Op::L1 { loss, .. } | Op::DecodeL1 { loss, .. } => *loss,
         }
     }
 }
@@ -406,6 +423,60 @@ impl Tape {
         Ok(loss)
     }
 
+    /// The decode layer `y = lrelu(x) Wᵀ + b` (`p` is `[3, k]`) and [`Tape::l1_loss`] of `y` in
+    /// one fused op ([`decode_loss`]); returns the loss as a `1 × 1` value. Its forward pass
+    /// also computes dL/dx and the weight-gradient partials, which `backward` only files.
+    pub fn decode_l1_loss(
+        &mut self,
+        cmds: &mut Commands,
+        x: Var,
+        p: &LinearParam,
+        slope: f32,
+        spec: LossSpec,
+    ) -> Result<Var> {
+        let xt = self.values[x.0].clone();
+        if p.w.out != 3 || xt.cols != p.w.inp {
+            return Err(Error::shape(
+                "decode input columns → 3 outputs",
+                format!("{} → 3", p.w.inp),
+                format!("{} → {}", xt.cols, p.w.out),
+            ));
+        }
+        if (spec.target.rows, spec.target.cols) != (xt.rows, 3) || spec.mask.len() != xt.rows {
+            return Err(Error::shape(
+                "loss targets / mask rows",
+                xt.rows,
+                format!("{} / {}", spec.target.rows, spec.mask.len()),
+            ));
+        }
+        let dx = Tensor::empty(&self.engine, xt.rows, xt.cols)?;
+        let part = Tensor::empty(&self.engine, decode_loss::partials_len(xt.rows, xt.cols), 1)?;
+        let rows = spec.rows(xt.rows);
+        let inputs = DecodeInputs {
+            h: xt.binding(),
+            target: spec.target.binding(),
+            mask: spec.mask.binding(),
+            z_offset: spec.z_offset,
+        };
+        let wt = DecodeWeight { w: p.w, bias_off: p.b, slope };
+        decode_loss::forward(
+            cmds,
+            &rows,
+            xt.cols,
+            &inputs,
+            &p.values,
+            &wt,
+            spec.weight,
+            &dx.binding(),
+            &part.binding(),
+        )?;
+        // The loss is element 0 of the partials (the value shares their buffer).
+        let loss = self.push(Tensor { buf: part.buf.clone(), rows: 1, cols: 1 }, false);
+        self.uses[x.0] += 1;
+        self.ops.push(Op::DecodeL1 { x, loss, p: p.clone(), slope, dx, part });
+        Ok(loss)
+    }
+
     // ---- backward ----------------------------------------------------------------------
 
     /// A gradient buffer for `v`, and whether a gradient is already there to add to.
@@ -460,6 +531,17 @@ impl Tape {
             return self.deposit(cmds, *pred, |c, g| {
                 l1_loss::backward(c, &rows, &inputs, w, &g.binding(), &partial.binding())
             });
+        }
+        if let Op::DecodeL1 { x, p, slope, dx, part, .. } = op {
+            let wt = DecodeWeight { w: p.w, bias_off: p.b, slope: *slope };
+            decode_loss::backward(cmds, dx.rows, dx.cols, &part.buf, &p.grads, &wt)?;
+            if self.needs_grad[x.0] {
+                match &self.grads[x.0] {
+                    None => self.grads[x.0] = Some(dx.clone()),
+                    Some(g) => activation::accumulate(cmds, g.len(), &dx.binding(), &g.binding(), true)?,
+                }
+            }
+            return Ok(());
         }
         let Some(dy) = self.grads[op.output().0].clone() else { return Ok(()) };
         match op {
@@ -572,7 +654,7 @@ impl Tape {
                     )?;
                 }
             }
-            Op::L1 { .. } => {}
+            Op::L1 { .. } | Op::DecodeL1 { .. } => {}
         }
         Ok(())
     }
@@ -622,7 +704,8 @@ impl Tape {
                 | Op::LinearAct { x, .. }
                 | Op::LeakyRelu { x, .. }
                 | Op::Reshape { x, .. }
-                | Op::LayerNorm { x, .. } => vec![*x],
+                | Op::LayerNorm { x, .. }
+                | Op::DecodeL1 { x, .. } => vec![*x],
                 Op::Attention { qkv, .. } => vec![*qkv],
                 Op::Add { a, b, .. } => vec![*a, *b],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],

@@ -4,7 +4,7 @@ use common::*;
 use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
 use tgraph::ops::FAMILIES;
-use tgraph::ops::{activation, adamw, l1_loss, linear, View};
+use tgraph::ops::{activation, adamw, decode_loss, l1_loss, linear, View};
 use tgraph::Tensor;
 
 #[test]
@@ -456,6 +456,188 @@ fn l1_loss_matches_cpu() {
     }
 }
 
+/// One evaluation of the fused decode + loss on the GPU: (loss, dh, dW, db).
+struct DecodeCase<'a> {
+    layout: &'a BatchLayout,
+    ix: &'a PairIndex,
+    k: usize,
+    h: &'a [f32],
+    t: &'a [f32],
+    mask: &'a [f32],
+    scale: &'a Tensor,
+    z: f32,
+}
+
+/// Runs the case in `chunks` of rows (as large batches run), with the weight stored at
+/// `wt` inside `values` and its gradients accumulated into a zeroed copy.
+fn run_decode_loss(
+    c: &DecodeCase,
+    chunks: &[(usize, usize)],
+    values: &[f32],
+    wt: decode_loss::DecodeWeight,
+) -> (f32, Vec<f32>, Vec<f32>) {
+    let e = engine();
+    let k = c.k;
+    let vals = e.upload(values).unwrap();
+    let grads = e.upload(&vec![0.0f32; values.len()]).unwrap();
+    let (mut loss, mut dh) = (0.0f32, Vec::new());
+    for &(a, n) in chunks {
+        let ht = Tensor::from_host(e, &c.h[a * k..(a + n) * k], n, k).unwrap();
+        let tt = Tensor::from_host(e, &c.t[3 * a..3 * (a + n)], n, 3).unwrap();
+        let mt = Tensor::from_host(e, &c.mask[a..a + n], n, 1).unwrap();
+        let dht = Tensor::empty(e, n, k).unwrap();
+        let part = Tensor::empty(e, decode_loss::partials_len(n, k), 1).unwrap();
+        let lr = l1_loss::LossRows {
+            offs: c.ix.offsets_binding(),
+            row_base: c.layout.num_sequences() + 1,
+            sequences: c.layout.num_sequences(),
+            rows: n,
+            row_start: a,
+            scale: c.scale.binding(),
+        };
+        let inputs = decode_loss::DecodeInputs {
+            h: ht.binding(),
+            target: tt.binding(),
+            mask: mt.binding(),
+            z_offset: c.z,
+        };
+        let mut cm = e.commands("test");
+        decode_loss::forward(&mut cm, &lr, k, &inputs, &vals, &wt, 0.5, &dht.binding(), &part.binding())
+            .unwrap();
+        decode_loss::backward(&mut cm, n, k, part.buf(), &grads, &wt).unwrap();
+        cm.submit().unwrap();
+        loss += part.to_host(e).unwrap()[0];
+        dh.extend(dht.to_host(e).unwrap());
+    }
+    let g = e.read_f32(&grads, 0, values.len()).unwrap();
+    (loss, dh, g)
+}
+
+/// The fused decode + loss against its f64 reference: ragged batches (n = 2..8 mixed), input
+/// widths that are not multiples of 4 (and wider than a workgroup), row counts that are not
+/// multiples of the rows per workgroup, masked rows, both representations and reductions, the
+/// whole batch and two chunks, a dense parameter layout and a strided one.
+#[test]
+fn decode_loss_matches_cpu() {
+    let e = engine();
+    let mut r = rng(15);
+    let layouts =
+        [BatchLayout::new(&[0, 3, 5, 9, 17], 17).unwrap(), BatchLayout::new(&[0, 2, 9, 12, 18], 18).unwrap()];
+    for layout in &layouts {
+        for (k, slope) in [(13, 0.01f32), (70, 0.2)] {
+            for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
+                for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
+                    let ix = PairIndex::new(e, layout, repr.into()).unwrap();
+                    let rows = ix.rows;
+                    let (mut h32, _) = rand_vec(&mut r, rows * k);
+                    h32[1] = 0.0; // the kink takes the slope branch, as PyTorch's LeakyReLU
+                    let (t32, _) = rand_vec(&mut r, rows * 3);
+                    let (w32, w) = rand_vec(&mut r, 3 * k);
+                    let (b32, b) = rand_vec(&mut r, 3);
+                    let mask32: Vec<f32> = (0..rows).map(|q| if q % 5 == 2 { 0.0 } else { 1.0 }).collect();
+                    let z = if repr == tgraph::Repr::PairT { 1.0f32 } else { 0.0 };
+                    let scale = l1_loss::tgraph_scales(layout, repr, red);
+                    let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
+                    let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
+                    let want = decode_loss::cpu::decode_loss(
+                        &to_f64(&h32),
+                        k,
+                        &w,
+                        &b,
+                        slope as f64,
+                        &to_f64(&t32),
+                        &to_f64(&mask32),
+                        &ix.row_offsets,
+                        &to_f64(&scale32),
+                        z as f64,
+                        0.5,
+                    );
+                    let case =
+                        DecodeCase { layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z };
+                    // Dense: W then b, as a parameter set stores them. Strided: W rows `k + 3`
+                    // apart at element 5, b elsewhere.
+                    let dense: Vec<f32> = w32.iter().chain(&b32).copied().collect();
+                    let dense_wt = decode_loss::DecodeWeight {
+                        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
+                        bias_off: 3 * k,
+                        slope,
+                    };
+                    let ld = k + 3;
+                    let mut strided = vec![7.0f32; 5 + 3 * ld + 4];
+                    for c in 0..3 {
+                        strided[5 + c * ld..5 + c * ld + k].copy_from_slice(&w32[c * k..(c + 1) * k]);
+                        strided[2 + c] = b32[c];
+                    }
+                    let strided_wt = decode_loss::DecodeWeight {
+                        w: linear::WeightView { off: 5, out: 3, inp: k, ld },
+                        bias_off: 2,
+                        slope,
+                    };
+                    let half = rows / 2 + 3;
+                    for (chunks, (values, wt)) in [
+                        (vec![(0, rows)], (&dense, dense_wt)),
+                        (vec![(0, half), (half, rows - half)], (&strided, strided_wt)),
+                    ] {
+                        let what =
+                            format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
+                        let (loss, dh, g) = run_decode_loss(&case, &chunks, values, wt);
+                        assert_close(&format!("loss {what}"), &[loss], &[want.loss], 1e-5);
+                        assert_close(&format!("dh {what}"), &dh, &want.dh, 1e-5);
+                        let (dw, db): (Vec<f32>, Vec<f32>) = if wt.w.ld == k {
+                            (g[..3 * k].to_vec(), g[3 * k..].to_vec())
+                        } else {
+                            let dw = (0..3).flat_map(|c| g[5 + c * ld..5 + c * ld + k].to_vec()).collect();
+                            // Nothing outside W and b is written.
+                            assert!(g[..2].iter().chain(&g[5 + 3 * ld..]).all(|&v| v == 0.0), "{what}");
+                            (dw, g[2..5].to_vec())
+                        };
+                        assert_close(&format!("dW {what}"), &dw, &want.dw, 1e-5);
+                        assert_close(&format!("db {what}"), &db, &want.db, 1e-5);
+                        // Masked rows get no gradient.
+                        assert!(dh[2 * k..3 * k].iter().all(|&v| v == 0.0), "masked row, {what}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Two runs of the same inputs give the same bits (no atomics, fixed reduction order).
+#[test]
+fn decode_loss_is_bitwise_reproducible() {
+    let e = engine();
+    let mut r = rng(16);
+    let layout = BatchLayout::uniform(22, 8).unwrap();
+    let ix = PairIndex::new(e, &layout, tgraph::Repr::PairT.into()).unwrap();
+    let (rows, k) = (ix.rows, 37);
+    let (h32, _) = rand_vec(&mut r, rows * k);
+    let (t32, _) = rand_vec(&mut r, rows * 3);
+    let (v32, _) = rand_vec(&mut r, 3 * k + 3);
+    let mask32 = vec![1.0f32; rows];
+    let scale: Vec<f32> = l1_loss::tgraph_scales(&layout, tgraph::Repr::PairT, l1_loss::Reduction::Mean)
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
+    let case =
+        DecodeCase { layout: &layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z: 1.0 };
+    let wt = decode_loss::DecodeWeight {
+        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
+        bias_off: 3 * k,
+        slope: 0.01,
+    };
+    let bits = |(l, dh, g): (f32, Vec<f32>, Vec<f32>)| {
+        (
+            l.to_bits(),
+            dh.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            g.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        )
+    };
+    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
+    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
+    assert!(a == b, "two runs of decode + loss differ");
+}
+
 fn adamw_buffers(e: &tgraph::Engine, cfg: &adamw::AdamWConfig) -> (Tensor, Tensor) {
     let state = e.upload(&[0u32, 0u32]).unwrap();
     let table = adamw::table(cfg, 16);
@@ -608,6 +790,39 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     .unwrap_err();
     assert!(err.to_string().contains("binding 1 covers 64 bytes"), "{err}");
     assert_eq!(c.num_dispatches(), 1, "a refused dispatch is not recorded");
+    // The fused decode + loss with a dL/dh binding one row short (rows of width 6).
+    let layout = BatchLayout::new(&[0, 2, 5], 5).unwrap();
+    let ix = PairIndex::new(e, &layout, PairMode::RelativeT).unwrap();
+    let (rows, k) = (ix.rows, 6);
+    let h = Tensor::from_host(e, &vec![1.0; rows * k], rows, k).unwrap();
+    let t = Tensor::from_host(e, &vec![0.0; rows * 3], rows, 3).unwrap();
+    let m = Tensor::from_host(e, &vec![1.0; rows], rows, 1).unwrap();
+    let s = Tensor::from_host(e, &[1.0, 1.0], 2, 1).unwrap();
+    let w = e.upload(&vec![0.5f32; 3 * k + 3]).unwrap();
+    let short = Tensor::empty(e, rows - 1, k).unwrap();
+    let part = Tensor::empty(e, decode_loss::partials_len(rows, k), 1).unwrap();
+    let lr = l1_loss::LossRows {
+        offs: ix.offsets_binding(),
+        row_base: 3,
+        sequences: 2,
+        rows,
+        row_start: 0,
+        scale: s.binding(),
+    };
+    let inputs =
+        decode_loss::DecodeInputs { h: h.binding(), target: t.binding(), mask: m.binding(), z_offset: 0.0 };
+    let wt = decode_loss::DecodeWeight {
+        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
+        bias_off: 3 * k,
+        slope: 0.01,
+    };
+    let err =
+        decode_loss::forward(&mut c, &lr, k, &inputs, &w, &wt, 1.0, &short.exact_binding(), &part.binding())
+            .unwrap_err();
+    assert!(err.to_string().contains("decode_loss"), "{err}");
+    assert!(err.to_string().contains("binding 7 covers"), "{err}");
+    decode_loss::forward(&mut c, &lr, k, &inputs, &w, &wt, 1.0, &h.binding(), &part.binding()).unwrap();
+    assert_eq!(c.num_dispatches(), 3, "a refused dispatch is not recorded");
 }
 
 /// The Rust/WGSL seam of every kernel family: the params struct's size and field offsets

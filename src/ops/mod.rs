@@ -5,6 +5,7 @@
 pub mod activation;
 pub mod adamw;
 pub mod attention;
+pub mod decode_loss;
 pub mod l1_loss;
 pub mod layer_norm;
 pub mod linear;
@@ -24,6 +25,7 @@ pub const FAMILIES: &[Family] = &[
     activation::FAMILY,
     pair_gather::FAMILY,
     l1_loss::FAMILY,
+    decode_loss::FAMILY,
     adamw::FAMILY,
     layer_norm::FAMILY,
     attention::FAMILY,

@@ -1,0 +1,264 @@
+//! The head's decode layer `y = lrelu(h) Wᵀ + b` (Linear(H2, 3)), the + e3 of pair-t and the
+//! masked, k-scaled L1 loss of docs/spec.md §4 fused into one pass over the rows
+//! (`shaders/decode_loss.wgsl`): the forward also produces dL/dh and per-workgroup partials
+//! of dW and db, which the backward sums in a fixed order into the parameter gradients.
+//! Forward and backward agree with the separate decode linear + [`super::l1_loss`] to rounding.
+use super::l1_loss::LossRows;
+use super::linear::{self, WeightView};
+use super::{f32_reach, u32_of, View};
+use crate::error::{Error, Result};
+use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::pool::GpuBuffer;
+use crate::gpu::{Binding, Commands};
+use std::sync::Arc;
+
+pub const FAMILY: Family = Family {
+    name: "decode_loss",
+    source: include_str!("../../shaders/decode_loss.wgsl"),
+    layout: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite],
+    params: params_layout!(DecodeLossParams {
+        rows,
+        k,
+        b,
+        row_base,
+        row_start,
+        w_off,
+        w_ld,
+        b_off,
+        slope,
+        z_offset,
+        grad_weight,
+        stride,
+        groups,
+        _p0,
+        _p1,
+        _p2
+    }),
+    requires: wgpu::Features::empty(),
+};
+
+const MAIN: Kernel = Kernel::new(&FAMILY, "decode_loss");
+const TOTAL: Kernel = Kernel::new(&FAMILY, "decode_loss_total");
+
+/// Rows per workgroup of the main pass (`R` in the shader).
+const ROWS_PER_GROUP: usize = 16;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct DecodeLossParams {
+    rows: u32,
+    k: u32,
+    b: u32,
+    row_base: u32,
+    row_start: u32,
+    w_off: u32,
+    w_ld: u32,
+    b_off: u32,
+    slope: f32,
+    z_offset: f32,
+    grad_weight: f32,
+    stride: u32,
+    groups: u32,
+    _p0: u32,
+    _p1: u32,
+    _p2: u32,
+}
+
+/// The decode layer inside a parameter buffer: `W` `[3, k]` at `w`, `b` `[3]` at element
+/// `bias_off`, and the slope of the leaky ReLU applied to its input.
+#[derive(Clone, Copy, Debug)]
+pub struct DecodeWeight {
+    pub w: WeightView,
+    pub bias_off: usize,
+    pub slope: f32,
+}
+
+/// The per-row inputs of one evaluation: `h` `[rows, k]` (before the activation), `target`
+/// `[rows, 3]`, `mask` `[rows]`.
+pub struct DecodeInputs {
+    pub h: Binding,
+    pub target: Binding,
+    pub mask: Binding,
+    /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
+    pub z_offset: f32,
+}
+
+fn groups_of(rows: usize) -> usize {
+    rows.div_ceil(ROWS_PER_GROUP)
+}
+
+/// f32s of the partials buffer for `rows` rows of width `k`: the loss (padded to a vec4), then
+/// one block of `3k + 4` per workgroup. The loss lands at element 0.
+pub fn partials_len(rows: usize, k: usize) -> usize {
+    4 + groups_of(rows) * (3 * k + 4)
+}
+
+fn params(
+    rows: &LossRows,
+    k: usize,
+    wt: &DecodeWeight,
+    z_offset: f32,
+    grad_weight: f32,
+) -> Result<DecodeLossParams> {
+    Ok(DecodeLossParams {
+        rows: u32_of("decode rows", rows.rows)?,
+        k: u32_of("decode input width", k)?,
+        b: u32_of("sequences", rows.sequences)?,
+        row_base: u32_of("offset", rows.row_base)?,
+        row_start: u32_of("row offset", rows.row_start)?,
+        w_off: u32_of("offset", wt.w.off)?,
+        w_ld: u32_of("stride", wt.w.ld)?,
+        b_off: u32_of("offset", wt.bias_off)?,
+        slope: wt.slope,
+        z_offset,
+        grad_weight,
+        stride: u32_of("partials stride", 3 * k + 4)?,
+        groups: u32_of("decode workgroups", groups_of(rows.rows))?,
+        _p0: 0,
+        _p1: 0,
+        _p2: 0,
+    })
+}
+
+/// `decode_loss` (workgroup g < groups, rows `16g..` below `rows`) reads `offs[row_base + s]`
+/// for `s < b` (the binary search), `scale[s]`, `h` and writes `dh` at `< rows·k`, reads W's
+/// three rows and b, `tgt` `< 3·rows`, `mask` `< rows`, and writes the blocks of `part`.
+fn reach_main(p: &DecodeLossParams) -> [u64; 8] {
+    let (rows, k) = (p.rows as u64, p.k as u64);
+    let any = rows > 0;
+    let seqs = (p.b as u64).checked_sub(1).filter(|_| any);
+    let w_last = (k > 0).then(|| p.w_off as u64 + 2 * p.w_ld as u64 + k - 1);
+    let w_last = w_last.max(Some(p.b_off as u64 + 2)).filter(|_| any);
+    let hk = (rows * k).checked_sub(1);
+    [
+        f32_reach(seqs.map(|s| p.row_base as u64 + s)),
+        f32_reach(seqs),
+        f32_reach(hk),
+        f32_reach(w_last),
+        f32_reach((3 * rows).checked_sub(1)),
+        f32_reach(rows.checked_sub(1)),
+        f32_reach(hk),
+        4 * (4 + p.groups as u64 * p.stride as u64),
+    ]
+}
+
+/// `decode_loss_total` reads the loss of every block and writes `part[0]`.
+fn reach_total(p: &DecodeLossParams) -> [u64; 8] {
+    [0, 0, 0, 0, 0, 0, 0, 4 * (4 + p.groups as u64 * p.stride as u64)]
+}
+
+/// Forward of decode + loss, with everything the backward needs: `part[0]` = the loss
+/// `Σ_s scale_s Σ_rows mask · Σ |lrelu(h) Wᵀ + b + z·e3 − target|` (unweighted), `dh` `[rows, k]`
+/// = dL/dh times `grad_weight` (written, never accumulated), and the dW / db partials in
+/// `part` (`[partials_len]`) for [`backward`].
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    cmds: &mut Commands,
+    rows: &LossRows,
+    k: usize,
+    x: &DecodeInputs,
+    values: &Arc<GpuBuffer>,
+    wt: &DecodeWeight,
+    grad_weight: f32,
+    dh: &Binding,
+    part: &Binding,
+) -> Result<()> {
+    if wt.w.out != 3 || wt.w.inp != k || wt.w.ld < k {
+        return Err(Error::shape(
+            "decode weight",
+            format!("[3, {k}]"),
+            format!("[{}, {}]", wt.w.out, wt.w.inp),
+        ));
+    }
+    let p = params(rows, k, wt, x.z_offset, grad_weight)?;
+    let groups = groups_of(rows.rows);
+    let x_groups = groups.min(65_535);
+    let grid = [x_groups as u32, groups.div_ceil(x_groups.max(1)) as u32, 1];
+    let b = [
+        rows.offs.clone(),
+        rows.scale.clone(),
+        x.h.clone(),
+        Binding::whole(values),
+        x.target.clone(),
+        x.mask.clone(),
+        dh.clone(),
+        part.clone(),
+    ];
+    cmds.dispatch(MAIN, &p, &b, &reach_main(&p), grid)?;
+    cmds.dispatch(TOTAL, &p, &b, &reach_total(&p), [1, 1, 1])
+}
+
+/// Backward of the parameters: `dW += Σ_g dW_g`, `db += Σ_g db_g` over the workgroup blocks of
+/// `part` in order (the dense layers' deterministic column sum).
+pub fn backward(
+    cmds: &mut Commands,
+    rows: usize,
+    k: usize,
+    part: &Arc<GpuBuffer>,
+    grads: &Arc<GpuBuffer>,
+    wt: &DecodeWeight,
+) -> Result<()> {
+    let (g, stride) = (groups_of(rows), 3 * k + 4);
+    let blocks = |off: usize| View { buf: part.clone(), off: 4 + off, rs: stride, cs: 1 };
+    if wt.w.ld == k && wt.bias_off == wt.w.off + 3 * k {
+        // Weight and bias contiguous (as a parameter set lays them out): one sum.
+        return linear::col_sum(cmds, &blocks(0), g, 3 * k + 3, grads, wt.w.off, true);
+    }
+    for c in 0..3 {
+        linear::col_sum(cmds, &blocks(c * k), g, k, grads, wt.w.off + c * wt.w.ld, true)?;
+    }
+    linear::col_sum(cmds, &blocks(3 * k), g, 3, grads, wt.bias_off, true)
+}
+
+pub mod cpu {
+    /// Everything the fused op produces, in f64.
+    pub struct DecodeLoss {
+        pub loss: f64,
+        /// dL/dh `[rows, k]` (times the gradient weight).
+        pub dh: Vec<f64>,
+        /// dL/dW `[3, k]` and dL/db `[3]` (times the gradient weight).
+        pub dw: Vec<f64>,
+        pub db: Vec<f64>,
+        /// The prediction `[rows, 3]` including the z offset.
+        pub y: Vec<f64>,
+    }
+
+    /// Rows of sequence s are `row_offsets[s]..row_offsets[s+1]`; `w` is `[3, k]` dense.
+    #[allow(clippy::needless_range_loop)]
+    #[allow(clippy::too_many_arguments)]
+    pub fn decode_loss(
+        h: &[f64],
+        k: usize,
+        w: &[f64],
+        b: &[f64],
+        slope: f64,
+        target: &[f64],
+        mask: &[f64],
+        row_offsets: &[usize],
+        scale: &[f64],
+        z_offset: f64,
+        grad_weight: f64,
+    ) -> DecodeLoss {
+        let rows = mask.len();
+        let a: Vec<f64> = h.iter().map(|&v| if v > 0.0 { v } else { slope * v }).collect();
+        let mut y = super::linear::cpu::forward(&a, w, b, rows, k, 3);
+        for row in y.chunks_mut(3) {
+            row[2] += z_offset;
+        }
+        let (loss, dy) = super::super::l1_loss::cpu::loss_and_grad(&y, target, mask, row_offsets, scale, 0.0);
+        let dy: Vec<f64> = dy.iter().map(|g| grad_weight * g).collect();
+        let da = super::linear::cpu::backward_input(&dy, w, rows, k, 3);
+        let dh = da.iter().zip(h).map(|(&g, &v)| if v > 0.0 { g } else { slope * g }).collect();
+        let mut dw = vec![0.0; 3 * k];
+        let mut db = vec![0.0; 3];
+        for r in 0..rows {
+            for c in 0..3 {
+                db[c] += dy[3 * r + c];
+                for j in 0..k {
+                    dw[c * k + j] += dy[3 * r + c] * a[r * k + j];
+                }
+            }
+        }
+        DecodeLoss { loss, dh, dw, db, y }
+    }
+}
