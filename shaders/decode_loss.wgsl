@@ -7,7 +7,7 @@
 // is global row row_start + r; row offsets are offs[row_base + s], s = 0..=B; scale[s]
 // multiplies sequence s. Workgroup g covers rows 16g..16g+15 and writes its block of part at
 // 4 + g·stride: [dW row 0 (k) | dW row 1 (k) | dW row 2 (k) | db (3) | loss (1)]; part[0]
-// receives the total loss (part[1..4] pad it to a vec4).
+// receives the total loss (part[1..4] pad it to a vec4). decode_predict runs the forward alone.
 
 struct DecodeLoss {
     rows: u32, k: u32, b: u32, row_base: u32,
@@ -46,14 +46,8 @@ var<workgroup> red: array<f32, 3072>;  // [3R outputs][WG lanes]
 var<workgroup> dys: array<f32, 48>;    // dY of the workgroup's rows, [R, 3]
 var<workgroup> lossr: array<f32, 16>;  // per-row loss
 
-@compute @workgroup_size(64)
-fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-               @builtin(local_invocation_index) lid: u32) {
-    let g = wg.y * nwg.x + wg.x;
-    if (g >= p.groups) { return; }  // uniform per workgroup: no barrier is skipped by a part
-    let r0 = g * R;
-    let nr = min(R, p.rows - r0);
-    // 1. Partial dot products of this lane's columns k ≡ lid (mod WG) for every row.
+// Partial dot products of lane lid's columns k ≡ lid (mod WG) for rows r0..r0+nr, into red.
+fn partial_dots(r0: u32, nr: u32, lid: u32) {
     var acc: array<f32, 48>;
     for (var i = 0u; i < 48u; i++) { acc[i] = 0.0; }
     for (var k = lid; k < p.k; k += WG) {
@@ -68,6 +62,27 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         }
     }
     for (var i = 0u; i < 48u; i++) { red[i * WG + lid] = acc[i]; }
+}
+
+// Output c of the workgroup's row i (after partial_dots and a barrier): lanes summed in
+// order, then b, then the z offset.
+fn output(i: u32, c: u32) -> f32 {
+    var y = 0.0;
+    for (var j = 0u; j < WG; j++) { y += red[(3u * i + c) * WG + j]; }
+    y += w[p.b_off + c];
+    if (c == 2u) { y += p.z_offset; }
+    return y;
+}
+
+@compute @workgroup_size(64)
+fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let g = wg.y * nwg.x + wg.x;
+    if (g >= p.groups) { return; }  // uniform per workgroup: no barrier is skipped by a part
+    let r0 = g * R;
+    let nr = min(R, p.rows - r0);
+    // 1. The decode's dot products.
+    partial_dots(r0, nr, lid);
     workgroupBarrier();
     // 2. One lane per row: the output, its loss and dY (lanes summed in order).
     if (lid < nr) {
@@ -76,11 +91,7 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         let m = mask[row];
         var l = 0.0;
         for (var c = 0u; c < 3u; c++) {
-            var y = 0.0;
-            for (var j = 0u; j < WG; j++) { y += red[(3u * lid + c) * WG + j]; }
-            y += w[p.b_off + c];
-            if (c == 2u) { y += p.z_offset; }
-            let d = y - tgt[3u * row + c];
+            let d = output(lid, c) - tgt[3u * row + c];
             l += abs(d);
             dys[3u * lid + c] = p.grad_weight * s * m * sign(d);
         }
@@ -128,6 +139,22 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         part[base + 3u * p.k + 1u] = b1;
         part[base + 3u * p.k + 2u] = b2;
         part[base + 3u * p.k + 3u] = l;
+    }
+}
+
+// The forward alone, for prediction: dh[3·row + c] = y[row, c] including the z offset, the
+// same float operations as decode_loss's outputs.
+@compute @workgroup_size(64)
+fn decode_predict(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                  @builtin(local_invocation_index) lid: u32) {
+    let g = wg.y * nwg.x + wg.x;
+    if (g >= p.groups) { return; }
+    let r0 = g * R;
+    let nr = min(R, p.rows - r0);
+    partial_dots(r0, nr, lid);
+    workgroupBarrier();
+    if (lid < nr) {
+        for (var c = 0u; c < 3u; c++) { dh[3u * (r0 + lid) + c] = output(lid, c); }
     }
 }
 

@@ -13,6 +13,7 @@ use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
+use crate::ops::decode_loss::{self, DecodeWeight};
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
@@ -449,6 +450,30 @@ impl TGraphHead {
         tape.add(cmds, h, x)
     }
 
+    /// The rows' predictions `[rows, 3]` and whether they include the + e3 of pair-t: the
+    /// fused decode's forward (bitwise what the fused training step takes its loss of, + e3
+    /// included), else the separate layers (without it).
+    fn record_prediction(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+    ) -> Result<(Tensor, bool)> {
+        let z = self.z_offset();
+        if self.fused && self.fused_decode {
+            let h = self.record_hidden(tape, cmds, f, ix)?;
+            let h = tape.value(h).clone();
+            let p = self.params.linear(LAYER_NAMES[5])?;
+            let wt = DecodeWeight { w: p.w, bias_off: p.b, slope: self.config.negative_slope as f32 };
+            let y = Tensor::empty(&self.engine, h.rows, 3)?;
+            decode_loss::predict(cmds, h.rows, h.cols, &h.binding(), &p.values, &wt, z, &y.binding())?;
+            return Ok((y, true));
+        }
+        let y = self.record_forward(tape, cmds, f, ix)?;
+        Ok((tape.value(y).clone(), false))
+    }
+
     fn z_offset(&self) -> f32 {
         match self.config.repr {
             Repr::PairT => 1.0,
@@ -665,13 +690,16 @@ impl TGraphHead {
             let mut cmds = self.engine.commands("tgraph predict");
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.record(&mut cmds), false);
-            let y = self.record_forward(&mut tape, &mut cmds, fv, &ix)?;
-            let id = cmds.readback(&tape.value(y).exact_binding())?;
-            out.extend(cmds.submit()?.read_f32(id)?);
-        }
-        let z = self.z_offset();
-        for row in out.chunks_mut(3) {
-            row[2] += z;
+            let (y, with_e3) = self.record_prediction(&mut tape, &mut cmds, fv, &ix)?;
+            let id = cmds.readback(&y.exact_binding())?;
+            let mut rows = cmds.submit()?.read_f32(id)?;
+            if !with_e3 {
+                let z = self.z_offset();
+                for row in rows.chunks_mut(3) {
+                    row[2] += z;
+                }
+            }
+            out.extend(rows);
         }
         Ok(out)
     }

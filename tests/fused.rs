@@ -125,8 +125,9 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-/// The fused and the unfused step do the same float operations in the same order, so they
-/// agree bitwise — on every dense-layer path, both first layers, over several steps.
+/// The fused epilogues and the unfused step do the same float operations in the same order,
+/// so they agree bitwise — on every dense-layer path, both first layers, over several steps.
+/// (The fused decode + loss sums in another order: checked to rounding below.)
 #[test]
 fn fused_and_unfused_steps_agree_bitwise() {
     let (layout, f, t, m) = head_batch();
@@ -137,6 +138,7 @@ fn fused_and_unfused_steps_agree_bitwise() {
             for fused in [true, false] {
                 let mut head = TGraphHead::new(&e, head_config(factorized)).unwrap();
                 head.set_fused(fused);
+                head.set_fused_decode(false);
                 for _ in 0..3 {
                     head.step(
                         &layout,
@@ -168,6 +170,7 @@ fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
         for fused in [true, false] {
             let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
             head.set_fused(fused);
+            head.set_fused_decode(false);
             let mut tape = Tape::new(e);
             let mut c = e.commands("test");
             let ft = Tensor::from_host(e, &f, 9, 8).unwrap();
@@ -177,5 +180,74 @@ fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
             counts.push(c.num_dispatches());
         }
         assert_eq!(counts[1] - counts[0], 2 * fused_layers, "factorised {factorized}: dispatches {counts:?}");
+    }
+}
+
+/// Dispatches a head's loss and backward record (with the given fusions).
+fn step_dispatches(e: &tgraph::Engine, factorized: bool, fused: bool, fused_decode: bool) -> usize {
+    let (layout, f, t, m) = head_batch();
+    let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
+    head.set_fused(fused);
+    head.set_fused_decode(fused_decode);
+    let mut tape = Tape::new(e);
+    let mut c = e.commands("test");
+    let fv = tape.input(Tensor::from_host(e, &f, 9, 8).unwrap(), false);
+    head.record_loss(&mut tape, &mut c, fv, &layout, &t, &m).unwrap();
+    tape.backward(&mut c).unwrap();
+    c.num_dispatches()
+}
+
+/// The fused decode + loss is three dispatches (main pass, loss total, dW / db sum) where the
+/// separate ops take the decode's leaky ReLU forward and backward, its forward, dX and dW
+/// (each one or more), the loss forward (2) and backward (1).
+#[test]
+fn the_fused_decode_and_loss_take_three_dispatches() {
+    let e = engine();
+    for factorized in [true, false] {
+        let (with, without) =
+            (step_dispatches(e, factorized, true, true), step_dispatches(e, factorized, true, false));
+        assert!(without >= with + 5, "factorised {factorized}: {with} dispatches fused, {without} without");
+    }
+}
+
+/// The fused decode + loss step against the separate ops (`set_fused(false)`): loss, dL/dF and
+/// every parameter gradient agree to 1e-5 (relative to the largest entry) on every dense-layer
+/// path, both first layers, both representations and reductions — and run to run bitwise.
+#[test]
+fn the_fused_decode_and_loss_agree_with_the_separate_ops() {
+    let layout = BatchLayout::new(&[0, 3, 7, 9], 9).unwrap();
+    let mut r = rng(6);
+    let (features, _) = rand_vec(&mut r, 9 * 8);
+    for path in PATHS {
+        let e = path_engine(path, KernelTier::Quick);
+        for factorized in [true, false] {
+            for repr in [Repr::PairT, Repr::RelativeT] {
+                for red in [tgraph::Reduction::Mean, tgraph::Reduction::Sum] {
+                    let rows = layout.num_rows(repr);
+                    let (targets, _) = rand_vec(&mut r, rows * 3);
+                    let mask: Vec<f32> = (0..rows).map(|k| (k % 7 != 3) as u8 as f32).collect();
+                    let mut cfg = head_config(factorized);
+                    cfg.repr = repr;
+                    cfg.reduction = red;
+                    cfg.loss_weight = 0.7;
+                    let mut runs = Vec::new();
+                    for fused in [true, false, true] {
+                        let mut head = TGraphHead::new(&e, cfg.clone()).unwrap();
+                        head.set_fused(fused);
+                        let (loss, df, grads) =
+                            head.gradients(&layout, Features::Host(&features), &targets, &mask).unwrap();
+                        let mut g: Vec<f32> = vec![loss];
+                        g.extend(df);
+                        for t in grads {
+                            g.extend(t.2);
+                        }
+                        runs.push(g);
+                    }
+                    let what = format!("{path:?} factorised {factorized} {repr} {red}");
+                    assert_close(&what, &runs[0], &to_f64(&runs[1]), 1e-5);
+                    assert!(bits(&runs[0]) == bits(&runs[2]), "{what}: two fused runs differ");
+                }
+            }
+        }
     }
 }

@@ -39,6 +39,7 @@ pub const FAMILY: Family = Family {
 
 const MAIN: Kernel = Kernel::new(&FAMILY, "decode_loss");
 const TOTAL: Kernel = Kernel::new(&FAMILY, "decode_loss_total");
+const PREDICT: Kernel = Kernel::new(&FAMILY, "decode_predict");
 
 /// Rows per workgroup of the main pass (`R` in the shader).
 const ROWS_PER_GROUP: usize = 16;
@@ -163,17 +164,8 @@ pub fn forward(
     dh: &Binding,
     part: &Binding,
 ) -> Result<()> {
-    if wt.w.out != 3 || wt.w.inp != k || wt.w.ld < k {
-        return Err(Error::shape(
-            "decode weight",
-            format!("[3, {k}]"),
-            format!("[{}, {}]", wt.w.out, wt.w.inp),
-        ));
-    }
+    check_weight(k, wt)?;
     let p = params(rows, k, wt, x.z_offset, grad_weight)?;
-    let groups = groups_of(rows.rows);
-    let x_groups = groups.min(65_535);
-    let grid = [x_groups as u32, groups.div_ceil(x_groups.max(1)) as u32, 1];
     let b = [
         rows.offs.clone(),
         rows.scale.clone(),
@@ -184,8 +176,67 @@ pub fn forward(
         dh.clone(),
         part.clone(),
     ];
-    cmds.dispatch(MAIN, &p, &b, &reach_main(&p), grid)?;
+    cmds.dispatch(MAIN, &p, &b, &reach_main(&p), grid(rows.rows))?;
     cmds.dispatch(TOTAL, &p, &b, &reach_total(&p), [1, 1, 1])
+}
+
+/// `decode_predict` reads `h`, W and b like the main pass and writes `y` (`dh`'s slot) at
+/// `< 3·rows`; no other binding is touched.
+fn reach_predict(p: &DecodeLossParams) -> [u64; 8] {
+    let mut r = reach_main(p);
+    r[6] = f32_reach((3 * p.rows as u64).checked_sub(1));
+    for k in [0, 1, 4, 5, 7] {
+        r[k] = 0;
+    }
+    r
+}
+
+fn grid(rows: usize) -> [u32; 3] {
+    let groups = groups_of(rows);
+    let x = groups.clamp(1, 65_535);
+    [x as u32, groups.div_ceil(x) as u32, 1]
+}
+
+fn check_weight(k: usize, wt: &DecodeWeight) -> Result<()> {
+    if wt.w.out != 3 || wt.w.inp != k || wt.w.ld < k {
+        return Err(Error::shape(
+            "decode weight",
+            format!("[3, {k}]"),
+            format!("[{}, {}]", wt.w.out, wt.w.inp),
+        ));
+    }
+    Ok(())
+}
+
+/// The forward alone: `y = lrelu(h) Wᵀ + b + z·e3` `[rows, 3]`, bitwise the prediction the
+/// fused forward takes its loss of. `h` is `[rows, k]`.
+#[allow(clippy::too_many_arguments)]
+pub fn predict(
+    cmds: &mut Commands,
+    rows: usize,
+    k: usize,
+    h: &Binding,
+    values: &Arc<GpuBuffer>,
+    wt: &DecodeWeight,
+    z_offset: f32,
+    y: &Binding,
+) -> Result<()> {
+    check_weight(k, wt)?;
+    let none = LossRows { offs: h.clone(), row_base: 0, sequences: 0, rows, row_start: 0, scale: h.clone() };
+    let p = params(&none, k, wt, z_offset, 0.0)?;
+    // The unused slots bind read-only inputs again and a scratch vec4 for the partials.
+    let scratch = cmds.engine().storage(16)?;
+    let b = [
+        h.clone(),
+        h.clone(),
+        h.clone(),
+        Binding::whole(values),
+        h.clone(),
+        h.clone(),
+        y.clone(),
+        Binding::whole(&scratch),
+    ];
+    cmds.dispatch(PREDICT, &p, &b, &reach_predict(&p), grid(rows))
 }
 
 /// Backward of the parameters: `dW += Σ_g dW_g`, `db += Σ_g db_g` over the workgroup blocks of
