@@ -506,6 +506,50 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     )
 }
 
+/// The fused decode + loss (forward, dL/dh, dW and db: three dispatches) at the official
+/// width, in GB/s of its compulsory traffic (h read, dL/dh written), against the separate
+/// `decode.1` and `l1_loss` rows above.
+fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()> {
+    use tgraph::ops::decode_loss;
+    let e = ctx.engine;
+    let h2 = HeadConfig::official(repr).hidden2;
+    let ix = PairIndex::new(e, layout, repr.into())?;
+    let r = ix.rows;
+    let h = rand_tensor(e, r, h2, 13)?;
+    let target = rand_tensor(e, r, 3, 14)?;
+    let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
+    let scale: Vec<f32> =
+        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
+    let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
+    let mut params = ParamSet::zeros(e, &linear_tensors(&[("decode.1", h2, 3)]))?;
+    params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(15))?;
+    let p = params.linear("decode.1")?;
+    let wt = decode_loss::DecodeWeight { w: p.w, bias_off: p.b, slope: 0.01 };
+    let dh = Tensor::empty(e, r, h2)?;
+    let part = Tensor::empty(e, decode_loss::partials_len(r, h2), 1)?;
+    let rows = l1_loss::LossRows {
+        offs: ix.offsets_binding(),
+        row_base: layout.num_sequences() + 1,
+        sequences: layout.num_sequences(),
+        rows: r,
+        row_start: 0,
+        scale: scale.binding(),
+    };
+    let z_offset = if repr == Repr::PairT { 1.0 } else { 0.0 };
+    let inputs = decode_loss::DecodeInputs {
+        h: h.binding(),
+        target: target.binding(),
+        mask: mask.binding(),
+        z_offset,
+    };
+    let bytes = (2 * r * h2 * 4) as f64;
+    let name = format!("decode.1 + l1_loss fused {}", repr.as_str());
+    ctx.memory(&name, format!("{r}x{h2}->3"), bytes, &|cm| {
+        decode_loss::forward(cm, &rows, h2, &inputs, &p.values, &wt, 1.0, &dh.binding(), &part.binding())?;
+        decode_loss::backward(cm, r, h2, part.buf(), &p.grads, &wt)
+    })
+}
+
 /// The cross-view transformer host's LayerNorm (memory-bound) and attention (compute) at its
 /// default width (d = 128, 4 heads) over a batch of B = 22 sequences of n = 8 views.
 fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result<()> {
@@ -596,6 +640,7 @@ pub fn bench_adapter(
         }
         progress(&format!("memory-bound kernels ({tag})"));
         memory_kernels(&mut ctx, &layout, repr)?;
+        decode_loss_kernel(&mut ctx, &layout, repr)?;
     }
     progress("transformer host kernels");
     transformer_kernels(&mut ctx, &layout)?;
