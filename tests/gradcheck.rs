@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::{cpu as pg, PairMode};
-use tgraph::ops::{activation, l1_loss, linear};
+use tgraph::ops::{activation, decode_loss, l1_loss, linear};
 use tgraph::{Features, HeadConfig, Reduction, Repr, TGraphHead};
 
 #[test]
@@ -61,6 +61,37 @@ fn l1_loss_backward_matches_finite_differences() {
             let (_, g) = l1_loss::cpu::loss_and_grad(&pred, &target, &mask, &ro, &scale, 1.0);
             let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
             assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));
+        }
+    }
+}
+
+/// The fused decode + loss reference (which tests/kernels.rs holds the GPU kernel to): dL/dh,
+/// dW and db against finite differences of its loss, with λ = 0.5.
+#[test]
+fn decode_loss_backward_matches_finite_differences() {
+    let mut r = rng(15);
+    let layout = BatchLayout::new(&[0, 3, 5], 5).unwrap();
+    let k = 5;
+    for repr in [Repr::PairT, Repr::RelativeT] {
+        for red in [Reduction::Mean, Reduction::Sum] {
+            let ro = layout.row_offsets(repr);
+            let rows = ro[ro.len() - 1];
+            // Away from the activation's kink.
+            let h: Vec<f64> =
+                randv(&mut r, rows * k).into_iter().map(|v| if v.abs() < 1e-3 { 0.5 } else { v }).collect();
+            let (w, b) = (randv(&mut r, 3 * k), randv(&mut r, 3));
+            let target = randv(&mut r, rows * 3);
+            let mask: Vec<f64> = (0..rows).map(|q| (q % 3 != 1) as u8 as f64).collect();
+            let scale = l1_loss::tgraph_scales(&layout, repr, red);
+            let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
+            let run = |h: &[f64], w: &[f64], b: &[f64]| {
+                decode_loss::cpu::decode_loss(h, k, w, b, 0.1, &target, &mask, &ro, &scale, z, 0.5)
+            };
+            let g = run(&h, &w, &b);
+            let what = format!("{repr} {red}");
+            assert_grad(&format!("dh {what}"), &g.dh, &numeric_grad(&|h| 0.5 * run(h, &w, &b).loss, &h));
+            assert_grad(&format!("dW {what}"), &g.dw, &numeric_grad(&|w| 0.5 * run(&h, w, &b).loss, &w));
+            assert_grad(&format!("db {what}"), &g.db, &numeric_grad(&|b| 0.5 * run(&h, &w, b).loss, &b));
         }
     }
 }
