@@ -54,8 +54,10 @@ fn partial_dots(r0: u32, nr: u32, lid: u32) {
         let w0 = w[p.w_off + k];
         let w1 = w[p.w_off + p.w_ld + k];
         let w2 = w[p.w_off + 2u * p.w_ld + k];
-        for (var r = 0u; r < nr; r++) {
-            let a = act(h[(r0 + r) * p.k + k]);
+        // A constant trip count (the rows past nr repeat the last row, unused) keeps acc in
+        // registers.
+        for (var r = 0u; r < R; r++) {
+            let a = act(h[min(r0 + r, p.rows - 1u) * p.k + k]);
             acc[3u * r] += a * w0;
             acc[3u * r + 1u] += a * w1;
             acc[3u * r + 2u] += a * w2;
@@ -96,6 +98,9 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
             dys[3u * lid + c] = p.grad_weight * s * m * sign(d);
         }
         lossr[lid] = s * m * l;
+    } else if (lid < R) {
+        // Rows past the end take no part in the dW partials below.
+        for (var c = 0u; c < 3u; c++) { dys[3u * lid + c] = 0.0; }
     }
     workgroupBarrier();
     // 3. dH of this lane's columns, and their dW partials.
@@ -107,15 +112,15 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         var g0 = 0.0;
         var g1 = 0.0;
         var g2 = 0.0;
-        for (var r = 0u; r < nr; r++) {
-            let e = (r0 + r) * p.k + k;
+        for (var r = 0u; r < R; r++) {
+            let e = min(r0 + r, p.rows - 1u) * p.k + k;
             let v = h[e];
             let a = act(v);
             let d0 = dys[3u * r];
             let d1 = dys[3u * r + 1u];
             let d2 = dys[3u * r + 2u];
             let gy = d0 * w0 + d1 * w1 + d2 * w2;
-            dh[e] = select(p.slope * gy, gy, v > 0.0);
+            if (r < nr) { dh[e] = select(p.slope * gy, gy, v > 0.0); }
             g0 += d0 * a;
             g1 += d1 * a;
             g2 += d2 * a;
