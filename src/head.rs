@@ -13,6 +13,7 @@ use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
+use crate::ops::decode_loss::{self, DecodeWeight};
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
@@ -213,6 +214,8 @@ pub struct TGraphHead {
     last_loss: Option<Tensor>,
     /// Leaky ReLUs fused into the dense layers' epilogues (see [`TGraphHead::set_fused`]).
     fused: bool,
+    /// With `fused`, decode and loss in one op (see [`TGraphHead::set_fused_decode`]).
+    fused_decode: bool,
 }
 
 impl std::fmt::Debug for TGraphHead {
@@ -235,6 +238,7 @@ impl TGraphHead {
             layouts: LayoutCache::default(),
             last_loss: None,
             fused: fused_default(),
+            fused_decode: true,
         })
     }
 
@@ -256,15 +260,23 @@ impl TGraphHead {
     }
     /// Fuses the element-wise passes into the kernels around them — each leaky ReLU that
     /// follows a dense layer or the factorised embedding (forward epilogue, derivative in the
-    /// next layer's dX), and the residual add with the activation after it (block2.3's
-    /// epilogue) — or records them as separate element-wise passes. Both do the same float
-    /// operations in the same order, so results agree bitwise; the default is fused unless
-    /// the environment sets `TGRAPH_FUSED=0`.
+    /// next layer's dX), the residual add with the activation after it (block2.3's
+    /// epilogue) — and the decode layer, the + e3 and the loss into one op (see
+    /// [`crate::ops::decode_loss`]), or records them all as separate passes. The element-wise
+    /// fusions do the same float operations in the same order (bitwise equal results); the
+    /// fused decode + loss sums in another order (equal to rounding; [`TGraphHead::set_fused_decode`]
+    /// turns it alone off). The default is fused unless the environment sets `TGRAPH_FUSED=0`.
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }
     pub fn fused(&self) -> bool {
         self.fused
+    }
+    /// With [`TGraphHead::set_fused`] on, whether the decode layer and the loss run as one op
+    /// (the default) or as the separate passes. The other fusions repeat the unfused step's
+    /// float operations exactly; this one sums in another order, so it agrees to rounding.
+    pub fn set_fused_decode(&mut self, on: bool) {
+        self.fused_decode = on;
     }
     /// Changes the AdamW hyper-parameters (e.g. a learning-rate schedule).
     pub fn set_adamw(&mut self, cfg: AdamWConfig) {
@@ -399,6 +411,21 @@ impl TGraphHead {
         f: Var,
         ix: &Arc<PairIndex>,
     ) -> Result<Var> {
+        let (h, activated) = self.record_hidden(tape, cmds, f, ix)?;
+        let x = if activated { h } else { tape.leaky_relu(cmds, h, self.config.negative_slope as f32)? };
+        tape.linear(cmds, x, &self.params.linear(LAYER_NAMES[5])?)
+    }
+
+    /// Records the layers before the decode: the residual block's output `h` `[rows, H2]`
+    /// and whether the leaky ReLU that feeds the decode is already applied to it (fused into
+    /// block2.3's epilogue).
+    fn record_hidden(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+    ) -> Result<(Var, bool)> {
         let slope = self.config.negative_slope as f32;
         let p = &self.params;
         // A dense layer whose output only feeds a leaky ReLU: one fused op (slope ≥ 0).
@@ -429,15 +456,38 @@ impl TGraphHead {
         let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
         let x = tape.leaky_relu(cmds, h, slope)?;
         let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
-        let x = if fused {
+        if fused {
             // The residual add and the activation after it in block2.3's epilogue.
-            tape.linear_res_act(cmds, x, h, &p.linear(LAYER_NAMES[4])?, slope)?
+            Ok((tape.linear_res_act(cmds, x, h, &p.linear(LAYER_NAMES[4])?, slope)?, true))
         } else {
             let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
-            let h = tape.add(cmds, h, x)?;
-            tape.leaky_relu(cmds, h, slope)?
-        };
-        tape.linear(cmds, x, &p.linear(LAYER_NAMES[5])?)
+            Ok((tape.add(cmds, h, x)?, false))
+        }
+    }
+
+    /// The rows' predictions `[rows, 3]` and whether they include the + e3 of pair-t: the
+    /// fused decode's forward (bitwise what the fused training step takes its loss of, + e3
+    /// included), else the separate layers (without it).
+    fn record_prediction(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+    ) -> Result<(Tensor, bool)> {
+        let z = self.z_offset();
+        if self.fused && self.fused_decode {
+            let (h, activated) = self.record_hidden(tape, cmds, f, ix)?;
+            let h = tape.value(h).clone();
+            let p = self.params.linear(LAYER_NAMES[5])?;
+            let slope = self.config.negative_slope as f32;
+            let wt = DecodeWeight { w: p.w, bias_off: p.b, slope, input_activated: activated };
+            let y = Tensor::empty(&self.engine, h.rows, 3)?;
+            decode_loss::predict(cmds, h.rows, h.cols, &h.binding(), &p.values, &wt, z, &y.binding())?;
+            return Ok((y, true));
+        }
+        let y = self.record_forward(tape, cmds, f, ix)?;
+        Ok((tape.value(y).clone(), false))
     }
 
     fn z_offset(&self) -> f32 {
@@ -463,7 +513,6 @@ impl TGraphHead {
         let (a, n) = (ix.row_start, ix.rows);
         let target = Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?;
         let mask = Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?;
-        let pred = self.record_forward(tape, cmds, f, ix)?;
         let spec = LossSpec {
             target,
             mask,
@@ -475,6 +524,13 @@ impl TGraphHead {
             z_offset: self.z_offset(),
             weight: self.config.loss_weight as f32,
         };
+        if self.fused && self.fused_decode {
+            // Decode, + e3 and loss (forward and backward) in one pass over the rows.
+            let (h, _) = self.record_hidden(tape, cmds, f, ix)?;
+            let decode = self.params.linear(LAYER_NAMES[5])?;
+            return tape.decode_l1_loss(cmds, h, &decode, self.config.negative_slope as f32, spec);
+        }
+        let pred = self.record_forward(tape, cmds, f, ix)?;
         tape.l1_loss(cmds, pred, spec)
     }
 
@@ -650,13 +706,16 @@ impl TGraphHead {
             let mut cmds = self.engine.commands("tgraph predict");
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.record(&mut cmds), false);
-            let y = self.record_forward(&mut tape, &mut cmds, fv, &ix)?;
-            let id = cmds.readback(&tape.value(y).exact_binding())?;
-            out.extend(cmds.submit()?.read_f32(id)?);
-        }
-        let z = self.z_offset();
-        for row in out.chunks_mut(3) {
-            row[2] += z;
+            let (y, with_e3) = self.record_prediction(&mut tape, &mut cmds, fv, &ix)?;
+            let id = cmds.readback(&y.exact_binding())?;
+            let mut rows = cmds.submit()?.read_f32(id)?;
+            if !with_e3 {
+                let z = self.z_offset();
+                for row in rows.chunks_mut(3) {
+                    row[2] += z;
+                }
+            }
+            out.extend(rows);
         }
         Ok(out)
     }
