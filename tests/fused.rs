@@ -18,6 +18,22 @@ fn path_engine(path: LinearPath, tier: KernelTier) -> tgraph::Engine {
 
 /// Random values with every third one exactly zero (the activation's x = 0 branch) and a
 /// third negative.
+/// `[pad | W | b]` on the GPU, as in the head's flat parameter buffer (vec4-aligned): the
+/// buffer, W's view and b's offset.
+fn padded_params(
+    e: &tgraph::Engine,
+    w32: &[f32],
+    b32: &[f32],
+    out: usize,
+    inp: usize,
+) -> (std::sync::Arc<tgraph::gpu::pool::GpuBuffer>, linear::WeightView, usize) {
+    let pad = 4;
+    let mut flat = vec![0.5f32; pad];
+    flat.extend(w32);
+    flat.extend(b32);
+    (e.upload(&flat).unwrap(), linear::WeightView { off: pad, out, inp, ld: inp }, pad + out * inp)
+}
+
 fn gate_values(r: &mut rand_chacha::ChaCha8Rng, len: usize) -> (Vec<f32>, Vec<f64>) {
     let (mut v32, _) = rand_vec(r, len);
     for (k, v) in v32.iter_mut().enumerate() {
@@ -51,13 +67,7 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let (b32, b) = rand_vec(&mut r, out);
                     let (dy32, dy) = rand_vec(&mut r, rows * out);
                     let (g32, g) = gate_values(&mut r, rows * inp);
-                    // [pad | W | b], as in the head's flat parameter buffer (vec4-aligned).
-                    let pad = 4;
-                    let mut flat = vec![0.5f32; pad];
-                    flat.extend(&w32);
-                    flat.extend(&b32);
-                    let params = e.upload(&flat).unwrap();
-                    let wv = linear::WeightView { off: pad, out, inp, ld: inp };
+                    let (params, wv, b_off) = padded_params(&e, &w32, &b32, out, inp);
                     let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
                     let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
                     let dyt = Tensor::from_host(&e, &dy32, rows, out).unwrap();
@@ -66,8 +76,7 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let mut c = e.commands("test");
                     let yv = View::rows(&y.buf_arc(), 0, out);
                     let xv = View::rows(&xt.buf_arc(), 0, inp);
-                    linear::forward_act(&mut c, &xv, rows, &params, wv, pad + out * inp, &yv, Some(slope))
-                        .unwrap();
+                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &yv, Some(slope)).unwrap();
                     let (dyv, gv) = (View::rows(&dyt.buf_arc(), 0, out), View::rows(&gt.buf_arc(), 0, inp));
                     let dzv = View::rows(&dz.buf_arc(), 0, inp);
                     linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, &dzv).unwrap();
@@ -207,12 +216,7 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 let (w32, w) = rand_vec(&mut r, out * inp);
                 let (b32, b) = rand_vec(&mut r, out);
                 let (res32, res) = gate_values(&mut r, rows * out);
-                let pad = 4;
-                let mut flat = vec![0.5f32; pad];
-                flat.extend(&w32);
-                flat.extend(&b32);
-                let params = e.upload(&flat).unwrap();
-                let wv = linear::WeightView { off: pad, out, inp, ld: inp };
+                let (params, wv, b_off) = padded_params(&e, &w32, &b32, out, inp);
                 let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
                 let rt = Tensor::from_host(&e, &res32, rows, out).unwrap();
                 let t = || Tensor::empty(&e, rows, out).unwrap();
@@ -220,11 +224,10 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 let mut c = e.commands("test");
                 let xv = View::rows(&xt.buf_arc(), 0, inp);
                 let (rv, yv) = (View::rows(&rt.buf_arc(), 0, out), View::rows(&y.buf_arc(), 0, out));
-                linear::forward_res_act(&mut c, &xv, rows, &params, wv, pad + out * inp, &rv, slope, &yv)
-                    .unwrap();
+                linear::forward_res_act(&mut c, &xv, rows, &params, wv, b_off, &rv, slope, &yv).unwrap();
                 // The unfused passes: the same products, then the element-wise kernels.
                 let zv = View::rows(&z.buf_arc(), 0, out);
-                linear::forward(&mut c, &xv, rows, &params, wv, pad + out * inp, &zv).unwrap();
+                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &zv).unwrap();
                 let n = rows * out;
                 tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
                 tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
