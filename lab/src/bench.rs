@@ -522,21 +522,10 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     })?;
     let pred = rand_tensor(e, r, 3, 10)?;
     let target = rand_tensor(e, r, 3, 11)?;
-    let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
-    let scale: Vec<f32> =
-        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
-    let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
+    let (mask, rows) = loss_rows(e, layout, &ix, repr)?;
     let grad = Tensor::empty(e, r, 3)?;
     let partial = Tensor::empty(e, layout.num_sequences(), 1)?;
     let loss = Tensor::empty(e, 1, 1)?;
-    let rows = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: layout.num_sequences() + 1,
-        sequences: layout.num_sequences(),
-        rows: r,
-        row_start: 0,
-        scale: scale.binding(),
-    };
     let inputs = l1_loss::LossInputs {
         pred: pred.binding(),
         target: target.binding(),
@@ -554,6 +543,30 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     )
 }
 
+/// The loss rows of every pair of `layout` (mean reduction, the head's k scaling) and an
+/// all-ones mask: what the l1_loss and decode + loss rows time.
+fn loss_rows(
+    e: &Engine,
+    layout: &BatchLayout,
+    ix: &PairIndex,
+    repr: Repr,
+) -> Result<(Tensor, l1_loss::LossRows)> {
+    let r = ix.rows;
+    let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
+    let scale: Vec<f32> =
+        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
+    let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
+    let rows = l1_loss::LossRows {
+        offs: ix.offsets_binding(),
+        row_base: layout.num_sequences() + 1,
+        sequences: layout.num_sequences(),
+        rows: r,
+        row_start: 0,
+        scale: scale.binding(),
+    };
+    Ok((mask, rows))
+}
+
 /// The fused decode + loss (forward, dL/dh, dW and db: three dispatches) at the official
 /// width, in GB/s of its compulsory traffic (h read, dL/dh written), against the separate
 /// `decode.1` and `l1_loss` rows above.
@@ -565,24 +578,13 @@ fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result
     let r = ix.rows;
     let h = rand_tensor(e, r, h2, 13)?;
     let target = rand_tensor(e, r, 3, 14)?;
-    let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
-    let scale: Vec<f32> =
-        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
-    let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
+    let (mask, rows) = loss_rows(e, layout, &ix, repr)?;
     let mut params = ParamSet::zeros(e, &linear_tensors(&[("decode.1", h2, 3)]))?;
     params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(15))?;
     let p = params.linear("decode.1")?;
     let wt = decode_loss::DecodeWeight { w: p.w, bias_off: p.b, slope: 0.01, input_activated: false };
     let dh = Tensor::empty(e, r, h2)?;
     let part = Tensor::empty(e, decode_loss::partials_len(r, h2), 1)?;
-    let rows = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: layout.num_sequences() + 1,
-        sequences: layout.num_sequences(),
-        rows: r,
-        row_start: 0,
-        scale: scale.binding(),
-    };
     let z_offset = if repr == Repr::PairT { 1.0 } else { 0.0 };
     let inputs = decode_loss::DecodeInputs {
         h: h.binding(),
