@@ -13,9 +13,10 @@ use tgraph_lab::experiment::model::project_to_so3;
 use tgraph_lab::experiment::observe::{input_dim, observe};
 use tgraph_lab::experiment::report;
 use tgraph_lab::experiment::run::{run_one, training_batch, EvalSets};
+use tgraph_lab::experiment::workers::run_jobs;
 use tgraph_lab::experiment::verdict::{self, Checks, Interval, Paired, Verdict};
 use tgraph_lab::experiment::{
-    run_rig, Dataset, ExperimentConfig, FeatureTap, Host, HostKind, ObserveConfig, RigChoice, RigRun,
+    run_rig, Dataset, ExperimentConfig, FeatureTap, Host, HostKind, ObserveConfig, Progress, RigChoice, RigRun,
     SceneConfig, Split, Trainer, Variant,
 };
 
@@ -67,7 +68,7 @@ fn data(cfg: &ExperimentConfig, rig: RigChoice) -> Dataset {
 
 fn run_with(cfg: &ExperimentConfig, check: bool) -> RigRun {
     let d = data(cfg, RigChoice::Facade);
-    run_rig(engine(), &d, cfg, &Variant::ALL, 1, check, &mut |_, _, _| {}, &mut |_| {}).unwrap()
+    run_rig(std::slice::from_ref(engine()), &d, cfg, &Variant::ALL, 1, check, &|_, _| {}).unwrap()
 }
 
 /// The tiny run, shared by the tests that only read it.
@@ -196,20 +197,63 @@ fn the_tgraph_gradient_reaches_the_host_through_the_attention() {
     }
 }
 
+/// A second device on the same adapter, for the runs with two workers.
+fn second_engine() -> &'static Engine {
+    static ENGINE: OnceLock<Engine> = OnceLock::new();
+    ENGINE.get_or_init(|| match Engine::new() {
+        Ok(e) => e,
+        Err(e) => panic!("no usable GPU adapter for the tests: {e}"),
+    })
+}
+
 #[test]
-fn same_seed_gives_a_bitwise_identical_run() {
+fn same_seed_gives_a_bitwise_identical_run_on_one_worker_or_two() {
     let mut cfg = tiny();
     cfg.train.steps = 24;
-    let (a, b) = (run_with(&cfg, false), run_with(&cfg, false));
+    let d = data(&cfg, RigChoice::Facade);
+    let quiet = |_: usize, _: Progress| {};
+    let one = [engine().clone()];
+    let two = [engine().clone(), second_engine().clone()];
+    let a = run_rig(&one, &d, &cfg, &Variant::ALL, 2, false, &quiet).unwrap();
+    let b = run_rig(&two, &d, &cfg, &Variant::ALL, 2, false, &quiet).unwrap();
     assert_eq!(report::table(&a), report::table(&b));
     for (v, seeds) in a.runs() {
+        assert_eq!(seeds.len(), 2);
         for (x, y) in seeds.iter().zip(&b.runs()[v]) {
-            assert_eq!(bits(&x.metrics), bits(&y.metrics), "{v}");
+            assert_eq!(x.seed, y.seed, "{v}: runs out of seed order");
+            assert_eq!(bits(&x.metrics), bits(&y.metrics), "{v} seed {}", x.seed);
             let la: Vec<u32> = x.losses.iter().map(|p| p.l_ori.to_bits()).collect();
             let lb: Vec<u32> = y.losses.iter().map(|p| p.l_ori.to_bits()).collect();
-            assert_eq!(la, lb, "{v}: loss curves differ");
+            assert_eq!(la, lb, "{v} seed {}: loss curves differ", x.seed);
         }
     }
+}
+
+#[test]
+fn workers_return_results_in_job_order_and_the_earliest_error() {
+    let two = [engine().clone(), engine().clone()];
+    let jobs: Vec<u64> = (0..12).collect();
+    // Later jobs finish first, so completion order is not job order.
+    let out = run_jobs(&two, &jobs, |_, _, &j| {
+        std::thread::sleep(std::time::Duration::from_millis(5 * (12 - j)));
+        Ok(j * j)
+    })
+    .unwrap();
+    assert_eq!(out, jobs.iter().map(|j| j * j).collect::<Vec<_>>());
+    let started = std::sync::atomic::AtomicUsize::new(0);
+    let err = run_jobs(&two, &jobs, |_, _, &j| {
+        started.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        if j >= 3 {
+            return Err(tgraph::Error::InvalidInput(format!("job {j} failed")));
+        }
+        Ok(j)
+    })
+    .unwrap_err();
+    assert!(err.to_string().contains("job 3 failed"), "{err}");
+    assert!(started.load(std::sync::atomic::Ordering::SeqCst) < jobs.len(), "jobs went on after an error");
+    let panicked = run_jobs(&two, &jobs, |_, _, &j| if j == 5 { panic!("boom") } else { Ok(j) }).unwrap_err();
+    assert!(panicked.to_string().contains("boom"), "{panicked}");
+    assert!(run_jobs(&[], &jobs, |_, _, &j| Ok(j)).is_err());
 }
 
 #[test]

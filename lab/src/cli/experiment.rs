@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tgraph_lab::experiment::report::{self, loss_path, paired_path, with_suffix};
 use tgraph_lab::experiment::{
-    run_rig, Dataset, ExperimentConfig, FeatureTap, HostKind, Progress, RigChoice, RigRun, TrainConfig,
+    run_rigs, Dataset, ExperimentConfig, FeatureTap, HostKind, Progress, RigChoice, RigRun, TrainConfig,
     Variant,
 };
 
@@ -86,8 +86,18 @@ pub struct Args {
     /// Transformer layers.
     #[arg(long)]
     pub layers: Option<usize>,
+    /// Trainings run at once, each on its own device queue of the adapter; the results do
+    /// not depend on it [default: the CPU cores, at most 4].
+    #[arg(long)]
+    pub jobs: Option<usize>,
     #[command(flatten)]
     pub gpu: GpuOpts,
+}
+
+/// `--jobs` when not given: one training per CPU core (on a CPU adapter such as lavapipe a
+/// small model's dispatches mostly run on one thread), at most 4.
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).clamp(1, 4)
 }
 
 fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
@@ -172,11 +182,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("setting up rig {rig}"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let engine = args.gpu.engine()?;
+    let jobs = args.jobs.unwrap_or_else(default_jobs);
+    anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
+    let engines = (0..jobs).map(|_| args.gpu.engine()).collect::<anyhow::Result<Vec<_>>>()?;
     let tr = &cfg.transformer;
     eprintln!(
-        "experiment on {}: rigs {}, variants {}, λ {}, {} step(s) × {} seed(s), batch {}, n = {}..={}",
-        engine.adapter().label(),
+        "experiment on {} ({jobs} at once): rigs {}, variants {}, λ {}, {} step(s) × {} seed(s), batch {}, n = {}..={}",
+        engines[0].adapter().label(),
         rigs.iter().map(|r| r.name()).collect::<Vec<_>>().join(", "),
         variants.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", "),
         cfg.train.lambdas.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", "),
@@ -210,31 +222,38 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
     }
     let t_all = Instant::now();
-    let mut runs: Vec<RigRun> = Vec::new();
     let check_lambda_zero = variants.iter().any(|v| v.repr().is_some());
-    for (rig, data) in rigs.iter().zip(&datasets) {
-        let t_rig = Instant::now();
-        let bar = std::cell::RefCell::new(None::<indicatif::ProgressBar>);
-        let mut on_start = |v: Variant, lambda: Option<f64>, seed: u64| {
-            if let Some(b) = bar.borrow_mut().take() {
-                b.finish_and_clear();
+    // One bar per worker (its current training) and one for the whole run.
+    let multi = indicatif::MultiProgress::new();
+    let bars: Vec<indicatif::ProgressBar> =
+        (0..jobs).map(|_| multi.add(progress(cfg.train.steps as u64, "starting"))).collect();
+    let overall = multi.add(progress(0, "trainings"));
+    let on_progress = |worker: usize, p: Progress| match p {
+        Progress::Start { label, steps } => {
+            if let Some(b) = bars.get(worker) {
+                b.set_length(steps as u64);
+                b.set_position(0);
+                b.reset_elapsed();
+                b.set_message(label);
             }
-            let l = lambda.map(|l| format!(" λ{l}")).unwrap_or_default();
-            let b = progress(cfg.train.steps as u64, &format!("{} {v}{l} s{seed}", rig.slug()));
-            *bar.borrow_mut() = Some(b);
-        };
-        let mut on_step = |p: Progress| {
-            let Progress::Step { step, .. } = p;
-            if let Some(b) = bar.borrow().as_ref() {
+        }
+        Progress::Step { step, .. } => {
+            if let Some(b) = bars.get(worker) {
                 b.set_position(step as u64);
             }
-        };
-        let result =
-            run_rig(&engine, data, &cfg, &variants, seeds, check_lambda_zero, &mut on_start, &mut on_step);
-        if let Some(b) = bar.borrow_mut().take() {
-            b.finish_and_clear();
         }
-        let result = result.with_context(|| format!("running the experiment on {rig}"))?;
+        Progress::Done { done, total } => {
+            overall.set_length(total as u64);
+            overall.set_position(done as u64);
+        }
+    };
+    let data_refs: Vec<&Dataset> = datasets.iter().collect();
+    let result = run_rigs(&engines, &data_refs, &cfg, &variants, seeds, check_lambda_zero, &on_progress);
+    for b in bars.iter().chain([&overall]) {
+        b.finish_and_clear();
+    }
+    let runs = result.context("running the experiment")?;
+    for (rig, result) in rigs.iter().zip(&runs) {
         for (lambda, by_variant) in &result.by_lambda {
             for (v, seed_runs) in by_variant {
                 if v.repr().is_none() && *lambda != result.by_lambda[0].0 {
@@ -262,16 +281,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 }
             }
         }
-        println!("{}", report::table(&result));
-        println!("{}", report::verdict_text(&result));
-        eprintln!("{}: {:.1} s", rig.slug(), t_rig.elapsed().as_secs_f64());
+        println!("{}", report::table(result));
+        println!("{}", report::verdict_text(result));
         if let Some(out) = &args.json {
             let path = if rigs.len() > 1 { with_suffix(out, &rig.slug()) } else { out.clone() };
-            report::write_json(&path, &report::json(&result)?)
+            report::write_json(&path, &report::json(result)?)
                 .with_context(|| format!("writing {}", path.display()))?;
             eprintln!("wrote {}", path.display());
         }
-        runs.push(result);
     }
     write_plots(&args.plot, &runs)?;
     eprintln!("total {:.1} s", t_all.elapsed().as_secs_f64());

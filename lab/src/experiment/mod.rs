@@ -15,13 +15,14 @@ pub mod report;
 pub mod run;
 pub mod scene;
 pub mod verdict;
+pub mod workers;
 
 pub use data::{Batch, DataConfig, Dataset, Split};
 pub use host::{TransformerConfig, TransformerHost};
 pub use model::{Baseline, ModelConfig, PoseTargets};
 pub use observe::ObserveConfig;
 pub use run::{
-    run_rig, EvalSet, ExperimentConfig, FeatureTap, Host, HostKind, LossPoint, Progress, RigRun, SeedRun,
+    run_rig, run_rigs, EvalSet, ExperimentConfig, FeatureTap, Host, HostKind, LossPoint, Progress, RigRun, SeedRun,
     TrainConfig, Trainer, Variant,
 };
 pub use scene::{RigChoice, Scene, SceneConfig};

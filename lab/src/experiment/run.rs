@@ -461,14 +461,29 @@ impl SeedRun {
 }
 
 /// What the caller hears during training.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub enum Progress {
+    /// A job started: a label such as `orbit pair-t λ1 s0` and its training steps (0 for a
+    /// check).
+    Start {
+        /// What is being trained.
+        label: String,
+        /// Steps it will take.
+        steps: usize,
+    },
     /// A training step was recorded.
     Step {
         /// 1-based index of the step.
         step: usize,
         /// Steps of this run.
         steps: usize,
+    },
+    /// A job finished: `done` of `total`.
+    Done {
+        /// Jobs finished so far, on every worker.
+        done: usize,
+        /// Jobs of the run.
+        total: usize,
     },
 }
 
@@ -850,55 +865,145 @@ pub fn run_one(
 /// Steps of the λ = 0 bitwise check.
 pub const LAMBDA_ZERO_STEPS: usize = 20;
 
+/// One unit of work of [`run_rigs`].
+#[derive(Clone, Copy)]
+enum Job {
+    /// One variant, λ (index into `train.lambdas`; 0 for `none`) and seed on one rig.
+    Train { rig: usize, variant: Variant, lambda: usize, seed: u64 },
+    /// The untrained host's test accuracies (seed 0).
+    Untrained { rig: usize },
+    /// [`lambda_zero_check`].
+    LambdaZero { rig: usize },
+}
+
+enum JobOut {
+    Train(SeedRun),
+    Untrained(BTreeMap<usize, NMetrics>),
+    LambdaZero(bool),
+}
+
+/// Relative cost of a variant's training (the T-Graph head adds to the host's step): the
+/// jobs start longest first, so the last ones to finish are short.
+fn cost_rank(v: Variant) -> usize {
+    match v {
+        Variant::PairT => 0,
+        Variant::RelativeT => 1,
+        Variant::None => 2,
+    }
+}
+
 /// Runs every variant × seed × λ on one rig: identical data, seeds and hyper-parameters.
-#[allow(clippy::too_many_arguments)]
+/// [`run_rigs`] with one rig.
 pub fn run_rig(
-    engine: &Engine,
+    engines: &[Engine],
     data: &Dataset,
     cfg: &ExperimentConfig,
     variants: &[Variant],
     seeds: usize,
     check_lambda_zero: bool,
-    on_start: &mut dyn FnMut(Variant, Option<f64>, u64),
-    progress: &mut dyn FnMut(Progress),
+    progress: &(dyn Fn(usize, Progress) + Sync),
 ) -> Result<RigRun> {
+    let mut runs = run_rigs(engines, &[data], cfg, variants, seeds, check_lambda_zero, progress)?;
+    runs.pop().ok_or_else(|| Error::InvalidInput("no rig".into()))
+}
+
+/// Runs every variant × seed × λ on every rig, the trainings spread over one worker per
+/// engine (see [`super::workers`]; the runs do not depend on the number of workers).
+/// `progress(worker, event)` hears each worker's jobs and steps.
+pub fn run_rigs(
+    engines: &[Engine],
+    datasets: &[&Dataset],
+    cfg: &ExperimentConfig,
+    variants: &[Variant],
+    seeds: usize,
+    check_lambda_zero: bool,
+    progress: &(dyn Fn(usize, Progress) + Sync),
+) -> Result<Vec<RigRun>> {
     cfg.validate()?;
-    if variants.is_empty() || seeds == 0 {
-        return Err(Error::InvalidInput("need at least one variant and one seed".into()));
+    if variants.is_empty() || seeds == 0 || datasets.is_empty() {
+        return Err(Error::InvalidInput("need at least one rig, one variant and one seed".into()));
     }
-    let sets = EvalSets::new(data, cfg)?;
-    let untrained = Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets.test)?;
-    let mut by_lambda: Vec<(f64, VariantRuns)> =
-        cfg.train.lambdas.iter().map(|&l| (l, BTreeMap::new())).collect();
-    for seed in 0..seeds as u64 {
-        for &v in variants {
-            if v.repr().is_none() {
-                on_start(v, None, seed);
-                let (run, _) = run_one(engine, data, cfg, &sets, v, 0.0, seed, progress)?;
-                for (_, runs) in &mut by_lambda {
-                    runs.entry(v).or_default().push(run.clone());
-                }
-                continue;
-            }
-            for (lambda, runs) in &mut by_lambda {
-                on_start(v, Some(*lambda), seed);
-                let (run, _) = run_one(engine, data, cfg, &sets, v, *lambda, seed, progress)?;
-                runs.entry(v).or_default().push(run);
+    let sets = datasets.iter().map(|d| EvalSets::new(d, cfg)).collect::<Result<Vec<_>>>()?;
+    let lambdas = &cfg.train.lambdas;
+    let mut jobs = Vec::new();
+    let mut order: Vec<Variant> = variants.to_vec();
+    order.sort_by_key(|v| cost_rank(*v));
+    for &variant in &order {
+        for seed in 0..seeds as u64 {
+            for rig in 0..datasets.len() {
+                let per_lambda = if variant.repr().is_some() { lambdas.len() } else { 1 };
+                jobs.extend((0..per_lambda).map(|lambda| Job::Train { rig, variant, lambda, seed }));
             }
         }
     }
-    let lambda_zero_bitwise =
-        if check_lambda_zero { Some(lambda_zero_check(engine, data, cfg, &sets)?) } else { None };
-    Ok(RigRun {
-        rig: data.choice().name(),
-        config: cfg.clone(),
-        seeds: (0..seeds as u64).collect(),
-        split: (data.train_templates, data.test_templates),
-        by_lambda,
-        untrained,
-        visible_share: data.test.visible_share(),
-        lambda_zero_bitwise,
-    })
+    for rig in 0..datasets.len() {
+        jobs.push(Job::Untrained { rig });
+        if check_lambda_zero {
+            jobs.push(Job::LambdaZero { rig });
+        }
+    }
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let total = jobs.len();
+    let outs = super::workers::run_jobs(engines, &jobs, |engine, worker, job| {
+        let out = match *job {
+            Job::Train { rig, variant, lambda, seed } => {
+                let l = variant.repr().map(|_| lambdas[lambda]);
+                let label = format!(
+                    "{} {variant}{} s{seed}",
+                    datasets[rig].choice().slug(),
+                    l.map(|l| format!(" λ{l}")).unwrap_or_default()
+                );
+                progress(worker, Progress::Start { label, steps: cfg.train.steps });
+                let mut on_step = |p: Progress| progress(worker, p);
+                let (run, _) =
+                    run_one(engine, datasets[rig], cfg, &sets[rig], variant, l.unwrap_or(0.0), seed, &mut on_step)?;
+                JobOut::Train(run)
+            }
+            Job::Untrained { rig } => {
+                JobOut::Untrained(Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets[rig].test)?)
+            }
+            Job::LambdaZero { rig } => {
+                let label = format!("{} λ = 0 check", datasets[rig].choice().slug());
+                progress(worker, Progress::Start { label, steps: 0 });
+                JobOut::LambdaZero(lambda_zero_check(engine, datasets[rig], cfg, &sets[rig])?)
+            }
+        };
+        let d = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
+        progress(worker, Progress::Done { done: d, total });
+        Ok(out)
+    })?;
+    let mut rigs: Vec<RigRun> = datasets
+        .iter()
+        .map(|data| RigRun {
+            rig: data.choice().name(),
+            config: cfg.clone(),
+            seeds: (0..seeds as u64).collect(),
+            split: (data.train_templates, data.test_templates),
+            by_lambda: lambdas.iter().map(|&l| (l, BTreeMap::new())).collect(),
+            untrained: BTreeMap::new(),
+            visible_share: data.test.visible_share(),
+            lambda_zero_bitwise: None,
+        })
+        .collect();
+    // The results come in job order, and a variant's jobs are listed in seed order.
+    for (job, out) in jobs.iter().zip(outs) {
+        match (*job, out) {
+            (Job::Train { rig, variant, lambda, .. }, JobOut::Train(run)) => {
+                if variant.repr().is_none() {
+                    // `none` does not depend on λ: the same runs under every λ.
+                    for (_, runs) in &mut rigs[rig].by_lambda {
+                        runs.entry(variant).or_default().push(run.clone());
+                    }
+                } else {
+                    rigs[rig].by_lambda[lambda].1.entry(variant).or_default().push(run);
+                }
+            }
+            (Job::Untrained { rig }, JobOut::Untrained(m)) => rigs[rig].untrained = m,
+            (Job::LambdaZero { rig }, JobOut::LambdaZero(ok)) => rigs[rig].lambda_zero_bitwise = Some(ok),
+            _ => return Err(Error::InvalidInput("a job returned another job's result".into())),
+        }
+    }
+    Ok(rigs)
 }
 
 /// `pair-t` and `relative-t` with λ = 0 against `none` over [`LAMBDA_ZERO_STEPS`] steps,
