@@ -24,6 +24,14 @@ impl Repr {
             Repr::RelativeT => 1,
         }
     }
+    /// Added to the z component of the decode's prediction: the + e3 of pair-t
+    /// (docs/spec.md §3), none for relative-t.
+    pub fn z_offset(self) -> f32 {
+        match self {
+            Repr::PairT => 1.0,
+            Repr::RelativeT => 0.0,
+        }
+    }
     pub fn as_str(self) -> &'static str {
         match self {
             Repr::PairT => "pair-t",

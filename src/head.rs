@@ -491,10 +491,7 @@ impl TGraphHead {
     }
 
     fn z_offset(&self) -> f32 {
-        match self.config.repr {
-            Repr::PairT => 1.0,
-            Repr::RelativeT => 0.0,
-        }
+        self.config.repr.z_offset()
     }
 
     /// Records forward and loss for the rows of `ix` (targets and mask of those rows only).

@@ -273,7 +273,7 @@ impl Tape {
     /// where that is the only reader, else in its own element-wise pass. `slope ≥ 0` (the
     /// derivative is taken from the output's sign).
     pub fn linear_act(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: f32) -> Result<Var> {
-        if !(slope >= 0.0) {
+        if slope.is_nan() || slope < 0.0 {
             return Err(Error::Validation {
                 op: "linear_act".into(),
                 msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
@@ -296,7 +296,7 @@ impl Tape {
         p: &LinearParam,
         slope: f32,
     ) -> Result<Var> {
-        if !(slope >= 0.0) {
+        if slope.is_nan() || slope < 0.0 {
             return Err(Error::Validation {
                 op: "linear_res_act".into(),
                 msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
@@ -398,7 +398,7 @@ impl Tape {
         ix: &Arc<PairIndex>,
         slope: f32,
     ) -> Result<Var> {
-        if !(slope >= 0.0) {
+        if slope.is_nan() || slope < 0.0 {
             return Err(Error::Validation {
                 op: "pair_embed_act".into(),
                 msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),

@@ -428,13 +428,13 @@ impl Ctx<'_> {
         let lp = params.linear("l")?;
         let flops = 2.0 * (m * inp * out) as f64;
         let shape = format!("{m}x{inp}->{out}");
-        let xv = View::rows(&x.buf(), 0, inp);
-        let dyv = View::rows(&dy.buf(), 0, out);
+        let xv = View::rows(x.buf(), 0, inp);
+        let dyv = View::rows(dy.buf(), 0, out);
         self.compute(&format!("{name} forward"), shape.clone(), flops, &|c| {
-            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(&y.buf(), 0, out))
+            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(y.buf(), 0, out))
         })?;
         self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
-            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(&dx.buf(), 0, inp), false)
+            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(dx.buf(), 0, inp), false)
         })?;
         self.compute(&format!("{name} dW"), shape, flops, &|c| {
             linear::backward_weight(c, &dyv, &xv, m, &lp.grads, lp.w, Some(lp.b))
@@ -462,7 +462,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
         for (k, w) in halves.iter().enumerate() {
             let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
             let out = View { buf: ab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
-            linear::gemm(c, cams, H1, D, &View::rows(&f.buf(), 0, D), &wt, &out, None, false)?;
+            linear::gemm(c, cams, H1, D, &View::rows(f.buf(), 0, D), &wt, &out, None, false)?;
         }
         Ok(())
     })?;
@@ -470,7 +470,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
         for (k, w) in halves.iter().enumerate() {
             let da = View { buf: dab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
             let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(&df.buf(), 0, D), None, k == 1)?;
+            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(df.buf(), 0, D), None, k == 1)?;
         }
         Ok(())
     })?;
@@ -478,7 +478,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
         for (k, w) in halves.iter().enumerate() {
             let dt = View { buf: dab.buf().clone(), off: k * H1, rs: 1, cs: 2 * H1 };
             let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, H1, D, cams, &dt, &View::rows(&f.buf(), 0, D), &dw, None, true)?;
+            linear::gemm(c, H1, D, cams, &dt, &View::rows(f.buf(), 0, D), &dw, None, true)?;
         }
         Ok(())
     })
@@ -585,12 +585,11 @@ fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result
     let wt = decode_loss::DecodeWeight { w: p.w, bias_off: p.b, slope: 0.01, input_activated: false };
     let dh = Tensor::empty(e, r, h2)?;
     let part = Tensor::empty(e, decode_loss::partials_len(r, h2), 1)?;
-    let z_offset = if repr == Repr::PairT { 1.0 } else { 0.0 };
     let inputs = decode_loss::DecodeInputs {
         h: h.binding(),
         target: target.binding(),
         mask: mask.binding(),
-        z_offset,
+        z_offset: repr.z_offset(),
     };
     let bytes = (2 * r * h2 * 4) as f64;
     let name = format!("decode.1 + l1_loss fused {}", repr.as_str());

@@ -246,6 +246,7 @@ pub mod cpu {
     }
 
     /// dqkv `[N, 3d]` for upstream gradient dy `[N, d]`.
+    #[allow(clippy::needless_range_loop)]
     pub fn backward(qkv: &[f64], dy: &[f64], offsets: &[usize], d: usize, heads: usize) -> Vec<f64> {
         let (_, probs) = forward(qkv, offsets, d, heads);
         let dh = d / heads;

@@ -76,7 +76,7 @@ impl TransformerConfig {
         if [self.input_dim, self.width, self.heads, self.layers, self.head_hidden].contains(&0) {
             return Err(Error::InvalidInput(format!("transformer sizes must be positive: {self:?}")));
         }
-        if self.width % self.heads != 0 {
+        if !self.width.is_multiple_of(self.heads) {
             return Err(Error::InvalidInput(format!(
                 "width {} is not a multiple of {} heads",
                 self.width, self.heads
