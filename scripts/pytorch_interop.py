@@ -185,9 +185,13 @@ def cmd_check(args) -> int:
     adamw_from_checkpoint(head, step, moments, config)
     d, h1, h2 = head_sizes(head.state_dict())
     feats, offsets, in_meta = load_input(args.input, d)
-    repr_ = args.repr or config["repr"]
+    # The checkpoint states its representation; a --repr or an input that says otherwise is
+    # a mistake to report, not to follow (as `tgraph predict` does).
+    repr_ = config["repr"]
+    if args.repr and args.repr != repr_:
+        raise Malformed(f"--repr {args.repr} contradicts {args.checkpoint}, which was trained as {repr_}")
     if in_meta.get("repr") and in_meta["repr"] != repr_:
-        print(f"note: {args.input} says repr {in_meta['repr']!r}; using {repr_!r} (the model's)")
+        raise Malformed(f"{args.input} says repr {in_meta['repr']!r}, but {args.checkpoint} was trained as {repr_!r}")
 
     pred_tensors, _ = read_safetensors(args.pred)
     if "pred" not in pred_tensors:
@@ -289,14 +293,21 @@ def cmd_selftest(args) -> int:
     parser = build_parser()
     failures: List[str] = []
 
-    def expect(label: str, argv: List[str], want: int) -> None:
-        try:
-            got = run(parser.parse_args(argv), quiet=True)
-        except SystemExit as err:  # argparse
-            got = err.code
-        status = "ok" if got == want else "WRONG"
-        print(f"  {status:5} {label}: exit {got} (want {want})")
-        if got != want:
+    def expect(label: str, argv: List[str], want: int, says: str = "") -> None:
+        """Runs one command; its exit code must be `want` and its output contain `says`."""
+        import contextlib
+        import io
+
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+            try:
+                got = run(parser.parse_args(argv))
+            except SystemExit as err:  # argparse
+                got = err.code
+        ok = got == want and says in out.getvalue()
+        print(f"  {'ok' if ok else 'WRONG':5} {label}: exit {got} (want {want})"
+              + (f", says {says!r}" if says and ok else f", output {out.getvalue().strip()!r}" if says else ""))
+        if not ok:
             failures.append(label)
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -353,6 +364,14 @@ def cmd_selftest(args) -> int:
             write_safetensors(p("pred.safetensors"), {"pred": pred[:-1]}, {})
             expect("pred one row short", base, 2)
             write_safetensors(p("pred.safetensors"), {"pred": pred}, {})
+            other_repr = [r for r in REPRS if r != repr_][0]
+            expect("--repr of the checkpoint's own representation", base + ["--repr", repr_], 0)
+            expect("--repr contradicting the checkpoint", base + ["--repr", other_repr], 2, says="contradicts")
+            write_safetensors(p("other.safetensors"), {"features": feats,
+                                                       "offsets": torch.tensor(offsets, dtype=torch.int64)},
+                              {"repr": other_repr})
+            expect("input metadata contradicting the checkpoint", base[:4] + [p("other.safetensors")] + base[5:], 2,
+                   says="was trained as")
 
             fake_checkpoint(p("bad.safetensors"), head, repr_, rename={"block1.3.weight": "block1.2.weight"})
             expect("misnamed parameter", base[:2] + [p("bad.safetensors")] + base[3:], 2)
@@ -396,7 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--checkpoint", required=True, help="tgraph checkpoint (.safetensors)")
     c.add_argument("--input", required=True, help="batch in the replay-input format (features, offsets)")
     c.add_argument("--pred", required=True, help="what `tgraph predict` wrote (tensor 'pred' [R, 3])")
-    c.add_argument("--repr", choices=REPRS, help="override the checkpoint config's representation")
+    c.add_argument("--repr", choices=REPRS, help="the representation you expect; an error if the checkpoint's config says otherwise")
     c.add_argument("--tol", type=float, default=1e-4, help="allowed error relative to max |pred| (1e-4)")
     e = sub.add_parser("export", help="save an official-module state_dict for tgraph to load")
     e.add_argument("--out", required=True, help="output .safetensors")

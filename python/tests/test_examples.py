@@ -44,3 +44,12 @@ def test_ddp_gloo_two_ranks_equal_one_process(tmp_path):
     assert between == 0.0, out
     assert to_single < 1e-5, out
     assert (tmp_path / "rank0.pt").exists() and (tmp_path / "rank1.pt").exists()
+
+
+def test_pytorch_interop_script_passes_its_selftest():
+    """scripts/pytorch_interop.py (check / export against the official module) on faked
+    checkpoints: right predictions pass, wrong ones and contradicting --repr fail."""
+    script = os.path.join(REPO, "scripts", "pytorch_interop.py")
+    p = subprocess.run([sys.executable, script, "selftest"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, f"selftest failed ({p.returncode}):\n{p.stdout}\n{p.stderr}"
+    assert "selftest passed" in p.stdout
