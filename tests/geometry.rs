@@ -666,7 +666,8 @@ fn an_error_exactly_at_a_threshold_is_not_accurate() {
     let pred: Vec<Pose> = gt.iter().map(|p| perturb(&mut rng, p, 25.0, 0.8)).collect();
     let base = sequence_metrics(&pred, &gt, &Thresholds::default(), None).unwrap();
     type Pick = fn(&tgraph::geometry::metrics::SequenceMetrics) -> (&[f64], f64);
-    let metrics: [(&str, fn(&mut Thresholds, f64), Pick); 3] = [
+    type Set = fn(&mut Thresholds, f64);
+    let metrics: [(&str, Set, Pick); 3] = [
         ("rotation", |t, v| t.rotation_deg = v, |m| (&m.rotation_errors_deg, m.rotation_acc)),
         ("camera centre", |t, v| t.center = v, |m| (&m.center_errors, m.camera_center_acc)),
         ("translation", |t, v| t.translation = v, |m| (&m.translation_errors, m.translation_acc)),

@@ -10,6 +10,9 @@ struct Cli {
     command: Command,
 }
 
+// Parsed once per process: the size of its largest variant (the experiment's options) does
+// not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Command {
     /// List every GPU adapter with its backend, driver and limits.

@@ -15,8 +15,9 @@ use tgraph::geometry::metrics::{aggregate_by_n, batch_metrics, Thresholds};
 use tgraph::geometry::pose::{mat3_from_rows, mat3_to_rows};
 use tgraph::geometry::targets::TargetOptions;
 use tgraph::geometry::Pose;
-use tgraph::gpu::context::{AdapterChoice, EngineOptions};
-use tgraph::{AdamWConfig, BatchLayout, Engine, FeatureGrad, Features, HeadConfig, StepOptions};
+use tgraph::gpu::context::AdapterChoice;
+use tgraph::gpu::shared_engine;
+use tgraph::{AdamWConfig, BatchLayout, FeatureGrad, Features, HeadConfig, StepOptions};
 
 pyo3::create_exception!(
     _tgraph,
@@ -76,6 +77,9 @@ fn layout_from(offsets: &[i64]) -> PyResult<BatchLayout> {
 }
 
 /// `(targets [R, 3] f32, mask [R] f32)` of a batch of world-to-camera poses.
+/// An f32 array handed to Python.
+type F32Array<'py> = Bound<'py, PyArrayDyn<f32>>;
+
 #[pyfunction]
 #[pyo3(signature = (r, t, offsets, repr = "pair-t", theta_min_deg = 1.0))]
 fn build_targets<'py>(
@@ -85,7 +89,7 @@ fn build_targets<'py>(
     offsets: Vec<i64>,
     repr: &str,
     theta_min_deg: f64,
-) -> PyResult<(Bound<'py, PyArrayDyn<f32>>, Bound<'py, PyArrayDyn<f32>>)> {
+) -> PyResult<(F32Array<'py>, F32Array<'py>)> {
     let poses = poses_from(&r, &t, "")?;
     let repr: tgraph::Repr = repr.parse().map_err(err)?;
     let out = py.detach(|| {
@@ -168,29 +172,6 @@ fn adapter_choice(adapter: Option<&Bound<'_, PyAny>>) -> PyResult<AdapterChoice>
             }
         }
     }
-}
-
-/// One engine per adapter choice for the whole process: heads on the same adapter share its
-/// device, compiled pipelines and buffer pool (opening an engine compiles every kernel).
-static ENGINES: std::sync::Mutex<Vec<(String, Engine)>> = std::sync::Mutex::new(Vec::new());
-
-fn shared_engine(choice: AdapterChoice) -> tgraph::Result<Engine> {
-    let key = match &choice {
-        AdapterChoice::FromEnv => format!(
-            "env:{}:{}",
-            std::env::var("WGPU_ADAPTER_NAME").unwrap_or_default(),
-            std::env::var("WGPU_BACKEND").unwrap_or_default()
-        ),
-        AdapterChoice::Named(n) => format!("name:{n}"),
-        AdapterChoice::Index(k) => format!("index:{k}"),
-    };
-    let mut cache = ENGINES.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    if let Some((_, e)) = cache.iter().find(|(k, _)| *k == key) {
-        return Ok(e.clone());
-    }
-    let engine = Engine::with_options(EngineOptions { adapter: choice, ..Default::default() })?;
-    cache.push((key, engine.clone()));
-    Ok(engine)
 }
 
 /// The engine's T-Graph head behind a lock (the lock is what lets the GIL go during a step).

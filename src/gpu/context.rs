@@ -424,6 +424,17 @@ impl Engine {
         self.inner.pool.submissions()
     }
 
+    /// Whether the device was lost (on devices the engine created itself: the device-lost
+    /// callback fired). Every call of a lost engine fails with `Error::DeviceLost`.
+    pub fn is_lost(&self) -> bool {
+        self.inner.lost.lock().map(|s| s.is_some()).unwrap_or(true)
+    }
+
+    /// Whether two handles share one device (clones of one engine).
+    pub fn same_device(&self, other: &Engine) -> bool {
+        std::sync::Arc::ptr_eq(&self.inner, &other.inner)
+    }
+
     /// Fails if the device was lost or an uncaught error was recorded.
     pub(crate) fn check_alive(&self) -> Result<()> {
         if let Some(msg) = self.inner.lost.lock().ok().and_then(|s| s.clone()) {

@@ -5,12 +5,14 @@ pub mod commands;
 pub mod context;
 pub mod kernels;
 pub mod pool;
+pub mod shared;
 
 pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
     list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, LinearPath, LAVAPIPE_HINT,
 };
 pub use kernels::{Bind, Family, Kernel, ParamsLayout};
+pub use shared::shared_engine;
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D
 /// when it exceeds the 65 535-per-dimension limit (kernels rebuild the flat index).

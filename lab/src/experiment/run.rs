@@ -577,6 +577,10 @@ impl Host {
     }
 }
 
+/// `(L_ori, L_T-Graph, L_const)` of one step's batch: the host's loss, and for the T-Graph
+/// variants the head's (unweighted) loss and the best constant prediction's.
+pub type StepLosses = (f32, Option<f32>, Option<f32>);
+
 /// The model being trained: the host and, for the T-Graph variants, the head.
 pub struct Trainer {
     engine: Engine,
@@ -616,13 +620,8 @@ impl Trainer {
         Ok(Trainer { engine: engine.clone(), variant, host, head, tap: cfg.tgraph_features, cfg: t.clone() })
     }
 
-    /// One training step (one submission). Returns `(L_ori, L_T-Graph, L_const)` when `read` is set.
-    pub fn step(
-        &mut self,
-        batch: &Batch,
-        step: usize,
-        read: bool,
-    ) -> Result<Option<(f32, Option<f32>, Option<f32>)>> {
+    /// One training step (one submission). Returns the losses when `read` is set.
+    pub fn step(&mut self, batch: &Batch, step: usize, read: bool) -> Result<Option<StepLosses>> {
         let adamw = self.cfg.adamw(step);
         self.host.set_adamw(adamw);
         let tg = match (&self.head, self.variant.repr()) {

@@ -469,10 +469,13 @@ pub fn nearest_to_axes(poses: &[Pose], min_eig: f64) -> Option<DVec3> {
     x.is_finite().then_some(x)
 }
 
+/// Train, validation and test frames of a rig file, and the minimum frame gap of a sequence.
+pub type RigFrames = (Vec<usize>, Vec<usize>, Vec<usize>, usize);
+
 /// Train and test frames of a rig file (as `geometry::sample::split_frames`, 25 % test),
 /// the test part split again into validation and test halves (blocks kept whole), and the
 /// minimum frame gap of a sequence.
-pub fn rig_frames(rig: &Rig) -> Result<(Vec<usize>, Vec<usize>, Vec<usize>, usize)> {
+pub fn rig_frames(rig: &Rig) -> Result<RigFrames> {
     if rig.len() < 4 * MAX_VIEWS {
         return Err(Error::InvalidInput(format!(
             "the rig has {} frames; the experiment needs at least {} (n up to {MAX_VIEWS} in train, validation and test)",
