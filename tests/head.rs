@@ -152,19 +152,24 @@ fn skipping_readbacks_changes_no_number() {
 
 #[test]
 fn a_warm_step_allocates_nothing_and_submits_once() {
-    let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counters
-    let b = batch(Repr::PairT, 3);
-    let mut head = TGraphHead::new(&e, config(Repr::PairT)).unwrap();
-    let opts = StepOptions { feature_grad: FeatureGrad::Device, ..Default::default() };
-    for _ in 0..3 {
-        head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
+    // Fused (the default) and unfused: the separate element-wise passes' buffers come back
+    // to the pool too.
+    for fused in [true, false] {
+        let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counters
+        let b = batch(Repr::PairT, 3);
+        let mut head = TGraphHead::new(&e, config(Repr::PairT)).unwrap();
+        head.set_fused(fused);
+        let opts = StepOptions { feature_grad: FeatureGrad::Device, ..Default::default() };
+        for _ in 0..3 {
+            head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
+        }
+        let (buffers, submits) = (e.buffers_created(), e.submissions());
+        for _ in 0..5 {
+            head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
+        }
+        assert_eq!(e.buffers_created(), buffers, "a warmed-up step created GPU buffers (fused: {fused})");
+        assert_eq!(e.submissions(), submits + 5, "a step must be exactly one queue submission (fused: {fused})");
     }
-    let (buffers, submits) = (e.buffers_created(), e.submissions());
-    for _ in 0..5 {
-        head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
-    }
-    assert_eq!(e.buffers_created(), buffers, "a warmed-up step created GPU buffers");
-    assert_eq!(e.submissions(), submits + 5, "a step must be exactly one queue submission");
 }
 
 #[test]
