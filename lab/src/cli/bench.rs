@@ -166,8 +166,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let opts = BenchOptions { quick: args.quick, pytorch };
     let mut report = BenchReport::default();
-    for k in chosen {
+    // A name can match several adapters (`llvmpipe` is both lavapipe's Vulkan and llvmpipe's
+    // OpenGL): say which ones run, so a slow second adapter does not look like a hang.
+    let total = chosen.len();
+    for (i, k) in chosen.into_iter().enumerate() {
         let label = adapters[k].label();
+        eprintln!("benchmarking {label} (adapter {} of {total})", i + 1);
         let engine =
             Engine::with_options(EngineOptions { adapter: AdapterChoice::Index(k), ..Default::default() })
                 .with_context(|| format!("opening {label}"))?;
