@@ -14,9 +14,14 @@
 //   flags & 16: the residual, read through the bias binding at C's index, added to the result
 //              before flag 4's leaky ReLU (the residual block's last layer); the bias is then
 //              read through the B binding (the weights' buffer). Never with 1.
+//   flags & 32: besides C, the leaky ReLU of the result written to aux at C's index (a layer
+//              whose output feeds both a residual and an activation: block1.3). Never with 1,
+//              4 or 16.
+//   flags & 64: aux, read at C's index, added to the result after flag 8's derivative (the dX
+//              of block2.1 adds the residual's share of the same gradient). Never with 1.
 
 struct Gemm {
-    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4/8 epilogues
+    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4..64 epilogues
     a_off: u32, a_rs: u32, a_cs: u32, bias_off: u32,
     b_off: u32, b_rs: u32, b_cs: u32, slope: f32,
     c_off: u32, c_rs: u32, _p2: u32, _p3: u32,
@@ -27,6 +32,7 @@ struct Gemm {
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+@group(0) @binding(5) var<storage, read_write> aux: array<f32>;
 
 // The bias element at i: through the bias binding, or with a residual there (flag 16)
 // through the B binding.
@@ -49,7 +55,18 @@ fn epilogue(v: f32, idx: u32) -> f32 {
     if ((p.flags & 8u) != 0u) {
         r = r * select(p.slope, 1.0, bias[idx] > 0.0);
     }
+    if ((p.flags & 64u) != 0u) {
+        r = r + aux[idx];
+    }
     return r;
+}
+
+// Stores one complete output element at C index idx, and with flag 32 its leaky ReLU in aux.
+fn store(v: f32, idx: u32) {
+    c[idx] = v;
+    if ((p.flags & 32u) != 0u) {
+        aux[idx] = select(p.slope * v, v, v > 0.0);
+    }
 }
 
 @compute @workgroup_size(8, 8)
@@ -99,7 +116,7 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
                 if ((p.flags & 1u) != 0u) {
                     v += c[idx];
                 }
-                c[idx] = v;
+                store(v, idx);
             }
         }
     }
@@ -133,7 +150,7 @@ fn gemm_skinny(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         if ((p.flags & 1u) != 0u) {
             v += c[idx];
         }
-        c[idx] = v;
+        store(v, idx);
     }
 }
 

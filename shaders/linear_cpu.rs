@@ -26,9 +26,12 @@
 //! forward only; 8 = the result times lrelu'(gate), the gate read through the bias binding
 //! at C's index: dX only, never with 1; 16 = the residual, read through the bias binding at
 //! C's index, added to the result before the leaky ReLU, the bias then read through the B
-//! binding (the weights' buffer): the forward only, never with 1), lda, ldb, ldc, then the
-//! element offsets of A, B, C and the bias, and the leaky ReLU's slope. The epilogues (4, 8,
-//! 16) apply once, at the last reduction block, to the complete sum.
+//! binding (the weights' buffer): the forward only, never with 1; 32 = besides C, the leaky
+//! ReLU of the result written to `aux` at C's index: the forward only, never with 1, 4 or 16;
+//! 64 = `aux` at C's index added to the result after the derivative: dX only, never with 1),
+//! lda, ldb, ldc, then the element offsets of A, B, C and the bias, and the leaky ReLU's
+//! slope. The epilogues (4, 8, 16, 32, 64) apply once, at the last reduction block, to the
+//! complete sum (C holds the partial sums of the earlier blocks, so `aux` is never C).
 
 use std::fmt::Write;
 
@@ -62,6 +65,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read_write> aux: array<vec4<f32>>;
 
 // Elements base+o .. base+o+3, zero where o ≥ lim; the index is clamped so it never leaves
 // the buffer (a partial vec4 at the edge is never needed: widths are multiples of 4).
@@ -69,6 +73,7 @@ fn ld_a(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0)
 fn ld_b(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_c(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), c[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_g(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(base + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_x(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), aux[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_bias_b(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 ",
@@ -104,9 +109,11 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
         writeln!(w, "  let add_bias = (p.flags & 2u) != 0u;").unwrap();
         writeln!(w, "  let act = (p.flags & 4u) != 0u;").unwrap();
         writeln!(w, "  let resid = (p.flags & 16u) != 0u;").unwrap();
+        writeln!(w, "  let dual = (p.flags & 32u) != 0u;").unwrap();
     }
     if with_gate {
         writeln!(w, "  let gate = (p.flags & 8u) != 0u;").unwrap();
+        writeln!(w, "  let add_aux = (p.flags & 64u) != 0u;").unwrap();
     }
     writeln!(w, "  for (var r0 = 0u; r0 < RD; r0 += {rb}u) {{").unwrap();
     // B panel, loaded once per block: bval[(r, col)] names the scalar.
@@ -248,6 +255,12 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
                     4 * q
                 )
                 .unwrap();
+                writeln!(
+                    w,
+                    "      if (add_aux && last) {{ acc{rr}_{q} = acc{rr}_{q} + ld_x(cb{rr}, jl + {}u, J); }}",
+                    4 * q
+                )
+                .unwrap();
             }
         }
     }
@@ -261,6 +274,14 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
                 4 * q
             )
             .unwrap();
+            if with_bias {
+                writeln!(
+                    w,
+                    "        if (dual && last && jl + {o}u < J) {{ aux[(cb{rr} + jl + {o}u) >> 2u] = select(p.slope * acc{rr}_{q}, acc{rr}_{q}, acc{rr}_{q} > vec4<f32>(0.0)); }}",
+                    o = 4 * q
+                )
+                .unwrap();
+            }
         }
         writeln!(w, "      }}").unwrap();
     }

@@ -453,8 +453,14 @@ impl TGraphHead {
             linear_lrelu(tape, cmds, x, LAYER_NAMES[0])?
         };
         let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[1])?;
-        let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
-        let x = tape.leaky_relu(cmds, h, slope)?;
+        // block1.3's output is read as it is (the residual) and activated (block2.1): both
+        // written by one kernel, the activation's backward in block2.1's dX.
+        let (h, x) = if fused {
+            tape.linear_dual_act(cmds, x, &p.linear(LAYER_NAMES[2])?, slope)?
+        } else {
+            let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
+            (h, tape.leaky_relu(cmds, h, slope)?)
+        };
         let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
         if fused {
             // The residual add and the activation after it in block2.3's epilogue.

@@ -99,6 +99,15 @@ enum Op {
         ix: Arc<PairIndex>,
         slope: Option<f32>,
     },
+    /// `h = x Wᵀ + b` and `a = lrelu(h)` in one kernel (slope ≥ 0): a layer read both as it
+    /// is and through its activation.
+    LinearDualAct {
+        x: Var,
+        h: Var,
+        a: Var,
+        p: LinearParam,
+        slope: f32,
+    },
     /// `y = lrelu(x Wᵀ + b + res)` in one kernel (the residual block's last layer, slope ≥ 0).
     LinearResAct {
         x: Var,
@@ -151,6 +160,7 @@ impl Op {
             Op::Linear { .. } => "linear",
             Op::LinearAct { .. } => "linear_act",
             Op::LinearResAct { .. } => "linear_res_act",
+            Op::LinearDualAct { .. } => "linear_dual_act",
             Op::LeakyRelu { .. } => "leaky_relu",
             Op::Add { .. } => "add",
             Op::PairGather { .. } => "pair_gather",
@@ -167,6 +177,7 @@ impl Op {
             Op::Linear { y, .. }
             | Op::LinearAct { y, .. }
             | Op::LinearResAct { y, .. }
+            | Op::LinearDualAct { h: y, .. }
             | Op::LeakyRelu { y, .. }
             | Op::Add { y, .. }
             | Op::PairGather { y, .. }
@@ -193,6 +204,9 @@ pub struct Tape {
     /// The gradient stored for the value is already w.r.t. its activation's input (the
     /// derivative was applied in the consumer's dX epilogue).
     pre_act: Vec<bool>,
+    /// For the activated output of a [`Tape::linear_dual_act`], the layer's other output
+    /// (the activation's input, also on the tape): where a fused dX puts its gradient.
+    act_input: Vec<Option<Var>>,
 }
 
 fn rows_view(t: &Tensor) -> View {
@@ -210,6 +224,7 @@ impl Tape {
             uses: Vec::new(),
             act: Vec::new(),
             pre_act: Vec::new(),
+            act_input: Vec::new(),
         }
     }
 
@@ -225,6 +240,7 @@ impl Tape {
         self.uses.push(0);
         self.act.push(None);
         self.pre_act.push(false);
+        self.act_input.push(None);
         Var(self.values.len() - 1)
     }
 
@@ -234,7 +250,9 @@ impl Tape {
 
     /// The gradient of `v` after `backward` (None if nothing flowed into it). For the output
     /// of a [`Tape::linear_act`] read only by one dense layer, this is the gradient w.r.t. the
-    /// activation's input (the fused backward never forms the other).
+    /// activation's input (the fused backward never forms the other); for the activated
+    /// output of a [`Tape::linear_dual_act`] read only by one dense layer, None: its share is
+    /// in the other output's gradient.
     pub fn grad(&self, v: Var) -> Option<&Tensor> {
         self.grads[v.0].as_ref()
     }
@@ -322,6 +340,39 @@ impl Tape {
         self.act[y.0] = Some(slope);
         self.ops.push(Op::LinearResAct { x, res, y, p: p.clone(), slope });
         Ok(y)
+    }
+
+    /// `h = x Wᵀ + b` and `a = lrelu(h)` from one kernel, returned as `(h, a)`: a layer whose
+    /// output is read both as it is (block1.3's, by the residual) and through its activation
+    /// (by block2.1). Where `a` is read by one dense layer alone, that layer's dX applies the
+    /// derivative and adds the gradient `h` already has (the residual's) in its epilogue, so
+    /// neither the activation nor its backward is a pass of its own. `slope ≥ 0`.
+    pub fn linear_dual_act(
+        &mut self,
+        cmds: &mut Commands,
+        x: Var,
+        p: &LinearParam,
+        slope: f32,
+    ) -> Result<(Var, Var)> {
+        if slope.is_nan() || slope < 0.0 {
+            return Err(Error::Validation {
+                op: "linear_dual_act".into(),
+                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
+            });
+        }
+        let xt = self.values[x.0].clone();
+        if xt.cols != p.w.inp {
+            return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
+        }
+        let h = self.new_value(xt.rows, p.w.out, true)?;
+        let a = self.new_value(xt.rows, p.w.out, true)?;
+        let (hv, av) = (rows_view(&self.values[h.0]), rows_view(&self.values[a.0]));
+        linear::forward_dual_act(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &hv, slope, &av)?;
+        self.uses[x.0] += 1;
+        self.act[a.0] = Some(slope);
+        self.act_input[a.0] = Some(h);
+        self.ops.push(Op::LinearDualAct { x, h, a, p: p.clone(), slope });
+        Ok((h, a))
     }
 
     fn dense(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: Option<f32>) -> Result<Var> {
@@ -661,6 +712,32 @@ impl Tape {
             }
             return Ok(());
         }
+        if let Op::LinearDualAct { x, h, a, p, slope } = op {
+            // a's gradient, where a reader left one in a's grad slot (not the fused dX, which
+            // puts its share into h's), joins h's: as it is if already w.r.t. the activation's
+            // input, else through the derivative.
+            if let Some(da) = self.grads[a.0].clone() {
+                let at = self.values[a.0].clone();
+                let (dh, acc) = self.grad_slot(*h)?;
+                if self.pre_act[a.0] {
+                    activation::accumulate(cmds, da.len(), &da.binding(), &dh.binding(), acc)?;
+                } else {
+                    activation::leaky_relu_backward(
+                    cmds,
+                    at.len(),
+                    *slope,
+                    &at.binding(),
+                    &da.binding(),
+                    &dh.binding(),
+                    acc,
+                    )?;
+                }
+            }
+            if let Some(dh) = self.grads[h.0].clone() {
+                self.dense_backward(cmds, *x, p, &dh)?;
+            }
+            return Ok(());
+        }
         let Some(dy) = self.grads[op.output().0].clone() else { return Ok(()) };
         match op {
             Op::Linear { x, p, .. } => self.dense_backward(cmds, *x, p, &dy)?,
@@ -775,7 +852,7 @@ impl Tape {
                     )?;
                 }
             }
-            Op::L1 { .. } | Op::DecodeL1 { .. } => {}
+            Op::L1 { .. } | Op::DecodeL1 { .. } | Op::LinearDualAct { .. } => {}
         }
         Ok(())
     }
@@ -810,11 +887,23 @@ impl Tape {
         if !self.needs_grad[x.0] {
             return Ok(());
         }
-        match self.act[x.0] {
-            Some(slope) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
+        match (self.act[x.0], self.act_input[x.0]) {
+            (Some(slope), Some(h)) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
+                // x = lrelu(h) with h on the tape: dH = (dY W) ⊙ lrelu'(x) + what h has, into
+                // a fresh buffer that becomes h's gradient (C holds partial sums meanwhile).
+                let res = self.grads[h.0].clone();
+                let dh = Tensor::empty(&self.engine, xt.rows, xt.cols)?;
+                let (xv, dhv) = (rows_view(&xt), rows_view(&dh));
+                let rv = res.as_ref().map(rows_view);
+                let dyv = rows_view(dy);
+                linear::backward_input_act(cmds, &dyv, xt.rows, &p.values, p.w, &xv, slope, rv.as_ref(), &dhv)?;
+                self.grads[h.0] = Some(dh);
+                self.pre_act[x.0] = true;
+            }
+            (Some(slope), None) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
                 let (dz, _) = self.grad_slot(x)?;
                 let (xv, dzv) = (rows_view(&xt), rows_view(&dz));
-                linear::backward_input_act(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &xv, slope, &dzv)?;
+                linear::backward_input_act(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &xv, slope, None, &dzv)?;
                 self.pre_act[x.0] = true;
             }
             _ => {
@@ -850,6 +939,7 @@ impl Tape {
                 Op::Attention { qkv, .. } => vec![*qkv],
                 Op::Add { a, b, .. } => vec![*a, *b],
                 Op::LinearResAct { x, res, .. } => vec![*x, *res],
+                Op::LinearDualAct { x, .. } => vec![*x],
                 Op::PairGather { f, .. } | Op::PairEmbed { f, .. } => vec![*f],
                 Op::L1 { pred, .. } => vec![*pred],
             };

@@ -67,26 +67,46 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let (b32, b) = rand_vec(&mut r, out);
                     let (dy32, dy) = rand_vec(&mut r, rows * out);
                     let (g32, g) = gate_values(&mut r, rows * inp);
+                    let (res32, res) = rand_vec(&mut r, rows * inp);
                     let (params, wv, b_off) = padded_params(&e, &w32, &b32, out, inp);
                     let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
                     let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
+                    let rt = Tensor::from_host(&e, &res32, rows, inp).unwrap();
                     let dyt = Tensor::from_host(&e, &dy32, rows, out).unwrap();
-                    let y = Tensor::empty(&e, rows, out).unwrap();
-                    let dz = Tensor::empty(&e, rows, inp).unwrap();
+                    let [y, h, a] = [(); 3].map(|_| Tensor::empty(&e, rows, out).unwrap());
+                    let [dz, dh] = [(); 2].map(|_| Tensor::empty(&e, rows, inp).unwrap());
                     let mut c = e.commands("test");
-                    let yv = View::rows(&y.buf_arc(), 0, out);
-                    let xv = View::rows(&xt.buf_arc(), 0, inp);
-                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &yv, Some(slope)).unwrap();
-                    let (dyv, gv) = (View::rows(&dyt.buf_arc(), 0, out), View::rows(&gt.buf_arc(), 0, inp));
-                    let dzv = View::rows(&dz.buf_arc(), 0, inp);
-                    linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, &dzv).unwrap();
+                    let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
+                    let xv = rv(&xt, inp);
+                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope)).unwrap();
+                    // Both outputs of one kernel: the layer's result and its activation.
+                    linear::forward_dual_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), slope, &rv(&a, out))
+                        .unwrap();
+                    let (dyv, gv) = (rv(&dyt, out), rv(&gt, inp));
+                    linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, None, &rv(&dz, inp))
+                        .unwrap();
+                    // The same with a gradient already there for the activation's input.
+                    let resv = rv(&rt, inp);
+                    linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, Some(&resv), &rv(&dh, inp))
+                        .unwrap();
                     c.submit().unwrap();
                     let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
                     let want_y = linear::cpu::forward_act(&x, &w, &b, rows, inp, out, slope as f64);
-                    assert_close(&format!("forward {what}"), &y.to_host(&e).unwrap(), &want_y, 1e-5);
+                    let got_y = y.to_host(&e).unwrap();
+                    assert_close(&format!("forward {what}"), &got_y, &want_y, 1e-5);
+                    let want_h = linear::cpu::forward(&x, &w, &b, rows, inp, out);
+                    assert_close(&format!("dual forward {what}"), &h.to_host(&e).unwrap(), &want_h, 1e-5);
+                    assert!(bits(&a.to_host(&e).unwrap()) == bits(&got_y), "{what}: dual activation ≠ fused forward");
                     let dx = linear::cpu::backward_input(&dy, &w, rows, inp, out);
                     let want_dz = tgraph::ops::activation::cpu::leaky_relu_backward(&g, &dx, slope as f64);
-                    assert_close(&format!("dz {what}"), &dz.to_host(&e).unwrap(), &want_dz, 1e-5);
+                    let got_dz = dz.to_host(&e).unwrap();
+                    assert_close(&format!("dz {what}"), &got_dz, &want_dz, 1e-5);
+                    let want_dh: Vec<f64> = want_dz.iter().zip(&res).map(|(d, r)| d + r).collect();
+                    let got_dh = dh.to_host(&e).unwrap();
+                    assert_close(&format!("dz + res {what}"), &got_dh, &want_dh, 1e-5);
+                    // The accumulating backward's arithmetic: the derivative's product, then the add.
+                    let sum: Vec<f32> = got_dz.iter().zip(&res32).map(|(d, r)| d + r).collect();
+                    assert!(bits(&got_dh) == bits(&sum), "{what}: dz + res ≠ the separate add");
                 }
             }
         }
@@ -106,8 +126,27 @@ fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     // A gate with another row stride than dZ.
     let gv = View::rows(&g.buf_arc(), 0, 2 * inp);
     let (dyv, dzv) = (View::rows(&dy.buf_arc(), 0, out), View::rows(&dz.buf_arc(), 0, inp));
-    let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, &dzv);
+    let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, None, &dzv);
     assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    let g = Tensor::empty(e, rows, inp).unwrap();
+    let gv = View::rows(&g.buf_arc(), 0, inp);
+    // An added gradient with another row stride, or in the output's own buffer (which holds
+    // the partial sums of the reduction blocks).
+    let wide = View::rows(&Tensor::empty(e, rows, 2 * inp).unwrap().buf_arc(), 0, 2 * inp);
+    for res in [&wide, &dzv] {
+        let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, Some(res), &dzv);
+        assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    }
+    // A second output in the first one's buffer, or laid out unlike it.
+    let x = Tensor::empty(e, rows, inp).unwrap();
+    let xv = View::rows(&x.buf_arc(), 0, inp);
+    let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
+    let y = View::rows(&Tensor::empty(e, rows, out).unwrap().buf_arc(), 0, out);
+    let wide = View::rows(&Tensor::empty(e, rows, 2 * out).unwrap().buf_arc(), 0, 2 * out);
+    for act in [&y, &wide] {
+        let err = linear::forward_dual_act(&mut c, &xv, rows, &params, wv, out * inp, &y, 0.01, act);
+        assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    }
     assert_eq!(c.num_dispatches(), 0);
 }
 
@@ -169,14 +208,15 @@ fn fused_and_unfused_steps_agree_bitwise() {
 }
 
 /// The fused step leaves out every element-wise pass outside the decode layer and the loss:
-/// two per fused leaky ReLU (forward, backward; block1.1, block2.1 and the first layer's),
-/// and five for the residual (the add and the activation after it, the activation's
-/// backward and the add's two gradient copies; the copy that remains is a buffer copy).
+/// two per fused leaky ReLU (forward, backward; block1.1, block1.3, block2.1 and the first
+/// layer's), and five for the residual (the add and the activation after it, the
+/// activation's backward and the add's two gradient copies; the copy that remains is a
+/// buffer copy).
 #[test]
 fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
     let e = engine();
     let (layout, f, t, m) = head_batch();
-    for (factorized, passes) in [(true, 11), (false, 11)] {
+    for (factorized, passes) in [(true, 13), (false, 13)] {
         let mut counts = Vec::new();
         for fused in [true, false] {
             let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
@@ -191,6 +231,32 @@ fn the_fused_step_records_no_element_wise_pass_for_its_fused_layers() {
             counts.push(c.num_dispatches());
         }
         assert_eq!(counts[1] - counts[0], passes, "factorised {factorized}: dispatches {counts:?}");
+    }
+}
+
+/// The default step (every fusion on, the decode and loss in one kernel) dispatches no
+/// element-wise kernel at all: every activation, its backward, the residual add and its
+/// gradient copies live in the dense layers' epilogues. With the fused decode the features'
+/// gradient flows to the host (requires_grad), so its accumulation is recorded too — none.
+#[test]
+fn the_default_fused_step_dispatches_no_element_wise_kernel() {
+    let e = engine();
+    let (layout, f, t, m) = head_batch();
+    for factorized in [true, false] {
+        for fused in [true, false] {
+            let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
+            head.set_fused(fused);
+            let mut tape = Tape::new(e);
+            let mut c = e.commands("test");
+            let ft = Tensor::from_host(e, &f, 9, 8).unwrap();
+            let fv = tape.input(ft, true);
+            head.record_loss(&mut tape, &mut c, fv, &layout, &t, &m).unwrap();
+            tape.backward(&mut c).unwrap();
+            let passes: Vec<&str> =
+                c.dispatch_labels().into_iter().filter(|l| l.starts_with("activation::")).collect();
+            // The guard can fail: the unfused step has its element-wise passes.
+            assert_eq!(passes.is_empty(), fused, "factorised {factorized}, fused {fused}: {passes:?}");
+        }
     }
 }
 

@@ -229,6 +229,17 @@ impl Commands {
         self.ops.iter().filter(|o| matches!(o, Pending::Dispatch { .. })).count()
     }
 
+    /// The labels (`family::entry`) of the dispatches recorded so far, in order.
+    pub fn dispatch_labels(&self) -> Vec<&str> {
+        self.ops
+            .iter()
+            .filter_map(|o| match o {
+                Pending::Dispatch { label, .. } => Some(label.as_str()),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// Encodes everything into one command encoder and submits it once.
     pub fn submit(self) -> Result<Submitted> {
         let engine = self.engine.clone();

@@ -3,7 +3,9 @@
 //! with a leaky ReLU fused into the forward's epilogue (`Y = lrelu(X Wᵀ + b)`) and its
 //! derivative into the epilogue of the dX that feeds it (`dZ = (dY W) ⊙ lrelu'(Y)`); and the
 //! residual block's last layer with its residual add and activation in the epilogue
-//! (`Y = lrelu(X Wᵀ + b + R)`).
+//! (`Y = lrelu(X Wᵀ + b + R)`); a layer whose output feeds a residual and an activation
+//! writes both (`H = X Wᵀ + b`, `A = lrelu(H)`), and the dX of the layer reading `A` adds the
+//! residual's share of `H`'s gradient in its epilogue (`dH = (dY W) ⊙ lrelu'(A) + R`).
 use super::{f32_reach, shapes, u32_of, View};
 use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
@@ -16,7 +18,7 @@ use std::sync::Arc;
 pub const FAMILY: Family = Family {
     name: "linear",
     source: include_str!("../../shaders/linear.wgsl"),
-    layout: &[Uniform, Read, Read, Read, ReadWrite],
+    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
     params: params_layout!(GemmParams {
         m,
         n,
@@ -42,7 +44,7 @@ pub const FAMILY: Family = Family {
 pub const CPU_FAMILY: Family = Family {
     name: "linear_cpu",
     source: include_str!(concat!(env!("OUT_DIR"), "/linear_cpu.wgsl")),
-    layout: &[Uniform, Read, Read, Read, ReadWrite],
+    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
     params: CPU_PARAMS,
     requires: wgpu::Features::SUBGROUP,
 };
@@ -51,7 +53,7 @@ pub const CPU_FAMILY: Family = Family {
 pub const CPU_NOSG_FAMILY: Family = Family {
     name: "linear_cpu_nosg",
     source: include_str!(concat!(env!("OUT_DIR"), "/linear_cpu_nosg.wgsl")),
-    layout: &[Uniform, Read, Read, Read, ReadWrite],
+    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
     params: CPU_PARAMS,
     requires: wgpu::Features::empty(),
 };
@@ -96,6 +98,10 @@ const GATE: u32 = 8;
 /// The residual added before the activation, read at C's index through the bias binding (the
 /// bias then through B's).
 const RESIDUAL: u32 = 16;
+/// Besides C, the leaky ReLU of the result written to the aux binding at C's index.
+const DUAL: u32 = 32;
+/// The aux binding, read at C's index, added to the result after the derivative.
+const ADD_AUX: u32 = 64;
 
 /// What the kernel applies to each complete output element before storing it.
 #[derive(Clone, Copy, Debug)]
@@ -103,13 +109,24 @@ pub enum Epilogue<'a> {
     None,
     /// `y = v > 0 ? v : slope·v` (a forward layer with its activation).
     LeakyRelu(f32),
-    /// `v · (g > 0 ? 1 : slope)` with `g` the element of `gate` at the output's position
-    /// (`gate` has C's offset and row stride): the dX of a layer whose input is a leaky
-    /// ReLU's output `g`, which for `slope ≥ 0` has the sign of the activation's input, so
-    /// the derivative is exact. Not with accumulation or a bias.
+    /// `v · (g > 0 ? 1 : slope) (+ r)` with `g` the element of `gate` and `r` that of `res`
+    /// at the output's position (both with C's offset and row stride, `res` in another
+    /// buffer than C): the dX of a layer whose input is a leaky ReLU's output `g`, which for
+    /// `slope ≥ 0` has the sign of the activation's input, so the derivative is exact; `res`
+    /// is a gradient already there for the activation's input (from a residual). Not with
+    /// accumulation or a bias. `(·) + r` is the accumulating backward's arithmetic, so results
+    /// agree bitwise.
     LeakyReluGrad {
         slope: f32,
         gate: &'a View,
+        res: Option<&'a View>,
+    },
+    /// `y = v` into C and `lrelu(v)` into `act` (laid out like C, in another buffer): a layer
+    /// whose output is read both as it is (a residual) and through its activation. Not with
+    /// accumulation.
+    DualLeakyRelu {
+        slope: f32,
+        act: &'a View,
     },
     /// `y = lrelu(v + r)` with `r` the element of `res` at the output's position (`res`
     /// has C's offset and row stride): the residual block's add and activation. Needs the
@@ -126,8 +143,10 @@ impl Epilogue<'_> {
         match self {
             Epilogue::None => 0,
             Epilogue::LeakyRelu(_) => ACT,
-            Epilogue::LeakyReluGrad { .. } => GATE,
+            Epilogue::LeakyReluGrad { res: None, .. } => GATE,
+            Epilogue::LeakyReluGrad { res: Some(_), .. } => GATE | ADD_AUX,
             Epilogue::ResidualLeakyRelu { .. } => RESIDUAL | ACT,
+            Epilogue::DualLeakyRelu { .. } => DUAL,
         }
     }
     fn slope(&self) -> f32 {
@@ -135,7 +154,17 @@ impl Epilogue<'_> {
             Epilogue::None => 0.0,
             Epilogue::LeakyRelu(s)
             | Epilogue::LeakyReluGrad { slope: s, .. }
-            | Epilogue::ResidualLeakyRelu { slope: s, .. } => *s,
+            | Epilogue::ResidualLeakyRelu { slope: s, .. }
+            | Epilogue::DualLeakyRelu { slope: s, .. } => *s,
+        }
+    }
+    /// What the aux binding holds: the second output or the added gradient (else C again,
+    /// unused).
+    fn aux(&self) -> Option<&View> {
+        match self {
+            Epilogue::LeakyReluGrad { res, .. } => *res,
+            Epilogue::DualLeakyRelu { act, .. } => Some(act),
+            _ => None,
         }
     }
 }
@@ -214,7 +243,9 @@ fn cpu_op(
     // dX applies its derivative.
     let epi_ok = match epi {
         Epilogue::None => true,
-        Epilogue::LeakyRelu(_) | Epilogue::ResidualLeakyRelu { .. } => op == CpuOp::Fwd,
+        Epilogue::LeakyRelu(_) | Epilogue::ResidualLeakyRelu { .. } | Epilogue::DualLeakyRelu { .. } => {
+            op == CpuOp::Fwd
+        }
         Epilogue::LeakyReluGrad { .. } => op == CpuOp::Dx,
     };
     match bias {
@@ -262,7 +293,7 @@ fn gemm_cpu(
             a_cs: u32_of("stride", a.cs)?,
             ..GemmParams::zeroed()
         };
-        let bind = [whole(&a.buf), whole(&a.buf), whole(&a.buf), whole(&packed)];
+        let bind = [whole(&a.buf), whole(&a.buf), whole(&a.buf), whole(&packed), whole(&packed)];
         let groups = grid_1d(blocks * m * rb, 64);
         cmds.dispatch(PACK_BLOCKS, &params, &bind, &reach_pack(&params, groups), groups)?;
         (packed, 0, 0)
@@ -290,23 +321,25 @@ fn gemm_cpu(
         (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buf.clone(),
         (None, _) => b.buf.clone(),
     };
+    let aux_buf = epi.aux().map_or(&c.buf, |v| &v.buf);
     // One workgroup (one SIMD vector) per 64 output columns, streaming every row.
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a_buf), whole(&b.buf), whole(&bias_buf), whole(&c.buf)],
+        &[whole(&a_buf), whole(&b.buf), whole(&bias_buf), whole(&c.buf), whole(aux_buf)],
         &reach_cpu(&params, op, rb),
         [n.div_ceil(64) as u32, 1, 1],
     )
 }
 
-/// What a CPU-tuned kernel can touch of A, B, the bias (or the gate, at C's indices) and C
-/// (shaders/linear_cpu.rs): its vec4 loads clamp every index into the views, so the reach
-/// is the views' last elements — with A the packed blocks for dW — whatever the grid.
-fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 4] {
+/// What a CPU-tuned kernel can touch of A, B, the bias (or the gate, at C's indices), C and
+/// aux (at C's indices) (shaders/linear_cpu.rs): its vec4 loads clamp every index into the
+/// views, so the reach is the views' last elements — with A the packed blocks for dW —
+/// whatever the grid.
+fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 5] {
     let (m, n, k) = (p.m as u64, p.n as u64, p.k as u64);
     if n == 0 || k == 0 {
-        return [0; 4];
+        return [0; 5];
     }
     let rows = m.checked_sub(1);
     let a = match op {
@@ -332,7 +365,17 @@ fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 4] {
     } else {
         0
     };
-    [f32_reach(a), f32_reach(Some(b)), bias, f32_reach(c)]
+    let c = f32_reach(c);
+    [f32_reach(a), f32_reach(Some(b)), bias, c, aux_reach(p.flags, c)]
+}
+
+/// The aux binding's reach: C's own (`c`) where an epilogue uses it.
+fn aux_reach(flags: u32, c: u64) -> u64 {
+    if flags & (DUAL | ADD_AUX) != 0 {
+        c
+    } else {
+        0
+    }
 }
 
 #[repr(C)]
@@ -397,10 +440,22 @@ pub fn gemm_with(
         }
     }
     if let Epilogue::LeakyReluGrad { gate, .. } = epi {
-        if accumulate || bias.is_some() || gate.off != c.off || gate.rs != c.rs || gate.cs != 1 {
+        if accumulate || bias.is_some() || !laid_out_like(gate, c) {
             return Err(crate::error::Error::Validation {
                 op: "linear".into(),
                 msg: "a fused activation derivative needs a fresh output without a bias, and a gate \
+                      laid out like it"
+                    .into(),
+            });
+        }
+    }
+    // The aux binding is written (dual) or read at C's indices while C holds the partial sums
+    // of the CPU kernels' reduction blocks: it must be another buffer laid out like C.
+    if let Some(x) = epi.aux() {
+        if accumulate || !laid_out_like(x, c) || Arc::ptr_eq(&x.buf, &c.buf) {
+            return Err(crate::error::Error::Validation {
+                op: "linear".into(),
+                msg: "a second output or an added gradient needs a fresh output and another buffer \
                       laid out like it"
                     .into(),
             });
@@ -456,14 +511,20 @@ pub fn gemm_with(
         (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buf,
         (None, _) => &a.buf,
     };
+    let aux_buf = epi.aux().map_or(&c.buf, |v| &v.buf);
     let reach = if kernel == SKINNY { reach_skinny(&params, groups) } else { reach_gemm(&params, groups) };
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf)],
+        &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf), whole(aux_buf)],
         &reach,
         groups,
     )
+}
+
+/// `x` has C's offset and row stride and is row-major: read or written at C's indices.
+fn laid_out_like(x: &View, c: &View) -> bool {
+    x.off == c.off && x.rs == c.rs && x.cs == 1
 }
 
 /// The last element of a strided view that rows `< rows` and columns `< cols` reach.
@@ -473,25 +534,25 @@ fn last(off: u32, rows: u64, rs: u32, cols: u64, cs: u32) -> Option<u64> {
 
 /// `gemm` (8 × 8 invocations of 4 × 4 outputs): rows below `min(m, 32·groups.y)`, columns
 /// below `min(n, 32·groups.x)` (edge indices are clamped to those), the whole reduction.
-fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
+fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let m = (p.m as u64).min(32 * groups[1] as u64);
     let n = (p.n as u64).min(32 * groups[0] as u64);
     let k = p.k as u64;
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
     let bias = bias_reach(p, n, c);
     let b = f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)).max(bias_in_b(p, n));
-    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias, c]
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias, c, aux_reach(p.flags, c)]
 }
 
 /// `gemm_skinny`: one invocation per row below `min(m, invocations)`, the first
 /// `min(n, 4)` columns of B (the kernel's vec4) and `n` columns of C.
-fn reach_skinny(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
+fn reach_skinny(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let m = (p.m as u64).min(invocations(groups, 64));
     let (n, k) = (p.n as u64, p.k as u64);
     let b = if m == 0 { None } else { last(p.b_off, k, p.b_rs, n.min(4), p.b_cs) };
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
     let b = if m == 0 { 0 } else { f32_reach(b).max(bias_in_b(p, n)) };
-    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias_reach(p, n, c), c]
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias_reach(p, n, c), c, aux_reach(p.flags, c)]
 }
 
 /// With a residual in the bias binding, the bias's `n` elements are read through B.
@@ -518,18 +579,18 @@ fn bias_reach(p: &GemmParams, n: u64, c: u64) -> u64 {
 }
 
 /// `pack_blocks`: output elements below `min(blocks·m·rb, invocations)`, all of the A view.
-fn reach_pack(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
+fn reach_pack(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let (m, k, rb) = (p.m as u64, p.k as u64, p.n as u64);
     let e = (k.div_ceil(rb) * m * rb).min(invocations(groups, 64));
     let a = if e == 0 { None } else { last(p.a_off, m, p.a_rs, k, p.a_cs) };
-    [f32_reach(a), 0, 0, f32_reach(e.checked_sub(1).map(|l| p.c_off as u64 + l))]
+    [f32_reach(a), 0, 0, f32_reach(e.checked_sub(1).map(|l| p.c_off as u64 + l)), 0]
 }
 
 /// `col_sum`: columns below `min(n, invocations)`, every row.
-fn reach_col_sum(p: &GemmParams, groups: [u32; 3]) -> [u64; 4] {
+fn reach_col_sum(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let n = (p.n as u64).min(invocations(groups, 64));
     let a = if n == 0 { None } else { last(p.a_off, p.m as u64, p.a_rs, n, 1) };
-    [f32_reach(a), 0, 0, f32_reach(last(p.c_off, 1, 0, n, 1))]
+    [f32_reach(a), 0, 0, f32_reach(last(p.c_off, 1, 0, n, 1)), 0]
 }
 
 /// `Y = X Wᵀ + b` for `x: [rows, w.inp]`, `y: [rows, w.out]`; W and b live in `params`.
@@ -581,6 +642,25 @@ pub fn forward_res_act(
     gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
 }
 
+/// `H = X Wᵀ + b` into `y` and `A = lrelu(H)` into `act` (laid out like `y`, another
+/// buffer) in one kernel: a layer whose output feeds a residual and an activation.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_dual_act(
+    cmds: &mut Commands,
+    x: &View,
+    rows: usize,
+    params: &Arc<GpuBuffer>,
+    w: WeightView,
+    bias_off: usize,
+    y: &View,
+    slope: f32,
+    act: &View,
+) -> Result<()> {
+    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
+    let epi = Epilogue::DualLeakyRelu { slope, act };
+    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
+}
+
 /// `dX (+)= dY W` for `dy: [rows, w.out]`, `dx: [rows, w.inp]`.
 pub fn backward_input(
     cmds: &mut Commands,
@@ -595,9 +675,10 @@ pub fn backward_input(
     gemm(cmds, rows, w.inp, w.out, dy, &wv, dx, None, accumulate)
 }
 
-/// `dZ = (dY W) ⊙ lrelu'(X)` for a layer whose input `x` is a leaky ReLU's output (slope
-/// ≥ 0): the gradient w.r.t. the activation's input, in the dX kernel's epilogue. `dz` is
-/// written (never accumulated) and laid out like `x`.
+/// `dZ = (dY W) ⊙ lrelu'(X) (+ R)` for a layer whose input `x` is a leaky ReLU's output
+/// (slope ≥ 0): the gradient w.r.t. the activation's input, in the dX kernel's epilogue,
+/// plus a gradient `res` that input already has (a residual's share), in another buffer.
+/// `dz` is written (never accumulated); `x` and `res` are laid out like it.
 #[allow(clippy::too_many_arguments)]
 pub fn backward_input_act(
     cmds: &mut Commands,
@@ -607,10 +688,11 @@ pub fn backward_input_act(
     w: WeightView,
     x: &View,
     slope: f32,
+    res: Option<&View>,
     dz: &View,
 ) -> Result<()> {
     let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
-    let epi = Epilogue::LeakyReluGrad { slope, gate: x };
+    let epi = Epilogue::LeakyReluGrad { slope, gate: x, res };
     gemm_with(cmds, rows, w.inp, w.out, dy, &wv, dz, None, false, &epi)
 }
 
@@ -667,7 +749,7 @@ pub fn col_sum(
     cmds.dispatch(
         COL_SUM,
         &params,
-        &[whole(&src.buf), whole(&src.buf), whole(&src.buf), whole(dst)],
+        &[whole(&src.buf), whole(&src.buf), whole(&src.buf), whole(dst), whole(dst)],
         &reach_col_sum(&params, groups),
         groups,
     )
