@@ -376,6 +376,71 @@ fn pair_gather_and_scatter_match_cpu() {
     }
 }
 
+/// Where widths and offsets are multiples of 4 the pair kernels run on the vec4 module: the
+/// same results as the scalar module bit for bit (gathers, the factorised gather-add with
+/// and without its activation, both scatters, whole and chunked), and as f64.
+#[test]
+fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
+    let e = engine();
+    let mut r = rng(33);
+    let (d, h, bias_off) = (8usize, 12usize, 4usize);
+    for layout in layouts() {
+        for mode in [PairMode::RelativeT, PairMode::PairT, PairMode::Anchor] {
+            let cams = layout.num_cameras();
+            let ix = PairIndex::new(e, &layout, mode).unwrap();
+            let rows = pair_gather::cpu::row_cameras(&layout, mode);
+            let n = rows.len();
+            let (f32s, f) = rand_vec(&mut r, cams * d);
+            let (dx32, dx) = rand_vec(&mut r, n * 2 * d);
+            let (ab32, _) = rand_vec(&mut r, cams * 2 * h);
+            let (bias32, _) = rand_vec(&mut r, bias_off + h);
+            let (de32, _) = rand_vec(&mut r, n * h);
+            let t = |v: &[f32], rows, cols| Tensor::from_host(e, v, rows, cols).unwrap();
+            let (ft, dxt, abt) = (t(&f32s, cams, d), t(&dx32, n, 2 * d), t(&ab32, cams, 2 * h));
+            let (biast, det) = (t(&bias32, bias_off + h, 1), t(&de32, n, h));
+            let half = n / 2 + 1;
+            let run = || {
+                let outs = [(n, 2 * d), (cams, d), (n, h), (n, h), (cams, 2 * h), (half, h)]
+                    .map(|(rr, cc)| Tensor::empty(e, rr, cc).unwrap());
+                let mut c = e.commands("test");
+                pair_gather::gather(&mut c, &ix, &ft.binding(), d, &outs[0].binding()).unwrap();
+                pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &outs[1].binding()).unwrap();
+                let (ab, b) = (abt.binding(), biast.binding());
+                pair_gather::gather_add(&mut c, &ix, &ab, h, &b, bias_off, &outs[2].binding()).unwrap();
+                pair_gather::gather_add_act(&mut c, &ix, &ab, h, &b, bias_off, &outs[3].binding(), Some(0.01))
+                    .unwrap();
+                pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &outs[4].binding()).unwrap();
+                pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, h, &b, bias_off, &outs[5].binding())
+                    .unwrap();
+                let labels: Vec<String> = c.dispatch_labels().iter().map(|l| l.to_string()).collect();
+                c.submit().unwrap();
+                (outs.map(|o| o.to_host(e).unwrap()), labels)
+            };
+            let (vec4, labels) = run();
+            assert!(labels.iter().all(|l| l.starts_with("pair_gather_vec4::")), "{labels:?}");
+            let (scalar, labels) = pair_gather::with_scalar_loads(run);
+            assert!(labels.iter().all(|l| l.starts_with("pair_gather::")), "{labels:?}");
+            let what = format!("{mode:?} {:?}", layout.offsets());
+            for (k, (a, b)) in vec4.iter().zip(&scalar).enumerate() {
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(bits(a) == bits(b), "{what}: output {k} of the vec4 module ≠ the scalar one");
+            }
+            assert_close(&format!("gather {what}"), &vec4[0], &pair_gather::cpu::gather(&rows, &f, d), 0.0);
+            let want = pair_gather::cpu::gather_backward(&rows, &dx, d, cams);
+            assert_close(&format!("scatter {what}"), &vec4[1], &want, 1e-6);
+            let mut want = vec![0.0; n * h];
+            for (k, &(a, b)) in rows.iter().enumerate() {
+                for j in 0..h {
+                    want[k * h + j] =
+                        ab32[a * 2 * h + j] as f64 + ab32[b * 2 * h + h + j] as f64 + bias32[bias_off + j] as f64;
+                }
+            }
+            assert_close(&format!("gather_add {what}"), &vec4[2], &want, 1e-6);
+            assert_close(&format!("gather_add chunk {what}"), &vec4[5], &want[..half * h], 1e-6);
+        }
+    }
+}
+
 #[test]
 fn l1_loss_matches_cpu() {
     let e = engine();
@@ -475,6 +540,7 @@ fn run_decode_loss(
     chunks: &[(usize, usize)],
     values: &[f32],
     wt: decode_loss::DecodeWeight,
+    loads: decode_loss::Loads,
 ) -> (f32, Vec<f32>, Vec<f32>) {
     let e = engine();
     let k = c.k;
@@ -502,8 +568,8 @@ fn run_decode_loss(
             z_offset: c.z,
         };
         let mut cm = e.commands("test");
-        decode_loss::forward(&mut cm, &lr, k, &inputs, &vals, &wt, 0.5, &dht.binding(), &part.binding())
-            .unwrap();
+        let (dhb, pb) = (dht.binding(), part.binding());
+        decode_loss::forward_with(&mut cm, loads, &lr, k, &inputs, &vals, &wt, 0.5, &dhb, &pb).unwrap();
         decode_loss::backward(&mut cm, n, k, part.buf(), &grads, &wt).unwrap();
         cm.submit().unwrap();
         loss += part.to_host(e).unwrap()[0];
@@ -516,7 +582,9 @@ fn run_decode_loss(
 /// The fused decode + loss against its f64 reference: ragged batches (n = 2..8 mixed), input
 /// widths that are not multiples of 4 (and wider than a workgroup), row counts that are not
 /// multiples of the rows per workgroup, masked rows, both representations and reductions, the
-/// whole batch and two chunks, a dense parameter layout and a strided one.
+/// whole batch and two chunks, a dense parameter layout and a strided one. Where k and the
+/// weight's layout are multiples of 4 the vec4 module runs too, and gives the scalar one's
+/// bits (k = 68: a workgroup's lanes cover 64 columns, so some lanes take one more).
 #[test]
 fn decode_loss_matches_cpu() {
     let e = engine();
@@ -524,7 +592,7 @@ fn decode_loss_matches_cpu() {
     let layouts =
         [BatchLayout::new(&[0, 3, 5, 9, 17], 17).unwrap(), BatchLayout::new(&[0, 2, 9, 12, 18], 18).unwrap()];
     for layout in &layouts {
-        for (k, slope) in [(13, 0.01f32), (70, 0.2)] {
+        for (k, slope) in [(13, 0.01f32), (70, 0.2), (12, 0.2), (68, 0.01)] {
             for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
                 for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
                     let ix = PairIndex::new(e, layout, repr.into()).unwrap();
@@ -554,24 +622,25 @@ fn decode_loss_matches_cpu() {
                     );
                     let case =
                         DecodeCase { layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z };
-                    // Dense: W then b, as a parameter set stores them. Strided: W rows `k + 3`
-                    // apart at element 5, b elsewhere.
-                    let dense: Vec<f32> = w32.iter().chain(&b32).copied().collect();
+                    // Dense: W then b, as a parameter set stores them. Strided: W rows `ld`
+                    // apart at element `off`, b before it at `bo` (multiples of 4 where k is).
+                    // (padded to a whole vec4, as the head's parameter buffer is.)
+                    let dense: Vec<f32> = w32.iter().chain(&b32).chain(&[7.0]).copied().collect();
                     let dense_wt = decode_loss::DecodeWeight {
                         w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
                         bias_off: 3 * k,
                         slope,
                         input_activated: false,
                     };
-                    let ld = k + 3;
-                    let mut strided = vec![7.0f32; 5 + 3 * ld + 4];
+                    let (off, ld, bo) = if k % 4 == 0 { (4, k + 4, 1) } else { (5, k + 3, 2) };
+                    let mut strided = vec![7.0f32; off + 3 * ld + 4];
                     for c in 0..3 {
-                        strided[5 + c * ld..5 + c * ld + k].copy_from_slice(&w32[c * k..(c + 1) * k]);
-                        strided[2 + c] = b32[c];
+                        strided[off + c * ld..off + c * ld + k].copy_from_slice(&w32[c * k..(c + 1) * k]);
+                        strided[bo + c] = b32[c];
                     }
                     let strided_wt = decode_loss::DecodeWeight {
-                        w: linear::WeightView { off: 5, out: 3, inp: k, ld },
-                        bias_off: 2,
+                        w: linear::WeightView { off, out: 3, inp: k, ld },
+                        bias_off: bo,
                         slope,
                         input_activated: false,
                     };
@@ -582,16 +651,26 @@ fn decode_loss_matches_cpu() {
                     ] {
                         let what =
                             format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
-                        let (loss, dh, g) = run_decode_loss(&case, &chunks, values, wt);
+                        let (loss, dh, g) = run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Scalar);
+                        let bytes = 4 * values.len() as u64;
+                        assert_eq!(decode_loss::vec4_fits(k, &wt, bytes), k % 4 == 0, "{what}");
+                        if k % 4 == 0 {
+                            let (vl, vdh, vg) = run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Vec4);
+                            let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                            let same = vl.to_bits() == loss.to_bits() && b(&vdh) == b(&dh) && b(&vg) == b(&g);
+                            assert!(same, "{what}: vec4 ≠ scalar module");
+                        }
                         assert_close(&format!("loss {what}"), &[loss], &[want.loss], 1e-5);
                         assert_close(&format!("dh {what}"), &dh, &want.dh, 1e-5);
                         let (dw, db): (Vec<f32>, Vec<f32>) = if wt.w.ld == k {
-                            (g[..3 * k].to_vec(), g[3 * k..].to_vec())
+                            assert_eq!(g[3 * k + 3], 0.0, "the padding, {what}");
+                            (g[..3 * k].to_vec(), g[3 * k..3 * k + 3].to_vec())
                         } else {
-                            let dw = (0..3).flat_map(|c| g[5 + c * ld..5 + c * ld + k].to_vec()).collect();
+                            let dw = (0..3).flat_map(|c| g[off + c * ld..off + c * ld + k].to_vec()).collect();
                             // Nothing outside W and b is written.
-                            assert!(g[..2].iter().chain(&g[5 + 3 * ld..]).all(|&v| v == 0.0), "{what}");
-                            (dw, g[2..5].to_vec())
+                            let outside = g[..bo].iter().chain(&g[bo + 3..off]).chain(&g[off + 3 * ld..]);
+                            assert!(outside.clone().all(|&v| v == 0.0), "{what}");
+                            (dw, g[bo..bo + 3].to_vec())
                         };
                         assert_close(&format!("dW {what}"), &dw, &want.dw, 1e-5);
                         assert_close(&format!("db {what}"), &db, &want.db, 1e-5);
@@ -636,8 +715,8 @@ fn decode_loss_is_bitwise_reproducible() {
             g.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
         )
     };
-    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
-    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
+    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt, decode_loss::Loads::Auto));
+    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt, decode_loss::Loads::Auto));
     assert!(a == b, "two runs of decode + loss differ");
 }
 

@@ -3,6 +3,9 @@
 //! (`shaders/decode_loss.wgsl`): the forward also produces dL/dh and per-workgroup partials
 //! of dW and db, which the backward sums in a fixed order into the parameter gradients.
 //! Forward and backward agree with the separate decode linear + [`super::l1_loss`] to rounding.
+//! Two modules share the kernel's logic (`shaders/decode_loss_common.wgsl`): one with vec4
+//! loads and stores of h, W, dH and the partials where the widths and offsets allow (what the
+//! head's layers give), one with scalar ones for any shape; they agree bitwise.
 use super::l1_loss::LossRows;
 use super::linear::{self, WeightView};
 use super::{f32_reach, u32_of, View};
@@ -14,9 +17,30 @@ use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
     name: "decode_loss",
-    source: include_str!("../../shaders/decode_loss.wgsl"),
-    layout: &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite],
-    params: params_layout!(DecodeLossParams {
+    source: concat!(
+        include_str!("../../shaders/decode_loss_common.wgsl"),
+        include_str!("../../shaders/decode_loss.wgsl")
+    ),
+    layout: LAYOUT,
+    params: PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+/// The same kernels with vec4 elements (k, W's offset and row stride multiples of 4).
+pub const VEC4_FAMILY: Family = Family {
+    name: "decode_loss_vec4",
+    source: concat!(
+        include_str!("../../shaders/decode_loss_common.wgsl"),
+        include_str!("../../shaders/decode_loss_vec4.wgsl")
+    ),
+    layout: LAYOUT,
+    params: PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+const LAYOUT: &[crate::gpu::kernels::Bind] = &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite];
+
+const PARAMS: crate::gpu::ParamsLayout = params_layout!(DecodeLossParams {
         rows,
         k,
         b,
@@ -33,13 +57,31 @@ pub const FAMILY: Family = Family {
         activated,
         _p1,
         _p2
-    }),
-    requires: wgpu::Features::empty(),
-};
+});
 
-const MAIN: Kernel = Kernel::new(&FAMILY, "decode_loss");
-const TOTAL: Kernel = Kernel::new(&FAMILY, "decode_loss_total");
 const PREDICT: Kernel = Kernel::new(&FAMILY, "decode_predict");
+
+/// Which of the two modules runs a forward.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Loads {
+    /// vec4 where [`vec4_fits`], else scalar.
+    Auto,
+    /// Scalar elements (any shape).
+    Scalar,
+    /// vec4 elements; an error where the shape does not allow them.
+    Vec4,
+}
+
+/// Whether the vec4 module can run this layer with its parameters in a buffer of
+/// `values_bytes`: k and W's offset and row stride multiples of 4, and the buffer holding the
+/// whole vec4 around the bias (binding offsets are aligned far beyond 16 bytes by the device).
+pub fn vec4_fits(k: usize, wt: &DecodeWeight, values_bytes: u64) -> bool {
+    let bias_vec4_end = (((wt.bias_off + 2) | 3) + 1) as u64 * 4;
+    k.is_multiple_of(4)
+        && wt.w.off.is_multiple_of(4)
+        && wt.w.ld.is_multiple_of(4)
+        && bias_vec4_end <= values_bytes
+}
 
 /// Rows per workgroup of the main pass (`R` in the shader).
 const ROWS_PER_GROUP: usize = 16;
@@ -128,12 +170,14 @@ fn params(
 /// `decode_loss` (workgroup g < groups, rows `16g..` below `rows`) reads `offs[row_base + s]`
 /// for `s < b` (the binary search), `scale[s]`, `h` and writes `dh` at `< rows·k`, reads W's
 /// three rows and b, `tgt` `< 3·rows`, `mask` `< rows`, and writes the blocks of `part`.
-fn reach_main(p: &DecodeLossParams) -> [u64; 8] {
+fn reach_main(p: &DecodeLossParams, vec4: bool) -> [u64; 8] {
     let (rows, k) = (p.rows as u64, p.k as u64);
     let any = rows > 0;
     let seqs = (p.b as u64).checked_sub(1).filter(|_| any);
     let w_last = (k > 0).then(|| p.w_off as u64 + 2 * p.w_ld as u64 + k - 1);
-    let w_last = w_last.max(Some(p.b_off as u64 + 2)).filter(|_| any);
+    // The bias's three elements; the vec4 module loads the vec4s that hold them.
+    let b_last = if vec4 { (p.b_off as u64 + 2) | 3 } else { p.b_off as u64 + 2 };
+    let w_last = w_last.max(Some(b_last)).filter(|_| any);
     let hk = (rows * k).checked_sub(1);
     [
         f32_reach(seqs.map(|s| p.row_base as u64 + s)),
@@ -168,7 +212,44 @@ pub fn forward(
     dh: &Binding,
     part: &Binding,
 ) -> Result<()> {
+    forward_with(cmds, Loads::Auto, rows, k, x, values, wt, grad_weight, dh, part)
+}
+
+/// [`forward`] on the module `loads` names.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_with(
+    cmds: &mut Commands,
+    loads: Loads,
+    rows: &LossRows,
+    k: usize,
+    x: &DecodeInputs,
+    values: &Arc<GpuBuffer>,
+    wt: &DecodeWeight,
+    grad_weight: f32,
+    dh: &Binding,
+    part: &Binding,
+) -> Result<()> {
     check_weight(k, wt)?;
+    let fits = vec4_fits(k, wt, values.size());
+    let vec4 = match loads {
+        Loads::Auto => fits,
+        Loads::Scalar => false,
+        Loads::Vec4 if fits => true,
+        Loads::Vec4 => {
+            return Err(Error::Validation {
+                op: "decode_loss".into(),
+                msg: format!(
+                    "vec4 loads need k, the weight's offset and row stride multiples of 4 and the bias's \
+                     vec4 inside the buffer (k {k}, offset {}, stride {}, bias at {} of {} bytes)",
+                    wt.w.off,
+                    wt.w.ld,
+                    wt.bias_off,
+                    values.size()
+                ),
+            })
+        }
+    };
+    let family = if vec4 { &VEC4_FAMILY } else { &FAMILY };
     let p = params(rows, k, wt, x.z_offset, grad_weight)?;
     let b = [
         rows.offs.clone(),
@@ -180,14 +261,14 @@ pub fn forward(
         dh.clone(),
         part.clone(),
     ];
-    cmds.dispatch(MAIN, &p, &b, &reach_main(&p), grid(rows.rows))?;
-    cmds.dispatch(TOTAL, &p, &b, &reach_total(&p), [1, 1, 1])
+    cmds.dispatch(Kernel::new(family, "decode_loss"), &p, &b, &reach_main(&p, vec4), grid(rows.rows))?;
+    cmds.dispatch(Kernel::new(family, "decode_loss_total"), &p, &b, &reach_total(&p), [1, 1, 1])
 }
 
 /// `decode_predict` reads `h`, W and b like the main pass and writes `y` (`dh`'s slot) at
 /// `< 3·rows`; no other binding is touched.
 fn reach_predict(p: &DecodeLossParams) -> [u64; 8] {
-    let mut r = reach_main(p);
+    let mut r = reach_main(p, false);
     r[6] = f32_reach((3 * p.rows as u64).checked_sub(1));
     for k in [0, 1, 4, 5, 7] {
         r[k] = 0;

@@ -1,6 +1,8 @@
 //! Pair rows of a ragged batch (docs/spec.md §1 order) computed on the GPU from the CSR offsets,
 //! the factorised first layer's gather-add (docs/spec.md §3), and their deterministic backward
-//! scatters (`shaders/pair_gather.wgsl`).
+//! scatters (`shaders/pair_gather*.wgsl`): with one vec4 load per quad of columns where the
+//! widths and offsets are multiples of 4 (the head's layers), else scalar ones; both modules
+//! share the kernels' logic and agree bitwise.
 use super::{f32_reach, u32_of};
 use crate::batch::{BatchLayout, Repr};
 use crate::error::Result;
@@ -11,9 +13,30 @@ use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
     name: "pair_gather",
-    source: include_str!("../../shaders/pair_gather.wgsl"),
-    layout: &[Uniform, Read, Read, Read, ReadWrite],
-    params: params_layout!(PairParams {
+    source: concat!(
+        include_str!("../../shaders/pair_gather_common.wgsl"),
+        include_str!("../../shaders/pair_gather.wgsl")
+    ),
+    layout: LAYOUT,
+    params: PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+/// The same kernels with vec4 elements (widths, row strides and offsets multiples of 4).
+pub const VEC4_FAMILY: Family = Family {
+    name: "pair_gather_vec4",
+    source: concat!(
+        include_str!("../../shaders/pair_gather_common.wgsl"),
+        include_str!("../../shaders/pair_gather_vec4.wgsl")
+    ),
+    layout: LAYOUT,
+    params: PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+const LAYOUT: &[crate::gpu::kernels::Bind] = &[Uniform, Read, Read, Read, ReadWrite];
+
+const PARAMS: crate::gpu::ParamsLayout = params_layout!(PairParams {
         b,
         mode,
         rows,
@@ -30,14 +53,30 @@ pub const FAMILY: Family = Family {
         slope,
         _p0,
         _p1
-    }),
-    requires: wgpu::Features::empty(),
-};
+});
 
-const GATHER: Kernel = Kernel::new(&FAMILY, "gather");
-const GATHER_ADD: Kernel = Kernel::new(&FAMILY, "gather_add");
-const SCATTER: Kernel = Kernel::new(&FAMILY, "scatter");
-const SCATTER_SPLIT: Kernel = Kernel::new(&FAMILY, "scatter_split");
+/// Entry point `entry` of the vec4 module where every width and element offset in `quads`
+/// is a multiple of 4 and every binding in `bindings` a whole number of vec4s, else of the
+/// scalar one (same results, bit for bit). The engine's ops choose this way; tests pick.
+fn kernel(entry: &'static str, quads: &[usize], bindings: &[&Binding]) -> Kernel {
+    let fits = quads.iter().all(|q| q.is_multiple_of(4))
+        && bindings.iter().all(|b| b.size.is_multiple_of(16) && b.offset.is_multiple_of(16));
+    let vec4 = fits && !SCALAR_ONLY.with(|s| s.get());
+    Kernel::new(if vec4 { &VEC4_FAMILY } else { &FAMILY }, entry)
+}
+
+thread_local! {
+    static SCALAR_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with the scalar module for every pair kernel recorded on this thread (for tests
+/// that compare the two modules).
+pub fn with_scalar_loads<T>(f: impl FnOnce() -> T) -> T {
+    SCALAR_ONLY.with(|s| s.set(true));
+    let out = f();
+    SCALAR_ONLY.with(|s| s.set(false));
+    out
+}
 
 /// Which rows a batch expands to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -285,7 +324,7 @@ pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &
     let p = params(ix, d, 2 * d, d, 0)?;
     let groups = grid(2 * d, ix.rows);
     cmds.dispatch(
-        GATHER,
+        kernel("gather", &[d], &[f, out]),
         &p,
         &[ix.offsets_binding(), f.clone(), f.clone(), out.clone()],
         &reach(&p, Entry::Gather, groups, ix.entries()),
@@ -304,7 +343,7 @@ pub fn gather_backward(
     let p = params(ix, d, d, 2 * d, 0)?;
     let groups = grid(d, ix.cameras);
     cmds.dispatch(
-        SCATTER,
+        kernel("scatter", &[d], &[dx, df]),
         &p,
         &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
         &reach(&p, Entry::Scatter, groups, ix.entries()),
@@ -345,7 +384,7 @@ pub fn gather_add_act(
     }
     let groups = grid(h, ix.rows);
     cmds.dispatch(
-        GATHER_ADD,
+        kernel("gather_add", &[h, bias_off], &[ab, bias, out]),
         &p,
         &[ix.offsets_binding(), ab.clone(), bias.clone(), out.clone()],
         &reach(&p, Entry::GatherAdd, groups, ix.entries()),
@@ -366,7 +405,7 @@ pub fn gather_add_backward(
     // The quads of each half separately, so that none straddles them.
     let groups = grid(4 * 2 * h.div_ceil(4), ix.cameras);
     cmds.dispatch(
-        SCATTER_SPLIT,
+        kernel("scatter_split", &[h], &[de, dab]),
         &p,
         &[ix.offsets_binding(), de.clone(), de.clone(), dab.clone()],
         &reach(&p, Entry::ScatterSplit, groups, ix.entries()),
