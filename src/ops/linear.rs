@@ -618,9 +618,8 @@ pub fn forward_act(
     y: &View,
     slope: Option<f32>,
 ) -> Result<()> {
-    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
     let epi = slope.map(Epilogue::LeakyRelu).unwrap_or(Epilogue::None);
-    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
+    forward_with(cmds, x, rows, params, w, bias_off, y, &epi)
 }
 
 /// `Y = lrelu(X Wᵀ + b + R)` in one kernel, for a residual `res` laid out like `y`
@@ -637,9 +636,7 @@ pub fn forward_res_act(
     slope: f32,
     y: &View,
 ) -> Result<()> {
-    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
-    let epi = Epilogue::ResidualLeakyRelu { slope, res };
-    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
+    forward_with(cmds, x, rows, params, w, bias_off, y, &Epilogue::ResidualLeakyRelu { slope, res })
 }
 
 /// `H = X Wᵀ + b` into `y` and `A = lrelu(H)` into `act` (laid out like `y`, another
@@ -656,9 +653,23 @@ pub fn forward_dual_act(
     slope: f32,
     act: &View,
 ) -> Result<()> {
+    forward_with(cmds, x, rows, params, w, bias_off, y, &Epilogue::DualLeakyRelu { slope, act })
+}
+
+/// The forward `X Wᵀ + b` (W and b in `params`) with `epi` applied in the kernel.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_with(
+    cmds: &mut Commands,
+    x: &View,
+    rows: usize,
+    params: &Arc<GpuBuffer>,
+    w: WeightView,
+    bias_off: usize,
+    y: &View,
+    epi: &Epilogue,
+) -> Result<()> {
     let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
-    let epi = Epilogue::DualLeakyRelu { slope, act };
-    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, &epi)
+    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, epi)
 }
 
 /// `dX (+)= dY W` for `dy: [rows, w.out]`, `dx: [rows, w.inp]`.
