@@ -70,12 +70,16 @@ thread_local! {
 }
 
 /// Runs `f` with the scalar module for every pair kernel recorded on this thread (for tests
-/// that compare the two modules).
+/// that compare the two modules); the choice is restored however `f` ends.
 pub fn with_scalar_loads<T>(f: impl FnOnce() -> T) -> T {
-    SCALAR_ONLY.with(|s| s.set(true));
-    let out = f();
-    SCALAR_ONLY.with(|s| s.set(false));
-    out
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            SCALAR_ONLY.with(|s| s.set(self.0));
+        }
+    }
+    let _restore = Restore(SCALAR_ONLY.with(|s| s.replace(true)));
+    f()
 }
 
 /// Which rows a batch expands to.
