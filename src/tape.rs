@@ -723,13 +723,13 @@ impl Tape {
                     activation::accumulate(cmds, da.len(), &da.binding(), &dh.binding(), acc)?;
                 } else {
                     activation::leaky_relu_backward(
-                    cmds,
-                    at.len(),
-                    *slope,
-                    &at.binding(),
-                    &da.binding(),
-                    &dh.binding(),
-                    acc,
+                        cmds,
+                        at.len(),
+                        *slope,
+                        &at.binding(),
+                        &da.binding(),
+                        &dh.binding(),
+                        acc,
                     )?;
                 }
             }
@@ -896,14 +896,34 @@ impl Tape {
                 let (xv, dhv) = (rows_view(&xt), rows_view(&dh));
                 let rv = res.as_ref().map(rows_view);
                 let dyv = rows_view(dy);
-                linear::backward_input_act(cmds, &dyv, xt.rows, &p.values, p.w, &xv, slope, rv.as_ref(), &dhv)?;
+                linear::backward_input_act(
+                    cmds,
+                    &dyv,
+                    xt.rows,
+                    &p.values,
+                    p.w,
+                    &xv,
+                    slope,
+                    rv.as_ref(),
+                    &dhv,
+                )?;
                 self.grads[h.0] = Some(dh);
                 self.pre_act[x.0] = true;
             }
             (Some(slope), None) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
                 let (dz, _) = self.grad_slot(x)?;
                 let (xv, dzv) = (rows_view(&xt), rows_view(&dz));
-                linear::backward_input_act(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &xv, slope, None, &dzv)?;
+                linear::backward_input_act(
+                    cmds,
+                    &rows_view(dy),
+                    xt.rows,
+                    &p.values,
+                    p.w,
+                    &xv,
+                    slope,
+                    None,
+                    &dzv,
+                )?;
                 self.pre_act[x.0] = true;
             }
             _ => {

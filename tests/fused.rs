@@ -78,17 +78,48 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let mut c = e.commands("test");
                     let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
                     let xv = rv(&xt, inp);
-                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope)).unwrap();
+                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope))
+                        .unwrap();
                     // Both outputs of one kernel: the layer's result and its activation.
-                    linear::forward_dual_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), slope, &rv(&a, out))
-                        .unwrap();
+                    linear::forward_dual_act(
+                        &mut c,
+                        &xv,
+                        rows,
+                        &params,
+                        wv,
+                        b_off,
+                        &rv(&h, out),
+                        slope,
+                        &rv(&a, out),
+                    )
+                    .unwrap();
                     let (dyv, gv) = (rv(&dyt, out), rv(&gt, inp));
-                    linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, None, &rv(&dz, inp))
-                        .unwrap();
+                    linear::backward_input_act(
+                        &mut c,
+                        &dyv,
+                        rows,
+                        &params,
+                        wv,
+                        &gv,
+                        slope,
+                        None,
+                        &rv(&dz, inp),
+                    )
+                    .unwrap();
                     // The same with a gradient already there for the activation's input.
                     let resv = rv(&rt, inp);
-                    linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, Some(&resv), &rv(&dh, inp))
-                        .unwrap();
+                    linear::backward_input_act(
+                        &mut c,
+                        &dyv,
+                        rows,
+                        &params,
+                        wv,
+                        &gv,
+                        slope,
+                        Some(&resv),
+                        &rv(&dh, inp),
+                    )
+                    .unwrap();
                     c.submit().unwrap();
                     let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
                     let want_y = linear::cpu::forward_act(&x, &w, &b, rows, inp, out, slope as f64);
@@ -96,7 +127,10 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     assert_close(&format!("forward {what}"), &got_y, &want_y, 1e-5);
                     let want_h = linear::cpu::forward(&x, &w, &b, rows, inp, out);
                     assert_close(&format!("dual forward {what}"), &h.to_host(&e).unwrap(), &want_h, 1e-5);
-                    assert!(bits(&a.to_host(&e).unwrap()) == bits(&got_y), "{what}: dual activation ≠ fused forward");
+                    assert!(
+                        bits(&a.to_host(&e).unwrap()) == bits(&got_y),
+                        "{what}: dual activation ≠ fused forward"
+                    );
                     let dx = linear::cpu::backward_input(&dy, &w, rows, inp, out);
                     let want_dz = tgraph::ops::activation::cpu::leaky_relu_backward(&g, &dx, slope as f64);
                     let got_dz = dz.to_host(&e).unwrap();

@@ -407,8 +407,17 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
                 pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &outs[1].binding()).unwrap();
                 let (ab, b) = (abt.binding(), biast.binding());
                 pair_gather::gather_add(&mut c, &ix, &ab, h, &b, bias_off, &outs[2].binding()).unwrap();
-                pair_gather::gather_add_act(&mut c, &ix, &ab, h, &b, bias_off, &outs[3].binding(), Some(0.01))
-                    .unwrap();
+                pair_gather::gather_add_act(
+                    &mut c,
+                    &ix,
+                    &ab,
+                    h,
+                    &b,
+                    bias_off,
+                    &outs[3].binding(),
+                    Some(0.01),
+                )
+                .unwrap();
                 pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &outs[4].binding()).unwrap();
                 pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, h, &b, bias_off, &outs[5].binding())
                     .unwrap();
@@ -431,8 +440,9 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
             let mut want = vec![0.0; n * h];
             for (k, &(a, b)) in rows.iter().enumerate() {
                 for j in 0..h {
-                    want[k * h + j] =
-                        ab32[a * 2 * h + j] as f64 + ab32[b * 2 * h + h + j] as f64 + bias32[bias_off + j] as f64;
+                    want[k * h + j] = ab32[a * 2 * h + j] as f64
+                        + ab32[b * 2 * h + h + j] as f64
+                        + bias32[bias_off + j] as f64;
                 }
             }
             assert_close(&format!("gather_add {what}"), &vec4[2], &want, 1e-6);
@@ -651,11 +661,13 @@ fn decode_loss_matches_cpu() {
                     ] {
                         let what =
                             format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
-                        let (loss, dh, g) = run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Scalar);
+                        let (loss, dh, g) =
+                            run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Scalar);
                         let bytes = 4 * values.len() as u64;
                         assert_eq!(decode_loss::vec4_fits(k, &wt, bytes), k % 4 == 0, "{what}");
                         if k % 4 == 0 {
-                            let (vl, vdh, vg) = run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Vec4);
+                            let (vl, vdh, vg) =
+                                run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Vec4);
                             let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                             let same = vl.to_bits() == loss.to_bits() && b(&vdh) == b(&dh) && b(&vg) == b(&g);
                             assert!(same, "{what}: vec4 ≠ scalar module");
@@ -666,7 +678,8 @@ fn decode_loss_matches_cpu() {
                             assert_eq!(g[3 * k + 3], 0.0, "the padding, {what}");
                             (g[..3 * k].to_vec(), g[3 * k..3 * k + 3].to_vec())
                         } else {
-                            let dw = (0..3).flat_map(|c| g[off + c * ld..off + c * ld + k].to_vec()).collect();
+                            let dw =
+                                (0..3).flat_map(|c| g[off + c * ld..off + c * ld + k].to_vec()).collect();
                             // Nothing outside W and b is written.
                             let outside = g[..bo].iter().chain(&g[bo + 3..off]).chain(&g[off + 3 * ld..]);
                             assert!(outside.clone().all(|&v| v == 0.0), "{what}");

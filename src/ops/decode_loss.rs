@@ -38,25 +38,26 @@ pub const VEC4_FAMILY: Family = Family {
     requires: wgpu::Features::empty(),
 };
 
-const LAYOUT: &[crate::gpu::kernels::Bind] = &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite];
+const LAYOUT: &[crate::gpu::kernels::Bind] =
+    &[Uniform, Read, Read, Read, Read, Read, Read, ReadWrite, ReadWrite];
 
 const PARAMS: crate::gpu::ParamsLayout = params_layout!(DecodeLossParams {
-        rows,
-        k,
-        b,
-        row_base,
-        row_start,
-        w_off,
-        w_ld,
-        b_off,
-        slope,
-        z_offset,
-        grad_weight,
-        stride,
-        groups,
-        activated,
-        _p1,
-        _p2
+    rows,
+    k,
+    b,
+    row_base,
+    row_start,
+    w_off,
+    w_ld,
+    b_off,
+    slope,
+    z_offset,
+    grad_weight,
+    stride,
+    groups,
+    activated,
+    _p1,
+    _p2
 });
 
 const PREDICT: Kernel = Kernel::new(&FAMILY, "decode_predict");

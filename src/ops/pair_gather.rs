@@ -37,22 +37,22 @@ pub const VEC4_FAMILY: Family = Family {
 const LAYOUT: &[crate::gpu::kernels::Bind] = &[Uniform, Read, Read, Read, ReadWrite];
 
 const PARAMS: crate::gpu::ParamsLayout = params_layout!(PairParams {
-        b,
-        mode,
-        rows,
-        cams,
-        width,
-        out_cols,
-        src_rs,
-        bias_off,
-        row_start,
-        ab_base,
-        ent_off_base,
-        ent_base,
-        flags,
-        slope,
-        _p0,
-        _p1
+    b,
+    mode,
+    rows,
+    cams,
+    width,
+    out_cols,
+    src_rs,
+    bias_off,
+    row_start,
+    ab_base,
+    ent_off_base,
+    ent_base,
+    flags,
+    slope,
+    _p0,
+    _p1
 });
 
 /// Entry point `entry` of the vec4 module where every width and element offset in `quads`
