@@ -168,7 +168,11 @@ fn a_warm_step_allocates_nothing_and_submits_once() {
             head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
         }
         assert_eq!(e.buffers_created(), buffers, "a warmed-up step created GPU buffers (fused: {fused})");
-        assert_eq!(e.submissions(), submits + 5, "a step must be exactly one queue submission (fused: {fused})");
+        assert_eq!(
+            e.submissions(),
+            submits + 5,
+            "a step must be exactly one queue submission (fused: {fused})"
+        );
     }
 }
 

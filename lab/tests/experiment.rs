@@ -13,11 +13,11 @@ use tgraph_lab::experiment::model::project_to_so3;
 use tgraph_lab::experiment::observe::{input_dim, observe};
 use tgraph_lab::experiment::report;
 use tgraph_lab::experiment::run::{run_one, training_batch, EvalSets};
-use tgraph_lab::experiment::workers::run_jobs;
 use tgraph_lab::experiment::verdict::{self, Checks, Interval, Paired, Verdict};
+use tgraph_lab::experiment::workers::run_jobs;
 use tgraph_lab::experiment::{
-    run_rig, Dataset, ExperimentConfig, FeatureTap, Host, HostKind, ObserveConfig, Progress, RigChoice, RigRun,
-    SceneConfig, Split, Trainer, Variant,
+    run_rig, Dataset, ExperimentConfig, FeatureTap, Host, HostKind, ObserveConfig, Progress, RigChoice,
+    RigRun, SceneConfig, Split, Trainer, Variant,
 };
 
 fn engine() -> &'static Engine {

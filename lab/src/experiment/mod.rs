@@ -22,7 +22,7 @@ pub use host::{TransformerConfig, TransformerHost};
 pub use model::{Baseline, ModelConfig, PoseTargets};
 pub use observe::ObserveConfig;
 pub use run::{
-    run_rig, run_rigs, EvalSet, ExperimentConfig, FeatureTap, Host, HostKind, LossPoint, Progress, RigRun, SeedRun,
-    TrainConfig, Trainer, Variant,
+    run_rig, run_rigs, EvalSet, ExperimentConfig, FeatureTap, Host, HostKind, LossPoint, Progress, RigRun,
+    SeedRun, TrainConfig, Trainer, Variant,
 };
 pub use scene::{RigChoice, Scene, SceneConfig};

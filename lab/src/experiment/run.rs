@@ -954,13 +954,21 @@ pub fn run_rigs(
                 );
                 progress(worker, Progress::Start { label, steps: cfg.train.steps });
                 let mut on_step = |p: Progress| progress(worker, p);
-                let (run, _) =
-                    run_one(engine, datasets[rig], cfg, &sets[rig], variant, l.unwrap_or(0.0), seed, &mut on_step)?;
+                let (run, _) = run_one(
+                    engine,
+                    datasets[rig],
+                    cfg,
+                    &sets[rig],
+                    variant,
+                    l.unwrap_or(0.0),
+                    seed,
+                    &mut on_step,
+                )?;
                 JobOut::Train(run)
             }
-            Job::Untrained { rig } => {
-                JobOut::Untrained(Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets[rig].test)?)
-            }
+            Job::Untrained { rig } => JobOut::Untrained(
+                Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets[rig].test)?,
+            ),
             Job::LambdaZero { rig } => {
                 let label = format!("{} λ = 0 check", datasets[rig].choice().slug());
                 progress(worker, Progress::Start { label, steps: 0 });
