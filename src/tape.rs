@@ -209,6 +209,17 @@ pub struct Tape {
     act_input: Vec<Option<Var>>,
 }
 
+/// A fused activation's derivative is read from its output's sign, exact only for slope ≥ 0.
+fn fused_slope(op: &str, slope: f32) -> Result<()> {
+    if slope.is_nan() || slope < 0.0 {
+        return Err(Error::Validation {
+            op: op.into(),
+            msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
+        });
+    }
+    Ok(())
+}
+
 fn rows_view(t: &Tensor) -> View {
     View::rows(&t.buf, 0, t.cols)
 }
@@ -291,12 +302,7 @@ impl Tape {
     /// where that is the only reader, else in its own element-wise pass. `slope ≥ 0` (the
     /// derivative is taken from the output's sign).
     pub fn linear_act(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, slope: f32) -> Result<Var> {
-        if slope.is_nan() || slope < 0.0 {
-            return Err(Error::Validation {
-                op: "linear_act".into(),
-                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
-            });
-        }
+        fused_slope("linear_act", slope)?;
         let y = self.dense(cmds, x, p, Some(slope))?;
         self.act[y.0] = Some(slope);
         self.ops.push(Op::LinearAct { x, y, p: p.clone(), slope });
@@ -314,12 +320,7 @@ impl Tape {
         p: &LinearParam,
         slope: f32,
     ) -> Result<Var> {
-        if slope.is_nan() || slope < 0.0 {
-            return Err(Error::Validation {
-                op: "linear_res_act".into(),
-                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
-            });
-        }
+        fused_slope("linear_res_act", slope)?;
         let (xt, rt) = (self.values[x.0].clone(), self.values[res.0].clone());
         if xt.cols != p.w.inp {
             return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
@@ -354,12 +355,7 @@ impl Tape {
         p: &LinearParam,
         slope: f32,
     ) -> Result<(Var, Var)> {
-        if slope.is_nan() || slope < 0.0 {
-            return Err(Error::Validation {
-                op: "linear_dual_act".into(),
-                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
-            });
-        }
+        fused_slope("linear_dual_act", slope)?;
         let xt = self.values[x.0].clone();
         if xt.cols != p.w.inp {
             return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
@@ -449,12 +445,7 @@ impl Tape {
         ix: &Arc<PairIndex>,
         slope: f32,
     ) -> Result<Var> {
-        if slope.is_nan() || slope < 0.0 {
-            return Err(Error::Validation {
-                op: "pair_embed_act".into(),
-                msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
-            });
-        }
+        fused_slope("pair_embed_act", slope)?;
         let y = self.embed(cmds, f, p, ix, Some(slope))?;
         self.act[y.0] = Some(slope);
         Ok(y)
@@ -887,14 +878,16 @@ impl Tape {
         if !self.needs_grad[x.0] {
             return Ok(());
         }
-        match (self.act[x.0], self.act_input[x.0]) {
-            (Some(slope), Some(h)) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
-                // x = lrelu(h) with h on the tape: dH = (dY W) ⊙ lrelu'(x) + what h has, into
-                // a fresh buffer that becomes h's gradient (C holds partial sums meanwhile).
-                let res = self.grads[h.0].clone();
-                let dh = Tensor::empty(&self.engine, xt.rows, xt.cols)?;
-                let (xv, dhv) = (rows_view(&xt), rows_view(&dh));
-                let rv = res.as_ref().map(rows_view);
+        match self.act[x.0] {
+            Some(slope) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
+                // dZ = (dY W) ⊙ lrelu'(x): x's pre-activation gradient. Where x = lrelu(h) with
+                // h on the tape (linear_dual_act), it is h's, plus what h already has, into a
+                // fresh buffer that becomes h's gradient (C holds partial sums meanwhile).
+                let (dz, res) = match self.act_input[x.0] {
+                    Some(h) => (Tensor::empty(&self.engine, xt.rows, xt.cols)?, self.grads[h.0].clone()),
+                    None => (self.grad_slot(x)?.0, None),
+                };
+                let (xv, dzv, rv) = (rows_view(&xt), rows_view(&dz), res.as_ref().map(rows_view));
                 let dyv = rows_view(dy);
                 linear::backward_input_act(
                     cmds,
@@ -905,25 +898,11 @@ impl Tape {
                     &xv,
                     slope,
                     rv.as_ref(),
-                    &dhv,
-                )?;
-                self.grads[h.0] = Some(dh);
-                self.pre_act[x.0] = true;
-            }
-            (Some(slope), None) if self.uses[x.0] == 1 && self.grads[x.0].is_none() => {
-                let (dz, _) = self.grad_slot(x)?;
-                let (xv, dzv) = (rows_view(&xt), rows_view(&dz));
-                linear::backward_input_act(
-                    cmds,
-                    &rows_view(dy),
-                    xt.rows,
-                    &p.values,
-                    p.w,
-                    &xv,
-                    slope,
-                    None,
                     &dzv,
                 )?;
+                if let Some(h) = self.act_input[x.0] {
+                    self.grads[h.0] = Some(dz);
+                }
                 self.pre_act[x.0] = true;
             }
             _ => {

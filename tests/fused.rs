@@ -610,3 +610,52 @@ fn fused_ops_backward_on_their_own_match_the_separate_passes_bitwise() {
     assert!(results[0].3 == results[1].3, "d(residual) differs");
     assert!(results[0].4 == results[1].4, "parameter gradients differ");
 }
+
+/// block1.3's fused pair of outputs where the activated one has two readers (so no dX can
+/// take its derivative): its gradient joins the other output's through the separate
+/// derivative pass, bitwise as the unfused linear + leaky ReLU give it.
+#[test]
+fn a_dual_output_read_twice_falls_back_to_the_separate_derivative_bitwise() {
+    use tgraph::params::{linear_tensors, ParamSet};
+    let e = engine();
+    let (rows, h) = (11, 8);
+    let mut r = rng(43);
+    let (x32, _) = rand_vec(&mut r, rows * h);
+    let (dy32, _) = rand_vec(&mut r, rows * h);
+    let (g0, _) = gate_values(&mut r, rows * h);
+    let slope = 0.1f32;
+    let mut results = Vec::new();
+    for fused in [true, false] {
+        let shapes = [("l", h, h), ("m", h, h), ("n", h, h)];
+        let mut params = ParamSet::zeros(e, &linear_tensors(&shapes)).unwrap();
+        params.init_linear_uniform(&mut rng(10)).unwrap();
+        let [pl, pm, pn] = ["l", "m", "n"].map(|n| params.linear(n).unwrap());
+        let mut tape = Tape::new(e);
+        let mut c = e.commands("test");
+        params.zero_grads(&mut c);
+        let x = tape.input(Tensor::from_host(e, &x32, rows, h).unwrap(), true);
+        let (hh, a) = if fused {
+            tape.linear_dual_act(&mut c, x, &pl, slope).unwrap()
+        } else {
+            let hh = tape.linear(&mut c, x, &pl).unwrap();
+            (hh, tape.leaky_relu(&mut c, hh, slope).unwrap())
+        };
+        let y1 = tape.linear(&mut c, a, &pm).unwrap();
+        let y2 = tape.linear(&mut c, a, &pn).unwrap();
+        tape.set_grad(y1, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
+        tape.set_grad(y2, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
+        // The first output's own reader (the residual) gave it a gradient already.
+        tape.set_grad(hh, Tensor::from_host(e, &g0, rows, h).unwrap()).unwrap();
+        tape.backward(&mut c).unwrap();
+        let passes = c.dispatch_labels().iter().filter(|l| l.starts_with("activation::")).count();
+        c.submit().unwrap();
+        let values = [hh, a].map(|v| bits(&tape.value(v).to_host(e).unwrap()));
+        let grads: Vec<Vec<u32>> = params.grads().unwrap().iter().map(|g| bits(&g.2)).collect();
+        results.push((values, bits(&tape.grad(x).unwrap().to_host(e).unwrap()), grads, passes));
+    }
+    assert!(results[0].0 == results[1].0, "forward values differ");
+    assert!(results[0].1 == results[1].1, "dX differs");
+    assert!(results[0].2 == results[1].2, "parameter gradients differ");
+    // Only the forward activation is saved: the derivative pass runs in both.
+    assert_eq!(results[0].3 + 1, results[1].3, "element-wise passes {:?}", (results[0].3, results[1].3));
+}
