@@ -430,7 +430,7 @@ pub fn gemm_with(
     debug_assert_eq!(c.cs, 1);
     if let Epilogue::ResidualLeakyRelu { res, .. } = epi {
         let bias_in_b = bias.is_none_or(|(buf, _)| Arc::ptr_eq(buf, &b.buf));
-        if accumulate || !bias_in_b || res.off != c.off || res.rs != c.rs || res.cs != 1 {
+        if accumulate || !bias_in_b || !laid_out_like(res, c) {
             return Err(crate::error::Error::Validation {
                 op: "linear".into(),
                 msg: "a fused residual needs a fresh output, the bias in the weights' buffer, and a \
