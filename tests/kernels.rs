@@ -427,7 +427,7 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
             };
             let (vec4, labels) = run();
             assert!(labels.iter().all(|l| l.starts_with("pair_gather_vec4::")), "{labels:?}");
-            let (scalar, labels) = pair_gather::with_scalar_loads(run);
+            let (scalar, labels) = tgraph::ops::with_scalar_loads(run);
             assert!(labels.iter().all(|l| l.starts_with("pair_gather::")), "{labels:?}");
             let what = format!("{mode:?} {:?}", layout.offsets());
             for (k, (a, b)) in vec4.iter().zip(&scalar).enumerate() {
@@ -544,19 +544,19 @@ struct DecodeCase<'a> {
 }
 
 /// Runs the case in `chunks` of rows (as large batches run), with the weight stored at
-/// `wt` inside `values` and its gradients accumulated into a zeroed copy.
+/// `wt` inside `values` and its gradients accumulated into a zeroed copy. Also returns the
+/// kernel family the forward ran on (the scalar or the vec4 module).
 fn run_decode_loss(
     c: &DecodeCase,
     chunks: &[(usize, usize)],
     values: &[f32],
     wt: decode_loss::DecodeWeight,
-    loads: decode_loss::Loads,
-) -> (f32, Vec<f32>, Vec<f32>) {
+) -> (f32, Vec<f32>, Vec<f32>, String) {
     let e = engine();
     let k = c.k;
     let vals = e.upload(values).unwrap();
     let grads = e.upload(&vec![0.0f32; values.len()]).unwrap();
-    let (mut loss, mut dh) = (0.0f32, Vec::new());
+    let (mut loss, mut dh, mut family) = (0.0f32, Vec::new(), String::new());
     for &(a, n) in chunks {
         let ht = Tensor::from_host(e, &c.h[a * k..(a + n) * k], n, k).unwrap();
         let tt = Tensor::from_host(e, &c.t[3 * a..3 * (a + n)], n, 3).unwrap();
@@ -579,14 +579,15 @@ fn run_decode_loss(
         };
         let mut cm = e.commands("test");
         let (dhb, pb) = (dht.binding(), part.binding());
-        decode_loss::forward_with(&mut cm, loads, &lr, k, &inputs, &vals, &wt, 0.5, &dhb, &pb).unwrap();
+        decode_loss::forward(&mut cm, &lr, k, &inputs, &vals, &wt, 0.5, &dhb, &pb).unwrap();
+        family = cm.dispatch_labels()[0].split("::").next().unwrap().to_string();
         decode_loss::backward(&mut cm, n, k, part.buf(), &grads, &wt).unwrap();
         cm.submit().unwrap();
         loss += part.to_host(e).unwrap()[0];
         dh.extend(dht.to_host(e).unwrap());
     }
     let g = e.read_f32(&grads, 0, values.len()).unwrap();
-    (loss, dh, g)
+    (loss, dh, g, family)
 }
 
 /// The fused decode + loss against its f64 reference: ragged batches (n = 2..8 mixed), input
@@ -661,13 +662,14 @@ fn decode_loss_matches_cpu() {
                     ] {
                         let what =
                             format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
-                        let (loss, dh, g) =
-                            run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Scalar);
+                        let (loss, dh, g, scalar) =
+                            tgraph::ops::with_scalar_loads(|| run_decode_loss(&case, &chunks, values, wt));
+                        assert_eq!(scalar, "decode_loss", "{what}");
                         let bytes = 4 * values.len() as u64;
                         assert_eq!(decode_loss::vec4_fits(k, &wt, bytes), k % 4 == 0, "{what}");
                         if k % 4 == 0 {
-                            let (vl, vdh, vg) =
-                                run_decode_loss(&case, &chunks, values, wt, decode_loss::Loads::Vec4);
+                            let (vl, vdh, vg, vec4) = run_decode_loss(&case, &chunks, values, wt);
+                            assert_eq!(vec4, "decode_loss_vec4", "{what}");
                             let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                             let same = vl.to_bits() == loss.to_bits() && b(&vdh) == b(&dh) && b(&vg) == b(&g);
                             assert!(same, "{what}: vec4 ≠ scalar module");
@@ -721,15 +723,15 @@ fn decode_loss_is_bitwise_reproducible() {
         slope: 0.01,
         input_activated: false,
     };
-    let bits = |(l, dh, g): (f32, Vec<f32>, Vec<f32>)| {
+    let bits = |(l, dh, g, _): (f32, Vec<f32>, Vec<f32>, String)| {
         (
             l.to_bits(),
             dh.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
             g.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
         )
     };
-    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt, decode_loss::Loads::Auto));
-    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt, decode_loss::Loads::Auto));
+    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
+    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
     assert!(a == b, "two runs of decode + loss differ");
 }
 

@@ -62,17 +62,6 @@ const PARAMS: crate::gpu::ParamsLayout = params_layout!(DecodeLossParams {
 
 const PREDICT: Kernel = Kernel::new(&FAMILY, "decode_predict");
 
-/// Which of the two modules runs a forward.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Loads {
-    /// vec4 where [`vec4_fits`], else scalar.
-    Auto,
-    /// Scalar elements (any shape).
-    Scalar,
-    /// vec4 elements; an error where the shape does not allow them.
-    Vec4,
-}
-
 /// Whether the vec4 module can run this layer with its parameters in a buffer of
 /// `values_bytes`: k and W's offset and row stride multiples of 4, and the buffer holding the
 /// whole vec4 around the bias (binding offsets are aligned far beyond 16 bytes by the device).
@@ -213,43 +202,9 @@ pub fn forward(
     dh: &Binding,
     part: &Binding,
 ) -> Result<()> {
-    forward_with(cmds, Loads::Auto, rows, k, x, values, wt, grad_weight, dh, part)
-}
-
-/// [`forward`] on the module `loads` names.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_with(
-    cmds: &mut Commands,
-    loads: Loads,
-    rows: &LossRows,
-    k: usize,
-    x: &DecodeInputs,
-    values: &Arc<GpuBuffer>,
-    wt: &DecodeWeight,
-    grad_weight: f32,
-    dh: &Binding,
-    part: &Binding,
-) -> Result<()> {
     check_weight(k, wt)?;
-    let fits = vec4_fits(k, wt, values.size());
-    let vec4 = match loads {
-        Loads::Auto => fits,
-        Loads::Scalar => false,
-        Loads::Vec4 if fits => true,
-        Loads::Vec4 => {
-            return Err(Error::Validation {
-                op: "decode_loss".into(),
-                msg: format!(
-                    "vec4 loads need k, the weight's offset and row stride multiples of 4 and the bias's \
-                     vec4 inside the buffer (k {k}, offset {}, stride {}, bias at {} of {} bytes)",
-                    wt.w.off,
-                    wt.w.ld,
-                    wt.bias_off,
-                    values.size()
-                ),
-            })
-        }
-    };
+    // The vec4 module where the shapes allow ([`super::with_scalar_loads`] forces the other).
+    let vec4 = super::vec4_loads(vec4_fits(k, wt, values.size()));
     let family = if vec4 { &VEC4_FAMILY } else { &FAMILY };
     let p = params(rows, k, wt, x.z_offset, grad_weight)?;
     let b = [

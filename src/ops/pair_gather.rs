@@ -57,29 +57,11 @@ const PARAMS: crate::gpu::ParamsLayout = params_layout!(PairParams {
 
 /// Entry point `entry` of the vec4 module where every width and element offset in `quads`
 /// is a multiple of 4 and every binding in `bindings` a whole number of vec4s, else of the
-/// scalar one (same results, bit for bit). The engine's ops choose this way; tests pick.
+/// scalar one (same results, bit for bit; [`super::with_scalar_loads`] forces it).
 fn kernel(entry: &'static str, quads: &[usize], bindings: &[&Binding]) -> Kernel {
     let fits = quads.iter().all(|q| q.is_multiple_of(4))
         && bindings.iter().all(|b| b.size.is_multiple_of(16) && b.offset.is_multiple_of(16));
-    let vec4 = fits && !SCALAR_ONLY.with(|s| s.get());
-    Kernel::new(if vec4 { &VEC4_FAMILY } else { &FAMILY }, entry)
-}
-
-thread_local! {
-    static SCALAR_ONLY: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f` with the scalar module for every pair kernel recorded on this thread (for tests
-/// that compare the two modules); the choice is restored however `f` ends.
-pub fn with_scalar_loads<T>(f: impl FnOnce() -> T) -> T {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            SCALAR_ONLY.with(|s| s.set(self.0));
-        }
-    }
-    let _restore = Restore(SCALAR_ONLY.with(|s| s.replace(true)));
-    f()
+    Kernel::new(if super::vec4_loads(fits) { &VEC4_FAMILY } else { &FAMILY }, entry)
 }
 
 /// Which rows a batch expands to.
