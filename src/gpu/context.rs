@@ -615,7 +615,10 @@ impl Engine {
                 layout: Some(&layout),
                 module: &module,
                 entry_point: Some(k.entry),
-                compilation_options: Default::default(),
+                compilation_options: wgpu::PipelineCompilationOptions {
+                    constants: k.constants(),
+                    ..Default::default()
+                },
                 cache: None,
             })
         })?;

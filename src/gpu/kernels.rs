@@ -61,6 +61,13 @@ impl Kernel {
     pub fn label(&self) -> String {
         format!("{}::{}", self.family.name, self.entry)
     }
+    /// The pipeline-overridable constants (WGSL `override`s) the engine builds this kernel
+    /// with: the pipeline cache passes them to wgpu, and tests/backends.rs translates every
+    /// entry point of every family with them. None so far (every `override` would take its
+    /// WGSL initializer); a kernel specialised by constants returns them here.
+    pub fn constants(&self) -> &'static [(&'static str, f64)] {
+        &[]
+    }
 }
 
 // Family names are unique (the tests check it), so a kernel is its two names.
