@@ -18,12 +18,30 @@ CSR ``offsets`` ``[B + 1]`` (int64). Every error the engine reports is raised as
 from __future__ import annotations
 
 import json
+import os
 from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
 
-from . import _tgraph
-from ._tgraph import TGraphError
+# A quiet start on a machine without a display, as the CLI's main does it
+# (tgraph::gpu::context::quiet_device_select_without_display, same variables, same rule):
+# Mesa's Vulkan device-select layer before Mesa 23.1 asks libwayland for a compositor on every
+# adapter enumeration, and without one libwayland prints "error: XDG_RUNTIME_DIR is invalid or
+# not set in the environment." twice. With no display and no user choice the layer has nothing
+# to select by (tgraph ranks adapters itself), so NODEVICE_SELECT=1 turns it off. The Vulkan
+# loader reads the variable when an instance is created, at the first adapters() or head, never
+# at import. Setting it here is safe: the one hazard of changing the environment is a native
+# thread reading it at the same moment, and this runs before the extension is loaded, so
+# before tgraph (wgpu, Mesa) has any thread; otherwise it is an os.environ write like any
+# other (putenv under the GIL). Nothing is set when any of the inputs is set: then a display
+# or the user decides. Child processes inherit it, which only spares them the same messages.
+_DEVICE_SELECT_INPUTS = ("WAYLAND_DISPLAY", "WAYLAND_SOCKET", "DISPLAY", "DRI_PRIME",
+                         "MESA_VK_DEVICE_SELECT", "NODEVICE_SELECT")
+if not any(v in os.environ for v in _DEVICE_SELECT_INPUTS):
+    os.environ["NODEVICE_SELECT"] = "1"
+
+from . import _tgraph  # noqa: E402
+from ._tgraph import TGraphError  # noqa: E402
 
 __all__ = [
     "TGraphError",
