@@ -25,7 +25,7 @@ from torch import nn
 
 from . import REDUCTIONS, REPRS, TGraphError, _tgraph, offsets_list
 
-__all__ = ["TGraphHead", "OFFICIAL_PREFIX", "official_state_dict", "head_sizes"]
+__all__ = ["TGraphHead", "OFFICIAL_PREFIX", "FEATURE_DTYPES", "official_state_dict", "head_sizes"]
 
 #: Where the head sits in the official training checkpoints' ``state_dict``.
 OFFICIAL_PREFIX = "module.translation_regressor_graph."
@@ -45,12 +45,20 @@ def _float32_host(name: str, x: Any) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
+#: Feature dtypes the head accepts: float32, and the two autocast dtypes, which widen to
+#: float32 exactly. float64 is refused: the engine computes in float32, and a silent
+#: narrowing would hand a float64 caller float32 results as if they were float64 ones.
+FEATURE_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
 def _features_host(features: Any) -> np.ndarray:
+    """The features as a contiguous float32 host copy (float16 / bfloat16 widened exactly)."""
     if not isinstance(features, torch.Tensor):
         raise TypeError(f"features must be a torch.Tensor, got {type(features).__name__}")
-    if features.dtype != torch.float32:
-        raise TypeError(f"features must be float32 [N, D], got {features.dtype}")
-    return features.detach().cpu().contiguous().numpy()
+    if features.dtype not in FEATURE_DTYPES:
+        raise TypeError(f"features must be float32, float16 or bfloat16 [N, D] (the engine "
+                        f"computes in float32; cast with .float()), got {features.dtype}")
+    return features.detach().to("cpu", torch.float32).contiguous().numpy()
 
 
 def official_state_dict(state: Mapping[str, torch.Tensor],
@@ -75,7 +83,9 @@ def head_sizes(state: Mapping[str, torch.Tensor]) -> Tuple[int, int, int]:
 
 class _EngineLoss(torch.autograd.Function):
     """loss = T-Graph(features; params); backward hands back the engine's gradients times the
-    upstream gradient (so a GradScaler's scale reaches them like any loss's)."""
+    upstream gradient (so a GradScaler's scale reaches them like any loss's), each in the dtype
+    of its input: dL/dfeatures in the features' (float16 / bfloat16 under autocast), the
+    parameters' in theirs (float32)."""
 
     @staticmethod
     def forward(ctx, head: "TGraphHead", offsets: List[int], targets: np.ndarray,
@@ -253,8 +263,14 @@ class TGraphHead(nn.Module):
 
     def forward(self, features: torch.Tensor, offsets: Any, targets: Any, mask: Any) -> torch.Tensor:
         """The T-Graph loss (a 0-d float32 tensor on ``features.device``) of camera features
-        ``[N, D]`` (float32), CSR ``offsets`` ``[B + 1]``, ``targets`` ``[R, 3]`` and ``mask``
-        ``[R]`` in the row order of :func:`tgraph.build_targets`."""
+        ``[N, D]`` (float32, or float16 / bfloat16 as autocast makes them), CSR ``offsets``
+        ``[B + 1]``, ``targets`` ``[R, 3]`` and ``mask`` ``[R]`` in the row order of
+        :func:`tgraph.build_targets`.
+
+        Mixed precision: the engine computes in float32 from the features widened to float32
+        (exactly), and the parameters stay float32 (AMP's master weights); ``features.grad``
+        comes back in the features' dtype, the parameters' ``.grad`` in float32, both times the
+        upstream gradient (a ``GradScaler``'s scale). No autocast region changes any of that."""
         offs = offsets_list(offsets)
         t = _float32_host("targets", targets)
         m = _float32_host("mask", mask)
@@ -269,7 +285,8 @@ class TGraphHead(nn.Module):
 
     @torch.no_grad()
     def predict(self, features: torch.Tensor, offsets: Any) -> torch.Tensor:
-        """Pairwise translations ``[R, 3]`` (pair-t rows include the + e3)."""
+        """Pairwise translations ``[R, 3]`` (float32; pair-t rows include the + e3) of features
+        of any :data:`FEATURE_DTYPES` dtype."""
         self._upload_if_changed()
         y = self._engine.predict(_features_host(features), offsets_list(offsets))
         return torch.from_numpy(y).to(features.device)
