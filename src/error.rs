@@ -20,6 +20,8 @@ pub enum Error {
     DeviceLost { msg: String },
     #[error("GPU readback failed: {0}")]
     Readback(String),
+    #[error("kernel {kernel} needs {limit} = {needs} but the device on {adapter} allows {allowed}")]
+    KernelLimit { kernel: String, limit: String, needs: u64, allowed: u64, adapter: String },
     #[error("{what} needs {bytes} bytes in one binding but the adapter allows {limit}")]
     TooLarge { what: String, bytes: u64, limit: u64 },
 

@@ -194,11 +194,6 @@ pub struct StepOutput {
     pub grad_tensor: Option<Tensor>,
 }
 
-/// Fused activations unless `TGRAPH_FUSED=0` (to measure the unfused step).
-fn fused_default() -> bool {
-    std::env::var("TGRAPH_FUSED").map(|v| v.trim() != "0").unwrap_or(true)
-}
-
 /// The GPU-side index of a batch layout, built once per distinct layout and reused.
 pub(crate) struct LayoutEntry {
     pub ix: Arc<PairIndex>,
@@ -237,7 +232,7 @@ impl TGraphHead {
             params,
             layouts: LayoutCache::default(),
             last_loss: None,
-            fused: fused_default(),
+            fused: engine.fused_default(),
             fused_decode: true,
         })
     }
@@ -265,7 +260,8 @@ impl TGraphHead {
     /// [`crate::ops::decode_loss`]), or records them all as separate passes. The element-wise
     /// fusions do the same float operations in the same order (bitwise equal results); the
     /// fused decode + loss sums in another order (equal to rounding; [`TGraphHead::set_fused_decode`]
-    /// turns it alone off). The default is fused unless the environment sets `TGRAPH_FUSED=0`.
+    /// turns it alone off). The default is the engine's (`EngineOptions::fused`: on unless
+    /// `TGRAPH_FUSED=0` where the CLI, the Python package or the tests open the engine).
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }

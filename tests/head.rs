@@ -153,7 +153,7 @@ fn skipping_readbacks_changes_no_number() {
 #[test]
 fn a_warm_step_allocates_nothing_and_submits_once() {
     // Fused (the default) and unfused: the separate element-wise passes' buffers come back
-    // to the pool too.
+    // to the pool too, and every dispatch binds a bind group cached by an earlier step.
     for fused in [true, false] {
         let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counters
         let b = batch(Repr::PairT, 3);
@@ -164,10 +164,13 @@ fn a_warm_step_allocates_nothing_and_submits_once() {
             head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
         }
         let (buffers, submits) = (e.buffers_created(), e.submissions());
+        let groups = e.bind_groups_created();
+        assert!(groups > 0, "the warm-up steps created no bind group: the counter counts nothing");
         for _ in 0..5 {
             head.step(&b.layout, Features::Host(&b.features), &b.targets, &b.mask, &opts).unwrap();
         }
         assert_eq!(e.buffers_created(), buffers, "a warmed-up step created GPU buffers (fused: {fused})");
+        assert_eq!(e.bind_groups_created(), groups, "a warmed-up step created bind groups (fused: {fused})");
         assert_eq!(
             e.submissions(),
             submits + 5,

@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use std::time::Instant;
 use tgraph::batch::{BatchLayout, Repr};
 use tgraph::error::Result;
-use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::gpu::{AdapterChoice, Binding, Commands, Engine, EngineOptions};
 use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
@@ -84,6 +84,9 @@ pub struct StepResult {
     /// GPU buffers created and queue submissions per warmed-up step.
     pub buffers_per_step: f64,
     pub submissions_per_step: f64,
+    /// Bind groups created per warmed-up step (files from before it was recorded read 0).
+    #[serde(default)]
+    pub bind_groups_per_step: f64,
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -848,6 +851,7 @@ struct StepRun {
     samples: Vec<f64>,
     torch_samples: Vec<f64>,
     buffers: u64,
+    bind_groups: u64,
     submissions: u64,
 }
 
@@ -893,6 +897,7 @@ fn bench_steps(
             samples: Vec::with_capacity(reps),
             torch_samples: Vec::with_capacity(reps),
             buffers: 0,
+            bind_groups: 0,
             submissions: 0,
         });
     }
@@ -900,11 +905,13 @@ fn bench_steps(
         progress(&format!("steps, round {} of {reps}", k + 1));
         for r in &mut runs {
             let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
+            let bg0 = engine.bind_groups_created();
             let t0 = Instant::now();
             let (f, t, m) = &r.inputs;
             r.head.step(&r.layout, Features::Host(f), t, m, &opts)?;
             r.samples.push(t0.elapsed().as_secs_f64() * 1e3);
             r.buffers += engine.buffers_created() - buf0;
+            r.bind_groups += engine.bind_groups_created() - bg0;
             r.submissions += engine.submissions() - sub0;
             if let Some(py) = pytorch.as_deref_mut() {
                 let (repr, b, n, factorized, _) = r.config;
@@ -940,6 +947,7 @@ fn bench_steps(
                 efficiency: flops / (ms * 1e-3) / 1e9 / peak,
                 buffers_per_step: r.buffers as f64 / reps as f64,
                 submissions_per_step: r.submissions as f64 / reps as f64,
+                bind_groups_per_step: r.bind_groups as f64 / reps as f64,
             }
         })
         .collect();
@@ -952,7 +960,13 @@ fn cold_start(engine: &Engine) -> Result<f64> {
     let layout = BatchLayout::uniform(22, 8)?;
     let (f, t, m) = step_inputs(&layout, Repr::PairT);
     let t0 = Instant::now();
-    let fresh = Engine::with_adapter_name(&name)?;
+    // The same kernels as the engine being benchmarked.
+    let fresh = Engine::with_options(EngineOptions {
+        adapter: AdapterChoice::Named(name),
+        linear: Some(engine.linear_path()),
+        tier: Some(engine.kernel_tier()),
+        ..Default::default()
+    })?;
     let mut head = TGraphHead::new(&fresh, HeadConfig::official(Repr::PairT))?;
     head.step(&layout, Features::Host(&f), &t, &m, &StepOptions { read_loss: true, ..Default::default() })?;
     let ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -20,9 +20,18 @@ use tgraph_lab::experiment::{
     RigRun, SceneConfig, Split, Trainer, Variant,
 };
 
+/// The defaults with the variables the CLI maps (`TGRAPH_KERNELS=portable cargo test` runs
+/// these on the portable kernels too).
+fn engine_options() -> tgraph::gpu::EngineOptions {
+    match tgraph::gpu::EngineOptions::default().with_vars(|k| std::env::var(k).ok()) {
+        Ok(o) => o,
+        Err(e) => panic!("{e}"),
+    }
+}
+
 fn engine() -> &'static Engine {
     static ENGINE: OnceLock<Engine> = OnceLock::new();
-    ENGINE.get_or_init(|| match Engine::new() {
+    ENGINE.get_or_init(|| match Engine::with_options(engine_options()) {
         Ok(e) => e,
         Err(e) => panic!("no usable GPU adapter for the tests: {e}"),
     })
@@ -200,7 +209,7 @@ fn the_tgraph_gradient_reaches_the_host_through_the_attention() {
 /// A second device on the same adapter, for the runs with two workers.
 fn second_engine() -> &'static Engine {
     static ENGINE: OnceLock<Engine> = OnceLock::new();
-    ENGINE.get_or_init(|| match Engine::new() {
+    ENGINE.get_or_init(|| match Engine::with_options(engine_options()) {
         Ok(e) => e,
         Err(e) => panic!("no usable GPU adapter for the tests: {e}"),
     })

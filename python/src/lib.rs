@@ -16,7 +16,7 @@ use tgraph::geometry::pose::{mat3_from_rows, mat3_to_rows};
 use tgraph::geometry::targets::TargetOptions;
 use tgraph::geometry::Pose;
 use tgraph::gpu::context::AdapterChoice;
-use tgraph::gpu::shared_engine;
+use tgraph::gpu::{shared_engine_with, EngineOptions};
 use tgraph::{AdamWConfig, BatchLayout, FeatureGrad, Features, HeadConfig, StepOptions};
 
 pyo3::create_exception!(
@@ -221,7 +221,11 @@ impl Head {
         let choice = adapter_choice(adapter)?;
         let head = py
             .detach(|| {
-                let engine = shared_engine(choice)?;
+                // TGRAPH_KERNELS, TGRAPH_LINEAR, TGRAPH_KERNEL_TIER and TGRAPH_FUSED, read
+                // when the head is made (one shared engine per choice of them).
+                let opts = EngineOptions { adapter: choice, ..Default::default() }
+                    .with_vars(|k| std::env::var(k).ok())?;
+                let engine = shared_engine_with(opts)?;
                 tgraph::TGraphHead::new(&engine, cfg)
             })
             .map_err(err)?;

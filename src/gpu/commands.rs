@@ -4,9 +4,11 @@
 //! written with a single `write_buffer` right before the single `submit`.
 use crate::error::{Error, Result};
 use crate::gpu::context::Engine;
-use crate::gpu::kernels::Kernel;
+use crate::gpu::kernels::{Compiled, Kernel};
 use crate::gpu::pool::GpuBuffer;
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
 /// A buffer range bound to one storage binding.
 #[derive(Clone)]
@@ -22,9 +24,38 @@ impl Binding {
     }
 }
 
+/// What a bind group binds: its family (one layout per family) and, per binding, the buffer,
+/// offset and size. Equal keys can share one bind group.
+#[derive(PartialEq, Eq, Hash)]
+struct BindKey {
+    family: &'static str,
+    entries: Vec<(u32, wgpu::Buffer, u64, u64)>,
+}
+
+/// Bind groups kept across submissions: a step that repeats an earlier step's dispatches
+/// over the same pooled buffers binds the groups it made then, and creates none.
+///
+/// A cached group holds its buffers alive; past [`BindGroupCache::CAPACITY`] groups the cache
+/// is emptied (a warm step needs a few hundred), which bounds what it holds — a host's
+/// buffers that tgraph read once included.
+#[derive(Default)]
+pub(crate) struct BindGroupCache {
+    groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
+    created: AtomicU64,
+}
+
+impl BindGroupCache {
+    const CAPACITY: usize = 4096;
+
+    pub fn created(&self) -> u64 {
+        self.created.load(Ordering::Relaxed)
+    }
+}
+
 enum Pending {
     Dispatch {
-        pipeline: Arc<wgpu::ComputePipeline>,
+        pipeline: Arc<Compiled>,
+        family: &'static str,
         label: String,
         params: Option<(u64, u64)>,
         bindings: Vec<Binding>,
@@ -197,6 +228,7 @@ impl Commands {
         };
         self.ops.push(Pending::Dispatch {
             pipeline,
+            family: fam.name,
             label: kernel.label(),
             params,
             bindings: bindings.to_vec(),
@@ -291,6 +323,8 @@ impl Commands {
         let ops = self.ops;
         let readbacks = self.readbacks;
         let mut labels = Vec::new();
+        let cache = &engine.inner.bind_groups;
+        let mut bind_groups = cache.groups.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         engine.scoped(label, || {
             let device = engine.device();
             let mut enc =
@@ -332,35 +366,53 @@ impl Commands {
                             timestamp_writes: tw,
                         });
                         for op in &ops[i..j] {
-                            if let Pending::Dispatch { pipeline, label, params, bindings, groups } = op {
-                                let layout = pipeline.get_bind_group_layout(0);
-                                let mut entries = Vec::with_capacity(bindings.len() + 1);
+                            if let Pending::Dispatch { pipeline, family, label, params, bindings, groups } =
+                                op
+                            {
+                                let mut key =
+                                    BindKey { family, entries: Vec::with_capacity(bindings.len() + 1) };
                                 if let (Some((off, size)), Some(a)) = (params, &arena) {
-                                    entries.push(wgpu::BindGroupEntry {
-                                        binding: 0,
-                                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                                            buffer: a.raw(),
-                                            offset: *off,
-                                            size: wgpu::BufferSize::new(*size),
-                                        }),
-                                    });
+                                    key.entries.push((0, a.raw().clone(), *off, *size));
                                 }
                                 for (k, b) in bindings.iter().enumerate() {
-                                    entries.push(wgpu::BindGroupEntry {
-                                        binding: k as u32 + 1,
-                                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                                            buffer: b.buf.raw(),
-                                            offset: b.offset,
-                                            size: wgpu::BufferSize::new(b.size.max(4)),
-                                        }),
-                                    });
+                                    key.entries.push((
+                                        k as u32 + 1,
+                                        b.buf.raw().clone(),
+                                        b.offset,
+                                        b.size.max(4),
+                                    ));
                                 }
-                                let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                                    label: Some(label),
-                                    layout: &layout,
-                                    entries: &entries,
-                                });
-                                pass.set_pipeline(pipeline);
+                                let bg = match bind_groups.get(&key) {
+                                    Some(bg) => bg.clone(),
+                                    None => {
+                                        let entries: Vec<wgpu::BindGroupEntry> = key
+                                            .entries
+                                            .iter()
+                                            .map(|(binding, buffer, offset, size)| wgpu::BindGroupEntry {
+                                                binding: *binding,
+                                                resource: wgpu::BindingResource::Buffer(
+                                                    wgpu::BufferBinding {
+                                                        buffer,
+                                                        offset: *offset,
+                                                        size: wgpu::BufferSize::new(*size),
+                                                    },
+                                                ),
+                                            })
+                                            .collect();
+                                        let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                                            label: Some(label),
+                                            layout: &pipeline.bind_group_layout,
+                                            entries: &entries,
+                                        });
+                                        cache.created.fetch_add(1, Ordering::Relaxed);
+                                        if bind_groups.len() >= BindGroupCache::CAPACITY {
+                                            bind_groups.clear();
+                                        }
+                                        bind_groups.insert(key, bg.clone());
+                                        bg
+                                    }
+                                };
+                                pass.set_pipeline(&pipeline.pipeline);
                                 pass.set_bind_group(0, &bg, &[]);
                                 pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
                                 labels.push(label.clone());
@@ -383,6 +435,7 @@ impl Commands {
             }
             engine.queue().submit(Some(enc.finish()));
         })?;
+        drop(bind_groups);
         engine.inner.pool.count_submission();
         drop(arena_slot);
         Ok(Submitted {

@@ -1,7 +1,8 @@
 //! Adapter choice, device creation and the error scopes that turn wgpu's validation and
 //! out-of-memory errors into `Result`s. The only place that creates wgpu devices.
 use crate::error::{Error, Result};
-use crate::gpu::kernels::{layout_entries, Kernel, KernelCache};
+use crate::gpu::commands::BindGroupCache;
+use crate::gpu::kernels::{layout_entries, Compiled, CompiledModule, Kernel, KernelCache, KernelNeeds};
 use crate::gpu::pool::{BufferPool, GpuBuffer, ParamArena};
 use std::sync::{Arc, Mutex};
 
@@ -123,6 +124,31 @@ pub enum AdapterChoice {
     Index(usize),
 }
 
+/// Which kernels an engine runs: the one switch users see (`--kernels`, `TGRAPH_KERNELS`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum Kernels {
+    /// The adapter's natural path: the CPU-tuned kernels on CPU implementations, else portable.
+    #[default]
+    Auto,
+    /// The portable kernels, whatever the adapter.
+    Portable,
+    /// The CPU-tuned kernels, in the subgroup form where the adapter has 8-wide subgroups and
+    /// the no-subgroup form otherwise.
+    Cpu,
+}
+
+impl std::str::FromStr for Kernels {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "auto" => Ok(Kernels::Auto),
+            "portable" => Ok(Kernels::Portable),
+            "cpu" => Ok(Kernels::Cpu),
+            other => Err(Error::InvalidInput(format!("kernels {other:?}: expected portable, cpu or auto"))),
+        }
+    }
+}
+
 /// Which dense-layer kernels an engine runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum LinearPath {
@@ -132,6 +158,20 @@ pub enum LinearPath {
     CpuSubgroup,
     /// The same design without subgroup operations (e.g. llvmpipe through OpenGL).
     CpuNoSubgroup,
+}
+
+impl std::str::FromStr for LinearPath {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "portable" => Ok(LinearPath::Portable),
+            "cpu" => Ok(LinearPath::CpuSubgroup),
+            "cpu-nosg" => Ok(LinearPath::CpuNoSubgroup),
+            other => {
+                Err(Error::InvalidInput(format!("linear path {other:?}: expected portable, cpu or cpu-nosg")))
+            }
+        }
+    }
 }
 
 /// Which of the CPU kernels' two compiled forms to use (see `shaders/linear_cpu.rs`).
@@ -145,51 +185,116 @@ pub enum KernelTier {
     Auto,
 }
 
+impl std::str::FromStr for KernelTier {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s.trim() {
+            "quick" => Ok(KernelTier::Quick),
+            "best" => Ok(KernelTier::Best),
+            "auto" => Ok(KernelTier::Auto),
+            other => Err(Error::InvalidInput(format!("kernel tier {other:?}: expected quick, best or auto"))),
+        }
+    }
+}
+
+/// The limits an engine asks its device for.
+#[derive(Clone, Debug, Default)]
+pub enum LimitsRequest {
+    /// WebGPU's defaults (`wgpu::Limits::default()`): what every WebGPU implementation
+    /// offers, so a run behaves the same everywhere. Where the adapter offers less (OpenGL ES
+    /// downlevel adapters), each limit falls to the adapter's value.
+    #[default]
+    WebGpuDefault,
+    /// Everything the adapter offers (larger storage bindings: bigger batches per chunk).
+    Adapter,
+    /// These limits, as given (device creation fails if the adapter offers less).
+    Explicit(Box<wgpu::Limits>),
+}
+
+impl LimitsRequest {
+    /// The limits to request from an adapter offering `offered`.
+    pub fn resolve(&self, offered: &wgpu::Limits) -> wgpu::Limits {
+        match self {
+            LimitsRequest::WebGpuDefault => wgpu::Limits::default().or_worse_values_from(offered),
+            LimitsRequest::Adapter => offered.clone(),
+            LimitsRequest::Explicit(l) => (**l).clone(),
+        }
+    }
+}
+
 /// Optional tweaks for opening an engine.
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {
     pub adapter: AdapterChoice,
     /// Pretend the adapter's max storage binding is this small (bytes); tests chunking.
     pub max_binding_override: Option<u64>,
-    /// Force a dense-layer path (default: chosen from the adapter, or `TGRAPH_LINEAR`).
+    /// Which kernels to run (default: chosen from the adapter).
+    pub kernels: Kernels,
+    /// Force one dense-layer path; overrides `kernels` for the dense layers (for tests and
+    /// benchmarks of one path).
     pub linear: Option<LinearPath>,
-    /// Force a kernel tier (default `Auto`, or `TGRAPH_KERNEL_TIER`).
+    /// Force a kernel tier (default `Auto`).
     pub tier: Option<KernelTier>,
+    /// The device limits to request (default WebGPU's).
+    pub limits: LimitsRequest,
+    /// Whether heads opened on this engine start with fused element-wise passes
+    /// (`TGraphHead::set_fused`; default on).
+    pub fused: Option<bool>,
+}
+
+/// The environment variables [`EngineOptions::with_vars`] maps, in the order it reads them.
+pub const ENGINE_VARS: [&str; 4] = ["TGRAPH_KERNELS", "TGRAPH_LINEAR", "TGRAPH_KERNEL_TIER", "TGRAPH_FUSED"];
+
+impl EngineOptions {
+    /// These options with the settings named by variables (the CLI, the Python package and
+    /// the tests pass `|k| std::env::var(k).ok()`; the library itself reads no environment):
+    /// `TGRAPH_KERNELS=portable|cpu|auto`, `TGRAPH_LINEAR=portable|cpu|cpu-nosg`,
+    /// `TGRAPH_KERNEL_TIER=quick|best|auto`, `TGRAPH_FUSED=0|1`. An unset or empty variable
+    /// leaves its option as it is; any other value is an error naming the variable.
+    pub fn with_vars(mut self, var: impl Fn(&str) -> Option<String>) -> Result<Self> {
+        let get = |name: &str| var(name).filter(|v| !v.trim().is_empty());
+        let named = |name: &str, e: Error| match e {
+            Error::InvalidInput(m) => Error::InvalidInput(format!("{name}: {m}")),
+            e => e,
+        };
+        if let Some(v) = get("TGRAPH_KERNELS") {
+            self.kernels = v.parse().map_err(|e| named("TGRAPH_KERNELS", e))?;
+        }
+        if let Some(v) = get("TGRAPH_LINEAR") {
+            self.linear = Some(v.parse().map_err(|e| named("TGRAPH_LINEAR", e))?);
+        }
+        if let Some(v) = get("TGRAPH_KERNEL_TIER") {
+            self.tier = Some(v.parse().map_err(|e| named("TGRAPH_KERNEL_TIER", e))?);
+        }
+        if let Some(v) = get("TGRAPH_FUSED") {
+            self.fused = Some(match v.trim() {
+                "0" => false,
+                "1" => true,
+                other => {
+                    return Err(Error::InvalidInput(format!("TGRAPH_FUSED: {other:?}: expected 0 or 1")))
+                }
+            });
+        }
+        Ok(self)
+    }
 }
 
 impl LinearPath {
-    /// The natural path of an adapter: the CPU kernels on CPU implementations, else portable.
-    fn for_adapter(info: &wgpu::AdapterInfo, features: wgpu::Features) -> Self {
-        if info.device_type != wgpu::DeviceType::Cpu {
-            return LinearPath::Portable;
-        }
-        if features.contains(wgpu::Features::SUBGROUP)
+    /// The dense-layer path `kernels` asks for on this adapter.
+    fn choose(kernels: Kernels, info: &wgpu::AdapterInfo, features: wgpu::Features) -> Self {
+        let cpu = if features.contains(wgpu::Features::SUBGROUP)
             && info.subgroup_min_size == 8
             && info.subgroup_max_size == 8
         {
             LinearPath::CpuSubgroup
         } else {
             LinearPath::CpuNoSubgroup
-        }
-    }
-
-    fn from_env() -> Option<Self> {
-        match std::env::var("TGRAPH_LINEAR").ok()?.as_str() {
-            "portable" => Some(LinearPath::Portable),
-            "cpu" => Some(LinearPath::CpuSubgroup),
-            "cpu-nosg" => Some(LinearPath::CpuNoSubgroup),
-            _ => None,
-        }
-    }
-}
-
-impl KernelTier {
-    fn from_env() -> Option<Self> {
-        match std::env::var("TGRAPH_KERNEL_TIER").ok()?.as_str() {
-            "quick" => Some(KernelTier::Quick),
-            "best" => Some(KernelTier::Best),
-            "auto" => Some(KernelTier::Auto),
-            _ => None,
+        };
+        match kernels {
+            Kernels::Portable => LinearPath::Portable,
+            Kernels::Cpu => cpu,
+            Kernels::Auto if info.device_type == wgpu::DeviceType::Cpu => cpu,
+            Kernels::Auto => LinearPath::Portable,
         }
     }
 }
@@ -203,7 +308,9 @@ pub(crate) struct Inner {
     pub max_binding: u64,
     pub linear: LinearPath,
     pub tier: KernelTier,
+    pub fused: bool,
     pub kernels: KernelCache,
+    pub bind_groups: BindGroupCache,
     pub pool: BufferPool,
     pub params_arena: ParamArena,
     /// Set by the device-lost callback (only on devices the engine created itself); every
@@ -283,9 +390,9 @@ impl Engine {
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
             | wgpu::Features::SUBGROUP;
         let features = adapter.features() & wanted;
-        // Ask for everything the adapter offers: the defaults cap storage bindings at 128 MiB
-        // and workgroup memory at 16 KiB, far below what real GPUs have.
-        let limits = adapter.limits();
+        // WebGPU's defaults unless the caller asks for more: every kernel fits them (each
+        // pipeline is checked against the device's limits when it is created).
+        let limits = opts.limits.resolve(&adapter.limits());
         let desc = wgpu::DeviceDescriptor {
             label: Some("tgraph"),
             required_features: features,
@@ -360,12 +467,11 @@ impl Engine {
         if let Some(cap) = opts.max_binding_override {
             max_binding = max_binding.min(cap);
         }
-        let mut linear =
-            opts.linear.or_else(LinearPath::from_env).unwrap_or(LinearPath::for_adapter(&info, features));
+        let mut linear = opts.linear.unwrap_or(LinearPath::choose(opts.kernels, &info, features));
         if linear == LinearPath::CpuSubgroup && !features.contains(wgpu::Features::SUBGROUP) {
             linear = LinearPath::CpuNoSubgroup;
         }
-        let tier = opts.tier.or_else(KernelTier::from_env).unwrap_or(KernelTier::Auto);
+        let tier = opts.tier.unwrap_or(KernelTier::Auto);
         Ok(Engine {
             inner: Arc::new(Inner {
                 device,
@@ -376,7 +482,9 @@ impl Engine {
                 max_binding,
                 linear,
                 tier,
+                fused: opts.fused.unwrap_or(true),
                 kernels: KernelCache::default(),
+                bind_groups: BindGroupCache::default(),
                 pool: BufferPool::default(),
                 params_arena: Default::default(),
                 lost,
@@ -411,6 +519,10 @@ impl Engine {
     pub fn kernel_tier(&self) -> KernelTier {
         self.inner.tier
     }
+    /// Whether heads opened on this engine start fused (`EngineOptions::fused`).
+    pub fn fused_default(&self) -> bool {
+        self.inner.fused
+    }
     /// Whether GPU timestamp queries can time passes.
     pub fn has_timestamps(&self) -> bool {
         self.inner.features.contains(wgpu::Features::TIMESTAMP_QUERY)
@@ -418,6 +530,10 @@ impl Engine {
     /// Number of GPU buffers created so far (a warmed-up step adds none).
     pub fn buffers_created(&self) -> u64 {
         self.inner.pool.created()
+    }
+    /// Number of bind groups created so far (a warmed-up step adds none: they are cached).
+    pub fn bind_groups_created(&self) -> u64 {
+        self.inner.bind_groups.created()
     }
     /// Number of queue submissions made so far.
     pub fn submissions(&self) -> u64 {
@@ -571,16 +687,54 @@ impl Engine {
         }
     }
 
+    /// What `k` asks of the device's limits (naga's reflection of its module, made once per
+    /// family).
+    pub fn kernel_needs(&self, k: Kernel) -> Result<KernelNeeds> {
+        let fam = k.family;
+        let cached = self.inner.kernels.needs.lock().ok().and_then(|m| m.get(fam.name).cloned());
+        let all = match cached {
+            Some(all) => all,
+            None => {
+                let all =
+                    Arc::new(fam.needs().map_err(|msg| Error::Validation { op: fam.name.to_string(), msg })?);
+                if let Ok(mut m) = self.inner.kernels.needs.lock() {
+                    m.insert(fam.name, all.clone());
+                }
+                all
+            }
+        };
+        all.iter().find(|(name, _)| name == k.entry).map(|(_, n)| *n).ok_or_else(|| Error::Validation {
+            op: k.label(),
+            msg: format!("the module has no entry point {:?}", k.entry),
+        })
+    }
+
+    /// Fails with [`Error::KernelLimit`] naming the first of the device's limits `k` exceeds.
+    pub fn check_kernel_fits(&self, k: Kernel) -> Result<()> {
+        let needs = self.kernel_needs(k)?;
+        match needs.misfits(self.limits()).first() {
+            None => Ok(()),
+            Some(&(limit, needs, allowed)) => Err(Error::KernelLimit {
+                kernel: k.label(),
+                limit: limit.to_string(),
+                needs,
+                allowed,
+                adapter: self.adapter().label(),
+            }),
+        }
+    }
+
     /// The compiled pipeline of `k`, compiling (and caching) it on first use.
-    pub(crate) fn pipeline(&self, k: Kernel) -> Result<Arc<wgpu::ComputePipeline>> {
+    pub(crate) fn pipeline(&self, k: Kernel) -> Result<Arc<Compiled>> {
         let cache = &self.inner.kernels;
         if let Some(p) = cache.pipelines.lock().ok().and_then(|m| m.get(&k).cloned()) {
             return Ok(p);
         }
+        self.check_kernel_fits(k)?;
         let label = k.label();
         let fam = k.family;
         let device = self.device();
-        let (module, layout) = {
+        let compiled = {
             let mut modules = cache
                 .modules
                 .lock()
@@ -589,20 +743,32 @@ impl Engine {
                 Some(m) => m.clone(),
                 None => {
                     let m = self.scoped(&label, || {
-                        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                        let desc = wgpu::ShaderModuleDescriptor {
                             label: Some(fam.name),
                             source: wgpu::ShaderSource::Wgsl(fam.source.into()),
-                        });
-                        let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                            label: Some(fam.name),
-                            entries: &layout_entries(fam.layout),
-                        });
-                        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                            label: Some(fam.name),
-                            bind_group_layouts: &[Some(&bgl)],
-                            immediate_size: 0,
-                        });
-                        (module, layout)
+                        };
+                        // SAFETY: only the bounds checks are off. Every dispatch goes through
+                        // `Commands::dispatch`, which refuses one whose reach (the bytes its
+                        // invocations can touch, from the kernel's own index formulas) exceeds
+                        // any of its bindings, so no access these checks would clamp can
+                        // happen; loop bounding and the integer-division guards stay on.
+                        let checks = wgpu::ShaderRuntimeChecks {
+                            bounds_checks: false,
+                            ..wgpu::ShaderRuntimeChecks::checked()
+                        };
+                        let module = unsafe { device.create_shader_module_trusted(desc, checks) };
+                        let bind_group_layout =
+                            device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                                label: Some(fam.name),
+                                entries: &layout_entries(fam.layout),
+                            });
+                        let pipeline_layout =
+                            device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                                label: Some(fam.name),
+                                bind_group_layouts: &[Some(&bind_group_layout)],
+                                immediate_size: 0,
+                            });
+                        CompiledModule { module, bind_group_layout, pipeline_layout }
                     })?;
                     modules.insert(fam.name, m.clone());
                     m
@@ -612,17 +778,17 @@ impl Engine {
         let pipeline = self.scoped(&label, || {
             device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&label),
-                layout: Some(&layout),
-                module: &module,
+                layout: Some(&compiled.pipeline_layout),
+                module: &compiled.module,
                 entry_point: Some(k.entry),
                 compilation_options: Default::default(),
                 cache: None,
             })
         })?;
-        let pipeline = Arc::new(pipeline);
+        let compiled = Arc::new(Compiled { pipeline, bind_group_layout: compiled.bind_group_layout });
         if let Ok(mut m) = cache.pipelines.lock() {
-            m.insert(k, pipeline.clone());
+            m.insert(k, compiled.clone());
         }
-        Ok(pipeline)
+        Ok(compiled)
     }
 }

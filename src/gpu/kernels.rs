@@ -53,6 +53,89 @@ pub struct Kernel {
     pub entry: &'static str,
 }
 
+/// What one entry point asks of the device's limits: the storage buffers its family's layout
+/// binds (per shader stage), its workgroup size, and the bytes of the `var<workgroup>`
+/// arrays it uses. Read from the WGSL by naga, so it cannot drift from the kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KernelNeeds {
+    pub storage_buffers: u32,
+    pub workgroup_size: [u32; 3],
+    pub workgroup_bytes: u64,
+}
+
+impl KernelNeeds {
+    pub fn invocations(&self) -> u64 {
+        self.workgroup_size.iter().map(|&d| d as u64).product()
+    }
+
+    /// Every limit of `limits` this does not fit: (the `wgpu::Limits` field, needed, allowed).
+    pub fn misfits(&self, limits: &wgpu::Limits) -> Vec<(&'static str, u64, u64)> {
+        let [x, y, z] = self.workgroup_size.map(|d| d as u64);
+        [
+            (
+                "max_storage_buffers_per_shader_stage",
+                self.storage_buffers as u64,
+                limits.max_storage_buffers_per_shader_stage as u64,
+            ),
+            (
+                "max_compute_invocations_per_workgroup",
+                self.invocations(),
+                limits.max_compute_invocations_per_workgroup as u64,
+            ),
+            ("max_compute_workgroup_size_x", x, limits.max_compute_workgroup_size_x as u64),
+            ("max_compute_workgroup_size_y", y, limits.max_compute_workgroup_size_y as u64),
+            ("max_compute_workgroup_size_z", z, limits.max_compute_workgroup_size_z as u64),
+            (
+                "max_compute_workgroup_storage_size",
+                self.workgroup_bytes,
+                limits.max_compute_workgroup_storage_size as u64,
+            ),
+        ]
+        .into_iter()
+        .filter(|&(_, need, allowed)| need > allowed)
+        .collect()
+    }
+}
+
+impl Family {
+    /// Storage buffers its layout binds (every binding but the uniform at 0).
+    pub fn storage_buffers(&self) -> u32 {
+        self.layout.iter().filter(|b| **b != Bind::Uniform).count() as u32
+    }
+
+    /// The [`KernelNeeds`] of every entry point, by name, from naga's reflection of the module.
+    pub fn needs(&self) -> Result<Vec<(String, KernelNeeds)>, String> {
+        let module = naga::front::wgsl::parse_str(self.source).map_err(|e| e.emit_to_string(self.source))?;
+        let info = naga::valid::Validator::new(
+            naga::valid::ValidationFlags::empty(),
+            naga::valid::Capabilities::all(),
+        )
+        .validate(&module)
+        .map_err(|e| e.emit_to_string(self.source))?;
+        let ctx = module.to_ctx();
+        Ok(module
+            .entry_points
+            .iter()
+            .enumerate()
+            .map(|(i, ep)| {
+                let uses = info.get_entry_point(i);
+                let workgroup_bytes = module
+                    .global_variables
+                    .iter()
+                    .filter(|(h, g)| g.space == naga::AddressSpace::WorkGroup && !uses[*h].is_empty())
+                    .map(|(_, g)| module.types[g.ty].inner.size(ctx) as u64)
+                    .sum();
+                let needs = KernelNeeds {
+                    storage_buffers: self.storage_buffers(),
+                    workgroup_size: ep.workgroup_size,
+                    workgroup_bytes,
+                };
+                (ep.name.clone(), needs)
+            })
+            .collect())
+    }
+}
+
 impl Kernel {
     pub const fn new(family: &'static Family, entry: &'static str) -> Self {
         Kernel { family, entry }
@@ -82,11 +165,31 @@ impl std::fmt::Debug for Kernel {
     }
 }
 
+/// Each entry point's name and needs, in the module's order.
+pub(crate) type EntryNeeds = Vec<(String, KernelNeeds)>;
+
+/// A family's compiled module and its layouts.
+#[derive(Clone)]
+pub(crate) struct CompiledModule {
+    pub module: wgpu::ShaderModule,
+    pub bind_group_layout: wgpu::BindGroupLayout,
+    pub pipeline_layout: wgpu::PipelineLayout,
+}
+
+/// A compiled entry point with its family's bind-group layout (shared by the family's
+/// entry points, so one bind group serves any of them).
+pub(crate) struct Compiled {
+    pub pipeline: wgpu::ComputePipeline,
+    pub bind_group_layout: wgpu::BindGroupLayout,
+}
+
 /// Compiled modules (one per family) and pipelines (one per entry point), filled on first use.
 #[derive(Default)]
 pub(crate) struct KernelCache {
-    pub modules: Mutex<HashMap<&'static str, (wgpu::ShaderModule, wgpu::PipelineLayout)>>,
-    pub pipelines: Mutex<HashMap<Kernel, Arc<wgpu::ComputePipeline>>>,
+    pub modules: Mutex<HashMap<&'static str, CompiledModule>>,
+    pub pipelines: Mutex<HashMap<Kernel, Arc<Compiled>>>,
+    /// Each family's entry points' needs, reflected once.
+    pub needs: Mutex<HashMap<&'static str, Arc<EntryNeeds>>>,
     /// Kernels whose background compilation has started, and the threads doing it.
     pub background: Mutex<HashSet<Kernel>>,
     pub compilers: Mutex<Vec<std::thread::JoinHandle<()>>>,

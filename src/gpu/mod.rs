@@ -9,10 +9,11 @@ pub mod shared;
 
 pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
-    list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, LinearPath, LAVAPIPE_HINT,
+    list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, Kernels, LimitsRequest,
+    LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
 };
-pub use kernels::{Bind, Family, Kernel, ParamsLayout};
-pub use shared::shared_engine;
+pub use kernels::{Bind, Family, Kernel, KernelNeeds, ParamsLayout};
+pub use shared::{shared_engine, shared_engine_with};
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D
 /// when it exceeds the 65 535-per-dimension limit (kernels rebuild the flat index).

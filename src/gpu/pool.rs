@@ -1,13 +1,18 @@
 //! A buffer pool: buffers go back to a free list when their last user drops them, so a
 //! training step that repeats the shapes of an earlier one creates no new GPU buffers.
+//!
+//! Which free buffer a request gets depends only on which buffers are free (the first in
+//! wgpu's buffer order), not on the order they were dropped in: a step that repeats an earlier
+//! one, from the same free buffers, gets every buffer in the same role again, so the bind
+//! groups cached for it are found again too.
 use crate::error::{Error, Result};
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 #[derive(Default)]
 struct Shared {
-    free: Mutex<HashMap<(u64, u32), Vec<wgpu::Buffer>>>,
+    free: Mutex<HashMap<(u64, u32), BTreeSet<wgpu::Buffer>>>,
     created: AtomicU64,
     submissions: AtomicU64,
 }
@@ -59,7 +64,7 @@ impl Drop for GpuBuffer {
     fn drop(&mut self) {
         if let (Some(raw), Some((shared, key))) = (self.raw.take(), self.home.take()) {
             if let Ok(mut free) = shared.free.lock() {
-                free.entry(key).or_default().push(raw);
+                free.entry(key).or_default().insert(raw);
             }
         }
     }
@@ -89,7 +94,8 @@ impl BufferPool {
             class = bytes;
         }
         let key = (class, usage.bits());
-        let reused = self.shared.free.lock().ok().and_then(|mut f| f.get_mut(&key).and_then(|v| v.pop()));
+        let reused =
+            self.shared.free.lock().ok().and_then(|mut f| f.get_mut(&key).and_then(|v| v.pop_first()));
         let raw = match reused {
             Some(b) => b,
             None => {

@@ -27,13 +27,20 @@ fn key(choice: &AdapterChoice) -> String {
 /// The process's engine for `choice`: the cached one while its device is alive, else a new
 /// one (cached in its place).
 pub fn shared_engine(choice: AdapterChoice) -> Result<Engine> {
-    let key = key(&choice);
+    shared_engine_with(EngineOptions { adapter: choice, ..Default::default() })
+}
+
+/// [`shared_engine`] with every option: one engine per adapter choice and options (other
+/// kernels or limits open another engine).
+pub fn shared_engine_with(opts: EngineOptions) -> Result<Engine> {
+    let rest = EngineOptions { adapter: AdapterChoice::FromEnv, ..opts.clone() };
+    let key = format!("{} {rest:?}", key(&opts.adapter));
     let mut cache = ENGINES.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     cache.retain(|(_, e)| !e.is_lost());
     if let Some((_, e)) = cache.iter().find(|(k, _)| *k == key) {
         return Ok(e.clone());
     }
-    let engine = Engine::with_options(EngineOptions { adapter: choice, ..Default::default() })?;
+    let engine = Engine::with_options(opts)?;
     cache.push((key, engine.clone()));
     Ok(engine)
 }

@@ -29,10 +29,22 @@ pub fn quiet_display_probe() {
     QUIET.call_once(|| unsafe { tgraph::gpu::context::quiet_device_select_without_display() });
 }
 
-/// `Engine::new` after [`quiet_display_probe`], for tests that need an engine of their own.
+/// The engine options of the tests: the defaults with the variables the CLI and the Python
+/// package map too (`TGRAPH_KERNELS`, `TGRAPH_LINEAR`, `TGRAPH_KERNEL_TIER`, `TGRAPH_FUSED`),
+/// so that `TGRAPH_KERNELS=portable cargo test` runs the suite on the portable kernels. A bad
+/// value fails the test that opens the engine.
+pub fn engine_options() -> tgraph::gpu::EngineOptions {
+    match tgraph::gpu::EngineOptions::default().with_vars(|k| std::env::var(k).ok()) {
+        Ok(o) => o,
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// An engine with [`engine_options`] after [`quiet_display_probe`], for tests that need an
+/// engine of their own.
 pub fn quiet_engine() -> tgraph::Result<Engine> {
     quiet_display_probe();
-    Engine::new()
+    Engine::with_options(engine_options())
 }
 
 pub fn rng(seed: u64) -> ChaCha8Rng {

@@ -1,9 +1,10 @@
 //! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick] [--pytorch]`: peak, kernels and
 //! steps on every adapter, as absolute figures and as a percentage of the adapter's measured
 //! peak; with `--pytorch` the same steps in PyTorch on the CPU, interleaved, and the ratio.
+use super::gpu::KernelOpts;
 use anyhow::Context;
 use std::path::PathBuf;
-use tgraph::gpu::{list_adapters, AdapterChoice, EngineOptions};
+use tgraph::gpu::{list_adapters, AdapterChoice};
 use tgraph::Engine;
 use tgraph_lab::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport};
 
@@ -28,6 +29,8 @@ pub struct Args {
     /// Redraw the chart (and print the tables) from an earlier --json file instead of running.
     #[arg(long)]
     pub from_json: Option<PathBuf>,
+    #[command(flatten)]
+    pub kernels: KernelOpts,
 }
 
 fn print(a: &AdapterResult) {
@@ -172,9 +175,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for (i, k) in chosen.into_iter().enumerate() {
         let label = adapters[k].label();
         eprintln!("benchmarking {label} (adapter {} of {total})", i + 1);
-        let engine =
-            Engine::with_options(EngineOptions { adapter: AdapterChoice::Index(k), ..Default::default() })
-                .with_context(|| format!("opening {label}"))?;
+        let engine = Engine::with_options(args.kernels.options(AdapterChoice::Index(k))?)
+            .with_context(|| format!("opening {label}"))?;
         let bar = indicatif::ProgressBar::new_spinner();
         bar.enable_steady_tick(std::time::Duration::from_millis(200));
         let result = bench_adapter(&engine, &opts, &mut |what| bar.set_message(format!("{label}: {what}")))

@@ -1,5 +1,5 @@
 //! Options shared by the commands that run on a GPU adapter.
-use tgraph::gpu::{AdapterChoice, EngineOptions};
+use tgraph::gpu::{AdapterChoice, EngineOptions, Kernels};
 use tgraph::Engine;
 
 #[derive(clap::Args, Clone, Debug, Default)]
@@ -8,6 +8,32 @@ pub struct GpuOpts {
     /// "llvmpipe" [default: WGPU_ADAPTER_NAME, else the best adapter].
     #[arg(long)]
     pub adapter: Option<String>,
+    #[command(flatten)]
+    pub kernels: KernelOpts,
+}
+
+/// The kernel switch, for commands that pick their adapters themselves (`bench`).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct KernelOpts {
+    /// Which kernels to run: portable, cpu (the CPU-tuned ones) or auto (the CPU-tuned ones
+    /// on CPU adapters, else portable) [default: TGRAPH_KERNELS, else auto].
+    #[arg(long, value_name = "portable|cpu|auto")]
+    pub kernels: Option<Kernels>,
+}
+
+impl KernelOpts {
+    /// Engine options for `adapter`: the environment's (`TGRAPH_KERNELS`, `TGRAPH_LINEAR`,
+    /// `TGRAPH_KERNEL_TIER`, `TGRAPH_FUSED`), then `--kernels` over them.
+    pub fn options(&self, adapter: AdapterChoice) -> anyhow::Result<EngineOptions> {
+        let mut opts =
+            EngineOptions { adapter, ..Default::default() }.with_vars(|k| std::env::var(k).ok())?;
+        if let Some(k) = self.kernels {
+            opts.kernels = k;
+            // The flag names the whole path: a finer TGRAPH_LINEAR does not override it.
+            opts.linear = None;
+        }
+        Ok(opts)
+    }
 }
 
 impl GpuOpts {
@@ -16,7 +42,7 @@ impl GpuOpts {
             Some(n) => AdapterChoice::Named(n.clone()),
             None => AdapterChoice::FromEnv,
         };
-        Ok(Engine::with_options(EngineOptions { adapter, ..Default::default() })?)
+        Ok(Engine::with_options(self.kernels.options(adapter)?)?)
     }
 }
 
