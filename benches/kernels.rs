@@ -17,7 +17,12 @@ fn run(engine: &Engine, record: &dyn Fn(&mut Commands)) {
 }
 
 fn kernels(cr: &mut Criterion) {
-    let e = Engine::new().expect("no adapter");
+    let e = Engine::with_options(
+        tgraph::gpu::EngineOptions::default()
+            .with_vars(|k| std::env::var(k).ok())
+            .expect("TGRAPH_KERNELS, TGRAPH_LINEAR, TGRAPH_KERNEL_TIER, TGRAPH_FUSED"),
+    )
+    .expect("no adapter");
     let layout = BatchLayout::uniform(22, 8).unwrap();
     let rows = layout.num_rows(Repr::PairT);
     let mut g = cr.benchmark_group("kernels");

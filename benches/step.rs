@@ -6,7 +6,12 @@ use std::time::Duration;
 use tgraph::{BatchLayout, Engine, FeatureGrad, Features, HeadConfig, Repr, StepOptions, TGraphHead};
 
 fn step(cr: &mut Criterion) {
-    let e = Engine::new().expect("no adapter");
+    let e = Engine::with_options(
+        tgraph::gpu::EngineOptions::default()
+            .with_vars(|k| std::env::var(k).ok())
+            .expect("TGRAPH_KERNELS, TGRAPH_LINEAR, TGRAPH_KERNEL_TIER, TGRAPH_FUSED"),
+    )
+    .expect("no adapter");
     let mut g = cr.benchmark_group("step");
     g.sample_size(10).measurement_time(Duration::from_secs(30)).warm_up_time(Duration::from_secs(1));
     for repr in [Repr::PairT, Repr::RelativeT] {

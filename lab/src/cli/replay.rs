@@ -34,7 +34,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let engine = args.gpu.engine()?;
     let c = &input.config;
     eprintln!(
-        "replaying {} steps of {} ({}, D = {}, H1 = {}, H2 = {}, {} sequences) on {}",
+        "replaying {} steps of {} ({}, D = {}, H1 = {}, H2 = {}, {} sequences) on {}, {} dense layers",
         input.steps,
         c.repr,
         c.reduction,
@@ -42,7 +42,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         c.hidden1,
         c.hidden2,
         input.layout.num_sequences(),
-        engine.adapter().label()
+        engine.adapter().label(),
+        linear_path_name(engine.linear_path())
     );
     let bar = progress(input.steps as u64, "replay");
     let (out, head) = input.run(&engine, !args.naive, |k| bar.set_position(k as u64))?;
@@ -101,4 +102,13 @@ fn compare(out: &ReplayOutput, want: &TensorFile) -> anyhow::Result<()> {
     anyhow::ensure!(failed == 0, "{failed} tensors differ from the expected output beyond tolerance");
     println!("all {} tensors within tolerance", worst.len());
     Ok(())
+}
+
+/// The dense-layer path as `TGRAPH_LINEAR` names it.
+fn linear_path_name(p: tgraph::gpu::LinearPath) -> &'static str {
+    match p {
+        tgraph::gpu::LinearPath::Portable => "portable",
+        tgraph::gpu::LinearPath::CpuSubgroup => "cpu",
+        tgraph::gpu::LinearPath::CpuNoSubgroup => "cpu-nosg",
+    }
 }
