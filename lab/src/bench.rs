@@ -5,7 +5,7 @@ use rand::{Rng, SeedableRng};
 use std::time::Instant;
 use tgraph::batch::{BatchLayout, Repr};
 use tgraph::error::Result;
-use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::gpu::{AdapterChoice, Binding, Commands, Engine, EngineOptions, LinearPath};
 use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
@@ -23,6 +23,36 @@ pub struct BenchOptions {
     /// A Python with torch: its steps (benches/pytorch_step.py) are timed interleaved with
     /// tgraph's, under the same load.
     pub pytorch: Option<std::path::PathBuf>,
+    /// Where PyTorch runs: `cpu` (the default), `cuda` or `mps`.
+    pub pytorch_device: TorchDevice,
+}
+
+/// Where the PyTorch baseline runs (`benches/pytorch_step.py --device`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TorchDevice {
+    /// 2 threads, fp32, a 2048³ sgemm peak: the baseline as it always was.
+    #[default]
+    Cpu,
+    /// fp32 with TF32 off, plus TF32 and bf16-autocast rows; fused AdamW; CUDA events.
+    Cuda,
+    /// Apple's Metal backend: fp32, fused AdamW.
+    Mps,
+}
+
+impl TorchDevice {
+    pub const ALL: [TorchDevice; 3] = [TorchDevice::Cpu, TorchDevice::Cuda, TorchDevice::Mps];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TorchDevice::Cpu => "cpu",
+            TorchDevice::Cuda => "cuda",
+            TorchDevice::Mps => "mps",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<TorchDevice> {
+        Self::ALL.into_iter().find(|d| d.as_str() == s)
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
@@ -38,6 +68,14 @@ pub struct KernelResult {
     /// The median of the same repetitions (`ms` is the fastest), to show the noise.
     #[serde(default)]
     pub ms_median: f64,
+    /// The dense-layer kernels that ran it (`portable`, `cpu`, `cpu-nosg`), for the rows
+    /// timed on both paths.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear_path: Option<String>,
+    /// Measured above 100 % of its probe: the probe failed to be an upper bound, and the
+    /// row is not a result (see `AdapterResult::probe_failures`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub probe_failure: bool,
 }
 
 /// One training step of the experiment (host and, for the T-Graph variants, the head, one
@@ -71,6 +109,9 @@ pub struct StepResult {
     pub pytorch_ms: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pytorch_ms_median: Option<f64>,
+    /// The same fp32 PyTorch step timed by device events (CUDA), fastest of the repetitions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_event_ms: Option<f64>,
     /// Wall-clock time of a warmed-up step (submission to completion): the fastest of the
     /// repetitions, since other load on a shared machine only ever adds time.
     pub ms: f64,
@@ -99,14 +140,36 @@ pub struct AdapterResult {
     /// Their median (how far one probe can be off on a loaded machine).
     #[serde(default)]
     pub peak_gflops_median: f64,
-    /// PyTorch's sgemm peak (2048³, best of its probes, interleaved with the steps).
+    /// PyTorch's sgemm peak (fp32, TF32 off; 2048³ on the CPU, 4096³ on a GPU; best of its
+    /// probes, interleaved with the steps; by device events where the device has them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pytorch_peak_gflops: Option<f64>,
+    /// Where PyTorch ran (`cpu`, `cuda`, `mps`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_device: Option<String>,
+    /// PyTorch's copy bandwidth on its device (GB/s read + written; 1 GiB on a GPU, 256 MiB
+    /// on the CPU), best of its probes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pytorch_copy_gbps: Option<f64>,
+    /// PyTorch's sgemm of the other precisions (`tf32`, `bf16` on CUDA), GFLOP/s.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pytorch_peaks: Vec<PyTorchPeak>,
+    /// Every PyTorch step row: one per configuration and precision (fp32 first).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pytorch_steps: Vec<PyTorchStep>,
     pub peak_gbps: f64,
     /// Every FMA peak probe of the run, in order: one before the kernels, one after each
     /// group of kernels, one per round of steps (`peak_gflops` is their best).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub peak_probes: Vec<f64>,
+    /// How the probes were sized: FMA invocations per dispatch and copy bytes per pass.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub probe_sizes: Option<ProbeSizes>,
+    /// Rows measured above 100 % of their probe (kernels over the FMA peak or the copy
+    /// bandwidth, steps over the FMA peak): the probe was not an upper bound there. Empty
+    /// when the probes held.
+    #[serde(default)]
+    pub probe_failures: Vec<String>,
     /// Engine creation, head creation and the first official pair-t step (B = 22, n = 8),
     /// pipeline compilation included.
     pub cold_start_ms: f64,
@@ -115,6 +178,39 @@ pub struct AdapterResult {
     /// The experiment's own training step per variant (see [`experiment_steps`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub experiment_steps: Vec<ExperimentStepResult>,
+}
+
+/// One PyTorch step configuration in one precision.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PyTorchStep {
+    pub repr: String,
+    #[serde(rename = "B")]
+    pub b: usize,
+    pub n: usize,
+    pub factorized: bool,
+    /// `fp32` (TF32 off), `tf32` or `bf16` (autocast).
+    pub precision: String,
+    /// Wall clock, step start to its loss on the host: fastest and median.
+    pub ms: f64,
+    pub ms_median: f64,
+    /// Device events around the step (CUDA; the host clock elsewhere): fastest and median.
+    pub event_ms: f64,
+    pub event_ms_median: f64,
+}
+
+/// PyTorch's sgemm peak in one precision.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct PyTorchPeak {
+    pub precision: String,
+    pub gflops: f64,
+}
+
+/// The probes' sizes in this run.
+#[derive(Clone, Copy, Debug, serde::Serialize, serde::Deserialize)]
+pub struct ProbeSizes {
+    pub fma_invocations: u64,
+    pub copy_bytes: u64,
+    pub copy_buffers: usize,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
@@ -130,58 +226,135 @@ fn yes() -> bool {
 pub struct PyTorch {
     child: std::process::Child,
     out: std::io::BufReader<std::process::ChildStdout>,
+    /// The precisions the server times on its device (`fp32` first).
+    pub precisions: Vec<String>,
+    pub device: TorchDevice,
+}
+
+/// One answer of the server: the wall-clock figure and the device-event one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Timed {
+    pub wall: f64,
+    pub event: f64,
+}
+
+/// Where the step script is: `TGRAPH_PYTORCH_SCRIPT`, else the source tree's.
+fn pytorch_script() -> std::path::PathBuf {
+    std::env::var_os("TGRAPH_PYTORCH_SCRIPT").map(Into::into).unwrap_or_else(|| {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/pytorch_step.py")
+    })
+}
+
+/// Whether `python`'s PyTorch can run on `device` (`pytorch_step.py --check-device`): `Err`
+/// is the script's one-line reason, e.g. no CUDA in that build or no GPU visible.
+pub fn check_pytorch_device(
+    python: &std::path::Path,
+    device: TorchDevice,
+) -> std::result::Result<(), String> {
+    let script = pytorch_script();
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .args(["--check-device", "--device", device.as_str()])
+        .stderr(std::process::Stdio::inherit())
+        .output()
+        .map_err(|e| format!("starting {} {}: {e}", python.display(), script.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().last().unwrap_or("").trim();
+    if out.status.success() && line == format!("ok {}", device.as_str()) {
+        return Ok(());
+    }
+    let reason = strip_error(line, device);
+    Err(if reason.is_empty() {
+        format!("{} {} --check-device failed", python.display(), script.display())
+    } else {
+        reason.to_string()
+    })
+}
+
+/// The reason in the script's `error: [--device DEV: ]REASON` line.
+fn strip_error(line: &str, device: TorchDevice) -> &str {
+    let line = line.strip_prefix("error: ").unwrap_or(line);
+    line.strip_prefix(&format!("--device {}: ", device.as_str())).unwrap_or(line)
+}
+
+/// Parses `WALL EVENT` (or a lone `WALL`, whose event figure is then the same).
+fn parse_timed(line: &str) -> Option<Timed> {
+    let mut words = line.split_whitespace().map(|w| w.parse::<f64>().ok());
+    let wall = words.next()??;
+    let event = match words.next() {
+        Some(e) => e?,
+        None => wall,
+    };
+    (words.next().is_none() && wall.is_finite() && event.is_finite()).then_some(Timed { wall, event })
 }
 
 impl PyTorch {
-    /// Where the step script is: `TGRAPH_PYTORCH_SCRIPT`, else the source tree's.
-    fn script() -> std::path::PathBuf {
-        std::env::var_os("TGRAPH_PYTORCH_SCRIPT").map(Into::into).unwrap_or_else(|| {
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/pytorch_step.py")
-        })
-    }
-
-    /// Starts the server and waits for it to be ready.
-    pub fn start(python: &std::path::Path) -> std::result::Result<PyTorch, String> {
+    /// Starts the server on `device` and waits for it to be ready.
+    pub fn start(python: &std::path::Path, device: TorchDevice) -> std::result::Result<PyTorch, String> {
         use std::io::BufRead;
         use std::process::{Command, Stdio};
-        let script = Self::script();
+        let script = pytorch_script();
         let mut child = Command::new(python)
             .arg(&script)
-            .args(["--serve", "--threads", "2"])
+            .args(["--serve", "--threads", "2", "--device", device.as_str()])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
             .map_err(|e| format!("starting {} {}: {e}", python.display(), script.display()))?;
         let out =
             std::io::BufReader::new(child.stdout.take().ok_or("no stdout from the PyTorch step server")?);
-        let mut py = PyTorch { child, out };
+        let mut py = PyTorch { child, out, precisions: Vec::new(), device };
         let mut line = String::new();
         py.out.read_line(&mut line).map_err(|e| e.to_string())?;
-        if line.trim() != "ready" {
-            return Err(format!("the PyTorch step server did not start ({:?})", line.trim()));
+        let mut words = line.split_whitespace();
+        if words.next() != Some("ready") {
+            let line = line.trim();
+            return Err(if line.starts_with("error: ") {
+                strip_error(line, device).to_string()
+            } else {
+                format!("the PyTorch step server did not start ({line:?})")
+            });
+        }
+        py.precisions = words.map(String::from).collect();
+        if py.precisions.is_empty() {
+            // A server from before the precisions were announced: fp32 only.
+            py.precisions.push("fp32".into());
         }
         Ok(py)
     }
 
-    fn ask(&mut self, request: &str) -> Result<f64> {
+    fn ask(&mut self, request: &str) -> Result<Timed> {
         use std::io::{BufRead, Write};
         let fail = |msg: String| tgraph::Error::Validation { op: "pytorch step server".into(), msg };
         let stdin = self.child.stdin.as_mut().ok_or_else(|| fail("closed".into()))?;
         writeln!(stdin, "{request}").and_then(|_| stdin.flush()).map_err(|e| fail(e.to_string()))?;
         let mut line = String::new();
         self.out.read_line(&mut line).map_err(|e| fail(e.to_string()))?;
-        line.trim().parse().map_err(|_| fail(format!("{request:?} answered {:?}", line.trim())))
+        parse_timed(&line).ok_or_else(|| fail(format!("{request:?} answered {:?}", line.trim())))
     }
 
-    /// Milliseconds of one step of the configuration (built and warmed up on first use).
-    pub fn step(&mut self, repr: Repr, b: usize, n: usize, factorized: bool) -> Result<f64> {
+    /// Milliseconds of one step of the configuration in `precision` (built and warmed up on
+    /// first use): wall clock and device events.
+    pub fn step(
+        &mut self,
+        repr: Repr,
+        b: usize,
+        n: usize,
+        factorized: bool,
+        precision: &str,
+    ) -> Result<Timed> {
         let path = if factorized { "factorised" } else { "naive" };
-        self.ask(&format!("step {} {b} {n} {path}", repr.as_str()))
+        self.ask(&format!("step {} {b} {n} {path} {precision}", repr.as_str()))
     }
 
-    /// GFLOP/s of one 2048³ sgemm.
-    pub fn peak(&mut self) -> Result<f64> {
-        self.ask("peak")
+    /// GFLOP/s of one sgemm in `precision` (2048³ on the CPU, 4096³ on a GPU).
+    pub fn peak(&mut self, precision: &str) -> Result<Timed> {
+        self.ask(&format!("peak {precision}"))
+    }
+
+    /// GB/s (read + written) of one large copy on PyTorch's device.
+    pub fn copy(&mut self) -> Result<Timed> {
+        self.ask("copy")
     }
 }
 
@@ -309,13 +482,25 @@ fn time_kernel_spread(
     Ok((wall, median(walls), Timing::Wall))
 }
 
+/// FMA probe invocations per dispatch: 2 Mi (32 768 workgroups of 64, one grid row, so
+/// every invocation counted is one that runs), fewer only where the adapter's grid limit is
+/// lower. The largest GPUs keep about 0.3 Mi (H100: 132 SMs × 2048) to 0.8 Mi (MI300X: 304
+/// CUs × 2560) invocations resident, so 2 Mi is several full waves and a partial last wave
+/// costs little; CPU implementations only need a few per thread and SIMD lane.
+/// `max_workgroups_per_dimension` is the adapter's `max_compute_workgroups_per_dimension`.
+pub fn fma_invocations(max_workgroups_per_dimension: u32) -> usize {
+    const GROUPS: usize = 1 << 15;
+    GROUPS.min(max_workgroups_per_dimension as usize) * 64
+}
+
 /// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
-    let groups = 256usize;
-    let len = groups * 64;
-    let src = engine.upload(&vec![0.5f32; 4 * len])?;
+    let len = fma_invocations(engine.limits().max_compute_workgroups_per_dimension);
+    let src = engine.upload(&[0.5f32; 4])?;
     let dst = engine.storage((16 * len) as u64)?;
-    let mut iters = 8u32;
+    // The invocations the grid really runs (grid_1d folds a long grid into rows).
+    let ran = tgraph::gpu::invocations(tgraph::gpu::grid_1d(len, 64), 64) as f64;
+    let mut iters = 1u32;
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
         let (ms, _) = time_kernel(engine, reps, &|c| {
@@ -324,23 +509,76 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
             let per_iter = tgraph::ops::peak::FMA_FLOPS_PER_ITERATION as f64;
-            let flops = len as f64 * iters as f64 * per_iter;
+            let flops = ran * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
         iters *= 4;
     }
 }
 
-/// Copy bandwidth in GB/s (bytes read + written), vec4 loads and stores.
+/// Bytes the copy probe moves per pass, and in how many buffers: at least 256 MiB (beyond
+/// any GPU's last-level cache: 50 MB on H100, 256 MB of Infinity Cache on MI300X), in
+/// buffers no larger than the engine's storage binding limit, at most 128 MiB each.
+pub fn copy_probe_size(max_binding: u64) -> (u64, usize) {
+    const TOTAL: u64 = 256 << 20;
+    // Whole multiples of 4 vec4s (one invocation's work).
+    let chunk = max_binding.min(128 << 20) / 64 * 64;
+    let buffers = TOTAL.div_ceil(chunk.max(64)) as usize;
+    (chunk, buffers)
+}
+
+/// Copy bandwidth in GB/s (bytes read + written), vec4 loads and stores, over
+/// [`copy_probe_size`]'s buffers, one dispatch each, in one submission.
 pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
-    let bytes = (32usize << 20).min(engine.max_binding() as usize / 2);
-    let n4 = bytes / 16;
-    let src = engine.upload(&vec![1.0f32; bytes / 4])?;
-    let dst = engine.storage(bytes as u64)?;
+    let (chunk, buffers) = copy_probe_size(engine.max_binding());
+    let n4 = (chunk / 16) as usize;
+    let ones = vec![1.0f32; (chunk / 4) as usize];
+    let mut pairs = Vec::with_capacity(buffers);
+    for _ in 0..buffers {
+        pairs.push((engine.upload(&ones)?, engine.storage(chunk)?));
+    }
+    drop(ones);
     let (ms, _) = time_kernel(engine, reps, &|c| {
-        tgraph::ops::peak::copy(c, n4, &Binding::whole(&src), &Binding::whole(&dst))
+        for (src, dst) in &pairs {
+            tgraph::ops::peak::copy(c, n4, &Binding::whole(src), &Binding::whole(dst))?;
+        }
+        Ok(())
     })?;
-    Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
+    Ok(2.0 * (chunk as f64) * buffers as f64 / (ms * 1e-3) / 1e9)
+}
+
+/// The rows measured above 100 % of their probe, as one line each; marks those kernels.
+pub fn probe_failures(
+    kernels: &mut [KernelResult],
+    steps: &[StepResult],
+    peak_gflops: f64,
+    peak_gbps: f64,
+) -> Vec<String> {
+    let mut out = Vec::new();
+    for k in kernels.iter_mut() {
+        if k.pct_of_peak > 100.0 {
+            k.probe_failure = true;
+            let (rate, probe) = match (k.gflops, k.gbps) {
+                (Some(g), _) => (format!("{g:.1} GFLOP/s"), format!("the FMA peak {peak_gflops:.1} GFLOP/s")),
+                (_, Some(b)) => (format!("{b:.1} GB/s"), format!("the copy bandwidth {peak_gbps:.1} GB/s")),
+                _ => (String::new(), String::new()),
+            };
+            out.push(format!("{} ({}): {rate} is {:.0} % of {probe}", k.name, k.shape, k.pct_of_peak));
+        }
+    }
+    for s in steps {
+        if s.efficiency > 1.0 {
+            out.push(format!(
+                "step {} B={} n={} {}: {:.0} % of the FMA peak {peak_gflops:.1} GFLOP/s",
+                s.repr,
+                s.b,
+                s.n,
+                if s.factorized { "factorised" } else { "naive" },
+                100.0 * s.efficiency
+            ));
+        }
+    }
+    out
 }
 
 fn rand_tensor(engine: &Engine, rows: usize, cols: usize, seed: u64) -> Result<Tensor> {
@@ -361,7 +599,7 @@ struct Ctx<'a> {
     peaks: Vec<f64>,
 }
 
-impl Ctx<'_> {
+impl<'a> Ctx<'a> {
     /// Times `record`, noting whether GPU timestamps timed it.
     fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<(f64, f64)> {
         let (ms, med, how) = time_kernel_spread(self.engine, self.reps, record)?;
@@ -392,6 +630,8 @@ impl Ctx<'_> {
             gbps: None,
             pct_of_peak: 100.0 * gflops / self.peak_gflops,
             ms_median,
+            linear_path: None,
+            probe_failure: false,
         });
         Ok(())
     }
@@ -412,7 +652,34 @@ impl Ctx<'_> {
             gbps: Some(gbps),
             pct_of_peak: 100.0 * gbps / self.peak_gbps,
             ms_median,
+            linear_path: None,
+            probe_failure: false,
         });
+        Ok(())
+    }
+
+    /// Runs `rows` on this engine and on each of `others` (the same adapter, other
+    /// dense-layer paths), tagging names and rows with the path when there are several.
+    fn on_paths(
+        &mut self,
+        others: &'a [Engine],
+        rows: &dyn Fn(&mut Ctx<'a>, &str) -> Result<()>,
+    ) -> Result<()> {
+        let main = self.engine;
+        for e in std::iter::once(main).chain(others) {
+            self.engine = e;
+            let start = self.out.len();
+            let path = linear_path_name(e.linear_path());
+            let tag = if others.is_empty() { String::new() } else { format!(" [{path}]") };
+            let done = rows(self, &tag);
+            self.engine = main;
+            done?;
+            if !others.is_empty() {
+                for k in &mut self.out[start..] {
+                    k.linear_path = Some(path.into());
+                }
+            }
+        }
         Ok(())
     }
 
@@ -442,8 +709,67 @@ impl Ctx<'_> {
     }
 }
 
+/// How `TGRAPH_LINEAR` names a dense-layer path.
+pub fn linear_path_name(path: LinearPath) -> &'static str {
+    match path {
+        LinearPath::Portable => "portable",
+        LinearPath::CpuSubgroup => "cpu",
+        LinearPath::CpuNoSubgroup => "cpu-nosg",
+    }
+}
+
+/// Engines on `engine`'s adapter for the dense-layer paths it does not run itself but the
+/// adapter can: the portable kernel beside the CPU kernels on a CPU implementation (and the
+/// CPU kernels beside a forced portable path there); nothing on a GPU, which has one path.
+pub fn other_linear_engines(engine: &Engine) -> Result<Vec<Engine>> {
+    let a = engine.adapter();
+    let other = match engine.linear_path() {
+        LinearPath::Portable if a.device_type == "Cpu" => {
+            // The engine itself falls back to the no-subgroup form without the feature.
+            if a.subgroup_min_size == 8 && a.subgroup_max_size == 8 {
+                LinearPath::CpuSubgroup
+            } else {
+                LinearPath::CpuNoSubgroup
+            }
+        }
+        LinearPath::Portable => return Ok(Vec::new()),
+        LinearPath::CpuSubgroup | LinearPath::CpuNoSubgroup => LinearPath::Portable,
+    };
+    let opts = EngineOptions {
+        adapter: AdapterChoice::Named(a.label()),
+        linear: Some(other),
+        max_binding_override: Some(engine.max_binding()),
+        ..Default::default()
+    };
+    Ok(vec![Engine::with_options(opts)?])
+}
+
+/// Forward, dX and dW rows of one `[out, inp]` dense layer over `m` rows on `engine`'s own
+/// path and on every path of `others` (see [`other_linear_engines`]); `%` of `peak_gflops`.
+pub fn dense_layer_rows(
+    engine: &Engine,
+    others: &[Engine],
+    reps: usize,
+    peak_gflops: f64,
+    name: &str,
+    (m, inp, out): (usize, usize, usize),
+) -> Result<Vec<KernelResult>> {
+    let mut ctx = Ctx {
+        engine,
+        reps,
+        peak_gflops,
+        peak_gbps: f64::NAN,
+        out: Vec::new(),
+        all_timestamps: true,
+        peaks: Vec::new(),
+    };
+    ctx.on_paths(others, &|c, tag| c.layer(&format!("{name}{tag}"), m, inp, out))?;
+    Ok(ctx.out)
+}
+
 /// The factorised first layer at the official shape: per-camera projections `[A | B]`.
-fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
+/// `tag` goes into the row names (the dense-layer path, when several run).
+fn factorised_embed(ctx: &mut Ctx, cams: usize, tag: &str) -> Result<()> {
     let e = ctx.engine;
     let f = rand_tensor(e, cams, D, 4)?;
     let dab = rand_tensor(e, cams, 2 * H1, 5)?;
@@ -458,7 +784,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
     ];
     let flops = 2.0 * 2.0 * (cams * D * H1) as f64;
     let shape = format!("{cams}x{D}->2x{H1}");
-    ctx.compute("embed_feature (factorised) forward", shape.clone(), flops, &|c| {
+    ctx.compute(&format!("embed_feature (factorised){tag} forward"), shape.clone(), flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
             let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
             let out = View { buf: ab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
@@ -466,7 +792,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
         }
         Ok(())
     })?;
-    ctx.compute("embed_feature (factorised) dX", shape.clone(), flops, &|c| {
+    ctx.compute(&format!("embed_feature (factorised){tag} dX"), shape.clone(), flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
             let da = View { buf: dab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
             let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
@@ -474,7 +800,7 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize) -> Result<()> {
         }
         Ok(())
     })?;
-    ctx.compute("embed_feature (factorised) dW", shape, flops, &|c| {
+    ctx.compute(&format!("embed_feature (factorised){tag} dW"), shape, flops, &|c| {
         for (k, w) in halves.iter().enumerate() {
             let dt = View { buf: dab.buf().clone(), off: k * H1, rs: 1, cs: 2 * H1 };
             let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
@@ -670,6 +996,28 @@ pub fn bench_adapter(
     let peak_gflops = peak_gflops(engine, reps)?;
     progress("peak copy");
     let peak_gbps = peak_gbps(engine, reps)?;
+    let (copy_chunk, copy_buffers) = copy_probe_size(engine.max_binding());
+    let probe_sizes = ProbeSizes {
+        fma_invocations: tgraph::gpu::invocations(
+            tgraph::gpu::grid_1d(fma_invocations(engine.limits().max_compute_workgroups_per_dimension), 64),
+            64,
+        ),
+        copy_bytes: copy_chunk * copy_buffers as u64,
+        copy_buffers,
+    };
+    // Start PyTorch before the kernels, so that a device it cannot use fails the run at once.
+    let mut pytorch = match &opts.pytorch {
+        Some(py) => {
+            progress("starting PyTorch");
+            Some(
+                PyTorch::start(py, opts.pytorch_device)
+                    .map_err(|msg| tgraph::Error::Validation { op: "pytorch".into(), msg })?,
+            )
+        }
+        None => None,
+    };
+    // The dense-layer rows on the adapter's other path too, where it has one (lavapipe).
+    let others = other_linear_engines(engine)?;
     let mut ctx = Ctx {
         engine,
         reps,
@@ -682,7 +1030,7 @@ pub fn bench_adapter(
     let reprs: &[Repr] = if opts.quick { &[Repr::PairT] } else { &[Repr::PairT, Repr::RelativeT] };
     let layout = BatchLayout::uniform(22, 8)?;
     progress("embed_feature");
-    factorised_embed(&mut ctx, layout.num_cameras())?;
+    ctx.on_paths(&others, &|c, tag| factorised_embed(c, layout.num_cameras(), tag))?;
     progress("peak probe");
     ctx.probe()?;
     for &repr in reprs {
@@ -695,7 +1043,7 @@ pub fn bench_adapter(
             } else {
                 format!("{name} {tag}")
             };
-            ctx.layer(&label, m, inp, out)?;
+            ctx.on_paths(&others, &|c, tag| c.layer(&format!("{label}{tag}"), m, inp, out))?;
         }
         progress("peak probe");
         ctx.probe()?;
@@ -733,19 +1081,14 @@ pub fn bench_adapter(
         }
         v
     };
-    let mut pytorch = match &opts.pytorch {
-        Some(py) => {
-            progress("starting PyTorch");
-            Some(PyTorch::start(py).map_err(|msg| tgraph::Error::Validation { op: "pytorch".into(), msg })?)
-        }
-        None => None,
-    };
+
     let mut peaks = ctx.peaks;
-    let (steps, torch_peak) = bench_steps(engine, &configs, &mut peaks, reps, pytorch.as_mut(), progress)?;
+    let (steps, torch) = bench_steps(engine, &configs, &mut peaks, reps, pytorch.as_mut(), progress)?;
     let experiment_steps = experiment_steps(engine, reps, &mut peaks, progress)?;
     let peak_gflops_median = median(peaks.clone());
     let peak_gflops = peaks.iter().copied().fold(f64::NAN, f64::max);
     rescale_to_best_peak(&mut kernels, peak_gflops);
+    let probe_failures = probe_failures(&mut kernels, &steps, peak_gflops, peak_gbps);
     progress("cold start");
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
@@ -757,9 +1100,15 @@ pub fn bench_adapter(
         timing: timing.into(),
         peak_gflops,
         peak_gflops_median,
-        pytorch_peak_gflops: torch_peak,
+        pytorch_peak_gflops: torch.peak_gflops,
+        pytorch_device: pytorch.as_ref().map(|p| p.device.as_str().to_string()),
+        pytorch_copy_gbps: torch.copy_gbps,
+        pytorch_peaks: torch.peaks,
+        pytorch_steps: torch.steps,
         peak_gbps,
         peak_probes: peaks,
+        probe_sizes: Some(probe_sizes),
+        probe_failures,
         cold_start_ms,
         kernels,
         steps,
@@ -838,6 +1187,15 @@ fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32
     (f, t, vec![1.0; r])
 }
 
+/// What the PyTorch side of [`bench_steps`] measured.
+#[derive(Default)]
+struct TorchSummary {
+    peak_gflops: Option<f64>,
+    copy_gbps: Option<f64>,
+    peaks: Vec<PyTorchPeak>,
+    steps: Vec<PyTorchStep>,
+}
+
 /// One step configuration being timed.
 struct StepRun {
     /// (repr, B, n, factorised, fused), as given.
@@ -845,8 +1203,12 @@ struct StepRun {
     layout: BatchLayout,
     head: TGraphHead,
     inputs: (Vec<f32>, Vec<f32>, Vec<f32>),
+    /// The features, resident on the device (as PyTorch's are): uploaded once, read in
+    /// place by every step.
+    features: std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
     samples: Vec<f64>,
-    torch_samples: Vec<f64>,
+    /// Per PyTorch precision: (wall, event) samples.
+    torch_samples: Vec<Vec<Timed>>,
     buffers: u64,
     submissions: u64,
 }
@@ -854,9 +1216,10 @@ struct StepRun {
 /// Times every configuration's warmed-up step `reps` times, round-robin: a burst of other
 /// load on a shared machine then lengthens one sample of several configurations instead of
 /// every sample of one, and the fastest sample of each stays clean. Each tgraph step is
-/// followed by the same step in PyTorch where given, and each round by a peak probe (into
-/// `peaks`; PyTorch's sgemm peak too), so ratios and shares of peak are taken under the same
-/// load. Returns the steps and PyTorch's best peak.
+/// followed by the same step in PyTorch where given (in each of its precisions), and each
+/// round by a peak probe (into `peaks`; PyTorch's sgemm and copy too), so ratios and shares
+/// of peak are taken under the same load. Both sides keep the features on the device and
+/// compute their gradient there (PyTorch's features require grad).
 fn bench_steps(
     engine: &Engine,
     configs: &[(Repr, usize, usize, bool, bool)],
@@ -864,11 +1227,15 @@ fn bench_steps(
     reps: usize,
     mut pytorch: Option<&mut PyTorch>,
     progress: &mut dyn FnMut(&str),
-) -> Result<(Vec<StepResult>, Option<f64>)> {
+) -> Result<(Vec<StepResult>, TorchSummary)> {
+    use tgraph::head::FeatureGrad;
     // The loss readback makes each step wait for the GPU, so the wall clock is the step.
-    let opts = StepOptions { read_loss: true, ..Default::default() };
+    let opts = StepOptions { read_loss: true, feature_grad: FeatureGrad::Device, ..Default::default() };
     let mut runs = Vec::with_capacity(configs.len());
-    let mut torch_peaks = Vec::new();
+    let precisions: Vec<String> = pytorch.as_deref().map(|p| p.precisions.clone()).unwrap_or_default();
+    // Per precision: (wall, event) sgemm samples; copy samples.
+    let mut torch_peaks: Vec<Vec<Timed>> = vec![Vec::new(); precisions.len()];
+    let mut torch_copies = Vec::new();
     for &(repr, b, n, factorized, fused) in configs {
         progress(&format!(
             "step {repr} B={b} n={n} {} {} (warm-up)",
@@ -881,8 +1248,9 @@ fn bench_steps(
         let inputs = step_inputs(&layout, repr);
         let mut head = TGraphHead::new(engine, cfg)?;
         head.set_fused(fused);
+        let features = engine.upload(&inputs.0)?;
         for _ in 0..2 {
-            head.step(&layout, Features::Host(&inputs.0), &inputs.1, &inputs.2, &opts)?;
+            head.step(&layout, Features::device(features.raw()), &inputs.1, &inputs.2, &opts)?;
             engine.finish_background_compiles();
         }
         runs.push(StepRun {
@@ -890,8 +1258,9 @@ fn bench_steps(
             layout,
             head,
             inputs,
+            features,
             samples: Vec::with_capacity(reps),
-            torch_samples: Vec::with_capacity(reps),
+            torch_samples: vec![Vec::with_capacity(reps); precisions.len()],
             buffers: 0,
             submissions: 0,
         });
@@ -901,49 +1270,87 @@ fn bench_steps(
         for r in &mut runs {
             let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
             let t0 = Instant::now();
-            let (f, t, m) = &r.inputs;
-            r.head.step(&r.layout, Features::Host(f), t, m, &opts)?;
+            let (_, t, m) = &r.inputs;
+            r.head.step(&r.layout, Features::device(r.features.raw()), t, m, &opts)?;
             r.samples.push(t0.elapsed().as_secs_f64() * 1e3);
             r.buffers += engine.buffers_created() - buf0;
             r.submissions += engine.submissions() - sub0;
             if let Some(py) = pytorch.as_deref_mut() {
                 let (repr, b, n, factorized, _) = r.config;
-                r.torch_samples.push(py.step(repr, b, n, factorized)?);
+                for (p, samples) in precisions.iter().zip(&mut r.torch_samples) {
+                    samples.push(py.step(repr, b, n, factorized, p)?);
+                }
             }
         }
         progress(&format!("peak probe, round {} of {reps}", k + 1));
         peaks.push(peak_gflops(engine, 1)?);
         if let Some(py) = pytorch.as_deref_mut() {
-            torch_peaks.push(py.peak()?);
+            for (p, samples) in precisions.iter().zip(&mut torch_peaks) {
+                samples.push(py.peak(p)?);
+            }
+            torch_copies.push(py.copy()?);
         }
     }
     let peak = peaks.iter().copied().fold(f64::NAN, f64::max);
-    let torch_peak = (!torch_peaks.is_empty()).then(|| torch_peaks.iter().copied().fold(f64::NAN, f64::max));
-    let steps = runs
-        .into_iter()
-        .map(|r| {
-            let (repr, b, n, factorized, fused) = r.config;
-            let ms = fastest(&r.samples);
-            let torch = !r.torch_samples.is_empty();
-            let flops = step_flops(r.head.config(), r.layout.num_cameras(), r.layout.num_rows(repr));
-            StepResult {
+    // Rates: the best event-timed sample (on the CPU the "events" are clock reads).
+    let best_rate = |v: &[Timed]| v.iter().map(|t| t.event).fold(f64::NAN, f64::max);
+    let mut torch = TorchSummary::default();
+    for (k, (p, samples)) in precisions.iter().zip(&torch_peaks).enumerate() {
+        if k == 0 {
+            torch.peak_gflops = Some(best_rate(samples));
+        } else {
+            torch.peaks.push(PyTorchPeak { precision: p.clone(), gflops: best_rate(samples) });
+        }
+    }
+    if !torch_copies.is_empty() {
+        torch.copy_gbps = Some(best_rate(&torch_copies));
+    }
+    let mut steps = Vec::with_capacity(runs.len());
+    for r in runs {
+        let (repr, b, n, factorized, fused) = r.config;
+        for (p, samples) in precisions.iter().zip(&r.torch_samples) {
+            // fused/unfused is tgraph's switch: PyTorch's step is the same for both.
+            if !fused {
+                continue;
+            }
+            let walls: Vec<f64> = samples.iter().map(|t| t.wall).collect();
+            let events: Vec<f64> = samples.iter().map(|t| t.event).collect();
+            torch.steps.push(PyTorchStep {
                 repr: repr.as_str().into(),
                 b,
                 n,
                 factorized,
-                fused,
-                pytorch_ms: torch.then(|| fastest(&r.torch_samples)),
-                pytorch_ms_median: torch.then(|| median(r.torch_samples)),
-                ms,
-                ms_median: median(r.samples),
-                gflop: flops / 1e9,
-                efficiency: flops / (ms * 1e-3) / 1e9 / peak,
-                buffers_per_step: r.buffers as f64 / reps as f64,
-                submissions_per_step: r.submissions as f64 / reps as f64,
-            }
-        })
-        .collect();
-    Ok((steps, torch_peak))
+                precision: p.clone(),
+                ms: fastest(&walls),
+                ms_median: median(walls),
+                event_ms: fastest(&events),
+                event_ms_median: median(events),
+            });
+        }
+        let fp32 = r.torch_samples.first().filter(|s| !s.is_empty());
+        let walls: Option<Vec<f64>> = fp32.map(|s| s.iter().map(|t| t.wall).collect());
+        let ms = fastest(&r.samples);
+        let flops = step_flops(r.head.config(), r.layout.num_cameras(), r.layout.num_rows(repr));
+        steps.push(StepResult {
+            repr: repr.as_str().into(),
+            b,
+            n,
+            factorized,
+            fused,
+            pytorch_ms: walls.as_deref().map(fastest),
+            pytorch_ms_median: walls.map(median),
+            pytorch_event_ms: (pytorch.as_deref().is_some_and(|p| p.device == TorchDevice::Cuda))
+                .then(|| fp32.map(|s| s.iter().map(|t| t.event).fold(f64::NAN, f64::min)))
+                .flatten(),
+            ms,
+            ms_median: median(r.samples),
+            gflop: flops / 1e9,
+            efficiency: flops / (ms * 1e-3) / 1e9 / peak,
+            buffers_per_step: r.buffers as f64 / reps as f64,
+            submissions_per_step: r.submissions as f64 / reps as f64,
+        });
+    }
+    Ok((steps, torch))
 }
 
 /// A fresh engine on the same adapter, a new head and its first official pair-t step.

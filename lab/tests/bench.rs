@@ -22,3 +22,122 @@ fn experiment_steps_time_every_variant_and_probe_the_peak_each_round() {
         assert!(json[0].get(key).is_some(), "JSON row without {key}: {json}");
     }
 }
+
+/// The kernel section's dense-layer rows on both paths of a CPU adapter: the engine's own
+/// (the CPU kernels on lavapipe) and the portable one, tagged by name and field.
+#[test]
+fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
+    use tgraph::gpu::LinearPath;
+    let e = engine();
+    let others = tgraph_lab::bench::other_linear_engines(e).unwrap();
+    if e.adapter().device_type != "Cpu" {
+        // A GPU has one path: the portable kernel, alone.
+        assert_eq!((e.linear_path(), others.len()), (LinearPath::Portable, 0));
+        return;
+    }
+    assert_ne!(e.linear_path(), LinearPath::Portable, "a CPU adapter's own path is the CPU kernels");
+    assert_eq!(others.len(), 1);
+    assert_eq!(others[0].linear_path(), LinearPath::Portable);
+    assert_eq!(others[0].adapter().label(), e.adapter().label());
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &others, 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let own = tgraph_lab::bench::linear_path_name(e.linear_path());
+    let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    let want: Vec<String> = [own, "portable"]
+        .iter()
+        .flat_map(|p| ["forward", "dX", "dW"].map(|op| format!("l [{p}] {op}")))
+        .collect();
+    assert_eq!(names, want);
+    for r in &rows {
+        let path = r.name.split(['[', ']']).nth(1).unwrap();
+        assert_eq!(r.linear_path.as_deref(), Some(path), "{r:?}");
+        assert!(r.ms > 0.0 && r.gflops.is_some_and(|g| g > 0.0), "{r:?}");
+    }
+    // One path alone: names as before, no path field.
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &[], 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    assert_eq!(names, ["l forward", "l dX", "l dW"]);
+    assert!(rows.iter().all(|r| r.linear_path.is_none()));
+}
+
+/// The probes' sizes: the FMA grid fills a large GPU without folding, the copy goes beyond
+/// any last-level cache in bindings the engine allows.
+#[test]
+fn probes_are_sized_beyond_a_large_gpu() {
+    use tgraph_lab::bench::{copy_probe_size, fma_invocations};
+    let n = fma_invocations(wgpu::Limits::default().max_compute_workgroups_per_dimension);
+    assert_eq!(n, 2 << 20);
+    assert_eq!(tgraph::gpu::grid_1d(n, 64)[1], 1, "one grid row: every counted invocation runs");
+    assert_eq!(fma_invocations(1000), 64_000);
+    let mib = 1u64 << 20;
+    assert_eq!(copy_probe_size(128 * mib), (128 * mib, 2));
+    assert_eq!(copy_probe_size(4096 * mib), (128 * mib, 2));
+    let (chunk, k) = copy_probe_size(100 * mib);
+    assert!(chunk <= 100 * mib && chunk % 64 == 0 && chunk * k as u64 >= 256 * mib, "{chunk} × {k}");
+    let e = engine();
+    let (chunk, _) = copy_probe_size(e.max_binding());
+    assert!(chunk <= e.max_binding());
+}
+
+/// A row above 100 % of its probe is a probe failure, flagged and listed; rows at or below
+/// it are results.
+#[test]
+fn rows_above_the_probe_are_probe_failures() {
+    use tgraph_lab::bench::{probe_failures, KernelResult};
+    let row = |name: &str, pct: f64, compute: bool| KernelResult {
+        name: name.into(),
+        shape: "1x1->1".into(),
+        ms: 1.0,
+        gflops: compute.then_some(pct),
+        gbps: (!compute).then_some(pct),
+        pct_of_peak: pct,
+        ms_median: 1.0,
+        linear_path: None,
+        probe_failure: false,
+    };
+    let mut rows = vec![
+        row("fine", 99.0, true),
+        row("over", 120.0, true),
+        row("copy", 100.0, false),
+        row("mem", 130.0, false),
+    ];
+    let failures = probe_failures(&mut rows, &[], 100.0, 100.0);
+    let flagged: Vec<&str> = rows.iter().filter(|r| r.probe_failure).map(|r| r.name.as_str()).collect();
+    assert_eq!(flagged, ["over", "mem"]);
+    assert_eq!(failures.len(), 2, "{failures:?}");
+    assert!(failures[0].starts_with("over (1x1->1): 120.0 GFLOP/s is 120 % of the FMA peak"), "{failures:?}");
+    assert!(failures[1].contains("of the copy bandwidth"), "{failures:?}");
+    let json = serde_json::to_value(&rows).unwrap();
+    assert_eq!(json[1]["probe_failure"], true);
+    assert!(json[0].get("probe_failure").is_none(), "a result row has no flag: {json}");
+}
+
+/// `--pytorch-device cuda` with no Python that has torch: one error line, before any
+/// benchmarking (CPU PyTorch missing only warns and times tgraph alone).
+#[test]
+fn pytorch_device_cuda_without_torch_is_one_error_line() {
+    let empty = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgraph"))
+        .args(["bench", "--quick", "--pytorch", "--pytorch-device", "cuda"])
+        .env("TGRAPH_PYTHON", empty.path().join("no-python"))
+        .env("PATH", empty.path())
+        .output()
+        .unwrap();
+    let line = one_line_error(&o);
+    assert!(line.starts_with("error: --pytorch-device cuda: no Python with torch found"), "{line}");
+}
+
+/// `--pytorch-device cuda` with a torch that sees no GPU: the script's one-line reason, exit
+/// code 1. Needs `TGRAPH_PYTHON` with torch (.ci/run runs it after installing PyTorch).
+#[test]
+#[ignore = "needs TGRAPH_PYTHON with torch; run by .ci/run"]
+fn pytorch_device_cuda_without_a_gpu_is_one_error_line() {
+    let py = std::env::var_os("TGRAPH_PYTHON").expect("TGRAPH_PYTHON: a Python with torch");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_tgraph"))
+        .args(["bench", "--quick", "--pytorch", "--pytorch-device", "cuda"])
+        .env("TGRAPH_PYTHON", py)
+        .env("CUDA_VISIBLE_DEVICES", "")
+        .output()
+        .unwrap();
+    let line = one_line_error(&o);
+    assert!(line.starts_with("error: --pytorch-device cuda: torch.cuda.is_available() is False"), "{line}");
+}

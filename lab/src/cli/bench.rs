@@ -1,11 +1,12 @@
-//! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick] [--pytorch]`: peak, kernels and
-//! steps on every adapter, as absolute figures and as a percentage of the adapter's measured
-//! peak; with `--pytorch` the same steps in PyTorch on the CPU, interleaved, and the ratio.
+//! `tgraph bench [--adapter NAME|all] [--json OUT] [--quick] [--pytorch [--pytorch-device
+//! cpu|cuda|mps]]`: peak, kernels and steps on every adapter, as absolute figures and as a
+//! percentage of the adapter's measured peak; with `--pytorch` the same steps in PyTorch
+//! (on the CPU, or on a GPU with `--pytorch-device`), interleaved, and the ratio.
 use anyhow::Context;
 use std::path::PathBuf;
 use tgraph::gpu::{list_adapters, AdapterChoice, EngineOptions};
 use tgraph::Engine;
-use tgraph_lab::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport};
+use tgraph_lab::bench::{bench_adapter, AdapterResult, BenchOptions, BenchReport, TorchDevice};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -22,6 +23,11 @@ pub struct Args {
     /// the ratio; the Python is `TGRAPH_PYTHON`, else `python3`.
     #[arg(long)]
     pub pytorch: bool,
+    /// Where PyTorch runs with --pytorch: cpu (2 threads, fp32), cuda (fp32 with TF32 off,
+    /// plus TF32 and bf16-autocast rows, fused AdamW, CUDA-event timings) or mps. A device
+    /// PyTorch cannot use is an error.
+    #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda", "mps"], requires = "pytorch")]
+    pub pytorch_device: String,
     /// Write a PNG chart of every kernel's share of the adapter's peak.
     #[arg(long)]
     pub chart: Option<PathBuf>,
@@ -39,8 +45,27 @@ fn print(a: &AdapterResult) {
         a.peak_gbps,
         a.cold_start_ms / 1e3
     );
+    if let Some(sizes) = &a.probe_sizes {
+        println!(
+            "  probes: FMA {} invocations per dispatch; copy {} MiB in {} buffer(s)",
+            sizes.fma_invocations,
+            sizes.copy_bytes >> 20,
+            sizes.copy_buffers
+        );
+    }
     if let Some(p) = a.pytorch_peak_gflops {
-        println!("  PyTorch sgemm peak (same run, interleaved): {p:.1} GFLOP/s");
+        let dev = a.pytorch_device.as_deref().unwrap_or("cpu");
+        let size = if dev == "cpu" { 2048 } else { 4096 };
+        let mut line = format!(
+            "  PyTorch ({dev}) sgemm peak (same run, interleaved): {p:.1} GFLOP/s ({size}³ fp32, TF32 off)"
+        );
+        for q in &a.pytorch_peaks {
+            line.push_str(&format!(", {} {:.1}", q.precision, q.gflops));
+        }
+        if let Some(c) = a.pytorch_copy_gbps {
+            line.push_str(&format!("; copy {c:.1} GB/s"));
+        }
+        println!("{line}");
     }
     if !a.peak_probes.is_empty() {
         let probes: Vec<String> = a.peak_probes.iter().map(|p| format!("{p:.1}")).collect();
@@ -58,12 +83,10 @@ fn print(a: &AdapterResult) {
         };
         // Files from before the median was recorded read 0 there.
         let med = if k.ms_median > 0.0 { format!("{:.3}", k.ms_median) } else { "-".into() };
-        println!(
-            "  {:<44} {:>18} {:>9.3} {:>10} {:>10} {:>7.1}%",
-            k.name, k.shape, k.ms, med, rate, k.pct_of_peak
-        );
+        let pct = if k.probe_failure { "probe!".to_string() } else { format!("{:.1}%", k.pct_of_peak) };
+        println!("  {:<44} {:>18} {:>9.3} {:>10} {:>10} {:>8}", k.name, k.shape, k.ms, med, rate, pct);
     }
-    println!("  (% peak: of the best FMA probe of the run, or of the copy bandwidth)");
+    println!("  (% peak: of the best FMA probe of the run, or of the copy bandwidth; probe!: above it)");
     println!("  (times: the fastest repetition; kernels {}, steps wall clock)", a.timing);
     println!(
         "  {:<12} {:>3} {:>2} {:<11} {:<8} {:>10} {:>10} {:>8} {:>11} {:>11} {:>11} {:>8}",
@@ -109,7 +132,59 @@ fn print(a: &AdapterResult) {
             ratio
         );
     }
+    print_pytorch_steps(a);
     print_experiment_steps(a);
+}
+
+/// PyTorch's rows: one per configuration and precision, wall clock and device events.
+fn print_pytorch_steps(a: &AdapterResult) {
+    if a.pytorch_steps.is_empty() {
+        return;
+    }
+    let dev = a.pytorch_device.as_deref().unwrap_or("cpu");
+    println!(
+        "  {:<20} {:>3} {:>2} {:<11} {:<9} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        format!("PyTorch ({dev}) step"),
+        "B",
+        "n",
+        "first layer",
+        "precision",
+        "ms",
+        "median ms",
+        "event ms",
+        "(median)",
+        "tgraph ÷"
+    );
+    for p in &a.pytorch_steps {
+        // The fused tgraph step of the same configuration.
+        let ours = a.steps.iter().find(|s| {
+            s.fused && s.repr == p.repr && s.b == p.b && s.n == p.n && s.factorized == p.factorized
+        });
+        let ratio = ours.map(|s| format!("{:.2}×", s.ms / p.ms)).unwrap_or_else(|| "-".into());
+        println!(
+            "  {:<20} {:>3} {:>2} {:<11} {:<9} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>10}",
+            p.repr,
+            p.b,
+            p.n,
+            if p.factorized { "factorised" } else { "naive" },
+            p.precision,
+            p.ms,
+            p.ms_median,
+            p.event_ms,
+            p.event_ms_median,
+            ratio
+        );
+    }
+    println!(
+        "  (PyTorch ms: wall clock to the loss on the host, as tgraph's; event ms: device events on CUDA)"
+    );
+}
+
+/// One stderr line per row above its probe, and none when the probes held.
+fn report_probe_failures(a: &AdapterResult) {
+    for f in &a.probe_failures {
+        eprintln!("probe failure on {}: {f}", a.name);
+    }
 }
 
 /// The experiment's own training step per variant.
@@ -134,7 +209,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: BenchReport =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        report.adapters.iter().for_each(print);
+        for a in &report.adapters {
+            print(a);
+            report_probe_failures(a);
+        }
         return write_chart(&args, &report);
     }
     let adapters = list_adapters();
@@ -153,18 +231,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         v
     };
-    let pytorch = if args.pytorch {
-        match tgraph_lab::bench::find_pytorch() {
-            Ok(py) => Some(py),
-            Err(msg) => {
+    let device = TorchDevice::parse(&args.pytorch_device)
+        .with_context(|| format!("--pytorch-device {:?}: one of cpu, cuda, mps", args.pytorch_device))?;
+    let pytorch = if !args.pytorch {
+        None
+    } else {
+        match (tgraph_lab::bench::find_pytorch(), device) {
+            (Ok(py), _) => {
+                // Before any benchmarking: a GPU that PyTorch cannot use is an error at once.
+                if device != TorchDevice::Cpu {
+                    tgraph_lab::bench::check_pytorch_device(&py, device)
+                        .map_err(|msg| anyhow::anyhow!("--pytorch-device {}: {msg}", device.as_str()))?;
+                }
+                Some(py)
+            }
+            (Err(msg), TorchDevice::Cpu) => {
                 eprintln!("--pytorch: {msg}; timing tgraph alone");
                 None
             }
+            (Err(msg), _) => anyhow::bail!("--pytorch-device {}: {msg}", device.as_str()),
         }
-    } else {
-        None
     };
-    let opts = BenchOptions { quick: args.quick, pytorch };
+    let opts = BenchOptions { quick: args.quick, pytorch, pytorch_device: device };
     let mut report = BenchReport::default();
     // A name can match several adapters (`llvmpipe` is both lavapipe's Vulkan and llvmpipe's
     // OpenGL): say which ones run, so a slow second adapter does not look like a hang.
@@ -181,6 +269,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("benchmarking {label}"))?;
         bar.finish_and_clear();
         print(&result);
+        report_probe_failures(&result);
         report.adapters.push(result);
     }
     if let Some(path) = &args.json {
