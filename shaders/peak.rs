@@ -6,15 +6,20 @@
 //! iteration: 64 · 3 · 4 · 2. `copy_peak` streams vec4s from one buffer to another, four
 //! per invocation.
 //! (llvmpipe emits `fma()` as a multiply and an add, so "peak" counts those pairs.)
+//! `mad_peak` is the same chains written `a * x + y`: a compiler may fuse those or not, and
+//! compile `fma()` differently; the bench takes the faster form as the peak, since the
+//! kernels use both.
 
 pub const CHAINS: usize = 3;
 pub const UNROLL: usize = 64;
 
 pub fn module() -> String {
     let mut body = String::new();
+    let mut mad = String::new();
     for _ in 0..UNROLL {
         for c in 0..CHAINS {
             body.push_str(&format!("        a{c} = fma(a{c}, x, y);\n"));
+            mad.push_str(&format!("        a{c} = a{c} * x + y;\n"));
         }
     }
     format!(
@@ -38,6 +43,20 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     var a2 = a0 + 2.0;
     for (var k = 0u; k < p.iters; k++) {{
 {body}    }}
+    dst[i % p.len] = a0 + a1 + a2;
+}}
+
+// The same chains as separate multiplies and adds.
+@compute @workgroup_size(64)
+fn mad_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {{
+    let i = gid.y * nwg.x * 64u + gid.x;
+    let x = vec4<f32>(p.x);
+    let y = vec4<f32>(p.y);
+    var a0 = vec4<f32>(f32(i) * 1e-3);
+    var a1 = a0 + 1.0;
+    var a2 = a0 + 2.0;
+    for (var k = 0u; k < p.iters; k++) {{
+{mad}    }}
     dst[i % p.len] = a0 + a1 + a2;
 }}
 

@@ -493,8 +493,19 @@ pub fn fma_invocations(max_workgroups_per_dimension: u32) -> usize {
     GROUPS.min(max_workgroups_per_dimension as usize) * 64
 }
 
-/// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs).
+/// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs): the faster of the
+/// `fma()` chains and the same chains written `a * x + y`, since compilers treat the two
+/// differently (Mesa 25.0's lavapipe runs `fma()` several times slower than 22.3's) and the
+/// kernels use both.
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
+    use tgraph::ops::peak::FmaForm;
+    let fused = peak_gflops_form(engine, reps, FmaForm::Fused)?;
+    let mad = peak_gflops_form(engine, reps, FmaForm::MulAdd)?;
+    Ok(fused.max(mad))
+}
+
+/// [`peak_gflops`] for one way of writing the multiply-adds.
+pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::FmaForm) -> Result<f64> {
     let len = fma_invocations(engine.limits().max_compute_workgroups_per_dimension);
     let src = engine.upload(&[0.5f32; 4])?;
     let dst = engine.storage((16 * len) as u64)?;
@@ -504,7 +515,16 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
         let (ms, _) = time_kernel(engine, reps, &|c| {
-            tgraph::ops::peak::fma(c, len, iters, 0.999, 0.001, &Binding::whole(&src), &Binding::whole(&dst))
+            tgraph::ops::peak::fma_form(
+                c,
+                form,
+                len,
+                iters,
+                0.999,
+                0.001,
+                &Binding::whole(&src),
+                &Binding::whole(&dst),
+            )
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {

@@ -14,10 +14,22 @@ pub const FAMILY: Family = Family {
 };
 
 const FMA: Kernel = Kernel::new(&FAMILY, "fma_peak");
+const MAD: Kernel = Kernel::new(&FAMILY, "mad_peak");
+
+/// How the probe's multiply-adds are written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FmaForm {
+    /// `fma(a, x, y)`.
+    Fused,
+    /// `a * x + y` (the compiler may fuse it or not).
+    MulAdd,
+}
 const COPY: Kernel = Kernel::new(&FAMILY, "copy_peak");
 
 /// FLOPs of one `fma_peak` invocation per iteration: chains × unrolled steps × vec4 × 2.
 pub const FMA_FLOPS_PER_ITERATION: usize = shapes::PEAK_CHAINS * shapes::PEAK_UNROLL * 4 * 2;
+/// Multiply-add steps of each chain per iteration (the loop body's unrolling).
+pub const UNROLL_STEPS: usize = shapes::PEAK_UNROLL;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -39,11 +51,30 @@ pub fn fma(
     src: &Binding,
     dst: &Binding,
 ) -> Result<()> {
+    fma_form(cmds, FmaForm::Fused, len, iters, x, y, src, dst)
+}
+
+/// [`fma`] with the multiply-adds written as `form`.
+#[allow(clippy::too_many_arguments)]
+pub fn fma_form(
+    cmds: &mut Commands,
+    form: FmaForm,
+    len: usize,
+    iters: u32,
+    x: f32,
+    y: f32,
+    src: &Binding,
+    dst: &Binding,
+) -> Result<()> {
+    let kernel = match form {
+        FmaForm::Fused => FMA,
+        FmaForm::MulAdd => MAD,
+    };
     let p = PeakParams { len: u32_of("invocations", len)?, iters, x, y };
     let groups = grid_1d(len, 64);
     // dst[i % len] for every invocation i; src is not read.
     let reach = [0, 16 * (p.len as u64).min(invocations(groups, 64))];
-    cmds.dispatch(FMA, &p, &[src.clone(), dst.clone()], &reach, groups)
+    cmds.dispatch(kernel, &p, &[src.clone(), dst.clone()], &reach, groups)
 }
 
 /// Copies `vec4s` vec4s (a multiple of 4) from `src` to `dst`, four per invocation.
