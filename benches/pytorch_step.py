@@ -171,13 +171,20 @@ class Device:
         return self.name == "cuda"
 
     def time(self, fn: Callable[[], object]) -> Tuple[float, float]:
-        """(wall ms, event ms) of one call of ``fn``, the device idle before and after."""
+        """(wall ms, event ms) of one call of ``fn``, the device idle before and after.
+
+        The events bracket the work ``fn`` queues; a one-element tensor it returns (a step's
+        loss) is then read on the host, inside the wall clock only, as tgraph's step reads
+        its loss back.
+        """
         self.synchronize()
         start, end = self.event(), self.event()
         t0 = time.perf_counter()
         start.record()
-        fn()
+        out = fn()
         end.record()
+        if torch.is_tensor(out) and out.numel() == 1:
+            out.item()
         end.synchronize()
         self.synchronize()
         wall = (time.perf_counter() - t0) * 1e3
@@ -260,7 +267,8 @@ def make_optimizer(params, impl: str) -> torch.optim.AdamW:
 
 def make_step(repr_: str, b: int, n: int, factorized: bool, adamw: str, device: str = "cpu",
               precision: str = "fp32"):
-    """The step of one configuration (a closure returning the loss) and its row count.
+    """The step of one configuration (a closure returning the loss, a one-element tensor on
+    the device: reading it waits for the step) and its row count.
 
     Everything the step touches is created on ``device`` before the first step: no
     host-to-device copy happens inside a timed step, only the loss comes back.
@@ -280,7 +288,7 @@ def make_step(repr_: str, b: int, n: int, factorized: bool, adamw: str, device: 
     opt = make_optimizer(head.parameters(), adamw)
     emb = head.embed_feature
 
-    def step() -> float:
+    def step() -> torch.Tensor:
         # TF32 (if allowed) for the backward's matmuls too; autocast for the forward only.
         with tf32_scope(precision):
             opt.zero_grad(set_to_none=True)
@@ -299,7 +307,7 @@ def make_step(repr_: str, b: int, n: int, factorized: bool, adamw: str, device: 
                 loss = ((pred.float() - targets).abs() * weights).sum()
             loss.backward()
             opt.step()
-            return loss.item()
+            return loss.detach()
 
     return step, rows
 
@@ -308,12 +316,14 @@ def bench_one(repr_: str, b: int, n: int, factorized: bool, warmup: int, iters: 
               adamw: str, device: str = "cpu", precision: str = "fp32") -> Dict[str, object]:
     dev = Device(device)
     step, rows = make_step(repr_, b, n, factorized, adamw, device, precision)
-    losses = [step() for _ in range(warmup)]
+    losses = [step().item() for _ in range(warmup)]
     walls, events = [], []
     for _ in range(iters):
-        wall, event = dev.time(lambda: losses.append(step()))
+        out = []
+        wall, event = dev.time(lambda: out.append(step()) or out[0])
         walls.append(wall)
         events.append(event)
+        losses.append(out[0].item())
     # The fastest step, like `tgraph bench`: other load on a shared machine only adds time.
     ms = min(walls)
     flop = step_flop(repr_, b, n, factorized)
@@ -354,7 +364,7 @@ def serve(adamw: str, device: str, out=sys.stdout, inp=sys.stdin) -> int:
                     repr_, b, n, fact, prec = key
                     steps[key] = make_step(repr_, b, n, fact, adamw, device, prec)[0]
                     for _ in range(2):
-                        steps[key]()
+                        steps[key]().item()
                 print(answer(dev.time(steps[key])), file=out, flush=True)
             else:
                 raise DeviceError(f"unknown request {line.strip()!r}")

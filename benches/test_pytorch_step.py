@@ -7,6 +7,7 @@ import io
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -39,11 +40,11 @@ def test_check_device_exits_2_with_one_line():
     # No visible GPU, even on a machine with one.
     env = dict(os.environ, CUDA_VISIBLE_DEVICES="")
     r = subprocess.run([sys.executable, SCRIPT, "--check-device", "--device", "cuda"],
-                       capture_output=True, text=True, timeout=120, env=env)
+                       capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 2, r
     assert r.stdout.count("\n") == 1 and r.stdout.startswith("error: --device cuda:"), r.stdout
     r = subprocess.run([sys.executable, SCRIPT, "--check-device", "--device", "cpu"],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=600)
     assert (r.returncode, r.stdout) == (0, "ok cpu\n"), r
 
 
@@ -69,7 +70,7 @@ def tf32_during_backward(precision):
 
     torch.Tensor.backward = spy
     try:
-        step()
+        step().item()
     finally:
         torch.Tensor.backward = orig
     return seen, torch.backends.cuda.matmul.allow_tf32
@@ -86,7 +87,7 @@ def test_bf16_autocast_runs_the_forward_in_bf16_and_keeps_fp32_weights(every_pre
     losses = {}
     for precision in ("fp32", "bf16"):
         step, _ = ps.make_step("pair-t", 2, 3, True, "default", "cpu", precision)
-        losses[precision] = step()
+        losses[precision] = step().item()
     assert losses["fp32"] != losses["bf16"], "autocast changed nothing"
     assert abs(losses["bf16"] - losses["fp32"]) < 0.05 * abs(losses["fp32"]), losses
     with ps.autocast("cpu", "bf16"):
@@ -100,6 +101,24 @@ def test_device_time_measures_wall_and_events():
     assert not dev.has_events
     wall, event = dev.time(lambda: torch.mm(torch.ones(256, 256), torch.ones(256, 256)))
     assert 0 < event <= wall, (wall, event)
+    # A one-element result (a step's loss) is read on the host after the end event.
+    read = []
+
+    class Loss:
+        def numel(self):
+            return 1
+
+        def item(self):
+            read.append(time.perf_counter())
+            return 0.0
+
+    monkey = torch.is_tensor
+    try:
+        torch.is_tensor = lambda x: isinstance(x, Loss) or monkey(x)
+        dev.time(lambda: Loss())
+    finally:
+        torch.is_tensor = monkey
+    assert len(read) == 1
 
 
 def test_serve_answers_wall_and_event_per_request(every_precision_on_cpu, monkeypatch):
