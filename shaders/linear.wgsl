@@ -1,73 +1,6 @@
-// Dense layers: C (+)= A·B (+ bias) over strided views, so that one kernel serves
-//   forward  Y  = X Wᵀ + b   (B = Wᵀ: b_rs = 1, b_cs = ldw)
-//   backward dX = dY W        (B = W:  b_rs = ldw, b_cs = 1)
-//            dW = dYᵀ X       (A = dYᵀ: a_rs = 1, a_cs = ldy)
-// Views into a flat parameter buffer are element offsets plus strides, so the factorised
-// first layer can use the two halves [W_a | W_b] of embed_feature.weight in place.
-// Each invocation owns a 4×4 tile of C: 16 FMAs per 8 loads, no workgroup memory (barriers
-// are expensive on CPU Vulkan implementations).
-// Fused epilogues (so that no element-wise pass follows a dense layer):
-//   flags & 4: leaky ReLU of the result, y = v > 0 ? v : slope·v (a forward LinearAct);
-//   flags & 8: the result times lrelu'(g) with g the gate read through the bias binding at
-//              C's index (dX of a layer whose input was a LinearAct's output: lrelu' from the
-//              output's sign is exact for slope ≥ 0). The host never combines 8 with 1 or 2.
-//   flags & 16: the residual, read through the bias binding at C's index, added to the result
-//              before flag 4's leaky ReLU (the residual block's last layer); the bias is then
-//              read through the B binding (the weights' buffer). Never with 1.
-//   flags & 32: besides C, the leaky ReLU of the result written to aux at C's index (a layer
-//              whose output feeds both a residual and an activation: block1.3). Never with 1,
-//              4 or 16.
-//   flags & 64: aux, read at C's index, added to the result after flag 8's derivative (the dX
-//              of block2.1 adds the residual's share of the same gradient). Never with 1.
-
-struct Gemm {
-    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4..64 epilogues
-    a_off: u32, a_rs: u32, a_cs: u32, bias_off: u32,
-    b_off: u32, b_rs: u32, b_cs: u32, slope: f32,
-    c_off: u32, c_rs: u32, _p2: u32, _p3: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Gemm;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> c: array<f32>;
-@group(0) @binding(5) var<storage, read_write> aux: array<f32>;
-
-// The bias element at i: through the bias binding, or with a residual there (flag 16)
-// through the B binding.
-fn bias_at(i: u32) -> f32 {
-    if ((p.flags & 16u) != 0u) {
-        return b[i];
-    }
-    return bias[i];
-}
-
-// The epilogue of one output element at C index idx (before any accumulation into C).
-fn epilogue(v: f32, idx: u32) -> f32 {
-    var r = v;
-    if ((p.flags & 16u) != 0u) {
-        r = r + bias[idx];
-    }
-    if ((p.flags & 4u) != 0u) {
-        r = select(p.slope * r, r, r > 0.0);
-    }
-    if ((p.flags & 8u) != 0u) {
-        r = r * select(p.slope, 1.0, bias[idx] > 0.0);
-    }
-    if ((p.flags & 64u) != 0u) {
-        r = r + aux[idx];
-    }
-    return r;
-}
-
-// Stores one complete output element at C index idx, and with flag 32 its leaky ReLU in aux.
-fn store(v: f32, idx: u32) {
-    c[idx] = v;
-    if ((p.flags & 32u) != 0u) {
-        aux[idx] = select(p.slope * v, v, v > 0.0);
-    }
-}
+// The strided kernels (after shaders/linear_common.wgsl). `gemm`: each invocation owns a 4×4
+// tile of C, 16 FMAs per 8 loads, no workgroup memory (barriers are expensive on CPU Vulkan
+// implementations); the portable path's fallback where the tiled kernels do not fit.
 
 @compute @workgroup_size(8, 8)
 fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -195,4 +128,50 @@ fn pack_blocks(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
         v = a[p.a_off + i * p.a_rs + r * p.a_cs];
     }
     c[p.c_off + e] = v;
+}
+
+// The second pass of split-K and of the parallel bias gradient: C (+)= Σ_{z < splits} A[z·m·n + e]
+// (+ bias) for the e-th element of C (row e / n, column e % n), the slices added in order z =
+// 0, 1, … (deterministic), then the epilogue, as `gemm` would apply it to the whole sum.
+@compute @workgroup_size(64)
+fn split_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let e = (wg.y * nwg.x + wg.x) * 64u + lid;
+    let plane = p.m * p.n;
+    if (e >= plane) {
+        return;
+    }
+    let row = e / p.n;
+    let col = e - row * p.n;
+    var s = 0.0;
+    for (var z = 0u; z < p.splits; z++) {
+        s += a[p.a_off + z * plane + e];
+    }
+    if ((p.flags & 2u) != 0u) {
+        s += bias_at(p.bias_off + col);
+    }
+    let idx = p.c_off + row * p.c_rs + col;
+    var v = epilogue(s, idx);
+    if ((p.flags & 1u) != 0u) {
+        v += c[idx];
+    }
+    store(v, idx);
+}
+
+// The first pass of the parallel bias gradient: C[c_off + chunk·n + col] = Σ of A's rows
+// chunk·k .. min(m, (chunk + 1)·k) in column col (A row-major through a_off, a_rs), rows in
+// order; one invocation per column of a chunk, chunk = workgroup_id.y.
+@compute @workgroup_size(64)
+fn col_partial(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let col = wg.x * 64u + lid;
+    if (col >= p.n) {
+        return;
+    }
+    let r0 = wg.y * p.k;
+    let r1 = min(p.m, r0 + p.k);
+    var s = 0.0;
+    for (var r = r0; r < r1; r++) {
+        s += a[p.a_off + r * p.a_rs + col];
+    }
+    c[p.c_off + wg.y * p.n + col] = s;
 }

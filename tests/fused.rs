@@ -212,32 +212,53 @@ fn bits(v: &[f32]) -> Vec<u32> {
 /// (The fused decode + loss sums in another order: checked to rounding below.)
 #[test]
 fn fused_and_unfused_steps_agree_bitwise() {
-    let (layout, f, t, m) = head_batch();
     for path in PATHS {
-        let e = path_engine(path, KernelTier::Quick);
-        for factorized in [true, false] {
-            let mut runs = Vec::new();
-            for fused in [true, false] {
-                let mut head = TGraphHead::new(&e, head_config(factorized)).unwrap();
-                head.set_fused(fused);
-                head.set_fused_decode(false);
-                for _ in 0..3 {
-                    head.step(
-                        &layout,
-                        Features::Host(&f),
-                        &t,
-                        &m,
-                        &StepOptions { read_loss: true, ..Default::default() },
-                    )
-                    .unwrap();
-                }
-                runs.push((
-                    bits(&head.params().flat_values().unwrap()),
-                    head.last_loss().unwrap().unwrap().to_bits(),
-                ));
+        fused_and_unfused_steps_agree(&path_engine(path, KernelTier::Quick), &format!("{path:?}"));
+    }
+}
+
+/// The same on the portable path's other kernels: the 128-invocation tiles, split-K forced
+/// (the head's shapes are too small for the rule to split) and the strided fallback.
+#[test]
+fn fused_and_unfused_steps_agree_bitwise_on_every_portable_variant() {
+    use linear::PortableGemm;
+    let e = path_engine(LinearPath::Portable, KernelTier::Quick);
+    for (kernel, splits) in [
+        (PortableGemm::Tiled256, Some(2)),
+        (PortableGemm::Tiled128, None),
+        (PortableGemm::Tiled128, Some(3)),
+        (PortableGemm::Strided, None),
+    ] {
+        linear::with_portable_gemm(kernel, splits, || {
+            fused_and_unfused_steps_agree(&e, &format!("{kernel:?} splits {splits:?}"))
+        });
+    }
+}
+
+fn fused_and_unfused_steps_agree(e: &tgraph::Engine, what: &str) {
+    let (layout, f, t, m) = head_batch();
+    for factorized in [true, false] {
+        let mut runs = Vec::new();
+        for fused in [true, false] {
+            let mut head = TGraphHead::new(e, head_config(factorized)).unwrap();
+            head.set_fused(fused);
+            head.set_fused_decode(false);
+            for _ in 0..3 {
+                head.step(
+                    &layout,
+                    Features::Host(&f),
+                    &t,
+                    &m,
+                    &StepOptions { read_loss: true, ..Default::default() },
+                )
+                .unwrap();
             }
-            assert!(runs[0] == runs[1], "{path:?} factorised {factorized}: fused and unfused steps differ");
+            runs.push((
+                bits(&head.params().flat_values().unwrap()),
+                head.last_loss().unwrap().unwrap().to_bits(),
+            ));
         }
+        assert!(runs[0] == runs[1], "{what} factorised {factorized}: fused and unfused steps differ");
     }
 }
 

@@ -22,7 +22,12 @@ fn s(p: &Path) -> &str {
 #[test]
 fn adapters_lists_the_test_adapter() {
     let out = stdout(&tgraph(&["adapters"]));
-    assert!(out.contains(&common::engine().adapter().name) && out.contains("max storage binding"), "{out}");
+    assert!(
+        out.contains(&common::engine().adapter().name)
+            && out.contains("max storage binding")
+            && out.contains("portable GEMM       tiled 64x64"),
+        "{out}"
+    );
     let out = stdout(&tgraph(&["adapters", "--json"]));
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!(v.as_array().is_some_and(|a| !a.is_empty() && a[0]["max_storage_binding"].as_u64().is_some()));

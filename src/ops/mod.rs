@@ -22,6 +22,8 @@ pub const FAMILIES: &[Family] = &[
     linear::FAMILY,
     linear::CPU_FAMILY,
     linear::CPU_NOSG_FAMILY,
+    linear::TILED_FAMILY,
+    linear::TILED128_FAMILY,
     activation::FAMILY,
     pair_gather::FAMILY,
     pair_gather::VEC4_FAMILY,

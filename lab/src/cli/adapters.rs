@@ -1,5 +1,6 @@
 //! `tgraph adapters`: every adapter wgpu can see, with the limits that matter to tgraph.
 use tgraph::gpu::{list_adapters, LAVAPIPE_HINT};
+use tgraph::ops::linear::PortableGemm;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -32,6 +33,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("    subgroup size       {}..{}", a.subgroup_min_size, a.subgroup_max_size);
         println!("    timestamp queries   {}", if a.timestamps { "yes" } else { "no" });
         println!("    shader f16          {}", if a.shader_f16 { "yes" } else { "no" });
+        let dense = PortableGemm::for_limits(a.max_invocations_per_workgroup, a.max_workgroup_memory);
+        println!("    portable GEMM       {}", dense.describe());
     }
     Ok(())
 }

@@ -1,0 +1,391 @@
+//! The portable path's dense layers — the workgroup-tiled kernels (256 and 128 invocations),
+//! split-K, the parallel bias gradient and the strided fallback — against f64 references on
+//! awkward shapes, whole and in row chunks, with strided and offset views; and the variant
+//! each adapter's limits pick.
+mod common;
+use common::*;
+use tgraph::gpu::{EngineOptions, LinearPath};
+use tgraph::ops::linear::{self, PortableGemm};
+use tgraph::ops::View;
+use tgraph::Tensor;
+
+fn portable_engine() -> tgraph::Engine {
+    quiet_display_probe();
+    tgraph::Engine::with_options(EngineOptions { linear: Some(LinearPath::Portable), ..Default::default() })
+        .unwrap()
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// (variant, forced split-K slices): every tiled variant unsplit, split, and by the rule, and
+/// the strided fallback.
+const VARIANTS: &[(PortableGemm, Option<usize>)] = &[
+    (PortableGemm::Tiled256, Some(1)),
+    (PortableGemm::Tiled256, Some(3)),
+    (PortableGemm::Tiled256, None),
+    (PortableGemm::Tiled128, Some(1)),
+    (PortableGemm::Tiled128, Some(2)),
+    (PortableGemm::Strided, None),
+];
+
+/// One layer's forward, dX (accumulated) and dW + db (accumulated), recorded for `rows` rows
+/// starting at row `r0` of the views; W is the second half of a `[out, 2·inp]` matrix, Y and dX
+/// the second halves of twice-as-wide outputs.
+struct Layer {
+    rows: usize,
+    inp: usize,
+    out: usize,
+    x: (Vec<f32>, Vec<f64>),
+    w2: (Vec<f32>, Vec<f64>),
+    b: (Vec<f32>, Vec<f64>),
+    dy: (Vec<f32>, Vec<f64>),
+}
+
+struct Outputs {
+    y: Vec<f32>,
+    dx: Vec<f32>,
+    grads: Vec<f32>,
+    labels: Vec<String>,
+}
+
+impl Layer {
+    fn new(r: &mut rand_chacha::ChaCha8Rng, rows: usize, inp: usize, out: usize) -> Layer {
+        Layer {
+            rows,
+            inp,
+            out,
+            x: rand_vec(r, rows * inp),
+            w2: rand_vec(r, out * 2 * inp),
+            b: rand_vec(r, out),
+            dy: rand_vec(r, rows * out),
+        }
+    }
+
+    /// W (the second half of w2) in f64.
+    fn w(&self) -> Vec<f64> {
+        let (inp, out) = (self.inp, self.out);
+        (0..out).flat_map(|o| self.w2.1[o * 2 * inp + inp..(o + 1) * 2 * inp].to_vec()).collect()
+    }
+
+    /// Runs the layer over row chunks `[0, split)`, `[split, rows)` (one chunk when `split`
+    /// is `rows`); the bias is at an odd offset (after one pad value).
+    fn run(&self, e: &tgraph::Engine, split: usize) -> Outputs {
+        let (rows, inp, out) = (self.rows, self.inp, self.out);
+        let mut flat = self.w2.0.clone();
+        flat.push(0.25);
+        flat.extend(&self.b.0);
+        let params = e.upload(&flat).unwrap();
+        let wv = linear::WeightView { off: inp, out, inp, ld: 2 * inp };
+        let b_off = out * 2 * inp + 1;
+        let xt = Tensor::from_host(e, &self.x.0, rows, inp).unwrap();
+        let dyt = Tensor::from_host(e, &self.dy.0, rows, out).unwrap();
+        let y = Tensor::from_host(e, &vec![7.0; rows * 2 * out], rows, 2 * out).unwrap();
+        let dx = Tensor::from_host(e, &vec![7.0; rows * 2 * inp], rows, 2 * inp).unwrap();
+        let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
+        let mut c = e.commands("test");
+        for (r0, n) in [(0, split), (split, rows - split)] {
+            if n == 0 {
+                continue;
+            }
+            let xv = View::rows(&xt.buf_arc(), r0 * inp, inp);
+            let dyv = View::rows(&dyt.buf_arc(), r0 * out, out);
+            let yv = View { buf: y.buf_arc(), off: r0 * 2 * out + out, rs: 2 * out, cs: 1 };
+            let dxv = View { buf: dx.buf_arc(), off: r0 * 2 * inp + inp, rs: 2 * inp, cs: 1 };
+            linear::forward(&mut c, &xv, n, &params, wv, b_off, &yv).unwrap();
+            linear::backward_input(&mut c, &dyv, n, &params, wv, &dxv, true).unwrap();
+            linear::backward_weight(&mut c, &dyv, &xv, n, &grads, wv, Some(b_off)).unwrap();
+        }
+        let labels = c.dispatch_labels().iter().map(|s| s.to_string()).collect();
+        c.submit().unwrap();
+        Outputs {
+            y: y.to_host(e).unwrap(),
+            dx: dx.to_host(e).unwrap(),
+            grads: e.read_f32(&grads, 0, flat.len()).unwrap(),
+            labels,
+        }
+    }
+
+    fn check(&self, what: &str, o: &Outputs) {
+        let (rows, inp, out) = (self.rows, self.inp, self.out);
+        let (x, w, b, dy) = (&self.x.1, self.w(), &self.b.1, &self.dy.1);
+        let half = |v: &[f32], width: usize| -> Vec<f32> {
+            (0..rows).flat_map(|m| v[m * 2 * width + width..(m + 1) * 2 * width].to_vec()).collect()
+        };
+        let untouched = |v: &[f32], width: usize| {
+            (0..rows).all(|m| v[m * 2 * width..m * 2 * width + width].iter().all(|&x| x == 7.0))
+        };
+        assert!(untouched(&o.y, out) && untouched(&o.dx, inp), "{what}: wrote outside Y's or dX's view");
+        assert_close(
+            &format!("{what}: forward"),
+            &half(&o.y, out),
+            &linear::cpu::forward(x, &w, b, rows, inp, out),
+            1e-5,
+        );
+        let want_dx: Vec<f64> =
+            linear::cpu::backward_input(dy, &w, rows, inp, out).iter().map(|v| v + 7.0).collect();
+        assert_close(&format!("{what}: dX"), &half(&o.dx, inp), &want_dx, 1e-5);
+        let (dw, db) = linear::cpu::backward_weight(dy, x, rows, inp, out);
+        let g = &o.grads;
+        assert!(
+            (0..out).all(|k| g[k * 2 * inp..k * 2 * inp + inp].iter().all(|&v| v == 1.0))
+                && g[out * 2 * inp] == 1.0,
+            "{what}: wrote outside dW's or db's view"
+        );
+        let got_dw: Vec<f32> =
+            (0..out).flat_map(|k| g[k * 2 * inp + inp..(k + 1) * 2 * inp].to_vec()).collect();
+        assert_close(&format!("{what}: dW"), &got_dw, &dw.iter().map(|v| v + 1.0).collect::<Vec<_>>(), 1e-5);
+        let got_db = &g[out * 2 * inp + 1..];
+        assert_close(&format!("{what}: db"), got_db, &db.iter().map(|v| v + 1.0).collect::<Vec<_>>(), 1e-5);
+    }
+}
+
+#[test]
+fn every_portable_variant_matches_f64_whole_and_in_row_chunks() {
+    let e = portable_engine();
+    // M, N, K of 1, 3, 5, 17, 129…: partial tiles, K not a multiple of the K-step, widths and
+    // offsets not multiples of 4; (40, 600, 70) splits K by the rule.
+    let shapes: &[(usize, usize, usize)] = &[
+        (1, 1, 5),
+        (3, 5, 17),
+        (17, 129, 5),
+        (129, 3, 33),
+        (5, 17, 129),
+        (64, 64, 64),
+        (70, 33, 67),
+        (40, 600, 70),
+    ];
+    let mut r = rng(41);
+    for &(rows, inp, out) in shapes {
+        let layer = Layer::new(&mut r, rows, inp, out);
+        for &(kernel, splits) in VARIANTS {
+            linear::with_portable_gemm(kernel, splits, || {
+                let what = format!("{kernel:?} splits {splits:?} rows {rows} in {inp} out {out}");
+                let whole = layer.run(&e, rows);
+                layer.check(&format!("{what} whole"), &whole);
+                let chunked = layer.run(&e, rows / 3 + 1);
+                layer.check(&format!("{what} in row chunks"), &chunked);
+                // The forward and dX of a row do not depend on its chunk where the slices are
+                // fixed.
+                if splits.is_some() {
+                    assert!(
+                        bits(&whole.y) == bits(&chunked.y),
+                        "{what}: a row's forward depends on its chunk"
+                    );
+                    assert!(bits(&whole.dx) == bits(&chunked.dx), "{what}: a row's dX depends on its chunk");
+                }
+                // The variant asked for is the one that ran, split where asked (the forward's
+                // K is inp; a K of at most one K-step is never split); more than 4 columns
+                // take the tiles.
+                if out > 4 {
+                    let l = &whole.labels;
+                    let family = match kernel {
+                        PortableGemm::Tiled256 => "linear_tiled::tiled_fwd",
+                        PortableGemm::Tiled128 => "linear_tiled128::tiled_fwd",
+                        PortableGemm::Strided => "linear::gemm",
+                    };
+                    assert_eq!(l[0], family, "{what}: ran {l:?}");
+                    let split = l[1] == "linear::split_sum";
+                    let want = match splits {
+                        _ if kernel == PortableGemm::Strided => false,
+                        Some(s) => s > 1 && inp > 16,
+                        None => inp == 600,
+                    };
+                    assert_eq!(split, want, "{what}: the forward split {split}: {l:?}");
+                }
+            });
+        }
+    }
+}
+
+/// Split-K adds its slices in a fixed order: the same bits run after run, and the rule splits
+/// the long-K shapes it is for.
+#[test]
+fn split_k_is_bitwise_deterministic_run_to_run() {
+    let e = portable_engine();
+    let mut r = rng(42);
+    for &(rows, inp, out) in &[(40, 1100, 70), (9, 2096, 130), (33, 517, 5)] {
+        let layer = Layer::new(&mut r, rows, inp, out);
+        for kernel in [PortableGemm::Tiled256, PortableGemm::Tiled128] {
+            linear::with_portable_gemm(kernel, None, || {
+                let what = format!("{kernel:?} rows {rows} in {inp} out {out}");
+                let a = layer.run(&e, rows);
+                layer.check(&what, &a);
+                assert!(
+                    a.labels.iter().any(|l| l == "linear::split_sum"),
+                    "{what}: no split: {:?}",
+                    a.labels
+                );
+                for _ in 0..2 {
+                    let b = layer.run(&e, rows);
+                    assert!(bits(&a.y) == bits(&b.y), "{what}: forward differs between runs");
+                    assert!(bits(&a.dx) == bits(&b.dx), "{what}: dX differs between runs");
+                    assert!(bits(&a.grads) == bits(&b.grads), "{what}: dW or db differs between runs");
+                }
+            });
+        }
+    }
+}
+
+/// The parallel bias gradient (row chunks summed, then the chunks in order) against f64, fresh
+/// and accumulated, and the same bits run to run.
+#[test]
+fn the_parallel_bias_gradient_matches_f64() {
+    let e = portable_engine();
+    let mut r = rng(43);
+    for &(rows, cols) in &[(1usize, 1usize), (33, 3), (65, 67), (1232, 176), (100, 300)] {
+        let (src32, src) = rand_vec(&mut r, rows * (cols + 2));
+        let t = e.upload(&src32).unwrap();
+        // Rows of `cols` values at stride cols + 2, from element 1.
+        let v = View { buf: t.clone(), off: 1, rs: cols + 2, cs: 1 };
+        let want: Vec<f64> =
+            (0..cols).map(|j| (0..rows).map(|m| src[1 + m * (cols + 2) + j]).sum()).collect();
+        let mut got = Vec::new();
+        for accumulate in [false, true, false] {
+            let dst = e.upload(&vec![2.0f32; cols + 3]).unwrap();
+            let mut c = e.commands("test");
+            linear::col_sum(&mut c, &v, rows, cols, &dst, 3, accumulate).unwrap();
+            c.submit().unwrap();
+            let out = e.read_f32(&dst, 0, cols + 3).unwrap();
+            assert!(out[..3] == [2.0; 3], "rows {rows} cols {cols}: wrote before the output");
+            let add = if accumulate { 2.0 } else { 0.0 };
+            let w: Vec<f64> = want.iter().map(|v| v + add).collect();
+            assert_close(&format!("rows {rows} cols {cols} accumulate {accumulate}"), &out[3..], &w, 1e-5);
+            got.push(bits(&out));
+        }
+        assert!(got[0] == got[2], "rows {rows} cols {cols}: the bias gradient differs between runs");
+    }
+}
+
+/// Fused epilogues on every tiled variant, split and unsplit: the fused forward + activation
+/// equals the forward followed by the element-wise pass bitwise, and so does the fused
+/// derivative (plus a residual's gradient) the separate passes.
+#[test]
+fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
+    use tgraph::ops::activation;
+    let e = portable_engine();
+    let mut r = rng(44);
+    let (rows, inp, out) = (37, 530, 70);
+    let (x32, _) = rand_vec(&mut r, rows * inp);
+    let (w32, _) = rand_vec(&mut r, out * inp);
+    let (b32, _) = rand_vec(&mut r, out);
+    let (dy32, _) = rand_vec(&mut r, rows * out);
+    let (g32, _) = rand_vec(&mut r, rows * inp);
+    let (res32, _) = rand_vec(&mut r, rows * inp);
+    let mut flat = w32.clone();
+    flat.extend(&b32);
+    let params = e.upload(&flat).unwrap();
+    let wv = linear::WeightView { off: 0, out, inp, ld: inp };
+    let b_off = out * inp;
+    let slope = 0.01;
+    for &(kernel, splits) in VARIANTS {
+        linear::with_portable_gemm(kernel, splits, || {
+            let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
+            let dyt = Tensor::from_host(&e, &dy32, rows, out).unwrap();
+            let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
+            let rt = Tensor::from_host(&e, &res32, rows, inp).unwrap();
+            let [y, z, za, h, a] = [(); 5].map(|_| Tensor::empty(&e, rows, out).unwrap());
+            let [dz, dx, dxa, dh] = [(); 4].map(|_| Tensor::empty(&e, rows, inp).unwrap());
+            let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
+            let mut c = e.commands("test");
+            let xv = rv(&xt, inp);
+            linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope)).unwrap();
+            linear::forward_dual_act(
+                &mut c,
+                &xv,
+                rows,
+                &params,
+                wv,
+                b_off,
+                &rv(&h, out),
+                slope,
+                &rv(&a, out),
+            )
+            .unwrap();
+            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&z, out)).unwrap();
+            activation::leaky_relu(&mut c, rows * out, slope, &z.binding(), &za.binding()).unwrap();
+            let (dyv, gv, resv) = (rv(&dyt, out), rv(&gt, inp), rv(&rt, inp));
+            linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, None, &rv(&dz, inp))
+                .unwrap();
+            linear::backward_input_act(
+                &mut c,
+                &dyv,
+                rows,
+                &params,
+                wv,
+                &gv,
+                slope,
+                Some(&resv),
+                &rv(&dh, inp),
+            )
+            .unwrap();
+            linear::backward_input(&mut c, &dyv, rows, &params, wv, &rv(&dx, inp), false).unwrap();
+            activation::leaky_relu_backward(
+                &mut c,
+                rows * inp,
+                slope,
+                &gt.binding(),
+                &dx.binding(),
+                &dxa.binding(),
+                false,
+            )
+            .unwrap();
+            c.submit().unwrap();
+            let what = format!("{kernel:?} splits {splits:?}");
+            let host = |t: &Tensor| t.to_host(&e).unwrap();
+            assert!(bits(&host(&y)) == bits(&host(&za)), "{what}: fused forward ≠ forward + activation");
+            assert!(bits(&host(&h)) == bits(&host(&z)), "{what}: dual output ≠ forward");
+            assert!(bits(&host(&a)) == bits(&host(&za)), "{what}: dual activation ≠ forward + activation");
+            assert!(bits(&host(&dz)) == bits(&host(&dxa)), "{what}: fused derivative ≠ dX + derivative");
+            let sum: Vec<f32> = host(&dxa).iter().zip(&res32).map(|(d, r)| d + r).collect();
+            assert!(bits(&host(&dh)) == bits(&sum), "{what}: fused derivative + residual ≠ the separate add");
+        });
+    }
+}
+
+/// The variant follows the adapter's limits: WebGPU's defaults take the 256-invocation tiles,
+/// GLES 3.1's minimum (128) the 128-invocation ones, less the strided kernel; the tiles'
+/// workgroup memory and sizes are what the shaders declare and fit the defaults.
+#[test]
+fn the_variant_follows_the_limits_and_fits_them() {
+    let pick = |l: &wgpu::Limits| {
+        PortableGemm::for_limits(
+            l.max_compute_invocations_per_workgroup,
+            l.max_compute_workgroup_storage_size,
+        )
+    };
+    assert_eq!(pick(&wgpu::Limits::default()), PortableGemm::Tiled256);
+    let gles =
+        wgpu::Limits { max_compute_invocations_per_workgroup: 128, ..wgpu::Limits::downlevel_defaults() };
+    assert_eq!(pick(&gles), PortableGemm::Tiled128);
+    assert_eq!(PortableGemm::for_limits(64, 16384), PortableGemm::Strided);
+    assert_eq!(PortableGemm::for_limits(1024, 4096), PortableGemm::Strided);
+    let defaults = wgpu::Limits::default();
+    for (fam, invocations) in [(&linear::TILED_FAMILY, 256u32), (&linear::TILED128_FAMILY, 128)] {
+        let module = naga::front::wgsl::parse_str(fam.source).unwrap();
+        let layouter = {
+            let mut l = naga::proc::Layouter::default();
+            l.update(module.to_ctx()).unwrap();
+            l
+        };
+        let bytes: u32 = module
+            .global_variables
+            .iter()
+            .filter(|(_, v)| v.space == naga::AddressSpace::WorkGroup)
+            .map(|(_, v)| layouter[v.ty].size)
+            .sum();
+        assert_eq!(bytes, linear::TILED_WORKGROUP_BYTES, "{}: workgroup memory", fam.name);
+        assert!(bytes <= defaults.max_compute_workgroup_storage_size, "{}: {bytes} bytes", fam.name);
+        let storage = fam.layout.iter().filter(|b| **b != tgraph::gpu::Bind::Uniform).count() as u32;
+        assert!(
+            storage <= defaults.max_storage_buffers_per_shader_stage,
+            "{}: {storage} storage bindings",
+            fam.name
+        );
+        for ep in &module.entry_points {
+            let size = ep.workgroup_size;
+            assert_eq!(size.iter().product::<u32>(), invocations, "{}::{}: {size:?}", fam.name, ep.name);
+        }
+    }
+}
