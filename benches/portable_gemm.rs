@@ -125,8 +125,8 @@ fn main() {
         for (name, inp, out) in HeadConfig::official(Repr::PairT).layers().into_iter().skip(1) {
             products.extend(layer_products(e, rows, name, inp, out).into_iter().map(|p| (k, p)));
         }
-        // The factorised embedding's per-camera projection: cams x 1024 -> 1024 (one half).
-        products.extend(layer_products(e, cams, "embed half", 1024, 1024).into_iter().map(|p| (k, p)));
+        // The factorised embedding's per-camera projection: one half of W, cams x 2096 -> 1024.
+        products.extend(layer_products(e, cams, "embed half", 2096, 1024).into_iter().map(|p| (k, p)));
     }
     let peak = peak_gflops(&cpu);
     println!("FMA probe: {peak:.1} GFLOP/s; {rounds} rounds, fastest");

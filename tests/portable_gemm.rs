@@ -73,14 +73,16 @@ impl Layer {
     /// is `rows`); the bias is at an odd offset (after one pad value).
     fn run(&self, e: &tgraph::Engine, split: usize) -> Outputs {
         let (rows, inp, out) = (self.rows, self.inp, self.out);
+        // Every input is followed by NaNs: a load past K that reached them (unguarded) would
+        // poison its sums even where the other operand's guard reads 0 (0 · NaN = NaN).
+        let nan_tail = |v: &[f32]| -> Vec<f32> { v.iter().copied().chain([f32::NAN; 64]).collect() };
         let mut flat = self.w2.0.clone();
         flat.push(0.25);
         flat.extend(&self.b.0);
-        let params = e.upload(&flat).unwrap();
+        let params = e.upload(&nan_tail(&flat)).unwrap();
         let wv = linear::WeightView { off: inp, out, inp, ld: 2 * inp };
         let b_off = out * 2 * inp + 1;
-        let xt = Tensor::from_host(e, &self.x.0, rows, inp).unwrap();
-        let dyt = Tensor::from_host(e, &self.dy.0, rows, out).unwrap();
+        let (xb, dyb) = (e.upload(&nan_tail(&self.x.0)).unwrap(), e.upload(&nan_tail(&self.dy.0)).unwrap());
         let y = Tensor::from_host(e, &vec![7.0; rows * 2 * out], rows, 2 * out).unwrap();
         let dx = Tensor::from_host(e, &vec![7.0; rows * 2 * inp], rows, 2 * inp).unwrap();
         let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
@@ -89,8 +91,8 @@ impl Layer {
             if n == 0 {
                 continue;
             }
-            let xv = View::rows(&xt.buf_arc(), r0 * inp, inp);
-            let dyv = View::rows(&dyt.buf_arc(), r0 * out, out);
+            let xv = View::rows(&xb, r0 * inp, inp);
+            let dyv = View::rows(&dyb, r0 * out, out);
             let yv = View { buf: y.buf_arc(), off: r0 * 2 * out + out, rs: 2 * out, cs: 1 };
             let dxv = View { buf: dx.buf_arc(), off: r0 * 2 * inp + inp, rs: 2 * inp, cs: 1 };
             linear::forward(&mut c, &xv, n, &params, wv, b_off, &yv).unwrap();
@@ -235,7 +237,8 @@ fn the_parallel_bias_gradient_matches_f64() {
     let e = portable_engine();
     let mut r = rng(43);
     for &(rows, cols) in &[(1usize, 1usize), (33, 3), (65, 67), (1232, 176), (100, 300)] {
-        let (src32, src) = rand_vec(&mut r, rows * (cols + 2));
+        // 40 rows more than summed: a chunk that reads past the last row reads numbers.
+        let (src32, src) = rand_vec(&mut r, (rows + 40) * (cols + 2));
         let t = e.upload(&src32).unwrap();
         // Rows of `cols` values at stride cols + 2, from element 1.
         let v = View { buf: t.clone(), off: 1, rs: cols + 2, cs: 1 };

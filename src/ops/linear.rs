@@ -691,7 +691,8 @@ thread_local! {
 /// Runs `f` with the portable path's products recorded on this thread on `kernel`, split
 /// into `splits` K-slices where given (1: never split; `None`: the split-K rule) — for tests
 /// and benchmarks comparing the variants. The engine's choice is restored however `f` ends.
-/// Engines on the CPU-tuned path keep that path where it applies.
+/// Engines on the CPU-tuned path keep that path where it applies (and use `kernel` where
+/// it does not).
 pub fn with_portable_gemm<T>(kernel: PortableGemm, splits: Option<usize>, f: impl FnOnce() -> T) -> T {
     struct Restore(Option<PortableChoice>);
     impl Drop for Restore {
@@ -703,16 +704,22 @@ pub fn with_portable_gemm<T>(kernel: PortableGemm, splits: Option<usize>, f: imp
     f()
 }
 
+/// The engine's choice: from its limits on the portable path (a 16-wide workgroup of
+/// `max_compute_workgroup_size_y` rows bounds the invocations too); on the CPU-tuned paths,
+/// whose fallback for the shapes their kernels do not take is the strided kernel, as it was.
 fn portable_choice(engine: &crate::gpu::Engine) -> PortableChoice {
     PORTABLE.with(|s| s.get()).unwrap_or_else(|| {
         let l = engine.limits();
-        PortableChoice {
-            kernel: PortableGemm::for_limits(
-                l.max_compute_invocations_per_workgroup.min(l.max_compute_workgroup_size_y * 16),
+        let kernel = if engine.linear_path() == LinearPath::Portable {
+            PortableGemm::for_limits(
+                l.max_compute_invocations_per_workgroup
+                    .min(l.max_compute_workgroup_size_y.saturating_mul(16)),
                 l.max_compute_workgroup_storage_size,
-            ),
-            splits: None,
-        }
+            )
+        } else {
+            PortableGemm::Strided
+        };
+        PortableChoice { kernel, splits: None }
     })
 }
 
