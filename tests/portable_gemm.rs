@@ -236,7 +236,8 @@ fn split_k_is_bitwise_deterministic_run_to_run() {
 fn the_parallel_bias_gradient_matches_f64() {
     let e = portable_engine();
     let mut r = rng(43);
-    for &(rows, cols) in &[(1usize, 1usize), (33, 3), (65, 67), (1232, 176), (100, 300)] {
+    // Up to 256 rows the serial walk, beyond it chunks of 32 (the last one partial).
+    for &(rows, cols) in &[(1usize, 1usize), (33, 3), (257, 67), (1232, 176), (300, 300)] {
         // 40 rows more than summed: a chunk that reads past the last row reads numbers.
         let (src32, src) = rand_vec(&mut r, (rows + 40) * (cols + 2));
         let t = e.upload(&src32).unwrap();

@@ -670,7 +670,7 @@ impl PortableGemm {
         };
         format!(
             "{tiles}; split-K to about {SPLIT_TARGET} workgroups where K allows slices of >= {SPLIT_MIN_K} \
-             (at most {SPLIT_MAX} slices, summed in order); bias gradient in row chunks of {COL_CHUNK}"
+             (at most {SPLIT_MAX} slices, summed in order); bias gradient in row chunks of {COL_CHUNK} over {COL_SERIAL} rows"
         )
     }
 }
@@ -742,8 +742,9 @@ const TILED_BK: usize = 16;
 const SPLIT_TARGET: usize = 128;
 const SPLIT_MIN_K: usize = 256;
 const SPLIT_MAX: usize = 16;
-/// Rows per chunk of the parallel bias gradient.
+/// Rows per chunk of the parallel bias gradient, and the most rows summed serially.
 const COL_CHUNK: usize = 32;
+const COL_SERIAL: usize = 256;
 
 /// The split-K rule: slices for a product of `tiles` workgroup tiles over `k` steps.
 fn split_k(tiles: usize, k: usize) -> usize {
@@ -1023,9 +1024,10 @@ pub fn col_sum(
         k_split: 0,
         splits: 0,
     };
-    // The portable path sums chunks of COL_CHUNK rows in parallel, then the chunks in order;
-    // the CPU-tuned path keeps one invocation per column walking every row.
-    if cmds.engine().linear_path() == LinearPath::Portable && rows > COL_CHUNK && cols > 0 {
+    // Over COL_SERIAL rows the portable path sums chunks of COL_CHUNK rows in parallel, then
+    // the chunks in order; shorter walks, and the CPU-tuned path, keep one invocation per
+    // column walking every row (one dispatch).
+    if cmds.engine().linear_path() == LinearPath::Portable && rows > COL_SERIAL && cols > 0 {
         let chunks = rows.div_ceil(COL_CHUNK).min(65_535);
         let chunk = rows.div_ceil(chunks);
         let scratch = cmds.engine().storage((chunks * cols * 4) as u64)?;
