@@ -1,19 +1,29 @@
-//! Small PNG charts without system fonts or C libraries: line charts (several series,
-//! optional error bars) and grouped bar charts, laid out as panels of one figure, with an
-//! embedded 5 × 7 bitmap font. Written with the `png` crate.
+//! Charts drawn with `plotters`: line charts (several series, optional error bars) and
+//! grouped bar charts, laid out as panels of one figure, written as SVG or PNG (picked by
+//! the file's extension, see [`Figure::save`]).
 //!
-//! Why hand-drawn rather than `plotters`: its bitmap backend draws text through a TrueType
-//! font — a system font via font-kit (fontconfig and FreeType, absent on a bare CI machine)
-//! or an embedded TTF with its own rasteriser — while the lab needs only line and bar
-//! panels with axis labels. This module is one file with no C dependency, and its output is
-//! byte-for-byte reproducible, so a re-run of an experiment can be compared by its PNGs.
+//! SVG needs no font: the text is SVG text, laid out with the metrics of the embedded font
+//! and drawn by the viewer. PNG comes from plotters' bitmap backend, which draws text with
+//! `ab_glyph` from DejaVu Sans (embedded, `lab/assets/fonts/`, Bitstream Vera licence beside
+//! it), and is encoded with the `png` crate; no system font or C library is involved, and
+//! the same figure gives the same bytes on every machine.
 //!
 //! ```no_run
 //! use tgraph_lab::plot::{Chart, Figure, LineChart, Series};
 //! let chart = LineChart::new("accuracy", "n", "acc")
 //!     .series(Series::new("none", vec![(2.0, 0.9), (3.0, 0.8)]));
-//! Figure::new(vec![Chart::Line(chart)]).save_png("acc.png").unwrap();
+//! Figure::new(vec![Chart::Line(chart)]).save("acc.svg").unwrap();
 //! ```
+use plotters::backend::{BitMapBackend, DrawingBackend, SVGBackend};
+use plotters::chart::ChartBuilder;
+use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, Ranged};
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
+use plotters::drawing::{DrawingArea, IntoDrawingArea};
+use plotters::element::{Circle, PathElement, Rectangle, Text};
+use plotters::series::LineSeries;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters::style::{Color as _, FontStyle, IntoFont, RGBColor, TextStyle};
 use std::path::Path;
 use tgraph::error::{Error, Result};
 
@@ -159,7 +169,7 @@ pub struct BarChart {
     pub groups: Vec<String>,
     /// The bars of each group, coloured from [`PALETTE`] in order.
     pub series: Vec<BarSeries>,
-    /// Fixed y range; `None` is `[min(0, data), max(data)]`.
+    /// Fixed y range; `None` is `[min(0, data), max(data)]` and 5 % above.
     pub y_range: Option<(f64, f64)>,
 }
 
@@ -236,217 +246,189 @@ impl Figure {
         self
     }
 
-    /// Draws the figure.
-    pub fn render(&self) -> Canvas {
+    /// Width and height of the whole figure in pixels.
+    pub fn size(&self) -> (u32, u32) {
         let cols = self.columns.max(1);
         let rows = self.charts.len().div_ceil(cols).max(1);
-        let top = if self.title.is_some() { 34 } else { 0 };
         let (pw, ph) = self.panel;
-        let mut c = Canvas::new(cols * pw, rows * ph + top);
-        if let Some(t) = &self.title {
-            let w = text_width(t, 2);
-            c.text((c.width.saturating_sub(w) / 2) as i64, 8, t, 2, Color::BLACK);
-        }
-        for (k, chart) in self.charts.iter().enumerate() {
-            let (x0, y0) = ((k % cols) * pw, top + (k / cols) * ph);
-            let rect = Rect { x: x0 as i64, y: y0 as i64, w: pw as i64, h: ph as i64 };
-            match chart {
-                Chart::Line(l) => draw_line_chart(&mut c, rect, l),
-                Chart::Bar(b) => draw_bar_chart(&mut c, rect, b),
-            }
-        }
-        c
+        ((cols * pw) as u32, (rows * ph + self.title_height()) as u32)
     }
 
-    /// Renders and writes an 8-bit RGB PNG.
-    pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
-        self.render().save_png(path)
-    }
-}
-
-/// An RGB pixel buffer.
-#[derive(Clone, Debug)]
-pub struct Canvas {
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Row-major RGB bytes.
-    pub pixels: Vec<u8>,
-}
-
-#[derive(Clone, Copy, Debug)]
-struct Rect {
-    x: i64,
-    y: i64,
-    w: i64,
-    h: i64,
-}
-
-impl Canvas {
-    /// A white canvas.
-    pub fn new(width: usize, height: usize) -> Canvas {
-        Canvas { width, height, pixels: vec![255; width * height * 3] }
-    }
-
-    /// Sets one pixel (ignored outside the canvas).
-    pub fn set(&mut self, x: i64, y: i64, c: Color) {
-        if x < 0 || y < 0 || x >= self.width as i64 || y >= self.height as i64 {
-            return;
-        }
-        let i = 3 * (y as usize * self.width + x as usize);
-        self.pixels[i..i + 3].copy_from_slice(&c.0);
-    }
-
-    /// The colour of one pixel (white outside).
-    pub fn get(&self, x: usize, y: usize) -> Color {
-        if x >= self.width || y >= self.height {
-            return Color::WHITE;
-        }
-        let i = 3 * (y * self.width + x);
-        Color([self.pixels[i], self.pixels[i + 1], self.pixels[i + 2]])
-    }
-
-    /// Fills a rectangle.
-    pub fn fill(&mut self, x: i64, y: i64, w: i64, h: i64, c: Color) {
-        for yy in y..y + h {
-            for xx in x..x + w {
-                self.set(xx, yy, c);
-            }
+    fn title_height(&self) -> usize {
+        if self.title.is_some() {
+            TITLE_H
+        } else {
+            0
         }
     }
 
-    /// A line `width` px wide (Bresenham with a square pen).
-    pub fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), width: i64, c: Color) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        let lo = -(width - 1) / 2;
-        loop {
-            self.fill(x + lo, y + lo, width, width, c);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-
-    /// Text with its top-left corner at (x, y), glyphs scaled by `scale`.
-    pub fn text(&mut self, x: i64, y: i64, s: &str, scale: usize, c: Color) {
-        let sc = scale as i64;
-        for (k, ch) in s.chars().enumerate() {
-            let g = glyph(ch);
-            let gx = x + k as i64 * ADVANCE as i64 * sc;
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..GLYPH_W {
-                    if bits & (1 << (GLYPH_W - 1 - col)) != 0 {
-                        self.fill(gx + col as i64 * sc, y + row as i64 * sc, sc, sc, c);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Text turned 90° counter-clockwise (reading bottom to top), its bottom-left corner
-    /// at (x, y) — for y-axis labels.
-    pub fn text_up(&mut self, x: i64, y: i64, s: &str, scale: usize, c: Color) {
-        let sc = scale as i64;
-        for (k, ch) in s.chars().enumerate() {
-            let g = glyph(ch);
-            let gy = y - k as i64 * ADVANCE as i64 * sc;
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..GLYPH_W {
-                    if bits & (1 << (GLYPH_W - 1 - col)) != 0 {
-                        // (col, row) → (row, −col): glyph x runs up, glyph y runs right.
-                        self.fill(x + row as i64 * sc, gy - (col as i64 + 1) * sc, sc, sc, c);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Encodes the canvas as an 8-bit RGB PNG.
-    pub fn to_png(&self) -> Result<Vec<u8>> {
-        let mut out = Vec::new();
+    /// The figure as an SVG document.
+    pub fn to_svg(&self) -> Result<String> {
+        register_font()?;
+        let mut out = String::new();
         {
-            let mut enc = png::Encoder::new(&mut out, self.width as u32, self.height as u32);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            enc.set_compression(png::Compression::High);
-            let mut w = enc.write_header().map_err(|e| Error::InvalidInput(format!("PNG header: {e}")))?;
-            w.write_image_data(&self.pixels).map_err(|e| Error::InvalidInput(format!("PNG data: {e}")))?;
+            let root = SVGBackend::with_string(&mut out, self.size()).into_drawing_area();
+            self.draw(&root).map_err(|e| Error::InvalidInput(format!("drawing the SVG: {e}")))?;
+            root.present().map_err(|e| Error::InvalidInput(format!("drawing the SVG: {e}")))?;
         }
         Ok(out)
     }
 
-    /// Writes the PNG atomically (see [`tgraph::io::write_atomic`]): a failed write leaves
-    /// no half image.
-    pub fn save_png(&self, path: impl AsRef<Path>) -> Result<()> {
-        tgraph::io::write_file(path.as_ref(), &self.to_png()?)
+    /// The figure as row-major 8-bit RGB pixels (`size()` wide and high).
+    pub fn to_rgb(&self) -> Result<Vec<u8>> {
+        register_font()?;
+        let (w, h) = self.size();
+        let mut pixels = vec![255u8; w as usize * h as usize * 3];
+        {
+            let root = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+            self.draw(&root).map_err(|e| Error::InvalidInput(format!("drawing the PNG: {e}")))?;
+            root.present().map_err(|e| Error::InvalidInput(format!("drawing the PNG: {e}")))?;
+        }
+        Ok(pixels)
+    }
+
+    /// The figure as an 8-bit RGB PNG.
+    pub fn to_png(&self) -> Result<Vec<u8>> {
+        let (w, h) = self.size();
+        let pixels = self.to_rgb()?;
+        let mut out = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut out, w, h);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            enc.set_compression(png::Compression::High);
+            let mut wr = enc.write_header().map_err(|e| Error::InvalidInput(format!("PNG header: {e}")))?;
+            wr.write_image_data(&pixels).map_err(|e| Error::InvalidInput(format!("PNG data: {e}")))?;
+        }
+        Ok(out)
+    }
+
+    /// Writes the figure as SVG (`.svg`) or PNG (`.png`), by the path's extension (any
+    /// case), atomically (see [`tgraph::io::write_file`]): a failed write leaves no half file.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let bytes = match PlotFormat::of(path)? {
+            PlotFormat::Svg => self.to_svg()?.into_bytes(),
+            PlotFormat::Png => self.to_png()?,
+        };
+        tgraph::io::write_file(path, &bytes)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Draw<DB> {
+        root.fill(&Color::WHITE.rgb())?;
+        let body = match &self.title {
+            Some(t) => {
+                let (top, body) = root.split_vertically(TITLE_H as u32);
+                let (w, h) = top.dim_in_pixel();
+                let style = font(TITLE_PX).pos(Pos::new(HPos::Center, VPos::Center));
+                top.draw(&Text::new(t.clone(), ((w / 2) as i32, (h / 2) as i32), style))?;
+                body
+            }
+            None => root.clone(),
+        };
+        let cols = self.columns.max(1);
+        let rows = self.charts.len().div_ceil(cols).max(1);
+        for (chart, area) in self.charts.iter().zip(body.split_evenly((rows, cols))) {
+            match chart {
+                Chart::Line(l) => draw_line_chart(&area, l)?,
+                Chart::Bar(b) => draw_bar_chart(&area, b)?,
+            }
+        }
+        Ok(())
     }
 }
 
-/// Pixel width of `s` at `scale`.
-pub fn text_width(s: &str, scale: usize) -> usize {
-    let n = s.chars().count();
-    if n == 0 {
-        0
+/// The file formats of [`Figure::save`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlotFormat {
+    /// Scalable vector graphics (text drawn by the viewer).
+    Svg,
+    /// 8-bit RGB PNG (text drawn with the embedded font).
+    Png,
+}
+
+impl PlotFormat {
+    /// The format a path's extension names; any other extension is an error.
+    pub fn of(path: &Path) -> Result<PlotFormat> {
+        let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase());
+        match ext.as_deref() {
+            Some("svg") => Ok(PlotFormat::Svg),
+            Some("png") => Ok(PlotFormat::Png),
+            _ => Err(Error::InvalidInput(format!(
+                "{}: a plot is written as .svg or .png, by its extension",
+                path.display()
+            ))),
+        }
+    }
+}
+
+impl Color {
+    fn rgb(self) -> RGBColor {
+        RGBColor(self.0[0], self.0[1], self.0[2])
+    }
+}
+
+/// DejaVu Sans (Bitstream Vera licence, `lab/assets/fonts/DejaVuSans-LICENSE`).
+static DEJAVU_SANS: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+
+/// Registers the embedded font as plotters' `sans-serif` (once per process).
+fn register_font() -> Result<()> {
+    static DONE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *DONE
+        .get_or_init(|| plotters::style::register_font("sans-serif", FontStyle::Normal, DEJAVU_SANS).is_ok());
+    if ok {
+        Ok(())
     } else {
-        (n * ADVANCE - (ADVANCE - GLYPH_W)) * scale
+        Err(Error::InvalidInput("the embedded font does not load".into()))
     }
 }
 
-const SCALE: usize = 2;
-const LINE_H: i64 = (GLYPH_H * SCALE) as i64;
+type Draw<DB> =
+    std::result::Result<(), plotters::drawing::DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
-/// The plot area of a panel and where its decorations go.
-struct Frame {
-    plot: Rect,
+/// Height of a figure's title row.
+const TITLE_H: usize = 36;
+const TITLE_PX: u32 = 21;
+const CAPTION_PX: u32 = 17;
+const LABEL_PX: u32 = 15;
+const TICK_PX: u32 = 13;
+/// Height of one legend row.
+const LEGEND_ROW: u32 = 20;
+
+fn font<'a>(px: u32) -> TextStyle<'a> {
+    ("sans-serif", px).into_font().color(&Color::BLACK.rgb())
 }
 
-fn frame(c: &mut Canvas, r: Rect, labels: (&str, &str, &str), tick_w: usize, legend: &[String]) -> Frame {
-    let (title, x_label, y_label) = labels;
-    let legend_rows = legend_layout(legend, r.w - 20).len() as i64;
-    let top = 10 + LINE_H + 10;
-    let bottom = 8 + LINE_H + 8 + LINE_H + 8 + legend_rows * (LINE_H + 6);
-    let left = 10 + LINE_H + 10 + tick_w as i64 + 8;
-    let plot =
-        Rect { x: r.x + left, y: r.y + top, w: (r.w - left - 14).max(20), h: (r.h - top - bottom).max(20) };
-    let title = fit(title, (r.w - 8).max(0) as usize);
-    let tw = text_width(&title, SCALE) as i64;
-    c.text(r.x + (r.w - tw).max(0) / 2, r.y + 10, &title, SCALE, Color::BLACK);
-    let xw = text_width(x_label, SCALE) as i64;
-    c.text(plot.x + (plot.w - xw) / 2, plot.y + plot.h + 8 + LINE_H + 8, x_label, SCALE, Color::BLACK);
-    let yw = text_width(y_label, SCALE) as i64;
-    c.text_up(r.x + 10, plot.y + (plot.h + yw) / 2, y_label, SCALE, Color::BLACK);
-    Frame { plot }
+fn text_w<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, s: &str, px: u32) -> u32 {
+    area.estimate_text_size(s, &font(px)).map(|(w, _)| w).unwrap_or((s.chars().count() as u32) * px)
 }
 
-/// `s`, cut to fit `width` px (ending in ".." when cut).
-fn fit(s: &str, width: usize) -> String {
-    if text_width(s, SCALE) <= width {
+/// `s`, cut to fit `width` px (ending in "…" when cut).
+fn fit<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, s: &str, px: u32, width: u32) -> String {
+    if text_w(area, s, px) <= width {
         return s.to_string();
     }
-    // n glyphs take (n·ADVANCE − 1)·SCALE px; keep as many as fit next to "..".
-    let keep = ((width + (ADVANCE - GLYPH_W) * SCALE) / (ADVANCE * SCALE)).saturating_sub(2);
-    s.chars().take(keep).chain("..".chars()).collect()
+    let chars: Vec<char> = s.chars().collect();
+    for keep in (0..chars.len()).rev() {
+        let t: String = chars[..keep].iter().chain(['…'].iter()).collect();
+        if text_w(area, &t, px) <= width {
+            return t;
+        }
+    }
+    String::new()
 }
 
 /// Legend entries per row, wrapping at `width` px.
-fn legend_layout(labels: &[String], width: i64) -> Vec<Vec<usize>> {
+fn legend_rows<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    labels: &[String],
+    width: u32,
+) -> Vec<Vec<usize>> {
     let mut rows: Vec<Vec<usize>> = Vec::new();
     let mut used = 0;
     for (k, l) in labels.iter().enumerate() {
-        let w = legend_entry_width(l);
-        if rows.is_empty() || (used + w > width && !rows.last().is_some_and(|r| r.is_empty())) {
+        let w = legend_entry_w(area, l);
+        if rows.last().is_none_or(|r| !r.is_empty() && used + w > width) {
             rows.push(Vec::new());
             used = 0;
         }
@@ -458,24 +440,248 @@ fn legend_layout(labels: &[String], width: i64) -> Vec<Vec<usize>> {
     rows
 }
 
-fn legend_entry_width(label: &str) -> i64 {
-    24 + 6 + text_width(label, SCALE) as i64 + 18
+fn legend_entry_w<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, label: &str) -> u32 {
+    24 + 6 + text_w(area, label, LABEL_PX) + 18
 }
 
-fn draw_legend(c: &mut Canvas, r: Rect, labels: &[String], colors: &[Color]) {
-    let rows = legend_layout(labels, r.w - 20);
-    let mut y = r.y + r.h - rows.len() as i64 * (LINE_H + 6) - 4;
-    for row in rows {
-        let total: i64 = row.iter().map(|&k| legend_entry_width(&labels[k])).sum();
-        let mut x = r.x + (r.w - total).max(0) / 2;
-        for k in row {
-            let col = colors.get(k).copied().unwrap_or(PALETTE[k % PALETTE.len()]);
-            c.fill(x, y + LINE_H / 2 - 2, 24, 5, col);
-            c.text(x + 30, y, &labels[k], SCALE, Color::BLACK);
-            x += legend_entry_width(&labels[k]);
+/// Splits a panel into the chart and a legend strip below it, and draws the legend.
+fn with_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    labels: &[String],
+    colors: &[Color],
+) -> std::result::Result<DrawingArea<DB, Shift>, plotters::drawing::DrawingAreaErrorKind<DB::ErrorType>> {
+    let (w, h) = area.dim_in_pixel();
+    let rows = legend_rows(area, labels, w.saturating_sub(20));
+    let strip = rows.len() as u32 * LEGEND_ROW + if rows.is_empty() { 0 } else { 6 };
+    let (chart, legend) = area.split_vertically(h.saturating_sub(strip));
+    for (r, row) in rows.iter().enumerate() {
+        let total: u32 = row.iter().map(|&k| legend_entry_w(area, &labels[k])).sum();
+        let mut x = (w.saturating_sub(total) / 2) as i32;
+        let y = (r as u32 * LEGEND_ROW + LEGEND_ROW / 2) as i32;
+        for &k in row {
+            let col = colors.get(k).copied().unwrap_or(PALETTE[k % PALETTE.len()]).rgb();
+            legend.draw(&Rectangle::new([(x, y - 2), (x + 24, y + 3)], col.filled()))?;
+            let style = font(LABEL_PX).pos(Pos::new(HPos::Left, VPos::Center));
+            legend.draw(&Text::new(labels[k].clone(), (x + 30, y), style))?;
+            x += legend_entry_w(area, &labels[k]) as i32;
         }
-        y += LINE_H + 6;
     }
+    Ok(chart)
+}
+
+/// A linear f64 axis with ticks (and grid lines) exactly at the given values. (plotters'
+/// `with_key_points` does the same but loses the default label formatting its mesh needs.)
+struct Axis {
+    inner: RangedCoordf64,
+    ticks: Vec<f64>,
+}
+
+impl Axis {
+    fn new(lo: f64, hi: f64, ticks: Vec<f64>) -> Axis {
+        Axis { inner: (lo..hi).into(), ticks }
+    }
+}
+
+impl Ranged for Axis {
+    type ValueType = f64;
+    type FormatOption = DefaultFormatting;
+
+    fn range(&self) -> std::ops::Range<f64> {
+        self.inner.range()
+    }
+
+    fn map(&self, value: &f64, limit: (i32, i32)) -> i32 {
+        self.inner.map(value, limit)
+    }
+
+    fn key_points<H: KeyPointHint>(&self, hint: H) -> Vec<f64> {
+        if hint.weight().allow_light_points() {
+            Vec::new()
+        } else {
+            self.ticks.clone()
+        }
+    }
+}
+
+fn draw_line_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart) -> Draw<DB> {
+    let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
+    let colors: Vec<Color> =
+        chart.series.iter().enumerate().map(|(k, s)| s.color.unwrap_or(PALETTE[k % PALETTE.len()])).collect();
+    let tf = |y: f64| if chart.log_y { y.log10() } else { y };
+    let ok = |y: f64| y.is_finite() && (!chart.log_y || y > 0.0);
+    let pts = chart.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && ok(*y));
+    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) =
+        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    for (x, y) in pts {
+        x_lo = x_lo.min(*x);
+        x_hi = x_hi.max(*x);
+        y_lo = y_lo.min(tf(*y));
+        y_hi = y_hi.max(tf(*y));
+    }
+    if let Some((lo, hi)) = chart.y_range {
+        (y_lo, y_hi) = (tf(lo), tf(hi));
+    }
+    if !x_lo.is_finite() {
+        (x_lo, x_hi) = (0.0, 1.0);
+    }
+    if !y_lo.is_finite() {
+        (y_lo, y_hi) = (0.0, 1.0);
+    }
+    if x_hi <= x_lo {
+        (x_lo, x_hi) = (x_lo - 0.5, x_hi + 0.5);
+    }
+    if y_hi <= y_lo {
+        (y_lo, y_hi) = (y_lo - 0.5, y_hi + 0.5);
+    }
+    if chart.y_range.is_none() {
+        let pad = 0.05 * (y_hi - y_lo);
+        (y_lo, y_hi) = (y_lo - pad, y_hi + pad);
+    }
+    // A little room left and right so markers and error bars at the ends are whole.
+    let x_pad = 0.03 * (x_hi - x_lo);
+    let y_ticks: Vec<f64> = if chart.log_y { log_ticks(y_lo, y_hi) } else { nice_ticks(y_lo, y_hi, 5) };
+    let y_labels = y_tick_labels(&y_ticks, chart.log_y);
+    let x_ticks = chart.x_ticks.clone().unwrap_or_else(|| nice_ticks(x_lo, x_hi, 6));
+    let x_step = if x_ticks.len() > 1 { x_ticks[1] - x_ticks[0] } else { 1.0 };
+    let plot = with_legend(area, &labels, &colors)?;
+    let tick_w = y_labels.iter().map(|l| text_w(area, l, TICK_PX)).max().unwrap_or(0);
+    let (w, _) = area.dim_in_pixel();
+    let mut c = ChartBuilder::on(&plot)
+        .caption(fit(area, &chart.title, CAPTION_PX, w.saturating_sub(8)), font(CAPTION_PX))
+        .margin(8)
+        .margin_right(16)
+        .x_label_area_size(42)
+        .y_label_area_size(tick_w + 34)
+        .build_cartesian_2d(
+            Axis::new(x_lo - x_pad, x_hi + x_pad, x_ticks),
+            Axis::new(y_lo, y_hi, y_ticks.clone()),
+        )?;
+    let y_label_of = |v: &f64| {
+        y_ticks
+            .iter()
+            .position(|t| t == v)
+            .map(|k| y_labels[k].clone())
+            .unwrap_or_else(|| tick_label(*v, 1.0))
+    };
+    c.configure_mesh()
+        .x_desc(chart.x_label.as_str())
+        .y_desc(chart.y_label.as_str())
+        .x_label_formatter(&|v| tick_label(*v, x_step))
+        .y_label_formatter(&y_label_of)
+        .label_style(font(TICK_PX).color(&Color::AXIS.rgb()))
+        .axis_desc_style(font(LABEL_PX))
+        .bold_line_style(Color::GRID.rgb())
+        .light_line_style(Color::WHITE.rgb())
+        .axis_style(Color::AXIS.rgb())
+        .draw()?;
+    let cap = 0.012 * (x_hi - x_lo + 2.0 * x_pad);
+    for (k, s) in chart.series.iter().enumerate() {
+        let col = colors[k].rgb();
+        let at = |y: f64| tf(y).clamp(y_lo, y_hi);
+        // Non-finite points break the line.
+        let mut run: Vec<(f64, f64)> = Vec::new();
+        let mut runs: Vec<Vec<(f64, f64)>> = Vec::new();
+        for (i, &(x, y)) in s.points.iter().enumerate() {
+            if !(x.is_finite() && ok(y)) {
+                runs.push(std::mem::take(&mut run));
+                continue;
+            }
+            run.push((x, at(y)));
+            if let Some(e) = s.error.as_ref().and_then(|e| e.get(i)).filter(|e| e.is_finite() && **e > 0.0) {
+                // The lower end of a log axis' bar stops at the axis when y − e ≤ 0.
+                let lo = if ok(y - e) { at(y - e) } else { y_lo };
+                let hi = at(y + e);
+                let style = col.stroke_width(1);
+                c.plotting_area().draw(&PathElement::new(vec![(x, lo), (x, hi)], style))?;
+                c.plotting_area().draw(&PathElement::new(vec![(x - cap, lo), (x + cap, lo)], style))?;
+                c.plotting_area().draw(&PathElement::new(vec![(x - cap, hi), (x + cap, hi)], style))?;
+            }
+        }
+        runs.push(run);
+        for r in runs.iter().filter(|r| !r.is_empty()) {
+            c.draw_series(LineSeries::new(r.iter().copied(), col.stroke_width(2)))?;
+            if s.markers {
+                c.draw_series(r.iter().map(|&p| Circle::new(p, 3, col.filled())))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn draw_bar_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &BarChart) -> Draw<DB> {
+    let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
+    let colors: Vec<Color> = (0..labels.len()).map(|k| PALETTE[k % PALETTE.len()]).collect();
+    let vals = chart.series.iter().flat_map(|s| s.values.iter()).filter(|v| v.is_finite());
+    let (mut lo, mut hi) = (0.0f64, f64::NEG_INFINITY);
+    for v in vals {
+        lo = lo.min(*v);
+        hi = hi.max(*v);
+    }
+    if let Some((a, b)) = chart.y_range {
+        (lo, hi) = (a, b);
+    }
+    if !hi.is_finite() || hi <= lo {
+        hi = lo + 1.0;
+    }
+    if chart.y_range.is_none() {
+        // Room above the highest bar, so it does not touch the frame.
+        hi += 0.05 * (hi - lo);
+    }
+    let ticks = nice_ticks(lo, hi, 5);
+    let y_labels = y_tick_labels(&ticks, false);
+    let plot = with_legend(area, &labels, &colors)?;
+    let tick_w = y_labels.iter().map(|l| text_w(area, l, TICK_PX)).max().unwrap_or(0);
+    let (w, _) = area.dim_in_pixel();
+    let groups = chart.groups.len().max(1);
+    let mut c = ChartBuilder::on(&plot)
+        .caption(fit(area, &chart.title, CAPTION_PX, w.saturating_sub(8)), font(CAPTION_PX))
+        .margin(8)
+        .margin_right(16)
+        .x_label_area_size(42)
+        .y_label_area_size(tick_w + 34)
+        .build_cartesian_2d(
+            Axis::new(-0.5, groups as f64 - 0.5, (0..groups).map(|g| g as f64).collect()),
+            Axis::new(lo, hi, ticks.clone()),
+        )?;
+    let group_of = |v: &f64| chart.groups.get(v.round().max(0.0) as usize).cloned().unwrap_or_default();
+    let y_label_of =
+        |v: &f64| ticks.iter().position(|t| t == v).map(|k| y_labels[k].clone()).unwrap_or_default();
+    c.configure_mesh()
+        .disable_x_mesh()
+        .x_desc(chart.x_label.as_str())
+        .y_desc(chart.y_label.as_str())
+        .x_label_formatter(&group_of)
+        .y_label_formatter(&y_label_of)
+        .label_style(font(TICK_PX).color(&Color::AXIS.rgb()))
+        .axis_desc_style(font(LABEL_PX))
+        .bold_line_style(Color::GRID.rgb())
+        .light_line_style(Color::WHITE.rgb())
+        .axis_style(Color::AXIS.rgb())
+        .draw()?;
+    let ns = chart.series.len().max(1) as f64;
+    let bw = 0.75 / ns;
+    let base = 0f64.max(lo);
+    for (k, s) in chart.series.iter().enumerate() {
+        let col = colors[k].rgb();
+        for (g, &v) in s.values.iter().enumerate().take(groups) {
+            if !v.is_finite() {
+                continue;
+            }
+            let x0 = g as f64 - 0.375 + k as f64 * bw;
+            let x1 = x0 + 0.9 * bw;
+            let top = v.clamp(lo, hi);
+            c.plotting_area().draw(&Rectangle::new([(x0, base), (x1, top)], col.filled()))?;
+            if let Some(e) = s.error.as_ref().and_then(|e| e.get(g)).filter(|e| e.is_finite() && **e > 0.0) {
+                let (xm, cap) = ((x0 + x1) / 2.0, 0.25 * (x1 - x0));
+                let (a, b) = ((v - e).clamp(lo, hi), (v + e).clamp(lo, hi));
+                let style = Color::BLACK.rgb().stroke_width(1);
+                c.plotting_area().draw(&PathElement::new(vec![(xm, a), (xm, b)], style))?;
+                c.plotting_area().draw(&PathElement::new(vec![(xm - cap, a), (xm + cap, a)], style))?;
+                c.plotting_area().draw(&PathElement::new(vec![(xm - cap, b), (xm + cap, b)], style))?;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Round tick values covering [lo, hi] (about `target` of them).
@@ -551,309 +757,9 @@ fn y_tick_labels(ticks: &[f64], log: bool) -> Vec<String> {
         .collect()
 }
 
-fn draw_line_chart(c: &mut Canvas, r: Rect, chart: &LineChart) {
-    let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
-    let tf = |y: f64| if chart.log_y { y.log10() } else { y };
-    let ok = |y: f64| y.is_finite() && (!chart.log_y || y > 0.0);
-    let pts = chart.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && ok(*y));
-    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) =
-        (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-    for (x, y) in pts {
-        x_lo = x_lo.min(*x);
-        x_hi = x_hi.max(*x);
-        y_lo = y_lo.min(tf(*y));
-        y_hi = y_hi.max(tf(*y));
-    }
-    if let Some((lo, hi)) = chart.y_range {
-        (y_lo, y_hi) = (tf(lo), tf(hi));
-    }
-    if !x_lo.is_finite() {
-        (x_lo, x_hi) = (0.0, 1.0);
-    }
-    if !y_lo.is_finite() {
-        (y_lo, y_hi) = (0.0, 1.0);
-    }
-    if x_hi <= x_lo {
-        (x_lo, x_hi) = (x_lo - 0.5, x_hi + 0.5);
-    }
-    if y_hi <= y_lo {
-        (y_lo, y_hi) = (y_lo - 0.5, y_hi + 0.5);
-    }
-    if chart.y_range.is_none() {
-        let pad = 0.05 * (y_hi - y_lo);
-        (y_lo, y_hi) = (y_lo - pad, y_hi + pad);
-    }
-    let y_ticks: Vec<f64> = if chart.log_y { log_ticks(y_lo, y_hi) } else { nice_ticks(y_lo, y_hi, 5) };
-    let y_labels = y_tick_labels(&y_ticks, chart.log_y);
-    let tick_w = y_labels.iter().map(|l| text_width(l, SCALE)).max().unwrap_or(0);
-    let f = frame(c, r, (&chart.title, &chart.x_label, &chart.y_label), tick_w, &labels);
-    let p = f.plot;
-    let px = |x: f64| p.x + ((x - x_lo) / (x_hi - x_lo) * p.w as f64).round() as i64;
-    let py = |y: f64| p.y + p.h - ((y - y_lo) / (y_hi - y_lo) * p.h as f64).round() as i64;
-    y_grid(c, p, &y_ticks, &y_labels, py);
-    let x_ticks = chart.x_ticks.clone().unwrap_or_else(|| nice_ticks(x_lo, x_hi, 6));
-    let x_step = if x_ticks.len() > 1 { x_ticks[1] - x_ticks[0] } else { 1.0 };
-    for &t in &x_ticks {
-        let x = px(t);
-        c.line((x, p.y), (x, p.y + p.h), 1, Color::GRID);
-        let label = tick_label(t, x_step);
-        let w = text_width(&label, SCALE) as i64;
-        c.text(x - w / 2, p.y + p.h + 8, &label, SCALE, Color::AXIS);
-    }
-    axes(c, p);
-    for (k, s) in chart.series.iter().enumerate() {
-        let col = s.color.unwrap_or(PALETTE[k % PALETTE.len()]);
-        let mut prev: Option<(i64, i64)> = None;
-        for (i, &(x, y)) in s.points.iter().enumerate() {
-            if !(x.is_finite() && ok(y)) {
-                prev = None;
-                continue;
-            }
-            let q = (px(x), py(tf(y).clamp(y_lo, y_hi)));
-            if let Some(pp) = prev {
-                c.line(pp, q, 2, col);
-            }
-            if let Some(e) = s.error.as_ref().and_then(|e| e.get(i)).filter(|e| e.is_finite() && **e > 0.0) {
-                let (a, b) = (py(tf(y - e).clamp(y_lo, y_hi)), py(tf(y + e).clamp(y_lo, y_hi)));
-                error_bar(c, q.0, (a, b), 4, col);
-            }
-            if s.markers {
-                c.fill(q.0 - 3, q.1 - 3, 7, 7, col);
-            }
-            prev = Some(q);
-        }
-    }
-    let colors: Vec<Color> =
-        chart.series.iter().enumerate().map(|(k, s)| s.color.unwrap_or(PALETTE[k % PALETTE.len()])).collect();
-    draw_legend(c, r, &labels, &colors);
-}
-
-/// Horizontal grid lines at the y ticks, labelled left of the plot area.
-fn y_grid(c: &mut Canvas, p: Rect, ticks: &[f64], labels: &[String], py: impl Fn(f64) -> i64) {
-    for (&t, label) in ticks.iter().zip(labels) {
-        let y = py(t);
-        c.line((p.x, y), (p.x + p.w, y), 1, Color::GRID);
-        let w = text_width(label, SCALE) as i64;
-        c.text(p.x - 8 - w, y - LINE_H / 2, label, SCALE, Color::AXIS);
-    }
-}
-
-/// A vertical error bar at `x` from pixel row `a` to `b`, with whiskers `half` wide.
-fn error_bar(c: &mut Canvas, x: i64, (a, b): (i64, i64), half: i64, col: Color) {
-    c.line((x, a), (x, b), 1, col);
-    c.line((x - half, a), (x + half, a), 1, col);
-    c.line((x - half, b), (x + half, b), 1, col);
-}
-
-fn axes(c: &mut Canvas, p: Rect) {
-    c.line((p.x, p.y), (p.x, p.y + p.h), 1, Color::AXIS);
-    c.line((p.x, p.y + p.h), (p.x + p.w, p.y + p.h), 1, Color::AXIS);
-}
-
-fn draw_bar_chart(c: &mut Canvas, r: Rect, chart: &BarChart) {
-    let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
-    let vals = chart.series.iter().flat_map(|s| s.values.iter()).filter(|v| v.is_finite());
-    let (mut lo, mut hi) = (0.0f64, f64::NEG_INFINITY);
-    for v in vals {
-        lo = lo.min(*v);
-        hi = hi.max(*v);
-    }
-    if let Some((a, b)) = chart.y_range {
-        (lo, hi) = (a, b);
-    }
-    if !hi.is_finite() || hi <= lo {
-        hi = lo + 1.0;
-    }
-    let ticks = nice_ticks(lo, hi, 5);
-    let y_labels = y_tick_labels(&ticks, false);
-    let tick_w = y_labels.iter().map(|l| text_width(l, SCALE)).max().unwrap_or(0);
-    let f = frame(c, r, (&chart.title, &chart.x_label, &chart.y_label), tick_w, &labels);
-    let p = f.plot;
-    let py = |y: f64| p.y + p.h - ((y.clamp(lo, hi) - lo) / (hi - lo) * p.h as f64).round() as i64;
-    y_grid(c, p, &ticks, &y_labels, py);
-    let groups = chart.groups.len().max(1) as i64;
-    let gw = p.w / groups;
-    let ns = chart.series.len().max(1) as i64;
-    let bw = ((gw * 3 / 4) / ns).max(1);
-    for (g, name) in chart.groups.iter().enumerate() {
-        let gx = p.x + g as i64 * gw;
-        let w = text_width(name, SCALE) as i64;
-        c.text(gx + (gw - w) / 2, p.y + p.h + 8, name, SCALE, Color::AXIS);
-        let x0 = gx + (gw - bw * ns) / 2;
-        for (k, s) in chart.series.iter().enumerate() {
-            let Some(&v) = s.values.get(g) else { continue };
-            if !v.is_finite() {
-                continue;
-            }
-            let col = PALETTE[k % PALETTE.len()];
-            let (a, b) = (py(0f64.max(lo)), py(v));
-            let x = x0 + k as i64 * bw;
-            c.fill(x, a.min(b), (bw - 2).max(1), (a - b).abs().max(1), col);
-            if let Some(e) = s.error.as_ref().and_then(|e| e.get(g)).filter(|e| e.is_finite() && **e > 0.0) {
-                let xm = x + (bw - 2) / 2;
-                error_bar(c, xm, (py(v - e), py(v + e)), 3, Color::BLACK);
-            }
-        }
-    }
-    axes(c, p);
-    let colors: Vec<Color> = (0..labels.len()).map(|k| PALETTE[k % PALETTE.len()]).collect();
-    draw_legend(c, r, &labels, &colors);
-}
-
-// ---- the font ------------------------------------------------------------------------
-
-const GLYPH_W: usize = 5;
-/// Rows of a character cell: 7 for the glyph art plus 2 below the baseline, where the
-/// descenders of g, p, q, y go (their art is drawn 2 rows lower).
-const GLYPH_H: usize = 9;
-const ART_H: usize = 7;
-/// Horizontal distance between glyph origins (one column of spacing).
-const ADVANCE: usize = 6;
-
-/// The glyph of a character in its 5 × 9 cell, rows top to bottom, bit 4 = leftmost
-/// column. Printable ASCII plus ° ± λ Δ · —; anything else draws as '?'.
-fn glyph(ch: char) -> [u8; GLYPH_H] {
-    let (art, shift) = match ch {
-        'g' => (".####/#...#/#...#/#...#/.####/....#/.###.", 2),
-        'p' => ("####./#...#/#...#/#...#/####./#..../#....", 2),
-        'q' => (".####/#...#/#...#/#...#/.####/....#/....#", 2),
-        'y' => ("#...#/#...#/#...#/#...#/.####/....#/.###.", 2),
-        _ => (art_of(ch), 0),
-    };
-    let mut out = [0u8; GLYPH_H];
-    for (row, bits) in art.split('/').take(ART_H).enumerate() {
-        out[row + shift] = bits.bytes().fold(0u8, |acc, b| (acc << 1) | u8::from(b == b'#'));
-    }
-    out
-}
-
-fn art_of(ch: char) -> &'static str {
-    match ch {
-        ' '..='~' => FONT[ch as usize - 32],
-        '°' => ".##../#..#./#..#./.##../...../...../.....",
-        '±' => "..#../..#../#####/..#../..#../...../#####",
-        'λ' => "#..../.#.../..#../.##../#..#./#...#/.....",
-        'Δ' => "...../..#../.#.#./#...#/#...#/#####/.....",
-        '·' => "...../...../...../..#../...../...../.....",
-        '—' | '–' => "...../...../...../#####/...../...../.....",
-        _ => FONT['?' as usize - 32],
-    }
-}
-
-/// ASCII 32..=126 as 7 rows of 5 pixels ('#' on, '.' off), rows separated by '/'.
-const FONT: [&str; 95] = [
-    "...../...../...../...../...../...../.....", // space
-    "..#../..#../..#../..#../..#../...../..#..", // !
-    ".#.#./.#.#./...../...../...../...../.....", // "
-    ".#.#./.#.#./#####/.#.#./#####/.#.#./.#.#.", // #
-    "..#../.####/#.#../.###./..#.#/####./..#..", // $
-    "##.../##..#/...#./..#../.#.../#..##/...##", // %
-    ".##../#..#./#.#../.#.../#.#.#/#..#./.##.#", // &
-    "..#../..#../...../...../...../...../.....", // '
-    "...#./..#../.#.../.#.../.#.../..#../...#.", // (
-    ".#.../..#../...#./...#./...#./..#../.#...", // )
-    "...../..#../#.#.#/.###./#.#.#/..#../.....", // *
-    "...../..#../..#../#####/..#../..#../.....", // +
-    "...../...../...../...../.##../..#../.#...", // ,
-    "...../...../...../#####/...../...../.....", // -
-    "...../...../...../...../...../.##../.##..", // .
-    "...../....#/...#./..#../.#.../#..../.....", // /
-    ".###./#...#/#..##/#.#.#/##..#/#...#/.###.", // 0
-    "..#../.##../..#../..#../..#../..#../.###.", // 1
-    ".###./#...#/....#/...#./..#../.#.../#####", // 2
-    "#####/...#./..#../...#./....#/#...#/.###.", // 3
-    "...#./..##./.#.#./#..#./#####/...#./...#.", // 4
-    "#####/#..../####./....#/....#/#...#/.###.", // 5
-    "..##./.#.../#..../####./#...#/#...#/.###.", // 6
-    "#####/....#/...#./..#../.#.../.#.../.#...", // 7
-    ".###./#...#/#...#/.###./#...#/#...#/.###.", // 8
-    ".###./#...#/#...#/.####/....#/...#./.##..", // 9
-    "...../.##../.##../...../.##../.##../.....", // :
-    "...../.##../.##../...../.##../..#../.#...", // ;
-    "...#./..#../.#.../#..../.#.../..#../...#.", // <
-    "...../...../#####/...../#####/...../.....", // =
-    ".#.../..#../...#./....#/...#./..#../.#...", // >
-    ".###./#...#/....#/...#./..#../...../..#..", // ?
-    ".###./#...#/....#/.##.#/#.#.#/#.#.#/.###.", // @
-    ".###./#...#/#...#/#####/#...#/#...#/#...#", // A
-    "####./#...#/#...#/####./#...#/#...#/####.", // B
-    ".###./#...#/#..../#..../#..../#...#/.###.", // C
-    "###../#..#./#...#/#...#/#...#/#..#./###..", // D
-    "#####/#..../#..../####./#..../#..../#####", // E
-    "#####/#..../#..../####./#..../#..../#....", // F
-    ".###./#...#/#..../#.###/#...#/#...#/.####", // G
-    "#...#/#...#/#...#/#####/#...#/#...#/#...#", // H
-    ".###./..#../..#../..#../..#../..#../.###.", // I
-    "..###/...#./...#./...#./...#./#..#./.##..", // J
-    "#...#/#..#./#.#../##.../#.#../#..#./#...#", // K
-    "#..../#..../#..../#..../#..../#..../#####", // L
-    "#...#/##.##/#.#.#/#.#.#/#...#/#...#/#...#", // M
-    "#...#/#...#/##..#/#.#.#/#..##/#...#/#...#", // N
-    ".###./#...#/#...#/#...#/#...#/#...#/.###.", // O
-    "####./#...#/#...#/####./#..../#..../#....", // P
-    ".###./#...#/#...#/#...#/#.#.#/#..#./.##.#", // Q
-    "####./#...#/#...#/####./#.#../#..#./#...#", // R
-    ".####/#..../#..../.###./....#/....#/####.", // S
-    "#####/..#../..#../..#../..#../..#../..#..", // T
-    "#...#/#...#/#...#/#...#/#...#/#...#/.###.", // U
-    "#...#/#...#/#...#/#...#/#...#/.#.#./..#..", // V
-    "#...#/#...#/#...#/#.#.#/#.#.#/#.#.#/.#.#.", // W
-    "#...#/#...#/.#.#./..#../.#.#./#...#/#...#", // X
-    "#...#/#...#/#...#/.#.#./..#../..#../..#..", // Y
-    "#####/....#/...#./..#../.#.../#..../#####", // Z
-    ".###./.#.../.#.../.#.../.#.../.#.../.###.", // [
-    "...../#..../.#.../..#../...#./....#/.....", // backslash
-    ".###./...#./...#./...#./...#./...#./.###.", // ]
-    "..#../.#.#./#...#/...../...../...../.....", // ^
-    "...../...../...../...../...../...../#####", // _
-    ".#.../..#../...#./...../...../...../.....", // `
-    "...../...../.###./....#/.####/#...#/.####", // a
-    "#..../#..../#.##./##..#/#...#/#...#/####.", // b
-    "...../...../.###./#..../#..../#...#/.###.", // c
-    "....#/....#/.##.#/#..##/#...#/#...#/.####", // d
-    "...../...../.###./#...#/#####/#..../.###.", // e
-    "..##./.#..#/.#.../###../.#.../.#.../.#...", // f
-    "...../.####/#...#/#...#/.####/....#/.###.", // g
-    "#..../#..../#.##./##..#/#...#/#...#/#...#", // h
-    "..#../...../.##../..#../..#../..#../.###.", // i
-    "...#./...../..##./...#./...#./#..#./.##..", // j
-    "#..../#..../#..#./#.#../##.../#.#../#..#.", // k
-    ".##../..#../..#../..#../..#../..#../.###.", // l
-    "...../...../##.#./#.#.#/#.#.#/#...#/#...#", // m
-    "...../...../#.##./##..#/#...#/#...#/#...#", // n
-    "...../...../.###./#...#/#...#/#...#/.###.", // o
-    "...../...../#.##./##..#/####./#..../#....", // p
-    "...../...../.##.#/#..##/.####/....#/....#", // q
-    "...../...../#.##./##..#/#..../#..../#....", // r
-    "...../...../.###./#..../.###./....#/####.", // s
-    ".#.../.#.../###../.#.../.#.../.#..#/..##.", // t
-    "...../...../#...#/#...#/#...#/#..##/.##.#", // u
-    "...../...../#...#/#...#/#...#/.#.#./..#..", // v
-    "...../...../#...#/#...#/#.#.#/#.#.#/.#.#.", // w
-    "...../...../#...#/.#.#./..#../.#.#./#...#", // x
-    "...../...../#...#/#...#/.####/....#/.###.", // y
-    "...../...../#####/...#./..#../.#.../#####", // z
-    "...#./..#../..#../.#.../..#../..#../...#.", // {
-    "..#../..#../..#../..#../..#../..#../..#..", // |
-    ".#.../..#../..#../...#./..#../..#../.#...", // }
-    "...../...../.#.../#.#.#/...#./...../.....", // ~
-];
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn font_rows_are_well_formed() {
-        for (k, art) in FONT.iter().enumerate() {
-            let rows: Vec<&str> = art.split('/').collect();
-            assert_eq!(rows.len(), ART_H, "glyph {:?}", (k as u8 + 32) as char);
-            assert!(rows.iter().all(|r| r.len() == GLYPH_W), "glyph {:?}", (k as u8 + 32) as char);
-        }
-        assert_eq!(glyph(' '), [0; GLYPH_H]);
-        assert_eq!(glyph('|')[..ART_H], [0b00100; ART_H]);
-        assert_eq!(glyph('p')[GLYPH_H - 1], 0b10000);
-    }
 
     #[test]
     fn ticks_are_round_and_cover_the_range() {
@@ -862,21 +768,49 @@ mod tests {
         assert!(t.first().is_some_and(|v| *v >= 0.13) && t.last().is_some_and(|v| *v <= 0.87));
     }
 
-    #[test]
-    fn charts_render_and_encode() {
+    fn figure() -> Figure {
         let line = LineChart::new("t", "x", "y")
             .series(Series::new("a", vec![(0.0, 1.0), (1.0, 0.5)]).with_error(vec![0.1, 0.1]))
             .series(Series::new("b", vec![(0.0, f64::NAN), (1.0, 2.0)]));
         let bar =
             BarChart::new("b", "g", "v", vec!["x".into(), "y".into()]).series("s", vec![1.0, -0.5], None);
-        let fig = Figure::new(vec![Chart::Line(line), Chart::Bar(bar)]).title("fig");
-        let c = fig.render();
-        assert_eq!((c.width, c.height), (960, 360 + 34));
-        let png = c.to_png().unwrap();
+        Figure::new(vec![Chart::Line(line), Chart::Bar(bar)]).title("fig")
+    }
+
+    #[test]
+    fn charts_render_as_png_and_svg() {
+        let fig = figure();
+        assert_eq!(fig.size(), (960, 360 + TITLE_H as u32));
+        let rgb = fig.to_rgb().unwrap();
+        assert_eq!(rgb.len(), 960 * (360 + TITLE_H) * 3);
+        // Something was drawn in the first series' colour, and text in black.
+        assert!(rgb.chunks(3).any(|p| p == PALETTE[0].0));
+        assert!(rgb.chunks(3).any(|p| p == Color::BLACK.0));
+        let png = fig.to_png().unwrap();
         assert_eq!(&png[1..4], b"PNG");
-        assert_eq!(fit("abcdefghij", text_width("abcdef", SCALE)), "abcd..");
-        assert_eq!(fit("abc", 1000), "abc");
-        // Something was drawn in the first series' colour.
-        assert!(c.pixels.chunks(3).any(|p| p == PALETTE[0].0));
+        // The same figure gives the same bytes.
+        assert_eq!(png, fig.to_png().unwrap());
+        let svg = fig.to_svg().unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.contains(">\nfig\n</text>") && svg.contains("#0072B2"),
+            "{svg}"
+        );
+    }
+
+    #[test]
+    fn the_extension_picks_the_format() {
+        assert_eq!(PlotFormat::of(Path::new("a/b.svg")).unwrap(), PlotFormat::Svg);
+        assert_eq!(PlotFormat::of(Path::new("b.PNG")).unwrap(), PlotFormat::Png);
+        for bad in ["b.jpg", "b"] {
+            let e = PlotFormat::of(Path::new(bad)).unwrap_err().to_string();
+            assert!(e.contains(".svg or .png"), "{e}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let fig = figure();
+        fig.save(dir.path().join("f.svg")).unwrap();
+        fig.save(dir.path().join("f.png")).unwrap();
+        assert!(std::fs::read_to_string(dir.path().join("f.svg")).unwrap().starts_with("<svg"));
+        assert_eq!(&std::fs::read(dir.path().join("f.png")).unwrap()[1..4], b"PNG");
+        assert!(fig.save(dir.path().join("f.gif")).is_err());
     }
 }

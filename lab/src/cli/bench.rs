@@ -22,7 +22,7 @@ pub struct Args {
     /// the ratio; the Python is `TGRAPH_PYTHON`, else `python3`.
     #[arg(long)]
     pub pytorch: bool,
-    /// Write a PNG chart of every kernel's share of the adapter's peak.
+    /// Write a chart of every kernel's share of the adapter's peak (SVG or PNG, by extension).
     #[arg(long)]
     pub chart: Option<PathBuf>,
     /// Redraw the chart (and print the tables) from an earlier --json file instead of running.
@@ -130,6 +130,9 @@ fn print_experiment_steps(a: &AdapterResult) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(path) = &args.chart {
+        tgraph_lab::plot::PlotFormat::of(path)?; // before a run of minutes, not after
+    }
     if let Some(path) = &args.from_json {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: BenchReport =
@@ -194,9 +197,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn write_chart(args: &Args, report: &BenchReport) -> anyhow::Result<()> {
     if let Some(path) = &args.chart {
-        tgraph_lab::bench::chart(report)
-            .save_png(path)
-            .with_context(|| format!("writing {}", path.display()))?;
+        tgraph_lab::bench::chart(report).save(path).with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
     Ok(())

@@ -6,6 +6,7 @@ use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tgraph_lab::experiment::report::{self, loss_path, paired_path, with_suffix};
+use tgraph_lab::experiment::scene::MAX_VIEWS;
 use tgraph_lab::experiment::{
     run_rigs, Dataset, ExperimentConfig, FeatureTap, HostKind, Progress, RigChoice, RigRun, TrainConfig,
     Variant,
@@ -47,10 +48,14 @@ pub struct Args {
     /// name inserted (OUT-orbit.json, OUT-facade.json).
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Accuracy-vs-n plot (PNG); training curves go next to it as OUT-loss.png, the paired
-    /// differences as OUT-paired.png.
+    /// Accuracy-vs-n plot, SVG or PNG by the extension (OUT.svg, OUT.png); training curves go
+    /// next to it as OUT-loss.EXT, the paired differences as OUT-paired.EXT.
     #[arg(long, default_value = "tgraph-experiment.png")]
     pub plot: PathBuf,
+    /// Views per sequence, `A..K` (both included, within 2..8): training draws n from it and
+    /// every n is scored. A rig file too small for K runs with the largest n it holds.
+    #[arg(long, default_value = "2..8")]
+    pub views: String,
     /// Sequences per batch.
     #[arg(long)]
     pub batch_size: Option<usize>,
@@ -108,6 +113,7 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     c.host = args.host.parse::<HostKind>()?;
     c.tgraph_features = args.tgraph_features.parse::<FeatureTap>()?;
     let t = &mut c.train;
+    (t.n_min, t.n_max) = parse_views(&args.views)?;
     if let Some(s) = args.steps {
         t.steps = s;
     }
@@ -157,8 +163,21 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     Ok(c)
 }
 
+/// `A..K` (or `A..=K`) → (A, K).
+fn parse_views(v: &str) -> anyhow::Result<(usize, usize)> {
+    let bad = || anyhow::anyhow!("--views takes a range A..K within 2..{MAX_VIEWS} (e.g. 2..8), got `{v}`");
+    let (a, k) = v.split_once("..").ok_or_else(bad)?;
+    let k = k.strip_prefix('=').unwrap_or(k);
+    let (a, k) =
+        (a.trim().parse::<usize>().map_err(|_| bad())?, k.trim().parse::<usize>().map_err(|_| bad())?);
+    anyhow::ensure!(2 <= a && a <= k && k <= MAX_VIEWS, bad());
+    Ok((a, k))
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cfg = config(&args)?;
+    let mut cfg = config(&args)?;
+    // A plot name that is neither .svg nor .png fails now, not after the training.
+    tgraph_lab::plot::PlotFormat::of(&args.plot)?;
     cfg.validate()?;
     let seeds = args.seeds.unwrap_or(if args.full { FULL_SEEDS } else { QUICK_SEEDS });
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
@@ -178,10 +197,40 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let datasets = rigs
         .iter()
         .map(|rig| {
-            Dataset::new(rig, &cfg.scene, &cfg.observe, &cfg.data)
+            Dataset::with_views(rig, &cfg.scene, &cfg.observe, &cfg.data, cfg.train.n_max)
                 .with_context(|| format!("setting up rig {rig}"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    for (rig, d) in rigs.iter().zip(&datasets) {
+        let Some(s) = &d.rig_split else { continue };
+        // An impossible --views fails in one line, before anything is printed.
+        if d.max_views < cfg.train.n_min {
+            anyhow::bail!(
+                "rig {rig}: its parts hold at most n = {}, fewer than the {} that --views asks for",
+                d.max_views,
+                cfg.train.n_min
+            );
+        }
+        eprintln!(
+            "rig {rig}: {} frames split into train {}, validation {}, test {} frames{}",
+            s.train.len() + s.val.len() + s.test.len(),
+            s.train.len(),
+            s.val.len(),
+            s.test.len(),
+            if s.block > 1 {
+                format!(" (blocks of {}, sequence frames ≥ {} apart)", s.block, s.gap)
+            } else {
+                String::new()
+            }
+        );
+        if d.max_views < cfg.train.n_max {
+            eprintln!(
+                "rig {rig}: too few frames for n = {}; running n = {}..{}, the largest its parts hold",
+                cfg.train.n_max, cfg.train.n_min, d.max_views
+            );
+            cfg.train.n_max = d.max_views;
+        }
+    }
     let jobs = args.jobs.unwrap_or_else(default_jobs);
     anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
     let engines = (0..jobs).map(|_| args.gpu.engine()).collect::<anyhow::Result<Vec<_>>>()?;
@@ -296,12 +345,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn write_plots(plot: &Path, runs: &[RigRun]) -> anyhow::Result<()> {
-    report::accuracy_figure(runs).save_png(plot).with_context(|| format!("writing {}", plot.display()))?;
+    report::accuracy_figure(runs).save(plot).with_context(|| format!("writing {}", plot.display()))?;
     let lp = loss_path(plot);
-    report::loss_figure(runs).save_png(&lp).with_context(|| format!("writing {}", lp.display()))?;
+    report::loss_figure(runs).save(&lp).with_context(|| format!("writing {}", lp.display()))?;
     let pp = paired_path(plot);
     if runs.iter().any(|r| r.runs().len() > 1) {
-        report::paired_figure(runs).save_png(&pp).with_context(|| format!("writing {}", pp.display()))?;
+        report::paired_figure(runs).save(&pp).with_context(|| format!("writing {}", pp.display()))?;
         eprintln!("wrote {}, {} and {}", plot.display(), lp.display(), pp.display());
     } else {
         eprintln!("wrote {} and {}", plot.display(), lp.display());

@@ -19,7 +19,7 @@
 use super::observe::{input_dim, observe, ObserveConfig};
 use super::scene::{
     cloud_template, facade_cameras, facade_template, object_template, orbit_track, randomise_world,
-    rig_cloud, rig_frames, RigChoice, Scene, SceneConfig, MAX_VIEWS,
+    rig_cloud, rig_frames, RigChoice, RigSplit, Scene, SceneConfig, MAX_VIEWS,
 };
 use glam::DVec3;
 use rand::seq::index::sample;
@@ -155,6 +155,10 @@ pub struct Dataset {
     pub test_templates: usize,
     /// Observation width D_in.
     pub input_dim: usize,
+    /// The largest n every part holds ([`MAX_VIEWS`] for the synthetic rigs).
+    pub max_views: usize,
+    /// How a rig file's frames were split (`None` for the synthetic rigs).
+    pub rig_split: Option<RigSplit>,
 }
 
 /// Seed of every track's generation: the data are the same for every model seed.
@@ -182,18 +186,33 @@ fn track_of(
 }
 
 impl Dataset {
-    /// Generates the data of `choice` (loads and splits a rig file).
+    /// Generates the data of `choice` (loads and splits a rig file for up to [`MAX_VIEWS`]
+    /// views).
     pub fn new(
         choice: &RigChoice,
         scene: &SceneConfig,
         ocfg: &ObserveConfig,
         data: &DataConfig,
     ) -> Result<Dataset> {
+        Self::with_views(choice, scene, ocfg, data, MAX_VIEWS)
+    }
+
+    /// Generates the data of `choice`; a rig file is split for sequences of up to `views`
+    /// views, or the largest n it holds ([`Dataset::max_views`], see `scene::rig_frames`).
+    /// The synthetic rigs do not depend on `views`.
+    pub fn with_views(
+        choice: &RigChoice,
+        scene: &SceneConfig,
+        ocfg: &ObserveConfig,
+        data: &DataConfig,
+        views: usize,
+    ) -> Result<Dataset> {
         scene.validate()?;
         ocfg.validate()?;
         data.validate()?;
         let m = scene.landmarks;
         let uniform = |tracks| Part { tracks, sampling: Sampling::Uniform };
+        let mut rig_split = None;
         let (train, val, test, train_templates, test_templates) = match choice {
             RigChoice::Orbit => {
                 let (nt, ne) = data.orbit_split;
@@ -236,7 +255,8 @@ impl Dataset {
             }
             RigChoice::File(path) => {
                 let rig = load_rig(path)?;
-                let (tr, va, te, gap) = rig_frames(&rig)?;
+                let split = rig_frames(&rig, views)?;
+                let gap = split.gap;
                 let (center, size) = rig_cloud(&rig);
                 let tpl = cloud_template(m);
                 let landmarks = tpl.points.iter().map(|p| center + size * *p).collect();
@@ -248,7 +268,9 @@ impl Dataset {
                     tracks: vec![Track { frames, ..all.clone() }],
                     sampling: Sampling::Rig { rig: rig.clone(), gap },
                 };
-                (part(tr), part(va), part(te), 1, 0)
+                let parts = (part(split.train.clone()), part(split.val.clone()), part(split.test.clone()));
+                rig_split = Some(split);
+                (parts.0, parts.1, parts.2, 1, 0)
             }
         };
         Ok(Dataset {
@@ -260,6 +282,8 @@ impl Dataset {
             train_templates,
             test_templates,
             input_dim: input_dim(m),
+            max_views: rig_split.as_ref().map_or(MAX_VIEWS, |s| s.max_views),
+            rig_split,
         })
     }
 

@@ -422,7 +422,7 @@ pub fn accuracy_figure(runs: &[RigRun]) -> Figure {
                 Metric::Translation => "translation acc @0.2",
             };
             let mut chart = LineChart::new(format!("{}: {short}", run.rig_label()), "n (views)", "accuracy")
-                .x_ticks((2..=8).map(|n| n as f64).collect());
+                .x_ticks((run.config.train.n_min..=run.config.train.n_max).map(|n| n as f64).collect());
             for (v, per_n) in &summary {
                 let pts: Vec<(f64, f64)> = per_n.iter().map(|(n, s)| (*n as f64, s[mi].mean)).collect();
                 let err: Vec<f64> = per_n.values().map(|s| s[mi].std).collect();

@@ -23,8 +23,8 @@ use std::fmt;
 use std::path::PathBuf;
 use std::str::FromStr;
 use tgraph::geometry::pose::Pose;
-use tgraph::geometry::rigs::Rig;
-use tgraph::geometry::sample::{split_frames, DEFAULT_MIN_GAP};
+use tgraph::geometry::rigs::{Rig, RigKind};
+use tgraph::geometry::sample::{split_frames, SampleOptions, DEFAULT_MIN_GAP};
 use tgraph::{Error, Result};
 
 /// Which rig the experiment runs on (`--rig orbit|facade|FILE`).
@@ -469,27 +469,93 @@ pub fn nearest_to_axes(poses: &[Pose], min_eig: f64) -> Option<DVec3> {
     x.is_finite().then_some(x)
 }
 
-/// Train, validation and test frames of a rig file, and the minimum frame gap of a sequence.
-pub type RigFrames = (Vec<usize>, Vec<usize>, Vec<usize>, usize);
+/// A rig file's frames split into train, validation and test parts.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RigSplit {
+    /// Training frames.
+    pub train: Vec<usize>,
+    /// Validation frames.
+    pub val: Vec<usize>,
+    /// Test frames.
+    pub test: Vec<usize>,
+    /// Minimum index gap between the frames of a sequence (1 for an unordered rig).
+    pub gap: usize,
+    /// Frames per block: a trajectory is split in whole blocks (1 for an unordered rig).
+    pub block: usize,
+    /// The largest n every part holds (at most the n asked for).
+    pub max_views: usize,
+}
 
-/// Train and test frames of a rig file (as `geometry::sample::split_frames`, 25 % test),
-/// the test part split again into validation and test halves (blocks kept whole), and the
-/// minimum frame gap of a sequence.
-pub fn rig_frames(rig: &Rig) -> Result<RigFrames> {
-    if rig.len() < 4 * MAX_VIEWS {
-        return Err(Error::InvalidInput(format!(
-            "the rig has {} frames; the experiment needs at least {} (n up to {MAX_VIEWS} in train, validation and test)",
-            rig.len(),
-            4 * MAX_VIEWS
-        )));
+/// Fewest frames of a rig file: a two-view sequence in each part.
+pub const RIG_MIN_FRAMES: usize = 6;
+
+/// Splits a rig file's frames for sequences of up to `views` views (clamped to
+/// 2..=[`MAX_VIEWS`]), the largest n the rig can hold if it cannot hold `views`.
+///
+/// The frames are cut into blocks (1 frame for an unordered rig; for a trajectory
+/// min(100, frames / 8) consecutive frames, so near-duplicate neighbours only straddle the
+/// split at block borders) and whole blocks are held out as in `geometry::sample::split_frames`
+/// (seeded): [`RIG_TEST_FRACTION`] of them, or more where that leaves a held-out part with
+/// fewer than n views. The held-out blocks, in frame order, are halved: the first half is
+/// validation, the second test. A sequence's frames are at least `gap` apart, the default
+/// 100 unless a held-out part is too small for it.
+pub fn rig_frames(rig: &Rig, views: usize) -> Result<RigSplit> {
+    let views = views.clamp(2, MAX_VIEWS);
+    for k in (2..=views).rev() {
+        if let Some(s) = rig_split_for(rig, k)? {
+            return Ok(s);
+        }
     }
-    let (train, mut held) = split_frames(rig, RIG_TEST_FRACTION, DEFAULT_MIN_GAP, 0x5eed)?;
-    held.sort_unstable();
-    let test = held.split_off(held.len() / 2);
-    let val = held;
-    // Frames far apart in a trajectory; the default gap unless a held-out part is too small.
-    let gap = DEFAULT_MIN_GAP.min((val.len().min(test.len()) / (2 * MAX_VIEWS)).max(1));
-    Ok((train, val, test, gap))
+    Err(Error::InvalidInput(format!(
+        "the rig has {} frames; the experiment needs at least {RIG_MIN_FRAMES} (a two-view sequence in each of train, validation and test)",
+        rig.len()
+    )))
+}
+
+/// The split whose every part holds `k` views, if the rig allows one.
+fn rig_split_for(rig: &Rig, k: usize) -> Result<Option<RigSplit>> {
+    let frames = rig.len();
+    let block = match rig.kind {
+        RigKind::Unordered => 1,
+        RigKind::Trajectory => DEFAULT_MIN_GAP.min(frames / 8).max(1),
+    };
+    let blocks = frames.div_ceil(block);
+    let share = (RIG_TEST_FRACTION * blocks as f64).round() as usize;
+    // Blocks per part: enough frames for k views, one more block while the gap leaves too few.
+    for need in k.div_ceil(block)..=blocks {
+        let held = share.max(2 * need);
+        if held + need > blocks {
+            return Ok(None);
+        }
+        let (train, mut held_frames) = split_frames(rig, held as f64 / blocks as f64, block, 0x5eed)?;
+        held_frames.sort_unstable();
+        // The first half of the held-out blocks (in frame order) is validation.
+        let mut held_blocks: Vec<usize> = held_frames.iter().map(|f| f / block).collect();
+        held_blocks.dedup();
+        let cut = held_blocks.get(held_blocks.len() / 2).map_or(frames, |b| b * block);
+        let (val, test): (Vec<usize>, Vec<usize>) = held_frames.iter().partition(|&&f| f < cut);
+        let gap = DEFAULT_MIN_GAP.min((val.len().min(test.len()) / (2 * k)).max(1));
+        let opts = SampleOptions { min_gap: Some(gap), ..Default::default() };
+        let spaced = |part: &[usize]| max_spaced(part, opts.effective_gap(rig.kind));
+        if [&train, &val, &test].iter().all(|p| spaced(p) >= k) {
+            let gap = opts.effective_gap(rig.kind);
+            return Ok(Some(RigSplit { train, val, test, gap, block, max_views: k }));
+        }
+    }
+    Ok(None)
+}
+
+/// The most frames of a sorted part that are pairwise at least `gap` apart (greedy).
+fn max_spaced(part: &[usize], gap: usize) -> usize {
+    let mut count = 0;
+    let mut last: Option<usize> = None;
+    for &f in part {
+        if last.is_none_or(|l| f - l >= gap) {
+            count += 1;
+            last = Some(f);
+        }
+    }
+    count
 }
 
 /// Largest n a sequence may have (RelPose++ evaluates n = 2..8).
