@@ -29,7 +29,7 @@ pub struct Args {
     /// PyTorch cannot use is an error.
     #[arg(long, default_value = "cpu", value_parser = ["cpu", "cuda", "mps"], requires = "pytorch")]
     pub pytorch_device: String,
-    /// Write a PNG chart of every kernel's share of the adapter's peak.
+    /// Write a chart of every kernel's share of the adapter's peak (SVG or PNG, by extension).
     #[arg(long)]
     pub chart: Option<PathBuf>,
     /// Redraw the chart (and print the tables) from an earlier --json file instead of running.
@@ -208,6 +208,9 @@ fn print_experiment_steps(a: &AdapterResult) {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(path) = &args.chart {
+        tgraph_lab::plot::PlotFormat::of(path)?; // before a run of minutes, not after
+    }
     if let Some(path) = &args.from_json {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let report: BenchReport =
@@ -285,9 +288,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 fn write_chart(args: &Args, report: &BenchReport) -> anyhow::Result<()> {
     if let Some(path) = &args.chart {
-        tgraph_lab::bench::chart(report)
-            .save_png(path)
-            .with_context(|| format!("writing {}", path.display()))?;
+        tgraph_lab::bench::chart(report).save(path).with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
     Ok(())
