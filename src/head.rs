@@ -691,6 +691,12 @@ impl TGraphHead {
         result
     }
 
+    /// The loss tensor `[1]` of the most recent step, on the GPU (valid until the next step):
+    /// for a host that copies it into its own buffer instead of reading it back.
+    pub fn last_loss_tensor(&self) -> Option<&Tensor> {
+        self.last_loss.as_ref()
+    }
+
     /// The loss of the most recent step, read back now (waits for the GPU).
     pub fn last_loss(&self) -> Result<Option<f32>> {
         match &self.last_loss {

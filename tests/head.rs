@@ -177,6 +177,26 @@ fn a_warm_step_allocates_nothing_and_submits_once() {
 }
 
 #[test]
+fn device_features_are_not_written_from_the_host() {
+    let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counter
+    let b = batch(Repr::PairT, 3);
+    let buf = host_buffer(&e, &b.features, 256, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC);
+    let mut head = TGraphHead::new(&e, config(Repr::PairT)).unwrap();
+    let opts = StepOptions { feature_grad: FeatureGrad::Device, ..Default::default() };
+    let mut written = |f: Features| {
+        let before = e.bytes_uploaded();
+        head.step(&b.layout, f, &b.targets, &b.mask, &opts).unwrap();
+        e.bytes_uploaded() - before
+    };
+    written(Features::Host(&b.features)); // warm: the layout's index
+    let host = written(Features::Host(&b.features));
+    let device = written(Features::Device { buffer: &buf, offset: 256 });
+    assert_eq!(host - device, (b.features.len() * 4) as u64);
+    // What is left: the targets, the mask and the dispatch parameters.
+    assert!(device >= (b.targets.len() + b.mask.len()) as u64 * 4);
+}
+
+#[test]
 fn checkpoint_round_trip_and_resume_are_exact() {
     let e = engine();
     let dir = tempfile::tempdir().unwrap();

@@ -423,6 +423,13 @@ impl Engine {
     pub fn submissions(&self) -> u64 {
         self.inner.pool.submissions()
     }
+    /// Bytes written from the host into GPU buffers so far (`Engine::write`: host features,
+    /// targets, masks, loaded parameters and the dispatch parameters). A step with features
+    /// in a device buffer writes exactly `N · D · 4` bytes fewer than the same step with
+    /// host features.
+    pub fn bytes_uploaded(&self) -> u64 {
+        self.inner.pool.uploaded()
+    }
 
     /// Whether the device was lost (on devices the engine created itself: the device-lost
     /// callback fired). Every call of a lost engine fails with `Error::DeviceLost`.
@@ -517,7 +524,9 @@ impl Engine {
             )));
         }
         // write_buffer needs a multiple of 4 bytes; every tgraph element is 4 bytes wide.
-        self.scoped("write buffer", || self.queue().write_buffer(buf.raw(), offset, bytes))
+        self.scoped("write buffer", || self.queue().write_buffer(buf.raw(), offset, bytes))?;
+        self.inner.pool.count_upload(bytes.len() as u64);
+        Ok(())
     }
 }
 

@@ -10,6 +10,7 @@ struct Shared {
     free: Mutex<HashMap<(u64, u32), Vec<wgpu::Buffer>>>,
     created: AtomicU64,
     submissions: AtomicU64,
+    uploaded: AtomicU64,
 }
 
 #[derive(Default)]
@@ -113,6 +114,12 @@ impl BufferPool {
     }
     pub fn count_submission(&self) {
         self.shared.submissions.fetch_add(1, Ordering::Relaxed);
+    }
+    pub fn uploaded(&self) -> u64 {
+        self.shared.uploaded.load(Ordering::Relaxed)
+    }
+    pub fn count_upload(&self, bytes: u64) {
+        self.shared.uploaded.fetch_add(bytes, Ordering::Relaxed);
     }
 }
 
