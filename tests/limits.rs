@@ -20,6 +20,8 @@ const DOWNLEVEL_MISFITS: &[(&str, u64)] = &[
     ("linear", 5),
     ("linear_cpu", 5),
     ("linear_cpu_nosg", 5),
+    ("linear_tiled", 5),
+    ("linear_tiled128", 5),
 ];
 
 /// Every entry point of every family, with its needs.
