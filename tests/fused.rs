@@ -517,17 +517,25 @@ fn step_dispatches(e: &tgraph::Engine, factorized: bool, fused: bool, fused_deco
     c.num_dispatches()
 }
 
-/// The fused decode + loss records three dispatches (main pass, loss total, dW / db sum) in
-/// place of the separate ops' decode forward, dX (with block2.3's activation derivative), dW
-/// and db, and the loss forward (2) and backward: on the test adapter at least two fewer
-/// (the separate path's leaky ReLU before the decode is already fused into block2.3).
+/// The fused decode + loss records its main pass, the loss total and the column sums of dW and
+/// db in place of the separate ops' decode forward, loss (partials, total, backward), decode
+/// dW, db and dX (the separate path's leaky ReLU before the decode is already fused into
+/// block2.3). On every dense-layer path the fused step records fewer dispatches: at least two fewer on the CPU paths, whose dW packs its blocks first, and at
+/// least one on the portable path, whose dW is one dispatch.
 #[test]
-fn the_fused_decode_and_loss_take_three_dispatches() {
-    let e = engine();
-    for factorized in [true, false] {
-        let (with, without) =
-            (step_dispatches(e, factorized, true, true), step_dispatches(e, factorized, true, false));
-        assert!(without >= with + 2, "factorised {factorized}: {with} dispatches fused, {without} without");
+fn the_fused_decode_and_loss_replace_the_separate_decode_and_loss_dispatches() {
+    for (path, fewer) in
+        [(LinearPath::Portable, 1), (LinearPath::CpuSubgroup, 2), (LinearPath::CpuNoSubgroup, 2)]
+    {
+        let e = path_engine(path, KernelTier::Quick);
+        for factorized in [true, false] {
+            let (with, without) =
+                (step_dispatches(&e, factorized, true, true), step_dispatches(&e, factorized, true, false));
+            assert!(
+                without >= with + fewer,
+                "{path:?}, factorised {factorized}: {with} dispatches fused, {without} without"
+            );
+        }
     }
 }
 
