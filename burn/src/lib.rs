@@ -60,8 +60,6 @@ pub enum Error {
     /// Burn's runtime (cubecl) refused something: registering the device, reaching a buffer.
     #[error("burn: {0}")]
     Burn(String),
-    #[error("no wgpu adapter found{0}")]
-    NoAdapter(String),
     #[error("{0}")]
     InvalidInput(String),
 }
@@ -80,26 +78,13 @@ pub struct SharedDevice {
 }
 
 impl SharedDevice {
-    /// tgraph's side opens the device: the adapter named by `WGPU_ADAPTER_NAME` (a substring of
-    /// its name, as tgraph's engine does) or the best one (discrete, integrated, virtual, then
-    /// CPU; Vulkan first), with the adapter's features and limits — what Burn's wgpu runtime
+    /// tgraph's side opens the device: the adapter tgraph's engine would open
+    /// ([`tgraph::gpu::select_adapter`]: `WGPU_ADAPTER_NAME`, a substring of its name or
+    /// `name (backend)` label, else the best one), with the adapter's features and limits — what Burn's wgpu runtime
     /// asks for when it opens a device itself. Burn then registers the device
     /// (`init_device`), and tgraph wraps it (`Engine::from_device`).
     pub fn open() -> Result<SharedDevice> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
-        let adapters = pollster::block_on(instance.enumerate_adapters(backends));
-        let wanted = std::env::var("WGPU_ADAPTER_NAME").ok().map(|n| n.to_lowercase());
-        let adapter = adapters
-            .into_iter()
-            .filter(|a| wanted.as_ref().is_none_or(|n| a.get_info().name.to_lowercase().contains(n)))
-            .min_by_key(|a| rank(&a.get_info()))
-            .ok_or_else(|| {
-                Error::NoAdapter(match &wanted {
-                    Some(n) => format!(" whose name contains {n:?} (WGPU_ADAPTER_NAME)"),
-                    None => " (install a Vulkan driver, e.g. scripts/install-lavapipe.sh)".into(),
-                })
-            })?;
+        let (instance, adapter) = tgraph::gpu::select_adapter(&tgraph::gpu::AdapterChoice::FromEnv)?;
         let info = adapter.get_info();
         let desc = wgpu::DeviceDescriptor {
             label: Some("tgraph-burn"),
@@ -148,24 +133,6 @@ impl SharedDevice {
     pub fn wgpu_device(&self) -> &WgpuDevice {
         &self.wgpu_device
     }
-}
-
-fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
-    let ty = match info.device_type {
-        wgpu::DeviceType::DiscreteGpu => 0,
-        wgpu::DeviceType::IntegratedGpu => 1,
-        wgpu::DeviceType::VirtualGpu => 2,
-        wgpu::DeviceType::Cpu => 3,
-        wgpu::DeviceType::Other => 4,
-    };
-    let backend = match info.backend {
-        wgpu::Backend::Vulkan => 0,
-        wgpu::Backend::Metal => 1,
-        wgpu::Backend::Dx12 => 2,
-        wgpu::Backend::Gl => 3,
-        _ => 4,
-    };
-    (ty, backend)
 }
 
 /// The T-Graph head as a loss term of a Burn model.

@@ -93,6 +93,45 @@ pub fn list_adapters() -> Vec<AdapterReport> {
     all_adapters(&inst).iter().map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features())).collect()
 }
 
+/// The adapter an engine opens for `choice`, with the instance that enumerated it (keep it
+/// alive as long as the adapter): by index, by a substring of its name or of its
+/// `name (backend)` label (case-insensitive; `FromEnv` reads `WGPU_ADAPTER_NAME`), else the
+/// best one (discrete, integrated, virtual, then CPU; Vulkan first). For a host that opens
+/// the device itself and shares it (`Engine::from_device`), e.g. tgraph-burn.
+pub fn select_adapter(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter)> {
+    let inst = instance();
+    let mut adapters = all_adapters(&inst);
+    if adapters.is_empty() {
+        return Err(Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() });
+    }
+    // The same labels as `tgraph adapters` prints and `AdapterReport::label` gives.
+    let labels: Vec<String> = adapters
+        .iter()
+        .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()).label())
+        .collect();
+    let wanted = match choice {
+        AdapterChoice::Named(n) => Some(n.clone()),
+        AdapterChoice::FromEnv => std::env::var("WGPU_ADAPTER_NAME").ok(),
+        AdapterChoice::Index(_) => None,
+    };
+    let pos = if let AdapterChoice::Index(k) = choice {
+        (*k < adapters.len())
+            .then_some(*k)
+            .ok_or_else(|| Error::AdapterNotFound { requested: format!("#{k}"), available: labels.clone() })?
+    } else if let Some(name) = wanted {
+        let needle = name.to_lowercase();
+        match labels.iter().position(|l| l.to_lowercase().contains(&needle)) {
+            Some(p) => p,
+            None => return Err(Error::AdapterNotFound { requested: name, available: labels }),
+        }
+    } else {
+        (0..adapters.len())
+            .min_by_key(|&i| rank(&adapters[i].get_info()))
+            .ok_or_else(|| Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() })?
+    };
+    Ok((inst, adapters.swap_remove(pos)))
+}
+
 fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -347,40 +386,8 @@ impl Engine {
     }
 
     pub fn with_options(opts: EngineOptions) -> Result<Engine> {
-        let inst = instance();
-        let adapters = all_adapters(&inst);
-        if adapters.is_empty() {
-            return Err(Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() });
-        }
-        // The same labels as `tgraph adapters` prints and `AdapterReport::label` gives.
-        let labels: Vec<String> = adapters
-            .iter()
-            .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()).label())
-            .collect();
-        let wanted = match &opts.adapter {
-            AdapterChoice::Named(n) => Some(n.clone()),
-            AdapterChoice::FromEnv => std::env::var("WGPU_ADAPTER_NAME").ok(),
-            AdapterChoice::Index(_) => None,
-        };
-        let adapter = if let AdapterChoice::Index(k) = opts.adapter {
-            adapters.get(k).ok_or_else(|| Error::AdapterNotFound {
-                requested: format!("#{k}"),
-                available: labels.clone(),
-            })?
-        } else if let Some(name) = wanted {
-            let needle = name.to_lowercase();
-            let pos = labels.iter().position(|l| l.to_lowercase().contains(&needle));
-            match pos {
-                Some(p) => &adapters[p],
-                None => return Err(Error::AdapterNotFound { requested: name, available: labels }),
-            }
-        } else {
-            adapters
-                .iter()
-                .min_by_key(|a| rank(&a.get_info()))
-                .ok_or_else(|| Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() })?
-        };
-        Self::open(adapter, &opts)
+        let (_instance, adapter) = select_adapter(&opts.adapter)?;
+        Self::open(&adapter, &opts)
     }
 
     fn open(adapter: &wgpu::Adapter, opts: &EngineOptions) -> Result<Engine> {

@@ -9,8 +9,8 @@ pub mod shared;
 
 pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
-    list_adapters, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, Kernels, LimitsRequest,
-    LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
+    list_adapters, select_adapter, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, Kernels,
+    LimitsRequest, LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
 };
 pub use kernels::{Bind, Family, Kernel, KernelNeeds, ParamsLayout};
 pub use shared::{shared_engine, shared_engine_with};
