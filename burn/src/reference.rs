@@ -193,7 +193,7 @@ impl PlainHead {
     /// One AdamW step of every parameter from the gradients of the last backward.
     pub fn update(&mut self, grads: &burn::tensor::Gradients) -> Result<()> {
         self.steps += 1;
-        let cfg = self.config.adamw.clone();
+        let cfg = self.config.adamw;
         for (k, p) in self.weights.iter_mut().enumerate() {
             let g = p
                 .value
