@@ -503,6 +503,25 @@ impl Ranged for Axis {
     }
 }
 
+/// The frame both chart kinds share: the title fitted to the area's width, the margins, and
+/// a y label area wide enough for the widest tick label.
+fn chart_frame<'a, 'b, DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    plot: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    y_labels: &[String],
+) -> ChartBuilder<'a, 'b, DB> {
+    let tick_w = y_labels.iter().map(|l| text_w(area, l, TICK_PX)).max().unwrap_or(0);
+    let (w, _) = area.dim_in_pixel();
+    let mut b = ChartBuilder::on(plot);
+    b.caption(fit(area, title, CAPTION_PX, w.saturating_sub(8)), font(CAPTION_PX))
+        .margin(8)
+        .margin_right(16)
+        .x_label_area_size(42)
+        .y_label_area_size(tick_w + 34);
+    b
+}
+
 fn draw_line_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart) -> Draw<DB> {
     let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
     let colors: Vec<Color> =
@@ -544,18 +563,10 @@ fn draw_line_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &Li
     let x_ticks = chart.x_ticks.clone().unwrap_or_else(|| nice_ticks(x_lo, x_hi, 6));
     let x_step = if x_ticks.len() > 1 { x_ticks[1] - x_ticks[0] } else { 1.0 };
     let plot = with_legend(area, &labels, &colors)?;
-    let tick_w = y_labels.iter().map(|l| text_w(area, l, TICK_PX)).max().unwrap_or(0);
-    let (w, _) = area.dim_in_pixel();
-    let mut c = ChartBuilder::on(&plot)
-        .caption(fit(area, &chart.title, CAPTION_PX, w.saturating_sub(8)), font(CAPTION_PX))
-        .margin(8)
-        .margin_right(16)
-        .x_label_area_size(42)
-        .y_label_area_size(tick_w + 34)
-        .build_cartesian_2d(
-            Axis::new(x_lo - x_pad, x_hi + x_pad, x_ticks),
-            Axis::new(y_lo, y_hi, y_ticks.clone()),
-        )?;
+    let mut c = chart_frame(area, &plot, &chart.title, &y_labels).build_cartesian_2d(
+        Axis::new(x_lo - x_pad, x_hi + x_pad, x_ticks),
+        Axis::new(y_lo, y_hi, y_ticks.clone()),
+    )?;
     let y_label_of = |v: &f64| {
         y_ticks
             .iter()
@@ -630,19 +641,11 @@ fn draw_bar_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &Bar
     let ticks = nice_ticks(lo, hi, 5);
     let y_labels = y_tick_labels(&ticks, false);
     let plot = with_legend(area, &labels, &colors)?;
-    let tick_w = y_labels.iter().map(|l| text_w(area, l, TICK_PX)).max().unwrap_or(0);
-    let (w, _) = area.dim_in_pixel();
     let groups = chart.groups.len().max(1);
-    let mut c = ChartBuilder::on(&plot)
-        .caption(fit(area, &chart.title, CAPTION_PX, w.saturating_sub(8)), font(CAPTION_PX))
-        .margin(8)
-        .margin_right(16)
-        .x_label_area_size(42)
-        .y_label_area_size(tick_w + 34)
-        .build_cartesian_2d(
-            Axis::new(-0.5, groups as f64 - 0.5, (0..groups).map(|g| g as f64).collect()),
-            Axis::new(lo, hi, ticks.clone()),
-        )?;
+    let mut c = chart_frame(area, &plot, &chart.title, &y_labels).build_cartesian_2d(
+        Axis::new(-0.5, groups as f64 - 0.5, (0..groups).map(|g| g as f64).collect()),
+        Axis::new(lo, hi, ticks.clone()),
+    )?;
     let group_of = |v: &f64| chart.groups.get(v.round().max(0.0) as usize).cloned().unwrap_or_default();
     let y_label_of =
         |v: &f64| ticks.iter().position(|t| t == v).map(|k| y_labels[k].clone()).unwrap_or_default();
