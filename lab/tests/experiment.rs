@@ -275,6 +275,7 @@ fn json_follows_the_contract() {
     assert_eq!(j["host"], "transformer");
     assert_eq!(j["split"]["train_templates"], 4);
     assert_eq!(j["split"]["test_templates"], 2);
+    assert_eq!(j["split"]["data_seeds"], serde_json::json!([0]), "the data seed follows the seed");
     let results = j["results"].as_object().unwrap();
     let variants: BTreeSet<&str> = results.keys().map(|k| k.as_str()).collect();
     assert_eq!(variants, BTreeSet::from(["none", "pair-t", "relative-t"]));
@@ -368,6 +369,63 @@ fn the_data_are_finite_and_fixed() {
     let f = data(&cfg, RigChoice::Facade);
     let per_scene = f.train.tracks[0].poses.len() + f.val.tracks[0].poses.len();
     assert_eq!(per_scene, cfg.data.facade_cameras);
+}
+
+#[test]
+fn each_seed_draws_its_own_templates_tracks_and_test_sequences() {
+    let cfg = ExperimentConfig::quick();
+    for rig in [RigChoice::Orbit, RigChoice::Facade] {
+        let d0 = data(&cfg, rig.clone());
+        assert_eq!(d0.data_seed(), 0);
+        let (again, d1) = (d0.reseeded(0).unwrap(), d0.reseeded(1).unwrap());
+        assert_eq!(d1.data_seed(), 1);
+        assert_eq!((d1.train_templates, d1.test_templates), (d0.train_templates, d0.test_templates));
+        let obs = |d: &Dataset, p: Split| -> Vec<Vec<f32>> {
+            d.part(p).tracks.iter().map(|t| t.observations.clone()).collect()
+        };
+        for p in [Split::Train, Split::Val, Split::Test] {
+            assert_eq!(obs(&again, p), obs(&d0, p), "{rig}: data seed 0 is the same data");
+            assert_eq!(obs(&d0.reseeded(1).unwrap(), p), obs(&d1, p), "{rig}: a data seed is reproducible");
+            let (a, b) = (obs(&d0, p), obs(&d1, p));
+            assert_eq!(a.len(), b.len());
+            assert!(a.iter().zip(&b).all(|(x, y)| x != y), "{rig} {p:?}: every track differs between seeds");
+        }
+        // The evaluation sets follow the data seed.
+        let (s0, s1) = (EvalSets::new(&d0, &cfg).unwrap(), EvalSets::new(&d1, &cfg).unwrap());
+        assert_ne!(s0.test.batches[0].observations, s1.test.batches[0].observations, "{rig}");
+        assert_ne!(s0.val.batches[0].observations, s1.val.batches[0].observations, "{rig}");
+    }
+    // The templates themselves are new realisations, not only new tracks.
+    use tgraph_lab::experiment::scene::{facade_template, object_template};
+    let m = cfg.scene.landmarks;
+    assert_ne!(object_template(3, m, Some(0.5), 0).points, object_template(3, m, Some(0.5), 1).points);
+    assert_ne!(facade_template(3, m, Some(0.05), 0).points, facade_template(3, m, Some(0.05), 1).points);
+    assert_eq!(tgraph_lab::experiment::run::data_seed(5), 5);
+}
+
+#[test]
+fn the_spread_statistic_is_the_registered_one() {
+    use tgraph::batch::Repr;
+    use tgraph_lab::experiment::spread::{family_spread, spread_of};
+    // Median (0, 0, 1); deviations 1 (x of the last row); magnitudes 1 + 1 + 2.
+    let rows = [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]];
+    assert!((spread_of(&rows) - 0.25).abs() < 1e-12);
+    // An even count takes the mean of the middle two: median (0, 0, 1.5), deviations 2 × 0.5.
+    assert!((spread_of(&[[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]]) - 1.0 / 3.0).abs() < 1e-12);
+    assert!(spread_of(&[]).is_nan());
+    // Cameras aimed exactly at the object centre at a constant radius: pair-t's targets are all
+    // (0, 0, 1), no spread; the amended orbit family (aim jitter, radius wobble) has some.
+    let mut cfg = ExperimentConfig::quick();
+    cfg.scene.orbit_jitter_deg = 0.0;
+    cfg.scene.orbit_roll_deg = 0.0;
+    cfg.scene.orbit_radius_wobble = 0.0;
+    cfg.scene.orbit_elevation_deg = (20.0, 20.0);
+    let d = data(&cfg, RigChoice::Orbit);
+    let flat = family_spread(&d, Repr::PairT, 5, 200, 0).unwrap();
+    assert!(flat < 0.02, "{flat}");
+    let v3 =
+        family_spread(&data(&ExperimentConfig::quick(), RigChoice::Orbit), Repr::PairT, 5, 2000, 0).unwrap();
+    assert!((0.2..0.35).contains(&v3), "{v3}");
 }
 
 #[test]
@@ -497,7 +555,7 @@ fn scenes_are_valid_and_rigs_differ_as_intended() {
 #[test]
 fn observations_do_not_depend_on_the_world_frame_and_mark_invisible_landmarks() {
     let cfg = SceneConfig { random_world: false, ..Default::default() };
-    let tpl = tgraph_lab::experiment::scene::object_template(0, cfg.landmarks, cfg.orbit_slot_jitter);
+    let tpl = tgraph_lab::experiment::scene::object_template(0, cfg.landmarks, cfg.orbit_slot_jitter, 0);
     let mut scene = tgraph_lab::experiment::scene::orbit_track(&tpl, &cfg, 3, &mut rng(2)).unwrap();
     let ocfg = ObserveConfig { pixel_noise: 0.0, dropout: 0.0 };
     let mut a = Vec::new();
@@ -581,6 +639,30 @@ fn names_parse() {
 
 fn cli(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_tgraph")).args(args).output().unwrap()
+}
+
+#[test]
+fn rig_stats_gives_the_spread_of_a_family_and_of_a_rig() {
+    let o = cli(&["rig-stats", "orbit", "--spread-sequences", "300", "--aim-jitter", "0", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!((j["rig"].as_str(), j["aim_jitter_deg"].as_f64()), (Some("orbit"), Some(0.0)));
+    for repr in ["pair-t", "relative-t"] {
+        for n in ["3", "5", "8"] {
+            let v = j["spread"][repr][n].as_f64().unwrap();
+            assert!(v > 0.0 && v < 1.5, "{repr} {n}: {v}");
+        }
+    }
+    let o = cli(&["rig-stats", "facade", "--spread-sequences", "100"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("family: facade") && out.contains("relative-t"), "{out}");
+    let o = cli(&["rig-stats", tum_path(), "--json", "--sequences", "20", "--spread-sequences", "50"]);
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(j["spread"]["pair-t"]["3"].as_f64().unwrap() > 0.0, "{}", j["spread"]);
+    assert!(j["recommendation"].is_string(), "the rig's own statistics stay");
+    let o = cli(&["rig-stats", tum_path(), "--aim-jitter", "3"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("orbit family only"), "{err}");
 }
 
 #[test]
@@ -677,7 +759,7 @@ fn landmark_slots_are_shared_by_the_family_unless_independent() {
     let m = 48;
     // Median angle between slot k of two orbit templates (directions from the centre).
     let orbit_angle = |jitter: Option<f64>| {
-        let (a, b) = (object_template(3, m, jitter), object_template(17, m, jitter));
+        let (a, b) = (object_template(3, m, jitter, 0), object_template(17, m, jitter, 0));
         let mut v: Vec<f64> =
             a.points.iter().zip(&b.points).map(|(p, q)| p.angle_between(*q).to_degrees()).collect();
         v.sort_by(f64::total_cmp);
@@ -693,7 +775,7 @@ fn landmark_slots_are_shared_by_the_family_unless_independent() {
     let rel = |t: &tgraph_lab::experiment::scene::Template| -> Vec<(f64, f64)> {
         t.points.iter().map(|p| (p.x, p.z / t.height)).collect()
     };
-    let (a, b) = (facade_template(1, m, Some(0.0)), facade_template(12, m, Some(0.0)));
+    let (a, b) = (facade_template(1, m, Some(0.0), 0), facade_template(12, m, Some(0.0), 0));
     assert!(a.height != b.height);
     for ((xa, za), (xb, zb)) in rel(&a).into_iter().zip(rel(&b)) {
         assert!(
@@ -701,7 +783,7 @@ fn landmark_slots_are_shared_by_the_family_unless_independent() {
             "facade slot moved: {xa},{za} vs {xb},{zb}"
         );
     }
-    let (a, b) = (facade_template(1, m, None), facade_template(12, m, None));
+    let (a, b) = (facade_template(1, m, None, 0), facade_template(12, m, None, 0));
     let moved = rel(&a).into_iter().zip(rel(&b)).filter(|((xa, _), (xb, _))| (xa - xb).abs() > 0.1).count();
     assert!(moved > m / 2, "independent facade slots are unrelated ({moved} of {m} moved)");
 }

@@ -82,6 +82,9 @@ pub struct Args {
     /// (unrelated slots) [default: orbit 0.5, facade 0.05].
     #[arg(long)]
     pub slot_jitter: Option<String>,
+    /// Cameras per facade scene (a quarter of a training scene's are held out for validation).
+    #[arg(long)]
+    pub facade_cameras: Option<usize>,
     /// Probability that a visible landmark is dropped.
     #[arg(long)]
     pub dropout: Option<f64>,
@@ -149,6 +152,9 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
             };
         c.scene.orbit_slot_jitter = jitter;
         c.scene.facade_slot_jitter = jitter;
+    }
+    if let Some(k) = args.facade_cameras {
+        c.data.facade_cameras = k;
     }
     if let Some(d) = args.dropout {
         c.observe.dropout = d;

@@ -1,17 +1,35 @@
-//! `tgraph rig-stats RIG`: optical-axis statistics of a rig and the representation it suits.
+//! `tgraph rig-stats RIG`: optical-axis statistics of a rig and the representation it suits,
+//! and the spread of its normalised T-Graph targets around a per-n constant (also for the
+//! experiment's synthetic families, `orbit` and `facade`).
 use anyhow::Context;
 use std::path::{Path, PathBuf};
+use tgraph::batch::Repr;
 use tgraph::geometry::rig_stats::{
     rig_stats, RigStats, RigStatsOptions, MAX_MASKED_SHARE, MIN_IN_FRONT_SHARE, MIN_MEDIAN_AXIS_ANGLE_DEG,
 };
 use tgraph::geometry::rigs::{load_rig, load_rig_as, Rig, RigFormat};
 use tgraph::geometry::sample::{SampleOptions, DEFAULT_MIN_GAP};
 use tgraph::geometry::targets::TargetOptions;
+use tgraph_lab::experiment::spread::{family_spread, rig_spread, SPREAD_NS, SPREAD_SEQUENCES};
+use tgraph_lab::experiment::{Dataset, ExperimentConfig, RigChoice};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Rig file: COLMAP images.txt, NeRF transforms.json, TUM groundtruth.txt or KITTI poses.
+    /// Rig file: COLMAP images.txt, NeRF transforms.json, TUM groundtruth.txt or KITTI poses;
+    /// or `orbit` / `facade`, the experiment's synthetic families (the spread statistic only).
     pub rig: PathBuf,
+    /// Sequences per n of the spread statistic (n = 3, 5, 8).
+    #[arg(long, default_value_t = SPREAD_SEQUENCES)]
+    pub spread_sequences: usize,
+    /// `orbit`: the aim jitter in degrees [default: the experiment's].
+    #[arg(long)]
+    pub aim_jitter: Option<f64>,
+    /// `orbit`: the radius wobble, a share of the base radius [default: the experiment's].
+    #[arg(long)]
+    pub radius_wobble: Option<f64>,
+    /// `orbit` / `facade`: the data seed of the family's realisation.
+    #[arg(long, default_value_t = 0)]
+    pub data_seed: u64,
     /// Cameras per sampled sequence.
     #[arg(long, default_value_t = 8)]
     pub n: usize,
@@ -58,7 +76,98 @@ impl RigOpts {
     }
 }
 
+/// The spread statistic per representation and n: `[(repr, [(n, value)])]`.
+type Spread = Vec<(Repr, Vec<(usize, f64)>)>;
+
+fn spread_json(s: &Spread) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for (repr, per_n) in s {
+        let by_n: serde_json::Map<String, serde_json::Value> =
+            per_n.iter().map(|(n, v)| (n.to_string(), v.is_finite().then_some(*v).into())).collect();
+        m.insert(repr.as_str().into(), serde_json::Value::Object(by_n));
+    }
+    serde_json::Value::Object(m)
+}
+
+fn spread_text(s: &Spread, sequences: usize) -> String {
+    use std::fmt::Write;
+    let mut o = format!(
+        "spread of the normalised targets around their per-n median (mean |t − median| / mean |t|, L1, {sequences} sequences per n):\n{:<12}",
+        ""
+    );
+    for n in SPREAD_NS {
+        let _ = write!(o, " {:>6}", format!("n = {n}"));
+    }
+    o.push('\n');
+    for (repr, per_n) in s {
+        let _ = write!(o, "{:<12}", repr.as_str());
+        for (_, v) in per_n {
+            let cell = if v.is_finite() { format!("{v:.3}") } else { "-".into() };
+            let _ = write!(o, " {cell:>6}");
+        }
+        o.push('\n');
+    }
+    o
+}
+
+fn spread_with(f: impl Fn(Repr, usize) -> tgraph::Result<f64>) -> anyhow::Result<Spread> {
+    [Repr::PairT, Repr::RelativeT]
+        .into_iter()
+        .map(|repr| {
+            let per_n =
+                SPREAD_NS.iter().map(|&n| Ok((n, f(repr, n)?))).collect::<anyhow::Result<Vec<_>>>()?;
+            Ok((repr, per_n))
+        })
+        .collect()
+}
+
+/// `rig-stats orbit|facade`: the family's spread statistic (its training part).
+fn run_family(args: &Args, choice: RigChoice) -> anyhow::Result<()> {
+    let mut cfg = ExperimentConfig::quick();
+    if let Some(j) = args.aim_jitter {
+        cfg.scene.orbit_jitter_deg = j;
+    }
+    if let Some(w) = args.radius_wobble {
+        cfg.scene.orbit_radius_wobble = w;
+    }
+    let base = Dataset::new(&choice, &cfg.scene, &cfg.observe, &cfg.data)?;
+    let data = base.reseeded(args.data_seed)?;
+    anyhow::ensure!(args.spread_sequences >= 1, "--spread-sequences must be at least 1");
+    let s = spread_with(|repr, n| family_spread(&data, repr, n, args.spread_sequences, args.seed))?;
+    if args.json {
+        let v = serde_json::json!({
+            "rig": choice.name(),
+            "aim_jitter_deg": cfg.scene.orbit_jitter_deg,
+            "radius_wobble": cfg.scene.orbit_radius_wobble,
+            "data_seed": args.data_seed,
+            "sequences": args.spread_sequences,
+            "spread": spread_json(&s),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let knobs = match choice {
+            RigChoice::Orbit => format!(
+                ", aim jitter {}°, radius wobble {}",
+                cfg.scene.orbit_jitter_deg, cfg.scene.orbit_radius_wobble
+            ),
+            _ => String::new(),
+        };
+        println!("family: {} (training part, data seed {}{knobs})", choice.name(), args.data_seed);
+        print!("{}", spread_text(&s, args.spread_sequences));
+    }
+    Ok(())
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(choice @ (RigChoice::Orbit | RigChoice::Facade)) =
+        args.rig.to_str().and_then(|s| s.parse::<RigChoice>().ok())
+    {
+        return run_family(&args, choice);
+    }
+    anyhow::ensure!(
+        args.aim_jitter.is_none() && args.radius_wobble.is_none(),
+        "--aim-jitter and --radius-wobble apply to the orbit family only"
+    );
     let rig = args.rig_opts.load(&args.rig)?;
     let opts = RigStatsOptions {
         n: args.n,
@@ -68,10 +177,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         targets: args.rig_opts.targets(),
     };
     let stats = rig_stats(&rig, &opts).with_context(|| format!("rig-stats of {}", args.rig.display()))?;
+    anyhow::ensure!(args.spread_sequences >= 1, "--spread-sequences must be at least 1");
+    let sample = args.rig_opts.sample();
+    // An n the rig cannot hold (too few frames at its gap) is reported as "-" (JSON null).
+    let spread = spread_with(|repr, n| {
+        Ok(rig_spread(&rig, repr, n, args.spread_sequences, args.seed, &sample).unwrap_or(f64::NAN))
+    })?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&stats)?);
+        let mut v = serde_json::to_value(&stats)?;
+        if let serde_json::Value::Object(m) = &mut v {
+            m.insert("spread".into(), spread_json(&spread));
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         print!("{}", report(&args.rig, &stats, &opts));
+        print!("\n{}", spread_text(&spread, args.spread_sequences));
     }
     Ok(())
 }

@@ -143,6 +143,10 @@ pub enum Split {
 pub struct Dataset {
     choice: RigChoice,
     scene: SceneConfig,
+    observe: ObserveConfig,
+    data: DataConfig,
+    views: usize,
+    data_seed: u64,
     /// Training part.
     pub train: Part,
     /// Validation part (training templates, held-out tracks).
@@ -161,11 +165,13 @@ pub struct Dataset {
     pub rig_split: Option<RigSplit>,
 }
 
-/// Seed of every track's generation: the data are the same for every model seed.
+/// Seed of every track's generation, mixed with the data seed (data version 3: the data
+/// seed follows the model seed, so every seed draws its own templates, tracks and test
+/// sequences).
 const DATA_SEED: u64 = 0xda7a_5eed;
 
-fn track_rng(template: usize, role: u64, k: usize) -> ChaCha8Rng {
-    let z = DATA_SEED
+fn track_rng(data_seed: u64, template: usize, role: u64, k: usize) -> ChaCha8Rng {
+    let z = super::scene::seeded_salt(DATA_SEED, data_seed)
         ^ (template as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
         ^ role.wrapping_mul(0xbf58_476d_1ce4_e5b9)
         ^ (k as u64).wrapping_mul(0x94d0_49bb_1331_11eb);
@@ -207,6 +213,32 @@ impl Dataset {
         data: &DataConfig,
         views: usize,
     ) -> Result<Dataset> {
+        Self::generate(choice, scene, ocfg, data, views, 0)
+    }
+
+    /// The same data description realised with another data seed: new templates (their
+    /// shapes, bumps, relief and slot displacements), new tracks and observations; a rig
+    /// file keeps its frames and split and draws a new landmark cloud and noise.
+    pub fn reseeded(&self, data_seed: u64) -> Result<Dataset> {
+        if data_seed == self.data_seed {
+            return Ok(self.clone());
+        }
+        Self::generate(&self.choice, &self.scene, &self.observe, &self.data, self.views, data_seed)
+    }
+
+    /// The data seed these data were generated with.
+    pub fn data_seed(&self) -> u64 {
+        self.data_seed
+    }
+
+    fn generate(
+        choice: &RigChoice,
+        scene: &SceneConfig,
+        ocfg: &ObserveConfig,
+        data: &DataConfig,
+        views: usize,
+        data_seed: u64,
+    ) -> Result<Dataset> {
         scene.validate()?;
         ocfg.validate()?;
         data.validate()?;
@@ -218,7 +250,7 @@ impl Dataset {
                 let (nt, ne) = data.orbit_split;
                 let (mut tr, mut va, mut te) = (Vec::new(), Vec::new(), Vec::new());
                 for t in 0..nt + ne {
-                    let tpl = object_template(t, m, scene.orbit_slot_jitter);
+                    let tpl = object_template(t, m, scene.orbit_slot_jitter, data_seed);
                     let parts: [(&mut Vec<Track>, u64, usize); 2] = if t < nt {
                         [(&mut tr, 0, data.orbit_train_tracks), (&mut va, 1, data.orbit_val_tracks)]
                     } else {
@@ -226,7 +258,7 @@ impl Dataset {
                     };
                     for (out, role, count) in parts {
                         for k in 0..count {
-                            let mut rng = track_rng(t, role, k);
+                            let mut rng = track_rng(data_seed, t, role, k);
                             let s = orbit_track(&tpl, scene, data.orbit_frames, &mut rng)?;
                             out.push(track_of(t, s, scene, ocfg, &mut rng));
                         }
@@ -239,8 +271,8 @@ impl Dataset {
                 let (mut tr, mut va, mut te) = (Vec::new(), Vec::new(), Vec::new());
                 let n_val = (data.facade_cameras as f64 * data.facade_val_share).round() as usize;
                 for t in 0..nt + ne {
-                    let tpl = facade_template(t, m, scene.facade_slot_jitter);
-                    let mut rng = track_rng(t, 4, 0);
+                    let tpl = facade_template(t, m, scene.facade_slot_jitter, data_seed);
+                    let mut rng = track_rng(data_seed, t, 4, 0);
                     let s = facade_cameras(&tpl, scene, data.facade_cameras, &mut rng)?;
                     let track = track_of(t, s, scene, ocfg, &mut rng);
                     if t < nt {
@@ -258,10 +290,10 @@ impl Dataset {
                 let split = rig_frames(&rig, views)?;
                 let gap = split.gap;
                 let (center, size) = rig_cloud(&rig);
-                let tpl = cloud_template(m);
+                let tpl = cloud_template(m, data_seed);
                 let landmarks = tpl.points.iter().map(|p| center + size * *p).collect();
                 let s = Scene { poses: rig.poses.clone(), landmarks, normals: None, anchor: center };
-                let mut rng = track_rng(0, 5, 0);
+                let mut rng = track_rng(data_seed, 0, 5, 0);
                 let all = track_of(0, s, scene, ocfg, &mut rng);
                 let rig = Arc::new(rig);
                 let part = |frames: Vec<usize>| Part {
@@ -276,6 +308,10 @@ impl Dataset {
         Ok(Dataset {
             choice: choice.clone(),
             scene: scene.clone(),
+            observe: ocfg.clone(),
+            data: data.clone(),
+            views,
+            data_seed,
             train,
             val,
             test,

@@ -14,6 +14,7 @@ pub mod observe;
 pub mod report;
 pub mod run;
 pub mod scene;
+pub mod spread;
 pub mod verdict;
 pub mod workers;
 

@@ -372,7 +372,7 @@ fn json_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> Value {
         "steps": run.config.train.steps,
         "seeds": run.seeds.len(),
         "host": run.config.host.as_str(),
-        "split": {"train_templates": run.split.0, "test_templates": run.split.1},
+        "split": {"train_templates": run.split.0, "test_templates": run.split.1, "data_seeds": run.data_seeds},
         "results": Value::Object(results),
         "paired": Value::Object(paired),
         "verdict": Value::Object(verdicts),

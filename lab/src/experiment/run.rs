@@ -341,7 +341,8 @@ pub struct EvalSet {
     pub batches: Vec<Batch>,
 }
 
-/// Seed of the evaluation sets: the same for every variant and model seed.
+/// Seed of the evaluation sets, mixed with the data's seed (the same for every variant; data
+/// version 3: each model seed has its own data and test sequences).
 pub const EVAL_SEED: u64 = 0x0e7a_15e7;
 
 impl EvalSet {
@@ -358,7 +359,8 @@ impl EvalSet {
             Split::Val => 2,
             Split::Test => 3,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(EVAL_SEED ^ salt);
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(super::scene::seeded_salt(EVAL_SEED, data.data_seed()) ^ salt);
         let batches = (train.n_min..=train.n_max)
             .map(|n| data.part(split).batch(n, count, random_world, &mut rng))
             .collect::<Result<_>>()?;
@@ -797,6 +799,9 @@ pub struct RigRun {
     pub config: ExperimentConfig,
     /// Seeds used (0..K).
     pub seeds: Vec<u64>,
+    /// The data seed of each model seed (it follows the model seed: seed s trains, validates
+    /// and tests on data realised with data seed s).
+    pub data_seeds: Vec<u64>,
     /// Training and unseen test templates.
     pub split: (usize, usize),
     /// Per λ (in the order given), every variant's runs; `none` does not depend on λ and is
@@ -861,6 +866,11 @@ pub fn run_one(
     Ok((run, trainer))
 }
 
+/// The data seed of model seed `seed` (data version 3: it follows the model seed).
+pub fn data_seed(seed: u64) -> u64 {
+    seed
+}
+
 /// Steps of the λ = 0 bitwise check.
 pub const LAMBDA_ZERO_STEPS: usize = 20;
 
@@ -922,7 +932,15 @@ pub fn run_rigs(
     if variants.is_empty() || seeds == 0 || datasets.is_empty() {
         return Err(Error::InvalidInput("need at least one rig, one variant and one seed".into()));
     }
-    let sets = datasets.iter().map(|d| EvalSets::new(d, cfg)).collect::<Result<Vec<_>>>()?;
+    // Data version 3: seed s has its own realisation of the data and its own evaluation sets.
+    let per_seed: Vec<Vec<Dataset>> = datasets
+        .iter()
+        .map(|d| (0..seeds as u64).map(|s| d.reseeded(data_seed(s))).collect::<Result<Vec<_>>>())
+        .collect::<Result<_>>()?;
+    let sets: Vec<Vec<EvalSets>> = per_seed
+        .iter()
+        .map(|ds| ds.iter().map(|d| EvalSets::new(d, cfg)).collect::<Result<Vec<_>>>())
+        .collect::<Result<_>>()?;
     let lambdas = &cfg.train.lambdas;
     let mut jobs = Vec::new();
     let mut order: Vec<Variant> = variants.to_vec();
@@ -956,9 +974,9 @@ pub fn run_rigs(
                 let mut on_step = |p: Progress| progress(worker, p);
                 let (run, _) = run_one(
                     engine,
-                    datasets[rig],
+                    &per_seed[rig][seed as usize],
                     cfg,
-                    &sets[rig],
+                    &sets[rig][seed as usize],
                     variant,
                     l.unwrap_or(0.0),
                     seed,
@@ -967,24 +985,26 @@ pub fn run_rigs(
                 JobOut::Train(run)
             }
             Job::Untrained { rig } => JobOut::Untrained(
-                Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets[rig].test)?,
+                Trainer::new(engine, cfg, Variant::None, 0.0, 0)?.evaluate(&sets[rig][0].test)?,
             ),
             Job::LambdaZero { rig } => {
                 let label = format!("{} λ = 0 check", datasets[rig].choice().slug());
                 progress(worker, Progress::Start { label, steps: 0 });
-                JobOut::LambdaZero(lambda_zero_check(engine, datasets[rig], cfg, &sets[rig])?)
+                JobOut::LambdaZero(lambda_zero_check(engine, &per_seed[rig][0], cfg, &sets[rig][0])?)
             }
         };
         let d = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
         progress(worker, Progress::Done { done: d, total });
         Ok(out)
     })?;
-    let mut rigs: Vec<RigRun> = datasets
+    let mut rigs: Vec<RigRun> = per_seed
         .iter()
+        .map(|ds| &ds[0])
         .map(|data| RigRun {
             rig: data.choice().name(),
             config: cfg.clone(),
             seeds: (0..seeds as u64).collect(),
+            data_seeds: (0..seeds as u64).map(data_seed).collect(),
             split: (data.train_templates, data.test_templates),
             by_lambda: lambdas.iter().map(|&l| (l, BTreeMap::new())).collect(),
             untrained: BTreeMap::new(),

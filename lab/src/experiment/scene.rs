@@ -118,8 +118,12 @@ pub struct SceneConfig {
     pub orbit_elevation_deg: (f64, f64),
     /// Orbit: share of a full circle one trajectory covers, drawn from this range.
     pub orbit_arc: (f64, f64),
-    /// Orbit: aim jitter (yaw / pitch away from the object centre), degrees.
+    /// Orbit: aim jitter (yaw / pitch away from the object centre, σ per axis), degrees.
     pub orbit_jitter_deg: f64,
+    /// Orbit: amplitude of the slow radius variation along a trajectory, as a share of the
+    /// radius range `orbit_radius` (each trajectory draws its amplitude uniformly in
+    /// [0, this]; the radius stays within the range).
+    pub orbit_radius_wobble: f64,
     /// Orbit: roll about the optical axis, uniform in ± this many degrees.
     pub orbit_roll_deg: f64,
     /// Facade: camera distance from the facade, in facade half-widths.
@@ -150,7 +154,8 @@ impl Default for SceneConfig {
             orbit_radius: (2.5, 4.0),
             orbit_elevation_deg: (-10.0, 50.0),
             orbit_arc: (0.6, 1.0),
-            orbit_jitter_deg: 3.0,
+            orbit_jitter_deg: DEFAULT_ORBIT_JITTER_DEG,
+            orbit_radius_wobble: DEFAULT_ORBIT_RADIUS_WOBBLE,
             orbit_roll_deg: 5.0,
             facade_distance: (2.0, 5.0),
             facade_spread: 1.0,
@@ -204,6 +209,7 @@ impl SceneConfig {
         let finite = [
             self.landmark_jitter,
             self.orbit_jitter_deg,
+            self.orbit_radius_wobble,
             self.orbit_roll_deg,
             self.facade_spread,
             self.facade_parallel_share,
@@ -280,14 +286,25 @@ const FACADE_FAMILY_SALT: u64 = 0xfa_ca11;
 pub const DEFAULT_ORBIT_SLOT_JITTER: Option<f64> = Some(0.5);
 /// See [`DEFAULT_ORBIT_SLOT_JITTER`].
 pub const DEFAULT_FACADE_SLOT_JITTER: Option<f64> = Some(0.05);
+/// The orbit family's aim jitter (data version 3: chosen on the pair-t spread statistic of
+/// real handheld captures, docs/experiment.md, protocol amendment 1).
+pub const DEFAULT_ORBIT_JITTER_DEG: f64 = 5.0;
+/// The orbit family's radius wobble (see [`DEFAULT_ORBIT_JITTER_DEG`]).
+pub const DEFAULT_ORBIT_RADIUS_WOBBLE: f64 = 1.0;
+
+/// A family's realisation for data seed `data_seed`: 0 keeps the salt as it is (data
+/// version 2's templates), every other seed gives unrelated templates.
+pub fn seeded_salt(salt: u64, data_seed: u64) -> u64 {
+    salt ^ data_seed.wrapping_mul(0xd1b5_4a32_d192_ed03)
+}
 
 /// Orbit template `index`: M points on a lumpy, upright ellipsoid — semi-axes, overall size
 /// and three radial bumps (frequency, direction, phase, amplitude) all drawn per template —
 /// with outward normals for the back-face test. Slot k's direction is the family's
 /// direction k displaced by `slot_jitter` (see [`SceneConfig::orbit_slot_jitter`]), or drawn
 /// independently.
-pub fn object_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Template {
-    let mut rng = template_rng(ORBIT_SALT, index);
+pub fn object_template(index: usize, m: usize, slot_jitter: Option<f64>, data_seed: u64) -> Template {
+    let mut rng = template_rng(seeded_salt(ORBIT_SALT, data_seed), index);
     let size = rng.random_range(0.7..=1.1);
     let axes = size * DVec3::new(1.0, rng.random_range(0.5..=1.0), rng.random_range(0.4..=0.9));
     let bumps: Vec<(DVec3, f64, f64)> = (0..3)
@@ -326,8 +343,8 @@ fn fibonacci_direction(k: usize, m: usize) -> DVec3 {
 /// per-scene relief (bays and a cornice: y offsets up to ±0.15). Slot k sits at the family's
 /// place k (relative width and height, fixed for the family) displaced by `slot_jitter`
 /// half-widths, or is drawn independently.
-pub fn facade_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Template {
-    let mut rng = template_rng(FACADE_SALT, index);
+pub fn facade_template(index: usize, m: usize, slot_jitter: Option<f64>, data_seed: u64) -> Template {
+    let mut rng = template_rng(seeded_salt(FACADE_SALT, data_seed), index);
     let height = rng.random_range(0.8..=1.6);
     let bays = rng.random_range(2..=6) as f64;
     let depth = rng.random_range(0.02..=0.15);
@@ -355,14 +372,15 @@ pub fn facade_template(index: usize, m: usize, slot_jitter: Option<f64>) -> Temp
 
 /// A real rig's landmarks: a unit Gaussian cloud (σ = 0.5, so about 95 % within the unit
 /// radius the rig scales it to).
-pub fn cloud_template(m: usize) -> Template {
-    let mut rng = template_rng(CLOUD_SALT, 0);
+pub fn cloud_template(m: usize, data_seed: u64) -> Template {
+    let mut rng = template_rng(seeded_salt(CLOUD_SALT, data_seed), 0);
     Template { points: (0..m).map(|_| 0.5 * gaussian3(&mut rng)).collect(), normals: None, height: 0.0 }
 }
 
 /// One orbit trajectory of `frames` cameras around an instance of `template` (upright,
 /// random yaw): an arc of `orbit_arc` of a circle at a base elevation with a slow wobble,
-/// the radius varying slowly, aim jitter and roll per frame.
+/// the radius varying slowly (by up to `orbit_radius_wobble` of the radius range), aim
+/// jitter and roll per frame.
 pub fn orbit_track(
     template: &Template,
     cfg: &SceneConfig,
@@ -383,7 +401,7 @@ pub fn orbit_track(
     let el_amp = 0.25 * (ehi - elo) * rng.random::<f64>();
     let (rlo, rhi) = cfg.orbit_radius;
     let r0 = rng.random_range(rlo..=rhi);
-    let r_amp = 0.15 * (rhi - rlo) * rng.random::<f64>();
+    let r_amp = cfg.orbit_radius_wobble * (rhi - rlo) * rng.random::<f64>();
     let phase = rng.random_range(0.0..tau);
     let mut poses = Vec::with_capacity(frames);
     for f in 0..frames {
