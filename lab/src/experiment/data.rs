@@ -61,7 +61,7 @@ impl Default for DataConfig {
             orbit_val_tracks: 1,
             orbit_test_tracks: 3,
             orbit_frames: 24,
-            facade_cameras: 48,
+            facade_cameras: 112,
             facade_val_share: 0.25,
         }
     }
