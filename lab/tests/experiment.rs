@@ -50,10 +50,11 @@ fn tiny() -> ExperimentConfig {
     let mut c = ExperimentConfig::quick();
     c.scene.landmarks = 16;
     c.sync_input_dim();
-    c.transformer.width = 16;
+    // 20 wide at least: the oracle features (each run with a T-Graph variant trains on them).
+    c.transformer.width = 20;
     c.transformer.heads = 2;
     c.transformer.layers = 1;
-    c.transformer.head_hidden = 16;
+    c.transformer.head_hidden = 20;
     c.data.orbit_split = (6, 3);
     c.data.facade_split = (4, 2);
     c.data.facade_cameras = 32;
@@ -125,7 +126,10 @@ fn tiny_experiment_learns_and_reports() {
     assert!(t > u + 0.2, "trained {t:.3} vs untrained {u:.3}");
     let text = report::verdict_text(run);
     assert!(
-        text.contains("pair-t") && text.contains("relative-t") && text.contains("INCONCLUSIVE"),
+        text.contains("pair-t")
+            && text.contains("relative-t")
+            && (text.contains("INCONCLUSIVE") || text.contains("UNTESTABLE"))
+            && text.contains("oracle"),
         "{text}"
     );
     let table = report::table(run);
@@ -298,9 +302,16 @@ fn json_follows_the_contract() {
             assert_eq!(p["ci95"].as_array().unwrap().len(), 2);
         }
         let verdict = j["verdict"][v].as_str().unwrap();
-        assert!(["reproduced", "refuted", "inconclusive"].contains(&verdict));
+        assert!(["reproduced", "refuted", "untestable", "inconclusive"].contains(&verdict));
     }
     assert!(j["paired"].get("none").is_none() && j["verdict"].get("none").is_none());
+    for v in ["pair-t", "relative-t"] {
+        let f = &j["fit"][v];
+        assert!(f["ratio"].as_f64().unwrap() > 0.0, "{v}: {f}");
+        assert!(f["oracle_ratio"].as_f64().unwrap() > 0.0, "{v}: {f}");
+        assert_eq!(f["constant"], "per-n");
+    }
+    assert!(j["fit"].get("none").is_none());
     assert!(j.get("by_lambda").is_none(), "one λ has no by_lambda");
 }
 
@@ -487,6 +498,7 @@ fn the_rule_is_applied_in_order() {
         overfits: true,
         not_saturated: true,
         fit_ratio: BTreeMap::from([(Variant::PairT, 0.5)]),
+        oracle_ratio: BTreeMap::from([(Variant::PairT, 0.3)]),
         lambda_zero_bitwise: Some(true),
     };
     let p = |cc: Interval, rot: Interval| Paired {
@@ -520,6 +532,252 @@ fn the_rule_is_applied_in_order() {
     assert!(d.seeds_needed.unwrap() > 5, "{d:?}");
     // t(7) · 0.012 / √8 = 0.01003, t(8) · 0.012 / 3 = 0.0092.
     assert_eq!(verdict::seeds_for(0.012, 0.01), Some(9));
+    // Untestable: after reproduced and refuted, when the oracle ratio is at least 0.8.
+    let oracle = |o: f64, fit: f64| Checks {
+        oracle_ratio: BTreeMap::from([(Variant::PairT, o)]),
+        fit_ratio: BTreeMap::from([(Variant::PairT, fit)]),
+        ..good.clone()
+    };
+    let straddle = p(iv(0.004, -0.006, 0.014), iv(0.0, -0.01, 0.01));
+    let d = verdict::decide(&straddle, &oracle(0.8, 0.9), v);
+    assert_eq!(d.verdict, Verdict::Untestable, "{d:?}");
+    assert!(d.reason.contains("oracle ratio 0.80") && d.seeds_needed.is_none(), "{}", d.reason);
+    assert_eq!(verdict::decide(&straddle, &oracle(0.79, 0.9), v).verdict, Verdict::Inconclusive);
+    // Reproduced and refuted come first.
+    let up = p(iv(0.02, 0.005, 0.035), iv(0.0, -0.01, 0.01));
+    assert_eq!(verdict::decide(&up, &oracle(1.2, 0.9), v).verdict, Verdict::Reproduced);
+    let down = p(iv(-0.002, -0.006, 0.002), iv(0.0, -0.01, 0.01));
+    assert_eq!(verdict::decide(&down, &oracle(0.85, 0.5), v).verdict, Verdict::Refuted);
+    assert_eq!(verdict::decide(&down, &oracle(0.85, 0.9), v).verdict, Verdict::Untestable);
+    // No oracle ratio measured: never untestable.
+    let none = Checks { oracle_ratio: BTreeMap::new(), ..oracle(0.0, 0.9) };
+    assert_eq!(verdict::decide(&straddle, &none, v).verdict, Verdict::Inconclusive);
+    assert_eq!(Verdict::Untestable.as_str(), "untestable");
+}
+
+#[test]
+fn the_per_n_constant_is_the_weighted_l1_minimum() {
+    use rand::Rng;
+    use tgraph::batch::Repr;
+    use tgraph::Reduction;
+    use tgraph_lab::experiment::fit::{fit_ratio, weighted_median, ConstantBuilder};
+    assert_eq!(weighted_median(&mut [(3.0, 1.0), (1.0, 1.0), (2.0, 1.0)]), 2.0);
+    assert_eq!(weighted_median(&mut [(0.0, 1.0), (10.0, 3.0)]), 10.0);
+    assert_eq!(weighted_median(&mut [(0.0, 3.0), (10.0, 1.0), (5.0, 0.5)]), 0.0);
+    let mut r = rng(7);
+    // Batches of several B and n (the per-sequence scale depends on both), random masks.
+    let layouts = [(3, 3), (2, 3), (4, 2), (1, 3), (5, 2)];
+    let repr = Repr::PairT;
+    let red = Reduction::Mean;
+    let mut batches = Vec::new();
+    let mut b = ConstantBuilder::default();
+    for (bs, n) in layouts {
+        let layout = BatchLayout::uniform(bs, n).unwrap();
+        let rows = layout.num_rows(repr);
+        let targets: Vec<f32> = (0..3 * rows).map(|_| r.random_range(-1.0f32..1.0)).collect();
+        let mask: Vec<f32> = (0..rows).map(|_| if r.random_bool(0.8) { 1.0 } else { 0.0 }).collect();
+        b.add(&layout, repr, red, &targets, &mask);
+        batches.push((layout, targets, mask));
+    }
+    let c = b.finish(repr);
+    assert_eq!(c.by_n.keys().copied().collect::<Vec<_>>(), vec![2, 3]);
+    // Brute force: the objective Σ over batches of that n of the head's loss formula is
+    // piecewise linear and convex in each coordinate, so its minimum is at a data value.
+    let scales = |l: &BatchLayout| tgraph::ops::l1_loss::tgraph_scales(l, repr, red);
+    for (&n, best) in &c.by_n {
+        for k in 0..3 {
+            let objective = |x: f64| -> f64 {
+                batches
+                    .iter()
+                    .filter(|(l, _, _)| l.n(0) == n)
+                    .map(|(l, t, m)| {
+                        let (sc, offs) = (scales(l), l.row_offsets(repr));
+                        (0..l.num_sequences())
+                            .map(|s| {
+                                (offs[s]..offs[s + 1])
+                                    .filter(|&row| m[row] > 0.0)
+                                    .map(|row| sc[s] * (t[3 * row + k] as f64 - x).abs())
+                                    .sum::<f64>()
+                            })
+                            .sum::<f64>()
+                    })
+                    .sum()
+            };
+            let candidates: Vec<f64> = batches
+                .iter()
+                .filter(|(l, _, _)| l.n(0) == n)
+                .flat_map(|(_, t, m)| {
+                    (0..m.len())
+                        .filter(|&row| m[row] > 0.0)
+                        .map(|row| t[3 * row + k] as f64)
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let brute = candidates.iter().map(|&x| objective(x)).fold(f64::INFINITY, f64::min);
+            let got = objective(best[k]);
+            assert!(got <= brute + 1e-12, "n = {n}, k = {k}: {got} vs brute-force {brute}");
+            // And it beats nudging it either way.
+            assert!(got <= objective(best[k] + 1e-3) && got <= objective(best[k] - 1e-3));
+        }
+    }
+    // The constant's loss is the head's formula with the per-n constant.
+    let total: f64 = batches.iter().map(|(l, t, m)| c.loss(l, red, t, m)).sum();
+    assert!(total > 0.0);
+    // The fit ratio: sums over the last fifth (at least one point).
+    let pts: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, 10.0)).collect();
+    assert!((fit_ratio(&pts).unwrap() - (8.0 + 9.0) / 20.0).abs() < 1e-12);
+    assert_eq!(fit_ratio(&[]), None);
+}
+
+#[test]
+fn the_oracle_features_hold_the_ground_truth_in_the_registered_layout() {
+    use tgraph::batch::Repr;
+    use tgraph_lab::experiment::oracle::{oracle_features, ORACLE_FEATURES};
+    assert_eq!(ORACLE_FEATURES, 20);
+    let cfg = ExperimentConfig::quick();
+    let d = data(&cfg, RigChoice::Orbit);
+    let mut seen_n = BTreeSet::new();
+    for step in 0..12 {
+        let batch = training_batch(&d, &cfg, 0, step).unwrap();
+        let n = batch.layout.n(0);
+        seen_n.insert(n);
+        let w = 24;
+        for repr in [Repr::PairT, Repr::RelativeT] {
+            let x = oracle_features(&batch, repr, w).unwrap();
+            assert_eq!(x.len(), batch.layout.num_cameras() * w);
+            for s in 0..batch.layout.num_sequences() {
+                let cams = &batch.poses[batch.layout.cameras(s)];
+                let frame = NormFrame::of(cams).unwrap();
+                let local: Vec<Pose> = cams.iter().map(|p| frame.apply(p)).collect();
+                let t = tgraph::geometry::targets::build_targets(
+                    &local,
+                    &BatchLayout::uniform(1, n).unwrap(),
+                    repr,
+                    &Default::default(),
+                )
+                .unwrap();
+                for (j, cam) in batch.layout.cameras(s).enumerate() {
+                    let row = &x[cam * w..(cam + 1) * w];
+                    // R_j R_0ᵀ row-major, then the translation in the normalised frame.
+                    let rel = cams[j].r * cams[0].r.transpose();
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            assert!((row[3 * a + b] as f64 - rel.col(b)[a]).abs() < 1e-5);
+                        }
+                    }
+                    let tj = frame.apply(&cams[j]).t;
+                    for a in 0..3 {
+                        assert!((row[9 + a] as f64 - tj[a]).abs() < 1e-4 * (1.0 + tj[a].abs()));
+                    }
+                    if j == 0 {
+                        let n0 = (row[9].powi(2) + row[10].powi(2) + row[11].powi(2)).sqrt();
+                        assert!((n0 - 1.0).abs() < 1e-4, "camera 0 at unit distance: {n0}");
+                    }
+                    assert!((row[12] as f64 - t.scale[0]).abs() < 1e-4 * t.scale[0]);
+                    for k in 0..7 {
+                        assert_eq!(row[13 + k], if k == n - 2 { 1.0 } else { 0.0 });
+                    }
+                    assert!(row[20..].iter().all(|v| *v == 0.0), "zero padding");
+                }
+            }
+        }
+    }
+    assert!(seen_n.len() > 2, "{seen_n:?}");
+    let batch = training_batch(&d, &cfg, 0, 0).unwrap();
+    assert!(oracle_features(&batch, Repr::PairT, 19).is_err());
+}
+
+#[test]
+fn the_oracle_features_are_detached_from_the_host() {
+    // The head reads the oracle features, so its loss does not reach the host: the host
+    // trains exactly as without the head.
+    let mut cfg = tiny();
+    cfg.train.steps = 20;
+    cfg.train.evals = 1;
+    cfg.tgraph_features = FeatureTap::Oracle;
+    let d = data(&cfg, RigChoice::Orbit);
+    let sets = EvalSets::new(&d, &cfg).unwrap();
+    let mut quiet = |_: Progress| {};
+    let (a, ta) = run_one(engine(), &d, &cfg, &sets, Variant::None, 0.0, 0, &mut quiet).unwrap();
+    let (b, tb) = run_one(engine(), &d, &cfg, &sets, Variant::PairT, 1.0, 0, &mut quiet).unwrap();
+    let (pa, pb) = (ta.host.flat_values().unwrap(), tb.host.flat_values().unwrap());
+    assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "the host saw the head's gradient");
+    assert_eq!(bits(&a.metrics), bits(&b.metrics));
+    assert!(b.losses.iter().all(|p| p.l_tgraph.is_some() && p.l_tgraph_const.is_some()));
+    // The head itself learns from them.
+    let tg: Vec<f32> = b.losses.iter().filter_map(|p| p.l_tgraph).collect();
+    assert!(tg.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn fisher_exact_test_gives_the_known_values() {
+    use tgraph_lab::experiment::plateau::fisher_exact;
+    // Fisher's lady tasting tea: [[3, 1], [1, 3]], two-sided p = 34/70.
+    assert!((fisher_exact(3, 1, 1, 3) - 34.0 / 70.0).abs() < 1e-12);
+    // [[1, 9], [11, 3]]: p = 0.002759 (R: fisher.test).
+    assert!((fisher_exact(1, 9, 11, 3) - 0.002_759_5).abs() < 2e-7, "{}", fisher_exact(1, 9, 11, 3));
+    // [[0, 5], [5, 0]]: p = 2 / C(10, 5).
+    assert!((fisher_exact(0, 5, 5, 0) - 2.0 / 252.0).abs() < 1e-12);
+    // Equal fractions: p = 1; symmetric in the rows and the columns.
+    assert!((fisher_exact(8, 8, 8, 8) - 1.0).abs() < 1e-9);
+    assert_eq!(fisher_exact(2, 14, 9, 7).to_bits(), fisher_exact(9, 7, 2, 14).to_bits());
+    assert!((fisher_exact(2, 14, 9, 7) - fisher_exact(14, 2, 7, 9)).abs() < 1e-12);
+    assert!((fisher_exact(0, 16, 0, 16) - 1.0).abs() < 1e-12);
+}
+
+#[test]
+fn the_plateau_measure_follows_its_definition() {
+    use tgraph_lab::experiment::plateau::{left_plateau, plateau_step, run_plateau};
+    use tgraph_lab::experiment::LossPoint;
+    assert_eq!(plateau_step(600), 400);
+    let curve = |late: f32| -> Vec<LossPoint> {
+        (0..60)
+            .map(|i| LossPoint {
+                step: 10 * i,
+                n: 3,
+                l_ori: if (110..=150).contains(&(10 * i)) {
+                    0.4
+                } else if 10 * i > 350 {
+                    late
+                } else {
+                    0.9
+                },
+                l_tgraph: None,
+                l_tgraph_const: None,
+            })
+            .collect()
+    };
+    assert_eq!(left_plateau(&curve(0.29), 400), Some(true), "0.29 ≤ 0.75 × 0.4");
+    assert_eq!(left_plateau(&curve(0.31), 400), Some(false));
+    assert_eq!(left_plateau(&curve(0.29)[..10], 400), None, "no logged step in the windows");
+    // The machinery on a tiny schedule (not a result).
+    let mut cfg = tiny();
+    cfg.train.steps = 180;
+    let d = data(&cfg, RigChoice::Orbit);
+    let r = run_plateau(
+        std::slice::from_ref(engine()),
+        &d,
+        &cfg,
+        &[Variant::None, Variant::RelativeT],
+        2,
+        &|_, _| {},
+    )
+    .unwrap();
+    assert_eq!((r.s, r.steps), (120, 180));
+    for v in [Variant::None, Variant::RelativeT] {
+        let seeds = &r.runs[&v];
+        assert_eq!(seeds.iter().map(|s| s.seed).collect::<Vec<_>>(), vec![0, 1]);
+        assert!(seeds.iter().all(|s| s.left.is_some() && s.level.unwrap() > 0.0));
+        assert_eq!(r.left(v).1, 2);
+    }
+    let p = r.fisher_p().unwrap();
+    assert!((0.0..=1.0).contains(&p));
+    let j = r.json();
+    for k in ["rig", "steps", "S", "variants", "fisher_p", "alpha", "significant", "definition"] {
+        assert!(j.get(k).is_some(), "no {k}");
+    }
+    assert_eq!(j["variants"]["relative-t"]["seeds"], 2);
+    assert!(r.text().contains("Fisher"));
 }
 
 #[test]
@@ -663,6 +921,51 @@ fn rig_stats_gives_the_spread_of_a_family_and_of_a_rig() {
     let o = cli(&["rig-stats", tum_path(), "--aim-jitter", "3"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("orbit family only"), "{err}");
+}
+
+#[test]
+fn cli_runs_the_oracle_features_the_oracle_ratios_and_the_plateau() {
+    let dir = tempfile::tempdir().unwrap();
+    let (json, pj) = (dir.path().join("o.json"), dir.path().join("p.json"));
+    let plot = dir.path().join("o.png");
+    let small =
+        ["--steps", "3", "--seeds", "1", "--eval-sequences", "2", "--batch-size", "4", "--width", "24"];
+    let mut args =
+        vec!["experiment", "--rig", "facade", "--tgraph-features", "oracle", "--variants", "none,pair-t"];
+    args.extend(small);
+    args.extend(["--json", json.to_str().unwrap(), "--plot", plot.to_str().unwrap()]);
+    let o = cli(&args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(j["fit"]["pair-t"]["oracle_ratio"].as_f64().unwrap() > 0.0, "{}", j["fit"]);
+    assert_eq!(j["details"]["config"]["tgraph_features"], "oracle");
+    let o =
+        cli(&["experiment", "--oracle-only", "--rig", "orbit", "--steps", "5", "--variants", "relative-t"]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains("orbit relative-t: oracle ratio"), "{out}");
+    let o = cli(&[
+        "experiment",
+        "--plateau",
+        "--seeds",
+        "2",
+        "--steps",
+        "160",
+        "--width",
+        "24",
+        "--batch-size",
+        "4",
+        "--json",
+        pj.to_str().unwrap(),
+    ]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && out.contains("two-sided Fisher exact test"), "{out}");
+    let p: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&pj).unwrap()).unwrap();
+    assert_eq!((p["rig"].as_str(), p["S"].as_u64()), (Some("orbit"), Some(107)));
+    assert_eq!(p["variants"]["none"]["seeds"], 2);
+    assert_eq!(p["variants"]["relative-t"]["seeds"], 2);
+    let o = cli(&["experiment", "--tgraph-features", "oracle", "--width", "16", "--steps", "1"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("at least 20") && err.trim().lines().count() == 1, "{err}");
 }
 
 #[test]

@@ -29,7 +29,9 @@ pub struct Args {
     /// The host: `transformer` (RelPose++ in miniature) or `mlp` (the per-camera baseline).
     #[arg(long, default_value = "transformer")]
     pub host: String,
-    /// What the T-Graph head reads: `post` (the transformer's output) or `pre` (its input tokens).
+    /// What the T-Graph head reads: `post` (the transformer's output), `pre` (its input tokens)
+    /// or `oracle` (detached ground truth: each camera's pose relative to camera 0 in the
+    /// normalised frame, the target normaliser, a one-hot of n).
     #[arg(long, default_value = "post")]
     pub tgraph_features: String,
     /// Training steps per variant and seed [quick and full: 600].
@@ -44,6 +46,15 @@ pub struct Args {
     /// Enough seeds to resolve ±0.01 in the primary measure, more test sequences.
     #[arg(long)]
     pub full: bool,
+    /// The pre-registered plateau measure instead of the experiment: orbit (or --rig), none
+    /// against relative-t (or --variants), seeds 0..15 (or --seeds), training curves only,
+    /// the two-sided Fisher exact test; --json writes its result.
+    #[arg(long, conflicts_with = "full")]
+    pub plateau: bool,
+    /// Only the oracle ratio of each T-Graph variant of --variants on each rig (the head
+    /// trained alone on the oracle features, seed 0, no host).
+    #[arg(long, conflicts_with = "plateau")]
+    pub oracle_only: bool,
     /// Write the results as JSON; with both synthetic rigs, one file per rig with the rig
     /// name inserted (OUT-orbit.json, OUT-facade.json).
     #[arg(long)]
@@ -82,6 +93,12 @@ pub struct Args {
     /// (unrelated slots) [default: orbit 0.5, facade 0.05].
     #[arg(long)]
     pub slot_jitter: Option<String>,
+    /// The orbit family's aim jitter, degrees [default: 5].
+    #[arg(long)]
+    pub aim_jitter: Option<f64>,
+    /// The orbit family's radius wobble, a share of the radius range [default: 1].
+    #[arg(long)]
+    pub radius_wobble: Option<f64>,
     /// Cameras per facade scene (a quarter of a training scene's are held out for validation).
     #[arg(long)]
     pub facade_cameras: Option<usize>,
@@ -153,6 +170,12 @@ fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
         c.scene.orbit_slot_jitter = jitter;
         c.scene.facade_slot_jitter = jitter;
     }
+    if let Some(j) = args.aim_jitter {
+        c.scene.orbit_jitter_deg = j;
+    }
+    if let Some(w) = args.radius_wobble {
+        c.scene.orbit_radius_wobble = w;
+    }
     if let Some(k) = args.facade_cameras {
         c.data.facade_cameras = k;
     }
@@ -185,6 +208,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // A plot name that is neither .svg nor .png fails now, not after the training.
     tgraph_lab::plot::PlotFormat::of(&args.plot)?;
     cfg.validate()?;
+    if args.plateau {
+        return run_plateau_cli(&args, &cfg);
+    }
+    if args.oracle_only {
+        return run_oracle_cli(&args, &cfg);
+    }
     let seeds = args.seeds.unwrap_or(if args.full { FULL_SEEDS } else { QUICK_SEEDS });
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
     let mut variants: Vec<Variant> = Vec::new();
@@ -261,7 +290,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             tr.layers,
             tr.head_hidden,
             cfg.host_params(),
-            if cfg.tgraph_features == FeatureTap::Pre { "pre-transformer" } else { "post-transformer" },
+            match cfg.tgraph_features {
+                FeatureTap::Pre => "pre-transformer",
+                FeatureTap::Post => "post-transformer",
+                FeatureTap::Oracle => "oracle (ground truth, detached)",
+            },
             cfg.train.tgraph_hidden.0,
             cfg.train.tgraph_hidden.1
         ),
@@ -329,7 +362,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         match (s.tgraph_fit(), first.and_then(|p| p.l_tgraph), last.and_then(|p| p.l_tgraph))
                         {
                             (Some(f), Some(a), Some(b)) =>
-                                format!(", L_T-Graph {a:.4} → {b:.4} ({f:.2} of a constant's)"),
+                                format!(", L_T-Graph {a:.4} → {b:.4} ({f:.2} of the per-n constant's)"),
                             _ => String::new(),
                         }
                     );
@@ -346,6 +379,105 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     write_plots(&args.plot, &runs)?;
+    eprintln!("total {:.1} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// `tgraph experiment --oracle-only`.
+fn run_oracle_cli(args: &Args, cfg: &ExperimentConfig) -> anyhow::Result<()> {
+    let rigs: Vec<RigChoice> = match &args.rig {
+        Some(r) => vec![r.parse()?],
+        None => vec![RigChoice::Orbit, RigChoice::Facade],
+    };
+    let mut variants: Vec<Variant> = Vec::new();
+    for v in &args.variants {
+        let v: Variant = v.parse()?;
+        if v.repr().is_some() && !variants.contains(&v) {
+            variants.push(v);
+        }
+    }
+    anyhow::ensure!(!variants.is_empty(), "--oracle-only needs a T-Graph variant in --variants");
+    let engine = args.gpu.engine()?;
+    let t_all = Instant::now();
+    let mut out = serde_json::Map::new();
+    for rig in &rigs {
+        let data = Dataset::with_views(rig, &cfg.scene, &cfg.observe, &cfg.data, cfg.train.n_max)
+            .with_context(|| format!("setting up rig {rig}"))?;
+        let mut per = serde_json::Map::new();
+        for v in &variants {
+            let repr = v.repr().ok_or_else(|| anyhow::anyhow!("{v} has no T-Graph head"))?;
+            let r = tgraph_lab::experiment::oracle::oracle_ratio(&engine, &data, cfg, repr, 0)?;
+            println!(
+                "{rig} {v}: oracle ratio {r:.3} (head alone on the oracle features, seed 0, {} steps; {})",
+                cfg.train.steps,
+                if r < tgraph_lab::experiment::verdict::FIT_RATIO { "testable" } else { "untestable" }
+            );
+            per.insert(v.as_str().into(), serde_json::json!(r));
+        }
+        out.insert(rig.name(), serde_json::Value::Object(per));
+    }
+    if let Some(path) = &args.json {
+        let v = serde_json::json!({"steps": cfg.train.steps, "oracle_ratio": out, "config": cfg});
+        report::write_json(path, &v).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("wrote {}", path.display());
+    }
+    eprintln!("total {:.1} s", t_all.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Seeds of `--plateau` (pre-registered: seeds 0..15).
+pub const PLATEAU_SEEDS: usize = 16;
+
+/// `tgraph experiment --plateau`.
+fn run_plateau_cli(args: &Args, cfg: &ExperimentConfig) -> anyhow::Result<()> {
+    let seeds = args.seeds.unwrap_or(PLATEAU_SEEDS);
+    anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+    let rig: RigChoice = match &args.rig {
+        Some(r) => r.parse()?,
+        None => RigChoice::Orbit,
+    };
+    // The default variant list is the experiment's; the plateau compares none and relative-t.
+    let mut variants: Vec<Variant> = Vec::new();
+    let given = args.variants.join(",") != "none,pair-t,relative-t";
+    for v in if given { args.variants.clone() } else { vec!["none".into(), "relative-t".into()] } {
+        let v: Variant = v.parse()?;
+        if !variants.contains(&v) {
+            variants.push(v);
+        }
+    }
+    anyhow::ensure!(
+        (1..=2).contains(&variants.len()),
+        "--plateau compares two variants (default none,relative-t), got {}",
+        variants.len()
+    );
+    let data = Dataset::with_views(&rig, &cfg.scene, &cfg.observe, &cfg.data, cfg.train.n_max)
+        .with_context(|| format!("setting up rig {rig}"))?;
+    let jobs = args.jobs.unwrap_or_else(default_jobs);
+    anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
+    let engines = (0..jobs).map(|_| args.gpu.engine()).collect::<anyhow::Result<Vec<_>>>()?;
+    eprintln!(
+        "plateau on {} ({jobs} at once): rig {rig}, variants {}, {} step(s) × {seeds} seed(s), training curves only",
+        engines[0].adapter().label(),
+        variants.iter().map(|v| v.as_str()).collect::<Vec<_>>().join(", "),
+        cfg.train.steps
+    );
+    let t_all = Instant::now();
+    let bar = progress(0, "trainings");
+    let on_progress = |_: usize, p: Progress| {
+        if let Progress::Done { done, total } = p {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        }
+    };
+    let result =
+        tgraph_lab::experiment::plateau::run_plateau(&engines, &data, cfg, &variants, seeds, &on_progress);
+    bar.finish_and_clear();
+    let result = result.context("running the plateau measure")?;
+    print!("{}", result.text());
+    if let Some(out) = &args.json {
+        report::write_json(out, &result.json()).with_context(|| format!("writing {}", out.display()))?;
+        eprintln!("wrote {}", out.display());
+    }
     eprintln!("total {:.1} s", t_all.elapsed().as_secs_f64());
     Ok(())
 }

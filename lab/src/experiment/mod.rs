@@ -7,10 +7,13 @@
 //! `none`, `pair-t` and `relative-t` on identical data with early stopping (`run`), the
 //! pre-registered verdict (`verdict`), and the tables, JSON and plots (`report`).
 pub mod data;
+pub mod fit;
 pub mod frame;
 pub mod host;
 pub mod model;
 pub mod observe;
+pub mod oracle;
+pub mod plateau;
 pub mod report;
 pub mod run;
 pub mod scene;

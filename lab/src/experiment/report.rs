@@ -150,6 +150,7 @@ pub fn table_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> String {
         match run.config.tgraph_features {
             super::run::FeatureTap::Post => "post-transformer",
             super::run::FeatureTap::Pre => "pre-transformer",
+            super::run::FeatureTap::Oracle => "oracle",
         },
         run.split.0,
         run.split.1,
@@ -245,7 +246,7 @@ pub struct Judgement {
 /// Applies the pre-registered rule to one λ's runs.
 pub fn judge(run: &RigRun, runs: &VariantRuns) -> Judgement {
     let paired = verdict::paired(runs);
-    let checks = verdict::checks(runs, run.lambda_zero_bitwise);
+    let checks = verdict::checks(runs, run.lambda_zero_bitwise, &run.oracle_ratio);
     let decisions = paired.iter().map(|(v, p)| (*v, verdict::decide(p, &checks, *v))).collect();
     Judgement { paired, checks, decisions }
 }
@@ -260,24 +261,33 @@ pub fn verdict_text(run: &RigRun) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "verdict ({}; rule fixed in advance): same-seed difference to none, mean over n = 3..8, unseen test templates, early-stopped step, 95 % t-interval over {} seed(s).\n  reproduced: camera-centre interval above 0 and no significant rotation or translation loss; else refuted: interval below +{} and the checks hold; else inconclusive.",
+        "verdict ({}; rule fixed in advance): same-seed difference to none, mean over n = 3..8, unseen test templates, early-stopped step, 95 % t-interval over {} seed(s).\n  reproduced: camera-centre interval above 0 and no significant rotation or translation loss; else refuted: interval below +{} and the checks hold; else untestable: oracle ratio ≥ {}; else inconclusive.",
         run.rig,
         run.seeds.len(),
-        verdict::MIN_EFFECT
+        verdict::MIN_EFFECT,
+        verdict::FIT_RATIO
     );
     for (lambda, runs) in &run.by_lambda {
         let j = judge(run, runs);
         let c = &j.checks;
-        let fits: Vec<String> = c.fit_ratio.iter().map(|(v, r)| format!("{v} {r:.2}")).collect();
+        let fits: Vec<String> = c
+            .fit_ratio
+            .iter()
+            .map(|(v, r)| match c.oracle_ratio.get(v) {
+                Some(o) => format!("{v} {r:.2} (oracle {o:.2})"),
+                None => format!("{v} {r:.2}"),
+            })
+            .collect();
         let _ = writeln!(
             out,
-            "  λ = {}: checks — baseline test {:.3}, training probe {:.3} (overfits: {}; not saturated: {}); L_T-Graph / constant {} (< {} needed); λ = 0 bitwise: {}",
+            "  λ = {}: checks — baseline test {:.3}, training probe {:.3} (overfits: {}; not saturated: {}); L_T-Graph / per-n constant {} (< {} needed; an oracle ratio ≥ {} makes it untestable); λ = 0 bitwise: {}",
             lambda_label(*lambda),
             c.baseline_test,
             c.baseline_train,
             yes(c.overfits),
             yes(c.not_saturated),
             if fits.is_empty() { "-".to_string() } else { fits.join(", ") },
+            verdict::FIT_RATIO,
             verdict::FIT_RATIO,
             c.lambda_zero_bitwise.map_or("not checked", |b| if b { "yes" } else { "no" })
         );
@@ -358,6 +368,17 @@ fn json_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> Value {
             json!({"reason": d.reason, "seeds_needed": d.seeds_needed, "per_seed_camera_center": p.per_seed}),
         );
     }
+    let mut fit = Map::new();
+    for v in j.paired.keys() {
+        fit.insert(
+            v.as_str().into(),
+            json!({
+                "ratio": j.checks.fit_ratio.get(v).copied().map(finite),
+                "oracle_ratio": j.checks.oracle_ratio.get(v).copied().map(finite),
+                "constant": "per-n",
+            }),
+        );
+    }
     let details = json!({
         "lambda": lambda,
         "config": run.config,
@@ -376,6 +397,7 @@ fn json_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> Value {
         "results": Value::Object(results),
         "paired": Value::Object(paired),
         "verdict": Value::Object(verdicts),
+        "fit": Value::Object(fit),
         "details": details,
     })
 }

@@ -121,6 +121,8 @@ pub enum FeatureTap {
     Post,
     /// The tokens before the transformer (the ablation).
     Pre,
+    /// The oracle features (`super::oracle`): detached ground truth, no host features.
+    Oracle,
 }
 
 impl FromStr for FeatureTap {
@@ -129,8 +131,9 @@ impl FromStr for FeatureTap {
         match s.trim() {
             "post" => Ok(FeatureTap::Post),
             "pre" => Ok(FeatureTap::Pre),
+            "oracle" => Ok(FeatureTap::Oracle),
             other => Err(Error::InvalidInput(format!(
-                "unknown --tgraph-features {other:?} (expected post or pre)"
+                "unknown --tgraph-features {other:?} (expected post, pre or oracle)"
             ))),
         }
     }
@@ -236,7 +239,8 @@ impl TrainConfig {
         warm * if drop { 0.1 * self.lr } else { self.lr }
     }
 
-    fn adamw(&self, step: usize) -> AdamWConfig {
+    /// AdamW's settings at `step`.
+    pub fn adamw(&self, step: usize) -> AdamWConfig {
         AdamWConfig { lr: self.lr_at(step), weight_decay: self.weight_decay, ..Default::default() }
     }
 
@@ -329,6 +333,13 @@ impl ExperimentConfig {
                 "--tgraph-features pre needs --host transformer (the mlp host has no transformer)".into(),
             ));
         }
+        if self.tgraph_features == FeatureTap::Oracle && self.feature_dim() < super::oracle::ORACLE_FEATURES {
+            return Err(Error::InvalidInput(format!(
+                "--tgraph-features oracle needs a feature width of at least {} (got {})",
+                super::oracle::ORACLE_FEATURES,
+                self.feature_dim()
+            )));
+        }
         self.transformer.validate()?;
         self.mlp.validate()
     }
@@ -403,8 +414,8 @@ pub struct LossPoint {
     pub l_ori: f32,
     /// `L_T-Graph` (unweighted), for the T-Graph variants.
     pub l_tgraph: Option<f32>,
-    /// The T-Graph loss of the best constant prediction on the same batch (the per-coordinate
-    /// median of its targets), for the T-Graph variants.
+    /// The T-Graph loss of the best per-n constant (`super::fit`, the seed's own training
+    /// batches) on the same batch, for the T-Graph variants.
     pub l_tgraph_const: Option<f32>,
 }
 
@@ -447,18 +458,13 @@ pub struct SeedRun {
 }
 
 impl SeedRun {
-    /// `L_T-Graph` over the constant predictor's loss, averaged over the last fifth of the
-    /// logged points (the fit check: clearly below 1 means the head learnt its targets).
+    /// The fit ratio (protocol amendment 1): `L_T-Graph` summed over the last fifth of the
+    /// logged points over the per-n constant's loss summed over the same points (clearly
+    /// below 1 means the head learnt its targets beyond what n alone tells).
     pub fn tgraph_fit(&self) -> Option<f64> {
-        let pts: Vec<(f32, f32)> =
-            self.losses.iter().filter_map(|p| Some((p.l_tgraph?, p.l_tgraph_const?))).collect();
-        if pts.is_empty() {
-            return None;
-        }
-        let tail = &pts[pts.len() - (pts.len() / 5).max(1)..];
-        let ratios: Vec<f64> =
-            tail.iter().filter(|(_, c)| *c > 0.0).map(|(l, c)| *l as f64 / *c as f64).collect();
-        (!ratios.is_empty()).then(|| ratios.iter().sum::<f64>() / ratios.len() as f64)
+        let pts: Vec<(f64, f64)> =
+            self.losses.iter().filter_map(|p| Some((p.l_tgraph? as f64, p.l_tgraph_const? as f64))).collect();
+        super::fit::fit_ratio(&pts)
     }
 }
 
@@ -594,6 +600,9 @@ pub struct Trainer {
     pub head: Option<TGraphHead>,
     tap: FeatureTap,
     cfg: TrainConfig,
+    /// The fit bar: the best per-n constant of this seed's training batches (T-Graph
+    /// variants; set by [`run_one`]).
+    pub constant: Option<super::fit::PerNConstant>,
 }
 
 impl Trainer {
@@ -619,7 +628,15 @@ impl Trainer {
                 Some(TGraphHead::new(engine, hc)?)
             }
         };
-        Ok(Trainer { engine: engine.clone(), variant, host, head, tap: cfg.tgraph_features, cfg: t.clone() })
+        Ok(Trainer {
+            engine: engine.clone(),
+            variant,
+            host,
+            head,
+            tap: cfg.tgraph_features,
+            cfg: t.clone(),
+            constant: None,
+        })
     }
 
     /// One training step (one submission). Returns the losses when `read` is set.
@@ -638,7 +655,14 @@ impl Trainer {
         let tg_loss = match (&mut self.head, &tg) {
             (Some(head), Some(t)) => {
                 head.set_adamw(adamw);
-                Some(head.record_loss(&mut tape, &mut cmds, features, &batch.layout, &t.targets, &t.mask)?)
+                let f = if self.tap == FeatureTap::Oracle {
+                    let d = head.config().feature_dim;
+                    let x = super::oracle::oracle_features(batch, t.repr, d)?;
+                    tape.input(Tensor::from_host(&self.engine, &x, batch.layout.num_cameras(), d)?, false)
+                } else {
+                    features
+                };
+                Some(head.record_loss(&mut tape, &mut cmds, f, &batch.layout, &t.targets, &t.mask)?)
             }
             _ => None,
         };
@@ -674,10 +698,9 @@ impl Trainer {
             Some(id) => Some(first(done.read_f32(id)?)),
             None => None,
         };
-        let l_const = match (&self.head, &tg) {
-            (Some(head), Some(t)) => {
-                let c = head.config();
-                Some(constant_loss(&batch.layout, c.repr, c.reduction, &t.targets, &t.mask) as f32)
+        let l_const = match (&self.head, &tg, &self.constant) {
+            (Some(head), Some(t), Some(k)) => {
+                Some(k.loss(&batch.layout, head.config().reduction, &t.targets, &t.mask) as f32)
             }
             _ => None,
         };
@@ -709,8 +732,31 @@ impl Trainer {
         seed: u64,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<(Vec<LossPoint>, Vec<EvalPoint>)> {
+        self.run_steps(data, cfg, Some(sets), seed, progress)
+    }
+
+    /// Trains like [`Trainer::train`] without scoring anything: the training curves only
+    /// (the plateau measure, `super::plateau`).
+    pub fn train_curves(
+        &mut self,
+        data: &Dataset,
+        cfg: &ExperimentConfig,
+        seed: u64,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<Vec<LossPoint>> {
+        Ok(self.run_steps(data, cfg, None, seed, progress)?.0)
+    }
+
+    fn run_steps(
+        &mut self,
+        data: &Dataset,
+        cfg: &ExperimentConfig,
+        sets: Option<&EvalSets>,
+        seed: u64,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<(Vec<LossPoint>, Vec<EvalPoint>)> {
         let steps = self.cfg.steps;
-        let eval_steps = self.cfg.eval_steps();
+        let eval_steps = if sets.is_some() { self.cfg.eval_steps() } else { Vec::new() };
         let mut losses = Vec::new();
         let mut evals = Vec::new();
         for step in 0..steps {
@@ -726,7 +772,7 @@ impl Trainer {
                 }
                 losses.push(LossPoint { step, n: batch.layout.n(0), l_ori, l_tgraph, l_tgraph_const });
             }
-            if eval_steps.contains(&(step + 1)) {
+            if let Some(sets) = sets.filter(|_| eval_steps.contains(&(step + 1))) {
                 let val = self.evaluate(&sets.val)?;
                 evals.push(EvalPoint {
                     step: step + 1,
@@ -814,6 +860,9 @@ pub struct RigRun {
     /// Whether `pair-t` with λ = 0 gave bitwise the host parameters and test accuracies of
     /// `none` (seed 0, a short run), when checked.
     pub lambda_zero_bitwise: Option<bool>,
+    /// Per T-Graph variant of the run, the oracle ratio: the fit ratio of the head trained
+    /// alone on the oracle features (seed 0, the run's steps and batches, no host).
+    pub oracle_ratio: BTreeMap<Variant, f64>,
 }
 
 impl RigRun {
@@ -837,6 +886,11 @@ pub fn run_one(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(SeedRun, Trainer)> {
     let mut trainer = Trainer::new(engine, cfg, variant, lambda, seed)?;
+    if let Some(head) = &trainer.head {
+        let c = head.config();
+        // The same for every variant of the seed with this representation (same batches).
+        trainer.constant = Some(super::fit::PerNConstant::of_seed(data, cfg, seed, c.repr, c.reduction)?);
+    }
     let t0 = Instant::now();
     let (losses, evals) = trainer.train(data, cfg, sets, seed, progress)?;
     engine.wait()?;
@@ -883,12 +937,15 @@ enum Job {
     Untrained { rig: usize },
     /// [`lambda_zero_check`].
     LambdaZero { rig: usize },
+    /// The oracle ratio of one T-Graph variant (`super::oracle::oracle_ratio`, seed 0).
+    Oracle { rig: usize, variant: Variant },
 }
 
 enum JobOut {
     Train(SeedRun),
     Untrained(BTreeMap<usize, NMetrics>),
     LambdaZero(bool),
+    Oracle(f64),
 }
 
 /// Relative cost of a variant's training (the T-Graph head adds to the host's step): the
@@ -958,6 +1015,13 @@ pub fn run_rigs(
         if check_lambda_zero {
             jobs.push(Job::LambdaZero { rig });
         }
+        // The oracle features need 20 numbers; a narrower host has no oracle ratio (the
+        // verdict is then never `untestable`).
+        if cfg.feature_dim() >= super::oracle::ORACLE_FEATURES {
+            for &variant in variants.iter().filter(|v| v.repr().is_some()) {
+                jobs.push(Job::Oracle { rig, variant });
+            }
+        }
     }
     let done = std::sync::atomic::AtomicUsize::new(0);
     let total = jobs.len();
@@ -992,6 +1056,12 @@ pub fn run_rigs(
                 progress(worker, Progress::Start { label, steps: 0 });
                 JobOut::LambdaZero(lambda_zero_check(engine, &per_seed[rig][0], cfg, &sets[rig][0])?)
             }
+            Job::Oracle { rig, variant } => {
+                let label = format!("{} {variant} oracle", datasets[rig].choice().slug());
+                progress(worker, Progress::Start { label, steps: 0 });
+                let repr = variant.repr().ok_or_else(|| Error::InvalidInput("oracle of none".into()))?;
+                JobOut::Oracle(super::oracle::oracle_ratio(engine, &per_seed[rig][0], cfg, repr, 0)?)
+            }
         };
         let d = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;
         progress(worker, Progress::Done { done: d, total });
@@ -1010,6 +1080,7 @@ pub fn run_rigs(
             untrained: BTreeMap::new(),
             visible_share: data.test.visible_share(),
             lambda_zero_bitwise: None,
+            oracle_ratio: BTreeMap::new(),
         })
         .collect();
     // The results come in job order, and a variant's jobs are listed in seed order.
@@ -1027,6 +1098,9 @@ pub fn run_rigs(
             }
             (Job::Untrained { rig }, JobOut::Untrained(m)) => rigs[rig].untrained = m,
             (Job::LambdaZero { rig }, JobOut::LambdaZero(ok)) => rigs[rig].lambda_zero_bitwise = Some(ok),
+            (Job::Oracle { rig, variant }, JobOut::Oracle(r)) => {
+                rigs[rig].oracle_ratio.insert(variant, r);
+            }
             _ => return Err(Error::InvalidInput("a job returned another job's result".into())),
         }
     }

@@ -12,8 +12,13 @@
 //!    and is not saturated (test accuracy at most [`SATURATED`]), the T-Graph head fits its
 //!    training targets clearly better than a constant (loss ratio below [`FIT_RATIO`]), and
 //!    λ = 0 reproduces `none` bitwise;
-//! 3. else **inconclusive**, with the number of seeds that would resolve it at the observed
+//! 3. else **untestable** if the variant's oracle ratio (the head trained alone on the
+//!    ground-truth features, protocol amendment 1) is at least [`FIT_RATIO`]: its targets
+//!    cannot be learnt here even from the ground truth;
+//! 4. else **inconclusive**, with the number of seeds that would resolve it at the observed
 //!    spread.
+//!
+//! The fit ratios (head and oracle) compare with the best per-n constant (`super::fit`).
 use super::run::{mean_3_8, SeedRun, Variant, VariantRuns};
 use std::collections::BTreeMap;
 use tgraph::geometry::metrics::NMetrics;
@@ -38,16 +43,19 @@ pub enum Verdict {
     Reproduced,
     /// The interval lies below +0.01 and every check holds.
     Refuted,
-    /// Neither.
+    /// Neither, and the oracle ratio is at least [`FIT_RATIO`].
+    Untestable,
+    /// None of the above.
     Inconclusive,
 }
 
 impl Verdict {
-    /// `reproduced`, `refuted` or `inconclusive`.
+    /// `reproduced`, `refuted`, `untestable` or `inconclusive`.
     pub fn as_str(self) -> &'static str {
         match self {
             Verdict::Reproduced => "reproduced",
             Verdict::Refuted => "refuted",
+            Verdict::Untestable => "untestable",
             Verdict::Inconclusive => "inconclusive",
         }
     }
@@ -156,9 +164,11 @@ pub struct Checks {
     pub overfits: bool,
     /// Test ≤ [`SATURATED`].
     pub not_saturated: bool,
-    /// Per variant: `L_T-Graph` / constant-prediction loss at the end of training (mean
-    /// over seeds).
+    /// Per variant: `L_T-Graph` / the per-n constant's loss over the last fifth of training
+    /// (mean over seeds).
     pub fit_ratio: BTreeMap<Variant, f64>,
+    /// Per variant: the oracle ratio (the head alone on the oracle features, seed 0).
+    pub oracle_ratio: BTreeMap<Variant, f64>,
     /// λ = 0 reproduced `none` bitwise (None: not checked in this run).
     pub lambda_zero_bitwise: Option<bool>,
 }
@@ -206,7 +216,11 @@ pub fn paired(runs: &VariantRuns) -> BTreeMap<Variant, Paired> {
 }
 
 /// The checks of one set of runs.
-pub fn checks(runs: &VariantRuns, lambda_zero_bitwise: Option<bool>) -> Checks {
+pub fn checks(
+    runs: &VariantRuns,
+    lambda_zero_bitwise: Option<bool>,
+    oracle_ratio: &BTreeMap<Variant, f64>,
+) -> Checks {
     let base = runs.get(&Variant::None).map(Vec::as_slice).unwrap_or(&[]);
     let k = base.len().max(1) as f64;
     let baseline_test = base.iter().map(|r| summary(r, Acc::CameraCenter)).sum::<f64>() / k;
@@ -226,6 +240,7 @@ pub fn checks(runs: &VariantRuns, lambda_zero_bitwise: Option<bool>) -> Checks {
         overfits: !base.is_empty() && baseline_train - baseline_test >= OVERFIT_GAP,
         not_saturated: !base.is_empty() && baseline_test <= SATURATED,
         fit_ratio,
+        oracle_ratio: oracle_ratio.clone(),
         lambda_zero_bitwise,
     }
 }
@@ -266,9 +281,8 @@ pub fn decide(p: &Paired, c: &Checks, v: Variant) -> Decision {
     }
     match fit {
         Some(f) if f < FIT_RATIO => {}
-        Some(f) => {
-            failed.push(format!("the T-Graph head fits no better than a constant (loss ratio {f:.2})"))
-        }
+        Some(f) => failed
+            .push(format!("the T-Graph head fits no better than the per-n constant (loss ratio {f:.2})")),
         None => failed.push("the T-Graph head's fit was not measured".into()),
     }
     match c.lambda_zero_bitwise {
@@ -281,6 +295,16 @@ pub fn decide(p: &Paired, c: &Checks, v: Variant) -> Decision {
             verdict: Verdict::Refuted,
             reason: format!(
                 "95 % interval [{:+.4}, {:+.4}] below +{MIN_EFFECT}, every check holds",
+                cc.ci95[0], cc.ci95[1]
+            ),
+            seeds_needed: None,
+        };
+    }
+    if let Some(o) = c.oracle_ratio.get(&v).copied().filter(|o| *o >= FIT_RATIO) {
+        return Decision {
+            verdict: Verdict::Untestable,
+            reason: format!(
+                "95 % interval [{:+.4}, {:+.4}]; the oracle ratio {o:.2} is not below {FIT_RATIO}: even from the ground truth the head fits its targets no better than the per-n constant here",
                 cc.ci95[0], cc.ci95[1]
             ),
             seeds_needed: None,
