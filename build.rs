@@ -1,10 +1,14 @@
 //! Generates the kernels that must be unrolled to be fast — the CPU-tuned dense layers
 //! (shaders/linear_cpu.rs says why) and the peak probe (shaders/peak.rs) — into $OUT_DIR,
-//! where the op families (src/ops/linear.rs, src/ops/peak.rs) include them.
+//! where the op families (src/ops/linear.rs, src/ops/peak.rs) include them; and what Rust and
+//! WGSL share (shaders/prelude.rs): the dense layers' flag bits as Rust constants and the
+//! WGSL prelude the op families prepend to their modules.
 #[path = "shaders/linear_cpu.rs"]
 mod linear_cpu;
 #[path = "shaders/peak.rs"]
 mod peak;
+#[path = "shaders/prelude.rs"]
+mod prelude;
 
 use linear_cpu::{entry_name, module, Mode, OPS};
 
@@ -44,7 +48,11 @@ fn main() {
     }
     std::fs::write(out.join("peak.wgsl"), peak::module()).expect("writing a generated shader");
     std::fs::write(out.join("kernel_shapes.rs"), kernel_shapes()).expect("writing generated constants");
+    std::fs::write(out.join("gemm_flags.rs"), prelude::rust_constants())
+        .expect("writing generated constants");
+    std::fs::write(out.join("prelude.wgsl"), prelude::wgsl_prelude()).expect("writing a generated shader");
     println!("cargo:rerun-if-changed=shaders/linear_cpu.rs");
+    println!("cargo:rerun-if-changed=shaders/prelude.rs");
     println!("cargo:rerun-if-changed=shaders/peak.rs");
     println!("cargo:rerun-if-changed=build.rs");
 }

@@ -1,7 +1,7 @@
-// Element-wise ops of the head: LeakyReLU (PyTorch: x > 0 ? x : slope·x, so x = 0 takes
-// the slope branch), its backward, and the adds used by the residual block and by gradient
-// accumulation. Each invocation handles one vec4: on CPU implementations every buffer access
-// is a loop over the SIMD lanes, so fewer, wider accesses pay. `len` counts vec4s (the host
+// Element-wise ops of the head: LeakyReLU (the prelude's lrelu, shaders/prelude.rs), its
+// backward, and the adds used by the residual block and by gradient accumulation. Each
+// invocation handles one vec4: on CPU implementations every buffer access is a loop over the
+// SIMD lanes, so fewer, wider accesses pay. `len` counts vec4s (the host
 // passes ceil(elements / 4) and dispatches that many invocations); a tensor whose length is
 // not a multiple of 4 computes its last vec4 into the bindings' padding, which the host
 // checks they cover. Large tensors use a 2-D grid: idx = (wg.y · groups_x + wg.x) · 256 + lane.
@@ -27,18 +27,13 @@ fn store(i: u32, v: vec4<f32>) {
     }
 }
 
-fn slope_or_one(v: vec4<f32>) -> vec4<f32> {
-    return select(vec4<f32>(p.slope), vec4<f32>(1.0), v > vec4<f32>(0.0));
-}
-
 // out = lrelu(x); y_in unused.
 @compute @workgroup_size(256)
 fn leaky_relu(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(local_invocation_index) lid: u32) {
     let i = index(wg, nwg, lid);
     if (i >= p.len) { return; }
-    let v = x[i];
-    store(i, v * slope_or_one(v));
+    store(i, lrelu4(x[i], p.slope));
 }
 
 // out (+)= dy · lrelu'(x), with x the forward input and dy in y_in.
@@ -47,7 +42,7 @@ fn leaky_relu_backward(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgr
                        @builtin(local_invocation_index) lid: u32) {
     let i = index(wg, nwg, lid);
     if (i >= p.len) { return; }
-    store(i, slope_or_one(x[i]) * y_in[i]);
+    store(i, dlrelu4(x[i], p.slope) * y_in[i]);
 }
 
 // out (+)= x + y_in.

@@ -6,10 +6,12 @@
 @group(0) @binding(7) var<storage, read_write> dh: array<f32>;
 @group(0) @binding(8) var<storage, read_write> part: array<f32>;
 
-// PyTorch's LeakyReLU: h = 0 takes the slope branch.
-// With `activated`, h was written by a fused activation epilogue: used as it is (lrelu' in dH
-// is read from its sign, which the activation keeps).
-fn act(v: f32) -> f32 { return select(select(p.slope * v, v, v > 0.0), v, p.activated != 0u); }
+// The prelude's leaky ReLU. With `activated`, h was written by a fused activation epilogue:
+// used as it is (lrelu' in dH is read from its sign, which the activation keeps).
+fn act(v: f32) -> f32 {
+    if (p.activated != 0u) { return v; }
+    return lrelu(v, p.slope);
+}
 
 fn w_at(e: u32) -> f32 { return w[e]; }
 
@@ -67,7 +69,7 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
             let d1 = dys[3u * r + 1u];
             let d2 = dys[3u * r + 2u];
             let gy = d0 * w0 + d1 * w1 + d2 * w2;
-            if (r < nr) { dh[e] = select(p.slope * gy, gy, v > 0.0); }
+            if (r < nr) { dh[e] = gy * dlrelu(v, p.slope); }
             g0 += d0 * a;
             g1 += d1 * a;
             g2 += d2 * a;

@@ -9,7 +9,8 @@
 @group(0) @binding(8) var<storage, read_write> part: array<vec4<f32>>;
 
 fn act(v: vec4<f32>) -> vec4<f32> {
-    return select(select(p.slope * v, v, v > vec4<f32>(0.0)), v, p.activated != 0u);
+    if (p.activated != 0u) { return v; }
+    return lrelu4(v, p.slope);
 }
 
 fn w_at(e: u32) -> f32 { return w[e >> 2u][e & 3u]; }
@@ -92,7 +93,7 @@ fn decode_loss(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
             let d1 = dys[3u * r + 1u];
             let d2 = dys[3u * r + 2u];
             let gy = d0 * w0 + d1 * w1 + d2 * w2;
-            if (r < nr) { dh[e] = select(p.slope * gy, gy, v > vec4<f32>(0.0)); }
+            if (r < nr) { dh[e] = gy * dlrelu4(v, p.slope); }
             g0 += d0 * a;
             g1 += d1 * a;
             g2 += d2 * a;

@@ -30,7 +30,7 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc3 += a[ar.w + ak] * bv;
     }
     var bv = vec4<f32>(0.0);
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & BIAS) != 0u) {
         for (var j = 0u; j < 4u; j++) {
             bv[j] = bias_at(p.bias_off + min(n0 + j, p.n - 1u));
         }
@@ -46,7 +46,7 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (n < p.n) {
                 let idx = p.c_off + m * p.c_rs + n;
                 var v = epilogue(accs[i][j], idx);
-                if ((p.flags & 1u) != 0u) {
+                if ((p.flags & ACCUMULATE) != 0u) {
                     v += c[idx];
                 }
                 store(v, idx);
@@ -75,12 +75,12 @@ fn gemm_skinny(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nw
     }
     for (var j = 0u; j < p.n; j++) {
         var v = acc[j];
-        if ((p.flags & 2u) != 0u) {
+        if ((p.flags & BIAS) != 0u) {
             v += bias_at(p.bias_off + j);
         }
         let idx = p.c_off + m * p.c_rs + j;
         v = epilogue(v, idx);
-        if ((p.flags & 1u) != 0u) {
+        if ((p.flags & ACCUMULATE) != 0u) {
             v += c[idx];
         }
         store(v, idx);
@@ -99,7 +99,7 @@ fn col_sum(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var m = 0u; m < p.m; m++) {
         s += a[p.a_off + m * p.a_rs + n];
     }
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & ACCUMULATE) != 0u) {
         s += c[p.c_off + n];
     }
     c[p.c_off + n] = s;
@@ -147,12 +147,12 @@ fn split_sum(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     for (var z = 0u; z < p.splits; z++) {
         s += a[p.a_off + z * plane + e];
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & BIAS) != 0u) {
         s += bias_at(p.bias_off + col);
     }
     let idx = p.c_off + row * p.c_rs + col;
     var v = epilogue(s, idx);
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & ACCUMULATE) != 0u) {
         v += c[idx];
     }
     store(v, idx);

@@ -6,22 +6,23 @@
 // first layer can use the two halves [W_a | W_b] of embed_feature.weight in place.
 // This part (the parameters, bindings and epilogues) is shared by the strided module
 // (shaders/linear.wgsl) and the workgroup-tiled one (shaders/linear_tiled.wgsl).
-// Fused epilogues (so that no element-wise pass follows a dense layer):
-//   flags & 4: leaky ReLU of the result, y = v > 0 ? v : slope·v (a forward LinearAct);
-//   flags & 8: the result times lrelu'(g) with g the gate read through the bias binding at
-//              C's index (dX of a layer whose input was a LinearAct's output: lrelu' from the
-//              output's sign is exact for slope ≥ 0). The host never combines 8 with 1 or 2.
-//   flags & 16: the residual, read through the bias binding at C's index, added to the result
-//              before flag 4's leaky ReLU (the residual block's last layer); the bias is then
-//              read through the B binding (the weights' buffer). Never with 1.
-//   flags & 32: besides C, the leaky ReLU of the result written to aux at C's index (a layer
-//              whose output feeds both a residual and an activation: block1.3). Never with 1,
-//              4 or 16.
-//   flags & 64: aux, read at C's index, added to the result after flag 8's derivative (the dX
-//              of block2.1 adds the residual's share of the same gradient). Never with 1.
+// Fused epilogues (so that no element-wise pass follows a dense layer), by the flags bits of
+// the prelude (shaders/prelude.rs; ACCUMULATE into C and BIAS are the other two):
+//   ACT: leaky ReLU of the result, y = lrelu(v) (a forward LinearAct);
+//   GATE: the result times lrelu'(g) with g the gate read through the bias binding at C's
+//         index (dX of a layer whose input was a LinearAct's output: lrelu' from the output's
+//         sign is exact for slope ≥ 0). The host never combines GATE with ACCUMULATE or BIAS.
+//   RESIDUAL: the residual, read through the bias binding at C's index, added to the result
+//         before ACT's leaky ReLU (the residual block's last layer); the bias is then read
+//         through the B binding (the weights' buffer). Never with ACCUMULATE.
+//   DUAL: besides C, the leaky ReLU of the result written to aux at C's index (a layer whose
+//         output feeds both a residual and an activation: block1.3). Never with ACCUMULATE,
+//         ACT or RESIDUAL.
+//   ADD_AUX: aux, read at C's index, added to the result after GATE's derivative (the dX of
+//         block2.1 adds the residual's share of the same gradient). Never with ACCUMULATE.
 
 struct Gemm {
-    m: u32, n: u32, k: u32, flags: u32,      // flags: 1 = accumulate into C, 2 = add bias, 4..64 epilogues
+    m: u32, n: u32, k: u32, flags: u32,      // flags: the prelude's ACCUMULATE, BIAS and epilogue bits
     a_off: u32, a_rs: u32, a_cs: u32, bias_off: u32,
     b_off: u32, b_rs: u32, b_cs: u32, slope: f32,
     c_off: u32, c_rs: u32, k_split: u32, splits: u32,
@@ -36,10 +37,10 @@ struct Gemm {
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read_write> aux: array<f32>;
 
-// The bias element at i: through the bias binding, or with a residual there (flag 16)
+// The bias element at i: through the bias binding, or with a residual there (RESIDUAL)
 // through the B binding.
 fn bias_at(i: u32) -> f32 {
-    if ((p.flags & 16u) != 0u) {
+    if ((p.flags & RESIDUAL) != 0u) {
         return b[i];
     }
     return bias[i];
@@ -48,26 +49,26 @@ fn bias_at(i: u32) -> f32 {
 // The epilogue of one output element at C index idx (before any accumulation into C).
 fn epilogue(v: f32, idx: u32) -> f32 {
     var r = v;
-    if ((p.flags & 16u) != 0u) {
+    if ((p.flags & RESIDUAL) != 0u) {
         r = r + bias[idx];
     }
-    if ((p.flags & 4u) != 0u) {
-        r = select(p.slope * r, r, r > 0.0);
+    if ((p.flags & ACT) != 0u) {
+        r = lrelu(r, p.slope);
     }
-    if ((p.flags & 8u) != 0u) {
-        r = r * select(p.slope, 1.0, bias[idx] > 0.0);
+    if ((p.flags & GATE) != 0u) {
+        r = r * dlrelu(bias[idx], p.slope);
     }
-    if ((p.flags & 64u) != 0u) {
+    if ((p.flags & ADD_AUX) != 0u) {
         r = r + aux[idx];
     }
     return r;
 }
 
-// Stores one complete output element at C index idx, and with flag 32 its leaky ReLU in aux.
+// Stores one complete output element at C index idx, and with DUAL its leaky ReLU in aux.
 fn store(v: f32, idx: u32) {
     c[idx] = v;
-    if ((p.flags & 32u) != 0u) {
-        aux[idx] = select(p.slope * v, v, v > 0.0);
+    if ((p.flags & DUAL) != 0u) {
+        aux[idx] = lrelu(v, p.slope);
     }
 }
 

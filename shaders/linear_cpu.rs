@@ -21,17 +21,19 @@
 //! - `dw`:  dW = dYᵀ X: A = dYᵀ packed by `linear::pack_blocks` into blocks of `rb`
 //!   reduction steps, B = X (rows).
 //!
-//! Parameters (binding 0): m, k, n, flags (1 = accumulate into C, 2 = add the bias: the
-//! forward only; a forward without it is a plain product; 4 = leaky ReLU of the result: the
-//! forward only; 8 = the result times lrelu'(gate), the gate read through the bias binding
-//! at C's index: dX only, never with 1; 16 = the residual, read through the bias binding at
-//! C's index, added to the result before the leaky ReLU, the bias then read through the B
-//! binding (the weights' buffer): the forward only, never with 1; 32 = besides C, the leaky
-//! ReLU of the result written to `aux` at C's index: the forward only, never with 1, 4 or 16;
-//! 64 = `aux` at C's index added to the result after the derivative: dX only, never with 1),
-//! lda, ldb, ldc, then the element offsets of A, B, C and the bias, and the leaky ReLU's
-//! slope. The epilogues (4, 8, 16, 32, 64) apply once, at the last reduction block, to the
-//! complete sum (C holds the partial sums of the earlier blocks, so `aux` is never C).
+//! Parameters (binding 0): m, k, n, flags (the bits of the WGSL prelude, shaders/prelude.rs,
+//! which src/ops/linear.rs prepends to the module: ACCUMULATE into C; BIAS, the forward only, without
+//! it a plain product; ACT, leaky ReLU of the result: the forward only; GATE, the result
+//! times lrelu'(gate), the gate read through the bias binding at C's index: dX only, never
+//! with ACCUMULATE; RESIDUAL, the residual read through the bias binding at C's index, added
+//! to the result before the leaky ReLU, the bias then read through the B binding (the
+//! weights' buffer): the forward only, never with ACCUMULATE; DUAL, besides C the leaky ReLU
+//! of the result written to `aux` at C's index: the forward only, never with ACCUMULATE, ACT
+//! or RESIDUAL; ADD_AUX, `aux` at C's index added to the result after the derivative: dX
+//! only, never with ACCUMULATE), lda, ldb, ldc, then the element offsets of A, B, C and the
+//! bias, and the leaky ReLU's slope. The epilogues (all but ACCUMULATE and BIAS) apply once,
+//! at the last reduction block, to the complete sum (C holds the partial sums of the earlier
+//! blocks, so `aux` is never C).
 
 use std::fmt::Write;
 
@@ -104,16 +106,16 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     writeln!(w, "fn {}(@builtin(workgroup_id) wg: vec3<u32>, {lane}) {{", entry_name(op, rb)).unwrap();
     writeln!(w, "  let I = p.m; let J = p.n; let RD = p.k;   // C[I, J] += A[I, RD] B[RD, J]").unwrap();
     writeln!(w, "  let jl = wg.x * {}u + {}u * l;   // this lane's first output column", 8 * C, C).unwrap();
-    writeln!(w, "  let acc_c = (p.flags & 1u) != 0u;").unwrap();
+    writeln!(w, "  let acc_c = (p.flags & ACCUMULATE) != 0u;").unwrap();
     if with_bias {
-        writeln!(w, "  let add_bias = (p.flags & 2u) != 0u;").unwrap();
-        writeln!(w, "  let act = (p.flags & 4u) != 0u;").unwrap();
-        writeln!(w, "  let resid = (p.flags & 16u) != 0u;").unwrap();
-        writeln!(w, "  let dual = (p.flags & 32u) != 0u;").unwrap();
+        writeln!(w, "  let add_bias = (p.flags & BIAS) != 0u;").unwrap();
+        writeln!(w, "  let act = (p.flags & ACT) != 0u;").unwrap();
+        writeln!(w, "  let resid = (p.flags & RESIDUAL) != 0u;").unwrap();
+        writeln!(w, "  let dual = (p.flags & DUAL) != 0u;").unwrap();
     }
     if with_gate {
-        writeln!(w, "  let gate = (p.flags & 8u) != 0u;").unwrap();
-        writeln!(w, "  let add_aux = (p.flags & 64u) != 0u;").unwrap();
+        writeln!(w, "  let gate = (p.flags & GATE) != 0u;").unwrap();
+        writeln!(w, "  let add_aux = (p.flags & ADD_AUX) != 0u;").unwrap();
     }
     writeln!(w, "  for (var r0 = 0u; r0 < RD; r0 += {rb}u) {{").unwrap();
     // B panel, loaded once per block: bval[(r, col)] names the scalar.
@@ -242,16 +244,13 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
                     4 * q
                 )
                 .unwrap();
-                writeln!(
-                    w,
-                    "      if (act && last) {{ acc{rr}_{q} = select(p.slope * acc{rr}_{q}, acc{rr}_{q}, acc{rr}_{q} > vec4<f32>(0.0)); }}"
-                )
-                .unwrap();
+                writeln!(w, "      if (act && last) {{ acc{rr}_{q} = lrelu4(acc{rr}_{q}, p.slope); }}")
+                    .unwrap();
             }
             if with_gate {
                 writeln!(
                     w,
-                    "      if (gate && last) {{ acc{rr}_{q} = acc{rr}_{q} * select(vec4<f32>(p.slope), vec4<f32>(1.0), ld_g(cb{rr}, jl + {}u, J) > vec4<f32>(0.0)); }}",
+                    "      if (gate && last) {{ acc{rr}_{q} = acc{rr}_{q} * dlrelu4(ld_g(cb{rr}, jl + {}u, J), p.slope); }}",
                     4 * q
                 )
                 .unwrap();
@@ -277,7 +276,7 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
             if with_bias {
                 writeln!(
                     w,
-                    "        if (dual && last && jl + {o}u < J) {{ aux[(cb{rr} + jl + {o}u) >> 2u] = select(p.slope * acc{rr}_{q}, acc{rr}_{q}, acc{rr}_{q} > vec4<f32>(0.0)); }}",
+                    "        if (dual && last && jl + {o}u < J) {{ aux[(cb{rr} + jl + {o}u) >> 2u] = lrelu4(acc{rr}_{q}, p.slope); }}",
                     o = 4 * q
                 )
                 .unwrap();

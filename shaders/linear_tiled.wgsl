@@ -148,7 +148,7 @@ fn tiled(wg: vec3<u32>, lid: vec3<u32>, a_k: bool, b_k: bool) {
         return;
     }
     var bv = vec4<f32>(0.0);
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & BIAS) != 0u) {
         for (var j = 0u; j < TN; j++) {
             bv[j] = bias_at(p.bias_off + min(c0 + j, p.n - 1u));
         }
@@ -161,7 +161,7 @@ fn tiled(wg: vec3<u32>, lid: vec3<u32>, a_k: bool, b_k: bool) {
             if (m < p.m && n < p.n) {
                 let idx = p.c_off + m * p.c_rs + n;
                 var v = epilogue(v4[j], idx);
-                if ((p.flags & 1u) != 0u) {
+                if ((p.flags & ACCUMULATE) != 0u) {
                     v += c[idx];
                 }
                 store(v, idx);

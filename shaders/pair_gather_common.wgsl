@@ -47,7 +47,7 @@ fn row_cameras(r: u32) -> vec2<u32> {
 
 // Factorised first layer: out[r, h] = A[a, h] + B[b, h] + bias[h], with src = [A | B] per
 // camera (src_rs = 2·width) and out_cols = width; with flags & 1 the leaky ReLU of that sum
-// (v · (v > 0 ? 1 : slope), the element-wise kernel's arithmetic, so results agree bitwise).
+// (the prelude's, as the element-wise kernel and the dense layers' epilogue apply it).
 @compute @workgroup_size(64, 4)
 fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
     let r = gid.y;
@@ -57,7 +57,7 @@ fn gather_add(@builtin(global_invocation_id) gid: vec3<u32>) {
     let ab = row_cameras(r);
     var v = ld_src(ab.x * p.src_rs + h, n) + ld_src(ab.y * p.src_rs + p.width + h, n) + ld_bias(p.bias_off + h, n);
     if ((p.flags & 1u) != 0u) {
-        v = v * select(vec4<f32>(p.slope), vec4<f32>(1.0), v > vec4<f32>(0.0));
+        v = lrelu4(v, p.slope);
     }
     st_out(r * p.out_cols + h, n, v);
 }

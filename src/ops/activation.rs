@@ -10,7 +10,7 @@ use crate::gpu::{grid_1d, invocations, Binding, Commands};
 
 pub const FAMILY: Family = Family {
     name: "activation",
-    source: include_str!("../../shaders/activation.wgsl"),
+    source: concat!(prelude!(), include_str!("../../shaders/activation.wgsl")),
     layout: &[Uniform, Read, Read, ReadWrite],
     params: params_layout!(EltParams { len, flags, slope, _p0 }),
     requires: wgpu::Features::empty(),

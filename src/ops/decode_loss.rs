@@ -18,6 +18,7 @@ use std::sync::Arc;
 pub const FAMILY: Family = Family {
     name: "decode_loss",
     source: concat!(
+        prelude!(),
         include_str!("../../shaders/decode_loss_common.wgsl"),
         include_str!("../../shaders/decode_loss.wgsl")
     ),
@@ -30,6 +31,7 @@ pub const FAMILY: Family = Family {
 pub const VEC4_FAMILY: Family = Family {
     name: "decode_loss_vec4",
     source: concat!(
+        prelude!(),
         include_str!("../../shaders/decode_loss_common.wgsl"),
         include_str!("../../shaders/decode_loss_vec4.wgsl")
     ),
@@ -332,7 +334,7 @@ pub mod cpu {
         grad_weight: f64,
     ) -> DecodeLoss {
         let rows = mask.len();
-        let a: Vec<f64> = h.iter().map(|&v| if v > 0.0 { v } else { slope * v }).collect();
+        let a = super::super::activation::cpu::leaky_relu(h, slope);
         let mut y = super::linear::cpu::forward(&a, w, b, rows, k, 3);
         for row in y.chunks_mut(3) {
             row[2] += z_offset;
@@ -340,7 +342,7 @@ pub mod cpu {
         let (loss, dy) = super::super::l1_loss::cpu::loss_and_grad(&y, target, mask, row_offsets, scale, 0.0);
         let dy: Vec<f64> = dy.iter().map(|g| grad_weight * g).collect();
         let da = super::linear::cpu::backward_input(&dy, w, rows, k, 3);
-        let dh = da.iter().zip(h).map(|(&g, &v)| if v > 0.0 { g } else { slope * g }).collect();
+        let dh = super::super::activation::cpu::leaky_relu_backward(h, &da, slope);
         let mut dw = vec![0.0; 3 * k];
         let mut db = vec![0.0; 3];
         for r in 0..rows {

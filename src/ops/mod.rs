@@ -2,6 +2,15 @@
 //! binding layout, params struct), the GPU dispatch of the forward and backward side by
 //! side, what each dispatch can touch of its bindings, and an f64 CPU reference (`cpu`) the
 //! tests check them against. A new op is one file here and one line in [`FAMILIES`].
+
+/// The WGSL prelude (written by build.rs from shaders/prelude.rs: the dense layers' flag bits
+/// and the leaky ReLU), which a family's source starts with where its kernels use either.
+macro_rules! prelude {
+    () => {
+        include_str!(concat!(env!("OUT_DIR"), "/prelude.wgsl"))
+    };
+}
+
 pub mod activation;
 pub mod adamw;
 pub mod attention;
@@ -12,6 +21,7 @@ pub mod linear;
 pub mod pair_embed;
 pub mod pair_gather;
 pub mod peak;
+mod prelude;
 
 use crate::gpu::kernels::Family;
 use crate::gpu::pool::GpuBuffer;

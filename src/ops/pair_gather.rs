@@ -14,6 +14,7 @@ use std::sync::Arc;
 pub const FAMILY: Family = Family {
     name: "pair_gather",
     source: concat!(
+        prelude!(),
         include_str!("../../shaders/pair_gather_common.wgsl"),
         include_str!("../../shaders/pair_gather.wgsl")
     ),
@@ -26,6 +27,7 @@ pub const FAMILY: Family = Family {
 pub const VEC4_FAMILY: Family = Family {
     name: "pair_gather_vec4",
     source: concat!(
+        prelude!(),
         include_str!("../../shaders/pair_gather_common.wgsl"),
         include_str!("../../shaders/pair_gather_vec4.wgsl")
     ),
