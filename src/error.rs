@@ -1,4 +1,9 @@
-//! The one error type of the library: every fallible call returns [`Result`].
+//! The one error type of the library: every fallible call returns [`Result`]. Each variant
+//! names what failed: wgpu's own errors (caught by error scopes) are `Validation`,
+//! `OutOfMemory` and `DeviceLost`; tgraph's own checks have variants of their own (`Shape`,
+//! `Layout`, `KernelLimit`, `TooLarge`, `NonFinite`, `Anomaly`, …), and `InvalidInput` is a
+//! bad configuration or input value.
+use std::fmt;
 use std::path::PathBuf;
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
@@ -12,6 +17,8 @@ pub enum Error {
     AdapterNotFound { requested: String, available: Vec<String> },
     #[error("could not create a device on {adapter}: {msg}")]
     RequestDevice { adapter: String, msg: String },
+    /// An error wgpu reported (its validation error scope, or an uncaptured error of earlier
+    /// work); never one of tgraph's own checks.
     #[error("wgpu validation error in {op}: {msg}")]
     Validation { op: String, msg: String },
     #[error("out of GPU memory in {op}: {msg}")]
@@ -24,16 +31,27 @@ pub enum Error {
     KernelLimit { kernel: String, limit: String, needs: u64, allowed: u64, adapter: String },
     #[error("{what} needs {bytes} bytes in one binding but the adapter allows {limit}")]
     TooLarge { what: String, bytes: u64, limit: u64 },
+    /// A kernel module that naga cannot reflect, or an entry point it does not have.
+    #[error("shader module {module}: {msg}")]
+    Shader { module: String, msg: String },
+    /// A lock of the engine was poisoned by a panic on another thread.
+    #[error("{0}: poisoned by a panic on another thread")]
+    Poisoned(String),
 
     // ---- input --------------------------------------------------------------------------
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("shape mismatch for {what}: expected {expected}, got {got}")]
     Shape { what: String, expected: String, got: String },
+    /// Buffers or views that do not fit what a kernel reads and writes: a binding shorter
+    /// than the dispatch's reach, a binding count or params struct other than its family's,
+    /// a fused epilogue's operands laid out unlike its output.
+    #[error("{op}: bad layout: {msg}")]
+    Layout { op: String, msg: String },
     #[error("{what}: non-finite value {value} at index {index}")]
     NonFinite { what: String, index: usize, value: f64 },
     #[error("non-finite values first produced by {op} (output {tensor}) during {phase}")]
-    Anomaly { op: String, tensor: String, phase: String },
+    Anomaly { op: String, tensor: String, phase: Phase },
 
     // ---- files --------------------------------------------------------------------------
     // The cause is in the message and deliberately not a `source()` (thiserror would make a
@@ -56,6 +74,22 @@ pub enum Error {
     NotOrthonormal { index: usize, deviation: f64, tolerance: f64 },
     #[error("sequence {sequence}: all cameras coincide (max target norm {max_norm:.3e} < 1e-12); targets cannot be normalised")]
     CoincidentCameras { sequence: usize, max_norm: f64 },
+}
+
+/// Where in a training step something happened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    Forward,
+    Backward,
+}
+
+impl fmt::Display for Phase {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Phase::Forward => "forward",
+            Phase::Backward => "backward",
+        })
+    }
 }
 
 impl Error {

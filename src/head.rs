@@ -8,7 +8,7 @@
 //! y = L5(lrelu(h))                 # decode: Linear(H2, 3)
 //! ```
 use crate::batch::{BatchLayout, Repr};
-use crate::error::{Error, Result};
+use crate::error::{Error, Phase, Result};
 use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
@@ -673,7 +673,7 @@ impl TGraphHead {
                     return Err(Error::Anomaly {
                         op: "AdamW".into(),
                         tensor: "parameter gradients".into(),
-                        phase: "backward".into(),
+                        phase: Phase::Backward,
                     });
                 }
             }

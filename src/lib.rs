@@ -50,7 +50,7 @@ pub mod tape;
 pub mod tensor;
 
 pub use batch::{BatchLayout, Repr};
-pub use error::{Error, Result};
+pub use error::{Error, Phase, Result};
 pub use gpu::Engine;
 pub use head::{FeatureGrad, Features, HeadConfig, StepOptions, StepOutput, TGraphHead};
 pub use ops::adamw::AdamWConfig;

@@ -1,7 +1,7 @@
 //! The autodiff tape: every forward op dispatches its kernel and is recorded here with the
 //! tensors its backward needs; `backward` walks the list in reverse and dispatches each op's
 //! backward into the same command recording, so a whole training step is one submission.
-use crate::error::{Error, Result};
+use crate::error::{Error, Phase, Result};
 use crate::gpu::{Binding, Commands, Engine};
 use crate::ops::attention::{self, SeqIndex};
 use crate::ops::decode_loss::{self, DecodeInputs, DecodeWeight};
@@ -212,10 +212,7 @@ pub struct Tape {
 /// A fused activation's derivative is read from its output's sign, exact only for slope ≥ 0.
 fn fused_slope(op: &str, slope: f32) -> Result<()> {
     if slope.is_nan() || slope < 0.0 {
-        return Err(Error::Validation {
-            op: op.into(),
-            msg: format!("a fused leaky ReLU needs a slope ≥ 0, got {slope}"),
-        });
+        return Err(Error::InvalidInput(format!("{op}: a fused leaky ReLU needs a slope ≥ 0, got {slope}")));
     }
     Ok(())
 }
@@ -923,7 +920,7 @@ impl Tape {
                 return Ok(Some(Error::Anomaly {
                     op: op.name().into(),
                     tensor: format!("value #{}", y.0),
-                    phase: "forward".into(),
+                    phase: Phase::Forward,
                 }));
             }
         }
@@ -948,7 +945,7 @@ impl Tape {
                         return Ok(Some(Error::Anomaly {
                             op: format!("{} (backward)", op.name()),
                             tensor: format!("gradient of value #{}", v.0),
-                            phase: "backward".into(),
+                            phase: Phase::Backward,
                         }));
                     }
                 }

@@ -161,7 +161,7 @@ fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     let gv = View::rows(&g.buf_arc(), 0, 2 * inp);
     let (dyv, dzv) = (View::rows(&dy.buf_arc(), 0, out), View::rows(&dz.buf_arc(), 0, inp));
     let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, None, &dzv);
-    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     let g = Tensor::empty(e, rows, inp).unwrap();
     let gv = View::rows(&g.buf_arc(), 0, inp);
     // An added gradient with another row stride, or in the output's own buffer (which holds
@@ -169,7 +169,7 @@ fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     let wide = View::rows(&Tensor::empty(e, rows, 2 * inp).unwrap().buf_arc(), 0, 2 * inp);
     for res in [&wide, &dzv] {
         let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, Some(res), &dzv);
-        assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+        assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     }
     // A second output in the first one's buffer, or laid out unlike it.
     let x = Tensor::empty(e, rows, inp).unwrap();
@@ -179,7 +179,7 @@ fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     let wide = View::rows(&Tensor::empty(e, rows, 2 * out).unwrap().buf_arc(), 0, 2 * out);
     for act in [&y, &wide] {
         let err = linear::forward_dual_act(&mut c, &xv, rows, &params, wv, out * inp, &y, 0.01, act);
-        assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+        assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     }
     assert_eq!(c.num_dispatches(), 0);
 }
@@ -389,17 +389,17 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
         0.01,
         &yv,
     );
-    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     // The bias in another buffer than the weights.
     let other = e.upload(&vec![0.0f32; out]).unwrap();
     let rv = View::rows(&y.buf_arc(), 0, out);
     let wt = View { buf: params.clone(), off: 0, rs: 1, cs: inp };
     let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
     let err = linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&other, 0)), false, &epi);
-    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     let err =
         linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&params, out * inp)), true, &epi);
-    assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
+    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     assert_eq!(c.num_dispatches(), 0);
     // A residual of 3 rows for a 4-row output: its binding is a row short.
     for path in PATHS {

@@ -865,6 +865,7 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     let y = Tensor::empty(e, 7, 1).unwrap();
     let mut c = e.commands("test");
     let err = activation::leaky_relu(&mut c, 7, 0.01, &x.exact_binding(), &y.binding()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Layout { .. }), "{err:?}");
     assert!(err.to_string().contains("activation::leaky_relu"), "{err}");
     assert!(err.to_string().contains("binding 1 covers 28 bytes"), "{err}");
     // Rounded up to whole vec4s it runs.

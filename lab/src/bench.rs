@@ -225,6 +225,16 @@ fn yes() -> bool {
     true
 }
 
+/// What a benchmark can fail with: the engine's errors, and the PyTorch baseline's own.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Engine(#[from] tgraph::Error),
+    /// The PyTorch baseline did not start, or its step server failed or answered nonsense.
+    #[error("PyTorch: {0}")]
+    PyTorch(String),
+}
+
 /// A PyTorch step server (`benches/pytorch_step.py --serve`): one request, one answer.
 pub struct PyTorch {
     child: std::process::Child,
@@ -326,9 +336,9 @@ impl PyTorch {
         Ok(py)
     }
 
-    fn ask(&mut self, request: &str) -> Result<Timed> {
+    fn ask(&mut self, request: &str) -> Result<Timed, BenchError> {
         use std::io::{BufRead, Write};
-        let fail = |msg: String| tgraph::Error::Validation { op: "pytorch step server".into(), msg };
+        let fail = |msg: String| BenchError::PyTorch(format!("step server: {msg}"));
         let stdin = self.child.stdin.as_mut().ok_or_else(|| fail("closed".into()))?;
         writeln!(stdin, "{request}").and_then(|_| stdin.flush()).map_err(|e| fail(e.to_string()))?;
         let mut line = String::new();
@@ -345,18 +355,18 @@ impl PyTorch {
         n: usize,
         factorized: bool,
         precision: &str,
-    ) -> Result<Timed> {
+    ) -> Result<Timed, BenchError> {
         let path = if factorized { "factorised" } else { "naive" };
         self.ask(&format!("step {} {b} {n} {path} {precision}", repr.as_str()))
     }
 
     /// GFLOP/s of one sgemm in `precision` (2048³ on the CPU, 4096³ on a GPU).
-    pub fn peak(&mut self, precision: &str) -> Result<Timed> {
+    pub fn peak(&mut self, precision: &str) -> Result<Timed, BenchError> {
         self.ask(&format!("peak {precision}"))
     }
 
     /// GB/s (read + written) of one large copy on PyTorch's device.
-    pub fn copy(&mut self) -> Result<Timed> {
+    pub fn copy(&mut self) -> Result<Timed, BenchError> {
         self.ask("copy")
     }
 }
@@ -1013,7 +1023,7 @@ pub fn bench_adapter(
     engine: &Engine,
     opts: &BenchOptions,
     progress: &mut dyn FnMut(&str),
-) -> Result<AdapterResult> {
+) -> Result<AdapterResult, BenchError> {
     let reps = if opts.quick { 3 } else { 7 };
     progress("peak FMA");
     let peak_gflops = peak_gflops(engine, reps)?;
@@ -1032,10 +1042,7 @@ pub fn bench_adapter(
     let mut pytorch = match &opts.pytorch {
         Some(py) => {
             progress("starting PyTorch");
-            Some(
-                PyTorch::start(py, opts.pytorch_device)
-                    .map_err(|msg| tgraph::Error::Validation { op: "pytorch".into(), msg })?,
-            )
+            Some(PyTorch::start(py, opts.pytorch_device).map_err(BenchError::PyTorch)?)
         }
         None => None,
     };
@@ -1251,7 +1258,7 @@ fn bench_steps(
     reps: usize,
     mut pytorch: Option<&mut PyTorch>,
     progress: &mut dyn FnMut(&str),
-) -> Result<(Vec<StepResult>, TorchSummary)> {
+) -> Result<(Vec<StepResult>, TorchSummary), BenchError> {
     use tgraph::head::FeatureGrad;
     // The loss readback makes each step wait for the GPU, so the wall clock is the step.
     let opts = StepOptions { read_loss: true, feature_grad: FeatureGrad::Device, ..Default::default() };

@@ -260,8 +260,12 @@ fn workers_return_results_in_job_order_and_the_earliest_error() {
     .unwrap_err();
     assert!(err.to_string().contains("job 3 failed"), "{err}");
     assert!(started.load(std::sync::atomic::Ordering::SeqCst) < jobs.len(), "jobs went on after an error");
-    let panicked = run_jobs(&two, &jobs, |_, _, &j| if j == 5 { panic!("boom") } else { Ok(j) }).unwrap_err();
-    assert!(panicked.to_string().contains("boom"), "{panicked}");
+    // A job's panic (a bug) is the caller's panic, not an error.
+    let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        run_jobs(&two, &jobs, |_, _, &j| if j == 5 { panic!("boom") } else { Ok(j) })
+    }))
+    .unwrap_err();
+    assert_eq!(panicked.downcast_ref::<&str>(), Some(&"boom"));
     assert!(run_jobs(&[], &jobs, |_, _, &j| Ok(j)).is_err());
 }
 

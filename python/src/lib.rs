@@ -1,13 +1,15 @@
 //! `tgraph._tgraph`: the native half of the Python package. Thin wrappers over the engine:
-//! numpy arrays in and out, engine errors raised as `tgraph.TGraphError` with the engine's
-//! message, and the GIL released whenever the GPU (or the CPU geometry) works.
+//! numpy arrays in and out, engine errors raised with the engine's message as
+//! `tgraph.TGraphError` (a `ValueError`: bad input) or `tgraph.TGraphDeviceError` (a
+//! `RuntimeError`: the GPU failed), and the GIL released whenever the GPU (or the CPU
+//! geometry) works.
 //!
 //! The Python half (`tgraph/__init__.py`, `tgraph/torch.py`) checks dtypes, converts torch
 //! tensors and builds the `nn.Module`; everything that can be validated by the engine is
 //! left to the engine, so both languages see the same messages.
 use glam::DVec3;
 use numpy::{PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::sync::Mutex;
@@ -23,11 +25,47 @@ pyo3::create_exception!(
     _tgraph,
     TGraphError,
     PyValueError,
-    "An error reported by the tgraph engine (bad input, no adapter, a GPU failure)."
+    "Bad input reported by the tgraph engine (shapes, values, settings, files, an unknown adapter)."
 );
 
+pyo3::create_exception!(
+    _tgraph,
+    TGraphDeviceError,
+    PyRuntimeError,
+    "A GPU failure reported by the tgraph engine (no adapter, a lost device, out of memory, wgpu \
+     validation, a kernel the device cannot run, non-finite values produced by a step)."
+);
+
+/// The engine's error as a Python exception: bad input a `TGraphError` (`ValueError`), a
+/// failure of the GPU or of the step a `TGraphDeviceError` (`RuntimeError`).
 fn err(e: tgraph::Error) -> PyErr {
-    TGraphError::new_err(e.to_string())
+    use tgraph::Error as E;
+    match e {
+        E::AdapterNotFound { .. }
+        | E::InvalidInput(_)
+        | E::Shape { .. }
+        | E::NonFinite { .. }
+        | E::Io { .. }
+        | E::Safetensors { .. }
+        | E::Checkpoint(_)
+        | E::Parse { .. }
+        | E::Metadata { .. }
+        | E::Geometry(_)
+        | E::NotOrthonormal { .. }
+        | E::CoincidentCameras { .. } => TGraphError::new_err(e.to_string()),
+        E::NoAdapter { .. }
+        | E::RequestDevice { .. }
+        | E::Validation { .. }
+        | E::OutOfMemory { .. }
+        | E::DeviceLost { .. }
+        | E::Readback(_)
+        | E::KernelLimit { .. }
+        | E::TooLarge { .. }
+        | E::Shader { .. }
+        | E::Poisoned(_)
+        | E::Layout { .. }
+        | E::Anomaly { .. } => TGraphDeviceError::new_err(e.to_string()),
+    }
 }
 
 fn shape_err(what: &str, expected: String, got: &[usize]) -> PyErr {
@@ -379,6 +417,7 @@ impl Head {
 #[pymodule]
 fn _tgraph(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TGraphError", m.py().get_type::<TGraphError>())?;
+    m.add("TGraphDeviceError", m.py().get_type::<TGraphDeviceError>())?;
     m.add_class::<Head>()?;
     m.add_function(wrap_pyfunction!(build_targets, m)?)?;
     m.add_function(wrap_pyfunction!(metrics_json, m)?)?;

@@ -83,6 +83,14 @@ def test_bad_settings():
         tgraph.build_targets(*ring_poses([0, 3]), [0, 3], repr="pair")
 
 
+def test_input_and_device_errors_are_distinct_classes():
+    # Bad input is a ValueError; a GPU failure (a lost device, out of memory) a RuntimeError.
+    assert issubclass(tgraph.TGraphError, ValueError)
+    assert issubclass(tgraph.TGraphDeviceError, RuntimeError)
+    assert not issubclass(tgraph.TGraphDeviceError, ValueError)
+    assert not issubclass(tgraph.TGraphError, RuntimeError)
+
+
 def test_head_still_works_after_errors(head):
     features, targets, mask = batch(RAGGED, "pair-t")
     loss = head(features, RAGGED, targets, mask)

@@ -11,8 +11,10 @@ the head as a ``torch.nn.Module`` (import ``tgraph.torch``; PyTorch is needed fo
 
 Poses are world-to-camera (OpenCV axes, ``x_c = R x_w + t``): ``R`` ``[N, 3, 3]``, ``t``
 ``[N, 3]`` (float64 or float32, numpy arrays or CPU tensors), sequences concatenated with
-CSR ``offsets`` ``[B + 1]`` (int64). Every error the engine reports is raised as
-:class:`TGraphError` (a ``ValueError``) with the engine's message.
+CSR ``offsets`` ``[B + 1]`` (int64). Errors the engine reports are raised with the engine's
+message: bad input as :class:`TGraphError` (a ``ValueError``), a failure of the GPU (no
+adapter, a lost device, out of memory, non-finite values produced by a step) as
+:class:`TGraphDeviceError` (a ``RuntimeError``).
 """
 
 from __future__ import annotations
@@ -41,9 +43,10 @@ if not any(v in os.environ for v in _DEVICE_SELECT_INPUTS):
     os.environ["NODEVICE_SELECT"] = "1"
 
 from . import _tgraph  # noqa: E402
-from ._tgraph import TGraphError  # noqa: E402
+from ._tgraph import TGraphDeviceError, TGraphError  # noqa: E402
 
 __all__ = [
+    "TGraphDeviceError",
     "TGraphError",
     "adapters",
     "build_targets",

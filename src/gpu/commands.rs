@@ -167,7 +167,7 @@ impl Commands {
         groups: [u32; 3],
     ) -> Result<()> {
         let fam = kernel.family;
-        let invalid = |msg: String| Error::Validation { op: kernel.label(), msg };
+        let invalid = |msg: String| Error::Layout { op: kernel.label(), msg };
         if bindings.len() + 1 != fam.layout.len() || reach.len() != bindings.len() {
             return Err(invalid(format!(
                 "{} bindings with {} reaches for a family of {} storage bindings",
@@ -275,10 +275,12 @@ impl Commands {
     /// Encodes everything into one command encoder and submits it once.
     pub fn submit(self) -> Result<Submitted> {
         let engine = self.engine.clone();
-        let arena_lock = engine.inner.params_arena.buf.lock().map_err(|_| Error::Validation {
-            op: self.label.into(),
-            msg: "parameter arena lock poisoned".into(),
-        })?;
+        let arena_lock = engine
+            .inner
+            .params_arena
+            .buf
+            .lock()
+            .map_err(|_| Error::Poisoned(format!("{}: the parameter arena", self.label)))?;
         let mut arena_slot = arena_lock;
         let arena = if self.params.is_empty() {
             None

@@ -712,16 +712,16 @@ impl Engine {
             Some(all) => all,
             None => {
                 let all =
-                    Arc::new(fam.needs().map_err(|msg| Error::Validation { op: fam.name.to_string(), msg })?);
+                    Arc::new(fam.needs().map_err(|msg| Error::Shader { module: fam.name.to_string(), msg })?);
                 if let Ok(mut m) = self.inner.kernels.needs.lock() {
                     m.insert(fam.name, all.clone());
                 }
                 all
             }
         };
-        all.iter().find(|(name, _)| name == k.entry).map(|(_, n)| *n).ok_or_else(|| Error::Validation {
-            op: k.label(),
-            msg: format!("the module has no entry point {:?}", k.entry),
+        all.iter().find(|(name, _)| name == k.entry).map(|(_, n)| *n).ok_or_else(|| Error::Shader {
+            module: fam.name.to_string(),
+            msg: format!("no entry point {:?}", k.entry),
         })
     }
 
@@ -754,7 +754,7 @@ impl Engine {
             let mut modules = cache
                 .modules
                 .lock()
-                .map_err(|_| Error::Validation { op: label.clone(), msg: "poisoned".into() })?;
+                .map_err(|_| Error::Poisoned(format!("{label}: the shader module cache")))?;
             match modules.get(fam.name) {
                 Some(m) => m.clone(),
                 None => {

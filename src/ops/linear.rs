@@ -461,7 +461,7 @@ pub fn gemm_with(
     if let Epilogue::ResidualLeakyRelu { res, .. } = epi {
         let bias_in_b = bias.is_none_or(|(buf, _)| Arc::ptr_eq(buf, &b.buf));
         if accumulate || !bias_in_b || !laid_out_like(res, c) {
-            return Err(crate::error::Error::Validation {
+            return Err(crate::error::Error::Layout {
                 op: "linear".into(),
                 msg: "a fused residual needs a fresh output, the bias in the weights' buffer, and a \
                       residual laid out like the output"
@@ -471,7 +471,7 @@ pub fn gemm_with(
     }
     if let Epilogue::LeakyReluGrad { gate, .. } = epi {
         if accumulate || bias.is_some() || !laid_out_like(gate, c) {
-            return Err(crate::error::Error::Validation {
+            return Err(crate::error::Error::Layout {
                 op: "linear".into(),
                 msg: "a fused activation derivative needs a fresh output without a bias, and a gate \
                       laid out like it"
@@ -483,7 +483,7 @@ pub fn gemm_with(
     // of the CPU kernels' reduction blocks: it must be another buffer laid out like C.
     if let Some(x) = epi.aux() {
         if accumulate || !laid_out_like(x, c) || Arc::ptr_eq(&x.buf, &c.buf) {
-            return Err(crate::error::Error::Validation {
+            return Err(crate::error::Error::Layout {
                 op: "linear".into(),
                 msg: "a second output or an added gradient needs a fresh output and another buffer \
                       laid out like it"

@@ -719,7 +719,7 @@ impl Trainer {
                     return Err(Error::Anomaly {
                         op: "experiment step".into(),
                         tensor: format!("L_ori = {l_ori} at step {step}"),
-                        phase: "forward".into(),
+                        phase: tgraph::Phase::Forward,
                     });
                 }
                 losses.push(LossPoint { step, n: batch.layout.n(0), l_ori, l_tgraph, l_tgraph_const });
@@ -1007,7 +1007,7 @@ pub fn run_rigs(
             }
             (Job::Untrained { rig }, JobOut::Untrained(m)) => rigs[rig].untrained = m,
             (Job::LambdaZero { rig }, JobOut::LambdaZero(ok)) => rigs[rig].lambda_zero_bitwise = Some(ok),
-            _ => return Err(Error::InvalidInput("a job returned another job's result".into())),
+            _ => unreachable!("run_jobs returns each job's own result"),
         }
     }
     Ok(rigs)

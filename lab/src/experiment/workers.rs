@@ -8,13 +8,15 @@
 //! workers there are or which one ran it (tested: one worker and two give bitwise the same
 //! runs).
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::sync::{Mutex, PoisonError};
 use tgraph::gpu::Engine;
 use tgraph::{Error, Result};
 
 /// Runs `work(engine, worker, job)` for every job on `engines.len()` threads; worker `w` uses
 /// `engines[w]`. Jobs start in the order given (put the longest first). The first error stops
-/// the jobs not yet started and is returned; otherwise the results in job order.
+/// the jobs not yet started and is returned; otherwise the results in job order. A job that
+/// panics (a bug) stops the others the same way, and its panic is resumed on the caller's
+/// thread.
 pub fn run_jobs<J, R, F>(engines: &[Engine], jobs: &[J], work: F) -> Result<Vec<R>>
 where
     J: Sync,
@@ -27,7 +29,7 @@ where
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
     let results: Mutex<Vec<Option<R>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
-    let first_error: Mutex<Option<(usize, Error)>> = Mutex::new(None);
+    let first_error: Mutex<Option<(usize, Failure)>> = Mutex::new(None);
     let workers = engines.len().min(jobs.len()).max(1);
     std::thread::scope(|scope| {
         for (w, engine) in engines.iter().enumerate().take(workers) {
@@ -38,16 +40,13 @@ where
                 }
                 let k = next.fetch_add(1, Ordering::SeqCst);
                 let Some(job) = jobs.get(k) else { return };
-                // A panic in a job (a bug) is reported as an error of that job, not a hang.
-                let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(engine, w, job)))
-                    .unwrap_or_else(|p| {
-                        let msg = p
-                            .downcast_ref::<String>()
-                            .cloned()
-                            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                            .unwrap_or_else(|| "panic".into());
-                        Err(Error::InvalidInput(format!("job {k} panicked: {msg}")))
-                    });
+                // A panic in a job (a bug) stops the others instead of leaving them running.
+                let out =
+                    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(engine, w, job))) {
+                        Ok(Ok(r)) => Ok(r),
+                        Ok(Err(e)) => Err(Failure::Error(e)),
+                        Err(payload) => Err(Failure::Panic(payload)),
+                    };
                 match out {
                     Ok(r) => {
                         if let Ok(mut v) = results.lock() {
@@ -69,13 +68,22 @@ where
             });
         }
     });
-    if let Some((_, e)) = first_error.into_inner().ok().flatten() {
-        return Err(e);
+    match first_error.into_inner().unwrap_or_else(PoisonError::into_inner) {
+        Some((_, Failure::Error(e))) => return Err(e),
+        Some((_, Failure::Panic(payload))) => std::panic::resume_unwind(payload),
+        None => {}
     }
-    let results = results.into_inner().map_err(|_| Error::InvalidInput("a worker panicked".into()))?;
-    results
+    // No job failed, so each stored its result (the locks are never held across a panic).
+    let results = results.into_inner().unwrap_or_else(PoisonError::into_inner);
+    Ok(results
         .into_iter()
         .enumerate()
-        .map(|(k, r)| r.ok_or_else(|| Error::InvalidInput(format!("job {k} produced no result"))))
-        .collect()
+        .map(|(k, r)| r.unwrap_or_else(|| panic!("job {k} produced no result")))
+        .collect())
+}
+
+/// Why a job stopped: its error, or its panic's payload (resumed on the caller's thread).
+enum Failure {
+    Error(Error),
+    Panic(Box<dyn std::any::Any + Send>),
 }
