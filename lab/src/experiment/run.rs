@@ -767,7 +767,7 @@ impl Trainer {
                     return Err(Error::Anomaly {
                         op: "experiment step".into(),
                         tensor: format!("L_ori = {l_ori} at step {step}"),
-                        phase: "forward".into(),
+                        phase: tgraph::Phase::Forward,
                     });
                 }
                 losses.push(LossPoint { step, n: batch.layout.n(0), l_ori, l_tgraph, l_tgraph_const });
@@ -1101,7 +1101,7 @@ pub fn run_rigs(
             (Job::Oracle { rig, variant }, JobOut::Oracle(r)) => {
                 rigs[rig].oracle_ratio.insert(variant, r);
             }
-            _ => return Err(Error::InvalidInput("a job returned another job's result".into())),
+            _ => unreachable!("run_jobs returns each job's own result"),
         }
     }
     Ok(rigs)
