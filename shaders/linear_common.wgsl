@@ -5,7 +5,7 @@
 // Views into a flat parameter buffer are element offsets plus strides, so the factorised
 // first layer can use the two halves [W_a | W_b] of embed_feature.weight in place.
 // This part (the parameters, bindings and epilogues) is shared by the strided module
-// (shaders/linear.wgsl) and the workgroup-tiled one (shaders/linear_tiled.wgsl).
+// (shaders/linear.wgsl) and the workgroup-tiled ones (shaders/linear_tiled.wgsl).
 // Fused epilogues (so that no element-wise pass follows a dense layer):
 //   flags & 4: leaky ReLU of the result, y = v > 0 ? v : slope·v (a forward LinearAct);
 //   flags & 8: the result times lrelu'(g) with g the gate read through the bias binding at
@@ -30,8 +30,8 @@ struct Gemm {
 // write raw partial sums, slice z at rows z·m.. of C); splits: the slices `split_sum` adds.
 
 @group(0) @binding(0) var<uniform> p: Gemm;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
+// Bindings 1 and 2 (A and B) are declared by shaders/linear_ab.wgsl (f32 elements) or
+// shaders/linear_ab_vec4.wgsl (vec4 elements, for the tiled kernels' vec4 loads).
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read_write> aux: array<f32>;
@@ -40,7 +40,7 @@ struct Gemm {
 // through the B binding.
 fn bias_at(i: u32) -> f32 {
     if ((p.flags & 16u) != 0u) {
-        return b[i];
+        return b_at(i);
     }
     return bias[i];
 }

@@ -1,4 +1,5 @@
-// The workgroup-tiled dense layers (after shaders/linear_common.wgsl, and a prelude from
+// The workgroup-tiled dense layers (after shaders/linear_common.wgsl, shaders/linear_ab.wgsl
+// or linear_ab_vec4.wgsl (scalar or vec4 global loads, VEC4), and a prelude from
 // src/ops/linear.rs that sets WG_M and TM: 16 and 4 for 256 invocations, 8 and 8 for 128).
 // A workgroup computes a BM × BN = 64 × 64 tile of C in K-steps of BK = 16: its invocations
 // copy the A tile (BM × BK) and the B tile (BK × BN) into workgroup memory, consecutive
@@ -43,7 +44,7 @@ fn load_a_k(m0: u32, k0: u32, k1: u32, lid: u32) {
         let kk = e % BK;
         var v = 0.0;
         if (m0 + r < p.m && k0 + kk < k1) {
-            v = a[p.a_off + (m0 + r) * p.a_rs + k0 + kk];
+            v = a_at(p.a_off + (m0 + r) * p.a_rs + k0 + kk);
         }
         put_a(kk, r, v);
     }
@@ -57,7 +58,7 @@ fn load_a_m(m0: u32, k0: u32, k1: u32, lid: u32) {
         let kk = e / BM;
         var v = 0.0;
         if (m0 + r < p.m && k0 + kk < k1) {
-            v = a[p.a_off + (k0 + kk) * p.a_cs + m0 + r];
+            v = a_at(p.a_off + (k0 + kk) * p.a_cs + m0 + r);
         }
         put_a(kk, r, v);
     }
@@ -71,7 +72,7 @@ fn load_b_k(n0: u32, k0: u32, k1: u32, lid: u32) {
         let kk = e % BK;
         var v = 0.0;
         if (n0 + col < p.n && k0 + kk < k1) {
-            v = b[p.b_off + (n0 + col) * p.b_cs + k0 + kk];
+            v = b_at(p.b_off + (n0 + col) * p.b_cs + k0 + kk);
         }
         put_b(kk, col, v);
     }
@@ -85,14 +86,77 @@ fn load_b_n(n0: u32, k0: u32, k1: u32, lid: u32) {
         let kk = e / BN;
         var v = 0.0;
         if (n0 + col < p.n && k0 + kk < k1) {
-            v = b[p.b_off + (k0 + kk) * p.b_rs + n0 + col];
+            v = b_at(p.b_off + (k0 + kk) * p.b_rs + n0 + col);
         }
         put_b(kk, col, v);
     }
 }
 
+// The same copies from vec4 loads (shaders/linear_ab_vec4.wgsl: offsets, strides and the
+// contiguous extent multiples of 4, so a vec4 is wholly inside or wholly outside the guards,
+// and the tiles hold the same values as the scalar copies'): a quarter of the loads, each
+// invocation reading 16 consecutive bytes.
+fn load_a_k4(m0: u32, k0: u32, k1: u32, lid: u32) {
+    for (var i = 0u; i < BM * BK / (4u * WG); i++) {
+        let e = i * WG + lid;
+        let r = e / (BK / 4u);
+        let kk = 4u * (e % (BK / 4u));
+        var v = vec4<f32>(0.0);
+        if (m0 + r < p.m && k0 + kk < k1) {
+            v = a4_at(p.a_off + (m0 + r) * p.a_rs + k0 + kk);
+        }
+        put_a(kk, r, v.x);
+        put_a(kk + 1u, r, v.y);
+        put_a(kk + 2u, r, v.z);
+        put_a(kk + 3u, r, v.w);
+    }
+}
+
+fn load_a_m4(m0: u32, k0: u32, k1: u32, lid: u32) {
+    for (var i = 0u; i < BM * BK / (4u * WG); i++) {
+        let e = i * WG + lid;
+        let r = 4u * (e % (BM / 4u));
+        let kk = e / (BM / 4u);
+        var v = vec4<f32>(0.0);
+        if (m0 + r < p.m && k0 + kk < k1) {
+            v = a4_at(p.a_off + (k0 + kk) * p.a_cs + m0 + r);
+        }
+        a_tile[kk * AS_ROW + r / 4u] = v;
+    }
+}
+
+fn load_b_k4(n0: u32, k0: u32, k1: u32, lid: u32) {
+    for (var i = 0u; i < BN * BK / (4u * WG); i++) {
+        let e = i * WG + lid;
+        let col = e / (BK / 4u);
+        let kk = 4u * (e % (BK / 4u));
+        var v = vec4<f32>(0.0);
+        if (n0 + col < p.n && k0 + kk < k1) {
+            v = b4_at(p.b_off + (n0 + col) * p.b_cs + k0 + kk);
+        }
+        put_b(kk, col, v.x);
+        put_b(kk + 1u, col, v.y);
+        put_b(kk + 2u, col, v.z);
+        put_b(kk + 3u, col, v.w);
+    }
+}
+
+fn load_b_n4(n0: u32, k0: u32, k1: u32, lid: u32) {
+    for (var i = 0u; i < BN * BK / (4u * WG); i++) {
+        let e = i * WG + lid;
+        let col = 4u * (e % (BN / 4u));
+        let kk = e / (BN / 4u);
+        var v = vec4<f32>(0.0);
+        if (n0 + col < p.n && k0 + kk < k1) {
+            v = b4_at(p.b_off + (k0 + kk) * p.b_rs + n0 + col);
+        }
+        b_tile[kk * BS_ROW + col / 4u] = v;
+    }
+}
+
 // The tile product. a_k: A is k-contiguous (else m-contiguous); b_k: B is k-contiguous (else
-// n-contiguous). Every call passes constants, so the branches fold away.
+// n-contiguous). Every call passes constants and VEC4 is the module's constant, so the
+// branches fold away.
 fn tiled(wg: vec3<u32>, lid: vec3<u32>, a_k: bool, b_k: bool) {
     let li = lid.y * WG_N + lid.x;
     let m0 = wg.y * BM;
@@ -108,12 +172,20 @@ fn tiled(wg: vec3<u32>, lid: vec3<u32>, a_k: bool, b_k: bool) {
         acc[i] = vec4<f32>(0.0);
     }
     for (var kb = k0; kb < k1; kb += BK) {
-        if (a_k) {
+        if (VEC4 && a_k) {
+            load_a_k4(m0, kb, k1, li);
+        } else if (VEC4) {
+            load_a_m4(m0, kb, k1, li);
+        } else if (a_k) {
             load_a_k(m0, kb, k1, li);
         } else {
             load_a_m(m0, kb, k1, li);
         }
-        if (b_k) {
+        if (VEC4 && b_k) {
+            load_b_k4(n0, kb, k1, li);
+        } else if (VEC4) {
+            load_b_n4(n0, kb, k1, li);
+        } else if (b_k) {
             load_b_k(n0, kb, k1, li);
         } else {
             load_b_n(n0, kb, k1, li);

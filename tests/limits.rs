@@ -22,6 +22,8 @@ const DOWNLEVEL_MISFITS: &[(&str, u64)] = &[
     ("linear_cpu_nosg", 5),
     ("linear_tiled", 5),
     ("linear_tiled128", 5),
+    ("linear_tiled_vec4", 5),
+    ("linear_tiled128_vec4", 5),
 ];
 
 /// Every entry point of every family, with its needs.

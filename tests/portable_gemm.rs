@@ -1,7 +1,7 @@
 //! The portable path's dense layers — the workgroup-tiled kernels (256 and 128 invocations),
 //! split-K, the parallel bias gradient and the strided fallback — against f64 references on
-//! awkward shapes, whole and in row chunks, with strided and offset views; and the variant
-//! each adapter's limits pick.
+//! awkward shapes, whole and in row chunks, with strided and offset views; vec4 loads against
+//! scalar ones bit for bit; and the variant each adapter's limits pick.
 mod common;
 use common::*;
 use tgraph::gpu::{EngineOptions, LinearPath};
@@ -183,9 +183,15 @@ fn every_portable_variant_matches_f64_whole_and_in_row_chunks() {
                 if out > 4 {
                     let l = &whole.labels;
                     let family = match kernel {
-                        PortableGemm::Tiled256 => "linear_tiled::tiled_fwd",
-                        PortableGemm::Tiled128 => "linear_tiled128::tiled_fwd",
-                        PortableGemm::Strided => "linear::gemm",
+                        PortableGemm::Tiled256 => "linear_tiled",
+                        PortableGemm::Tiled128 => "linear_tiled128",
+                        PortableGemm::Strided => "linear",
+                    };
+                    // The forward's views are vec4-aligned where inp is a multiple of 4.
+                    let family = match (kernel, inp % 4) {
+                        (PortableGemm::Strided, _) => "linear::gemm".to_string(),
+                        (_, 0) => format!("{family}_vec4::tiled_fwd"),
+                        _ => format!("{family}::tiled_fwd"),
                     };
                     assert_eq!(l[0], family, "{what}: ran {l:?}");
                     let split = l[1] == "linear::split_sum";
@@ -195,6 +201,65 @@ fn every_portable_variant_matches_f64_whole_and_in_row_chunks() {
                         None => inp == 600,
                     };
                     assert_eq!(split, want, "{what}: the forward split {split}: {l:?}");
+                }
+            });
+        }
+    }
+}
+
+/// The family that ran each tiled entry point (`tiled_fwd`, `tiled_dx`, `tiled_dw`) in
+/// `labels`, or "" where none did.
+fn tiled_families(labels: &[String]) -> [String; 3] {
+    ["tiled_fwd", "tiled_dx", "tiled_dw"].map(|entry| {
+        let mut ran = labels.iter().filter_map(|l| l.strip_suffix(&format!("::{entry}")));
+        let first = ran.next().unwrap_or("").to_string();
+        assert!(ran.all(|f| f == first), "{entry} ran on two families: {labels:?}");
+        first
+    })
+}
+
+/// vec4 global loads change no bit: every tiled variant, split and unsplit, on aligned and
+/// ragged shapes (partial tiles, K past the last whole K-step, odd row counts) gives the same
+/// forward, dX, dW and db with the vec4 modules as with the scalar ones, for each layout
+/// (forward, dX, dW) — and each runs the vec4 module exactly where its views allow it.
+#[test]
+fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
+    let e = portable_engine();
+    let mut r = rng(45);
+    // (rows, inp, out): every layout aligned (inp and out multiples of 4); the forward alone
+    // (out odd: dX's K and dW's M are out).
+    let shapes: &[(usize, usize, usize, [bool; 3])] = &[
+        (64, 64, 64, [true; 3]),
+        (37, 132, 68, [true; 3]),
+        (5, 20, 8, [true; 3]),
+        (129, 36, 300, [true; 3]),
+        (40, 600, 70, [true, false, false]),
+        (33, 516, 5, [true, false, false]),
+    ];
+    for &(rows, inp, out, vec4) in shapes {
+        let layer = Layer::new(&mut r, rows, inp, out);
+        for &(kernel, splits) in VARIANTS.iter().filter(|v| v.0 != PortableGemm::Strided) {
+            linear::with_portable_gemm(kernel, splits, || {
+                let what = format!("{kernel:?} splits {splits:?} rows {rows} in {inp} out {out}");
+                let scalar_family =
+                    if kernel == PortableGemm::Tiled256 { "linear_tiled" } else { "linear_tiled128" };
+                let want =
+                    vec4.map(|v| if v { format!("{scalar_family}_vec4") } else { scalar_family.to_string() });
+                for split in [rows, rows / 3 + 1] {
+                    let fast = layer.run(&e, split);
+                    let slow = tgraph::ops::with_scalar_loads(|| layer.run(&e, split));
+                    let what = format!("{what} chunk {split}");
+                    layer.check(&what, &fast);
+                    assert_eq!(tiled_families(&fast.labels), want, "{what}: {:?}", fast.labels);
+                    assert_eq!(
+                        tiled_families(&slow.labels),
+                        [(); 3].map(|_| scalar_family.to_string()),
+                        "{what}: with scalar loads forced: {:?}",
+                        slow.labels
+                    );
+                    assert!(bits(&fast.y) == bits(&slow.y), "{what}: vec4 forward ≠ scalar forward");
+                    assert!(bits(&fast.dx) == bits(&slow.dx), "{what}: vec4 dX ≠ scalar dX");
+                    assert!(bits(&fast.grads) == bits(&slow.grads), "{what}: vec4 dW or db ≠ scalar");
                 }
             });
         }
@@ -366,7 +431,12 @@ fn the_variant_follows_the_limits_and_fits_them() {
     assert_eq!(PortableGemm::for_limits(64, 16384), PortableGemm::Strided);
     assert_eq!(PortableGemm::for_limits(1024, 4096), PortableGemm::Strided);
     let defaults = wgpu::Limits::default();
-    for (fam, invocations) in [(&linear::TILED_FAMILY, 256u32), (&linear::TILED128_FAMILY, 128)] {
+    for (fam, invocations) in [
+        (&linear::TILED_FAMILY, 256u32),
+        (&linear::TILED128_FAMILY, 128),
+        (&linear::TILED_VEC4_FAMILY, 256),
+        (&linear::TILED128_VEC4_FAMILY, 128),
+    ] {
         let module = naga::front::wgsl::parse_str(fam.source).unwrap();
         let layouter = {
             let mut l = naga::proc::Layouter::default();

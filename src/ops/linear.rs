@@ -19,6 +19,7 @@ pub const FAMILY: Family = Family {
     name: "linear",
     source: concat!(
         include_str!("../../shaders/linear_common.wgsl"),
+        include_str!("../../shaders/linear_ab.wgsl"),
         include_str!("../../shaders/linear.wgsl")
     ),
     layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
@@ -33,6 +34,7 @@ pub const TILED_FAMILY: Family = Family {
     source: concat!(
         "const WG_M: u32 = 16u;\nconst TM: u32 = 4u;\n",
         include_str!("../../shaders/linear_common.wgsl"),
+        include_str!("../../shaders/linear_ab.wgsl"),
         include_str!("../../shaders/linear_tiled.wgsl")
     ),
     layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
@@ -47,6 +49,36 @@ pub const TILED128_FAMILY: Family = Family {
     source: concat!(
         "const WG_M: u32 = 8u;\nconst TM: u32 = 8u;\n",
         include_str!("../../shaders/linear_common.wgsl"),
+        include_str!("../../shaders/linear_ab.wgsl"),
+        include_str!("../../shaders/linear_tiled.wgsl")
+    ),
+    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
+    params: GEMM_PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+/// [`TILED_FAMILY`] with vec4 global loads (shaders/linear_ab_vec4.wgsl), for views whose
+/// offsets, strides and contiguous extents are multiples of 4; the same bits.
+pub const TILED_VEC4_FAMILY: Family = Family {
+    name: "linear_tiled_vec4",
+    source: concat!(
+        "const WG_M: u32 = 16u;\nconst TM: u32 = 4u;\n",
+        include_str!("../../shaders/linear_common.wgsl"),
+        include_str!("../../shaders/linear_ab_vec4.wgsl"),
+        include_str!("../../shaders/linear_tiled.wgsl")
+    ),
+    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
+    params: GEMM_PARAMS,
+    requires: wgpu::Features::empty(),
+};
+
+/// [`TILED128_FAMILY`] with vec4 global loads.
+pub const TILED128_VEC4_FAMILY: Family = Family {
+    name: "linear_tiled128_vec4",
+    source: concat!(
+        "const WG_M: u32 = 8u;\nconst TM: u32 = 8u;\n",
+        include_str!("../../shaders/linear_common.wgsl"),
+        include_str!("../../shaders/linear_ab_vec4.wgsl"),
         include_str!("../../shaders/linear_tiled.wgsl")
     ),
     layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
@@ -547,14 +579,22 @@ pub fn gemm_with(
     let choice = portable_choice(cmds.engine());
     let layout = tiled_layout(a, b);
     let tiled = match choice.kernel {
-        PortableGemm::Tiled256 => Some(&TILED_FAMILY),
-        PortableGemm::Tiled128 => Some(&TILED128_FAMILY),
+        PortableGemm::Tiled256 => Some((&TILED_FAMILY, &TILED_VEC4_FAMILY)),
+        PortableGemm::Tiled128 => Some((&TILED128_FAMILY, &TILED128_VEC4_FAMILY)),
         PortableGemm::Strided => None,
     };
-    if let (Some(family), Some(entry), true) = (tiled, layout, n > 4) {
+    if let (Some((scalar, vec4)), Some(entry), true) = (tiled, layout, n > 4) {
+        // vec4 loads where the views allow them, A and B then bound as whole vec4s.
+        let max_binding = cmds.engine().max_binding();
+        let wide =
+            (vec4_fit(entry, &params), wide_binding(&a.buf, max_binding), wide_binding(&b.buf, max_binding));
+        let (family, ab) = match wide {
+            (true, Some(wa), Some(wb)) if super::vec4_loads(true) => (vec4, [wa, wb]),
+            _ => (scalar, [whole(&a.buf), whole(&b.buf)]),
+        };
+        let [a_bind, b_bind] = ab;
         let kernel = Kernel::new(family, entry);
         let tiles = m.div_ceil(TILED) * n.div_ceil(TILED);
-        let max_binding = cmds.engine().max_binding();
         let splits = choice.splits.unwrap_or_else(|| split_k(tiles, k)).clamp(1, k.div_ceil(TILED_BK).max(1));
         // Slices of whole K-steps; the scratch must fit one binding.
         let k_split = k.div_ceil(splits).div_ceil(TILED_BK) * TILED_BK;
@@ -566,7 +606,7 @@ pub fn gemm_with(
             return cmds.dispatch(
                 kernel,
                 &params,
-                &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf), whole(aux_buf)],
+                &[a_bind, b_bind, whole(bias_buf), whole(&c.buf), whole(aux_buf)],
                 &reach,
                 grid,
             );
@@ -585,7 +625,7 @@ pub fn gemm_with(
         cmds.dispatch(
             kernel,
             &partial,
-            &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&scratch), whole(&scratch)],
+            &[a_bind, b_bind, whole(bias_buf), whole(&scratch), whole(&scratch)],
             &reach_tiled(&partial, groups),
             groups,
         )?;
@@ -732,6 +772,27 @@ fn tiled_layout(a: &View, b: &View) -> Option<&'static str> {
         (_, true, _, true) => Some("tiled_dw"),
         _ => None,
     }
+}
+
+/// Whether the tiled entry point `entry` can load A and B as vec4s for `p`: the offsets, the
+/// strides between the vectors (rows of a k-contiguous operand, reduction steps of an m- or
+/// n-contiguous one) and the contiguous extent (k, m or n) multiples of 4, so every vec4
+/// starts at a multiple of 4 and lies wholly inside the view or wholly past its edge.
+fn vec4_fit(entry: &str, p: &GemmParams) -> bool {
+    let quads = match entry {
+        "tiled_fwd" => [p.a_off, p.b_off, p.k, p.a_rs, p.b_cs, 0],
+        "tiled_dx" => [p.a_off, p.b_off, p.k, p.a_rs, p.n, p.b_rs],
+        "tiled_dw" => [p.a_off, p.b_off, p.m, p.a_cs, p.n, p.b_rs],
+        _ => return false,
+    };
+    quads.iter().all(|q| q % 4 == 0)
+}
+
+/// A binding of the whole buffer rounded up to whole vec4s (the pool's buffers are, past the
+/// bytes asked for; a host's buffer may not be: then `None`).
+fn wide_binding(buf: &Arc<GpuBuffer>, max_binding: u64) -> Option<Binding> {
+    let size = buf.size().div_ceil(16) * 16;
+    (size <= buf.raw().size() && size <= max_binding).then(|| Binding { buf: buf.clone(), offset: 0, size })
 }
 
 /// The tiled kernels' tile side (rows and columns of C per workgroup) and K-step.

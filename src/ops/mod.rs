@@ -24,6 +24,8 @@ pub const FAMILIES: &[Family] = &[
     linear::CPU_NOSG_FAMILY,
     linear::TILED_FAMILY,
     linear::TILED128_FAMILY,
+    linear::TILED_VEC4_FAMILY,
+    linear::TILED128_VEC4_FAMILY,
     activation::FAMILY,
     pair_gather::FAMILY,
     pair_gather::VEC4_FAMILY,
