@@ -114,7 +114,16 @@ fn on_downlevel_limits_exactly_the_documented_kernels_fail_with_one_line_naming_
         }
     }
     misfits.sort();
-    let mut documented = DOWNLEVEL_MISFITS.to_vec();
+    // Of those, the families this device can build at all (GL offers no subgroups, so no
+    // `linear_cpu`).
+    let mut documented: Vec<(&str, u64)> = DOWNLEVEL_MISFITS
+        .iter()
+        .copied()
+        .filter(|(name, _)| {
+            let fam = tgraph::ops::family(name).unwrap_or_else(|| panic!("no family {name}"));
+            e.features().contains(fam.requires)
+        })
+        .collect();
     documented.sort();
     assert_eq!(misfits, documented, "the kernels that do not fit downlevel_defaults");
 }

@@ -23,6 +23,16 @@ fn expected_path(input: &std::path::Path) -> std::path::PathBuf {
 #[test]
 fn replay_matches_pytorch_on_every_fixture() {
     let e = engine();
+    // The fixtures run on a device with WebGPU's default limits (what the engine requests
+    // unless asked for more), so every kernel they use fits them.
+    let (l, d) = (e.limits(), wgpu::Limits::default());
+    assert!(
+        l.max_storage_buffers_per_shader_stage == d.max_storage_buffers_per_shader_stage
+            && l.max_compute_invocations_per_workgroup == d.max_compute_invocations_per_workgroup
+            && l.max_compute_workgroup_storage_size == d.max_compute_workgroup_storage_size
+            && l.max_storage_buffer_binding_size <= d.max_storage_buffer_binding_size,
+        "the parity engine's limits are not WebGPU's defaults: {l:?}"
+    );
     for path in fixtures() {
         let name = path.file_name().unwrap().to_string_lossy().to_string();
         let input = ReplayInput::read(&path).unwrap();
