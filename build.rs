@@ -21,6 +21,7 @@ fn kernel_shapes() -> String {
 /// Independent FMA chains and unrolled steps of the peak probe (shaders/peak.rs).
 pub const PEAK_CHAINS: usize = {chains};
 pub const PEAK_UNROLL: usize = {unroll};
+pub const PEAK_SHORT_UNROLL: usize = {short_unroll};
 /// Reduction blocks of the CPU dense-layer kernels' two tiers (shaders/linear_cpu.rs).
 pub const LINEAR_CPU_QUICK_RB: usize = {quick};
 pub const LINEAR_CPU_BEST_RB: usize = {best};
@@ -30,6 +31,7 @@ pub const LINEAR_CPU_BEST: [&str; 3] = [{best_entries}];
 ",
         chains = peak::CHAINS,
         unroll = peak::UNROLL,
+        short_unroll = peak::SHORT_UNROLL,
         quick = BLOCKS[0],
         best = BLOCKS[1],
         quick_entries = entries(BLOCKS[0]),

@@ -496,20 +496,37 @@ pub fn fma_invocations(max_workgroups_per_dimension: u32) -> usize {
     GROUPS.min(max_workgroups_per_dimension as usize) * 64
 }
 
-/// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs): the faster of the
-/// `fma()` chains and the same chains written `a * x + y`, since compilers treat the two
-/// differently (Mesa 25.0's lavapipe runs `fma()` several times slower than 22.3's) and the
-/// kernels use both.
+/// FMA probe invocations on a CPU implementation (256 workgroups of 64): enough for every
+/// thread and SIMD lane, few enough that each runs many iterations, so the count measures
+/// the chains rather than the start of 2 Mi invocations (on Mesa 25.0's llvmpipe one
+/// iteration per invocation read half the rate of 64).
+pub const CPU_FMA_INVOCATIONS: usize = 1 << 14;
+
+/// The FMA probe's invocations per dispatch on this engine's adapter: [`CPU_FMA_INVOCATIONS`]
+/// on a CPU implementation, else [`fma_invocations`].
+pub fn fma_probe_invocations(engine: &Engine) -> usize {
+    if engine.adapter().device_type == "Cpu" {
+        CPU_FMA_INVOCATIONS
+    } else {
+        fma_invocations(engine.limits().max_compute_workgroups_per_dimension)
+    }
+}
+
+/// Register-only multiply-add throughput in GFLOP/s (shaders/peak.rs): the fastest of the
+/// `fma()` chains, the same chains written `a * x + y`, and those with a short loop body,
+/// since compilers treat them differently (Mesa 25.0's lavapipe runs the long bodies 3–6×
+/// slower than 22.3's) and the kernels use all of them.
 pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
-    use tgraph::ops::peak::FmaForm;
-    let fused = peak_gflops_form(engine, reps, FmaForm::Fused)?;
-    let mad = peak_gflops_form(engine, reps, FmaForm::MulAdd)?;
-    Ok(fused.max(mad))
+    let mut best = 0.0f64;
+    for form in tgraph::ops::peak::FmaForm::ALL {
+        best = best.max(peak_gflops_form(engine, reps, form)?);
+    }
+    Ok(best)
 }
 
 /// [`peak_gflops`] for one way of writing the multiply-adds.
 pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::FmaForm) -> Result<f64> {
-    let len = fma_invocations(engine.limits().max_compute_workgroups_per_dimension);
+    let len = fma_probe_invocations(engine);
     let src = engine.upload(&[0.5f32; 4])?;
     let dst = engine.storage((16 * len) as u64)?;
     // The invocations the grid really runs (grid_1d folds a long grid into rows).
@@ -531,7 +548,7 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
-            let per_iter = tgraph::ops::peak::FMA_FLOPS_PER_ITERATION as f64;
+            let per_iter = form.flops_per_iteration() as f64;
             let flops = ran * iters as f64 * per_iter;
             return Ok(flops / (ms * 1e-3) / 1e9);
         }
@@ -1022,7 +1039,7 @@ pub fn bench_adapter(
     let (copy_chunk, copy_buffers) = copy_probe_size(engine.max_binding());
     let probe_sizes = ProbeSizes {
         fma_invocations: tgraph::gpu::invocations(
-            tgraph::gpu::grid_1d(fma_invocations(engine.limits().max_compute_workgroups_per_dimension), 64),
+            tgraph::gpu::grid_1d(fma_probe_invocations(engine), 64),
             64,
         ),
         copy_bytes: copy_chunk * copy_buffers as u64,

@@ -142,15 +142,15 @@ fn pytorch_device_cuda_without_a_gpu_is_one_error_line() {
     assert!(line.starts_with("error: --pytorch-device cuda: torch.cuda.is_available() is False"), "{line}");
 }
 
-/// Both forms of the FMA probe compute the chains they count, against an f64 reference: the
+/// Every form of the FMA probe computes the chains it counts, against an f64 reference: the
 /// `a * x + y` form is the faster one on some drivers and must not be folded away or wrong.
 #[test]
 fn fma_probe_forms_match_the_f64_chains() {
-    use tgraph::ops::peak::{fma_form, FmaForm, UNROLL_STEPS};
+    use tgraph::ops::peak::{fma_form, FmaForm};
     let e = engine();
     let (len, iters, x, y) = (256usize, 3u32, 0.999f32, 0.001f32);
     let src = tgraph::Tensor::from_host(e, &[0.5f32; 4], 4, 1).unwrap();
-    for form in [FmaForm::Fused, FmaForm::MulAdd] {
+    for form in FmaForm::ALL {
         let dst = tgraph::Tensor::empty(e, len, 4).unwrap();
         let mut c = e.commands("probe check");
         fma_form(&mut c, form, len, iters, x, y, &src.binding(), &dst.binding()).unwrap();
@@ -161,7 +161,7 @@ fn fma_probe_forms_match_the_f64_chains() {
             a[1] = a[0] + 1.0;
             a[2] = a[0] + 2.0;
             let mut a: Vec<f64> = a.iter().map(|&v| v as f64).collect();
-            for _ in 0..iters as usize * UNROLL_STEPS {
+            for _ in 0..iters as usize * form.steps() {
                 for v in &mut a {
                     *v = *v * x as f64 + y as f64;
                 }

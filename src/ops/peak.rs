@@ -15,6 +15,7 @@ pub const FAMILY: Family = Family {
 
 const FMA: Kernel = Kernel::new(&FAMILY, "fma_peak");
 const MAD: Kernel = Kernel::new(&FAMILY, "mad_peak");
+const MAD_SHORT: Kernel = Kernel::new(&FAMILY, "mad_peak_short");
 
 /// How the probe's multiply-adds are written.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -23,6 +24,25 @@ pub enum FmaForm {
     Fused,
     /// `a * x + y` (the compiler may fuse it or not).
     MulAdd,
+    /// `a * x + y` with a loop body of `PEAK_SHORT_UNROLL` steps instead of `PEAK_UNROLL`.
+    MulAddShort,
+}
+
+impl FmaForm {
+    pub const ALL: [FmaForm; 3] = [FmaForm::Fused, FmaForm::MulAdd, FmaForm::MulAddShort];
+
+    /// Multiply-add steps of each chain per iteration.
+    pub fn steps(self) -> usize {
+        match self {
+            FmaForm::Fused | FmaForm::MulAdd => shapes::PEAK_UNROLL,
+            FmaForm::MulAddShort => shapes::PEAK_SHORT_UNROLL,
+        }
+    }
+
+    /// FLOPs of one invocation per iteration: chains × steps × vec4 × 2.
+    pub fn flops_per_iteration(self) -> usize {
+        shapes::PEAK_CHAINS * self.steps() * 4 * 2
+    }
 }
 const COPY: Kernel = Kernel::new(&FAMILY, "copy_peak");
 
@@ -69,6 +89,7 @@ pub fn fma_form(
     let kernel = match form {
         FmaForm::Fused => FMA,
         FmaForm::MulAdd => MAD,
+        FmaForm::MulAddShort => MAD_SHORT,
     };
     let p = PeakParams { len: u32_of("invocations", len)?, iters, x, y };
     let groups = grid_1d(len, 64);
