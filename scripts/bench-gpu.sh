@@ -25,8 +25,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 repo=$(pwd)
 # The engine's GPU-relevant test targets: kernels against f64 references, backward passes
-# against finite differences, the fused layers, the whole head.
-gpu_tests=(kernels gradcheck fused head)
+# against finite differences, the fused layers, the whole head, the portable dense layers'
+# variants (tile sizes, split-K, vec4 loads).
+# Time limits (seconds), 300 in all: adapters 10 + 10, tests 90 together, bench 170, chart 20.
+gpu_tests=(kernels gradcheck fused head portable_gemm)
 
 if [ "${1:-}" = "--prepare" ]; then
   dir="${2:?--prepare DIR}"
@@ -54,10 +56,10 @@ if [ ! -x "$bin" ]; then
 fi
 tests="${TGRAPH_TESTS:-$(dirname "$bin")/tests}"
 
-timeout 30 "$bin" adapters | tee "$out/adapters.txt"
+timeout 10 "$bin" adapters | tee "$out/adapters.txt"
 adapter="${2:-}"
 if [ -z "$adapter" ]; then
-  adapter=$(timeout 30 "$bin" adapters --json | "$py" -c '
+  adapter=$(timeout 10 "$bin" adapters --json | "$py" -c '
 import json, sys
 a = [x for x in json.load(sys.stdin) if x["backend"] == "Vulkan" and x["device_type"] != "Cpu"]
 print(a[0]["name"] + " (Vulkan)" if a else "")')
@@ -69,9 +71,16 @@ echo "bench-gpu: adapter $adapter"
 export WGPU_ADAPTER_NAME="$adapter"
 {
   if [ -d "$tests" ]; then
-    for t in "${gpu_tests[@]}"; do timeout 60 "$tests/$t" --test-threads 1; done
+    # One limit for all of them: each test gets what the earlier ones left.
+    deadline=$((SECONDS + 90))
+    for t in "${gpu_tests[@]}"; do
+      left=$((deadline - SECONDS))
+      [ "$left" -gt 0 ] || { echo "bench-gpu: no time left for test $t" >&2; exit 1; }
+      timeout "$left" "$tests/$t" --test-threads 1
+    done
   else
-    timeout 120 cargo test --release $(printf -- '--test %s ' "${gpu_tests[@]}") -- --test-threads 1
+    # Without prebuilt tests the build comes first: not within the 5 minutes.
+    timeout 600 cargo test --release $(printf -- '--test %s ' "${gpu_tests[@]}") -- --test-threads 1
   fi
 } 2>&1 | tee "$out/tests.txt"
 

@@ -709,7 +709,7 @@ impl PortableGemm {
             }
         };
         format!(
-            "{tiles}; split-K to about {SPLIT_TARGET} workgroups where K allows slices of >= {SPLIT_MIN_K} \
+            "{tiles}, vec4 global loads where the views' offsets and strides are multiples of 4; split-K to about {SPLIT_TARGET} workgroups where K allows slices of >= {SPLIT_MIN_K} \
              (at most {SPLIT_MAX} slices, summed in order); bias gradient in row chunks of {COL_CHUNK} over {COL_SERIAL} rows"
         )
     }
