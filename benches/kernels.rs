@@ -39,8 +39,8 @@ fn kernels(cr: &mut Criterion) {
         g.bench_function(format!("{name} forward {rows}x{inp}->{out}"), |b| {
             b.iter(|| {
                 run(&e, &|c| {
-                    linear::forward(c, &xv, rows, &l.values, l.w, l.b, &View::rows(&y.buf_arc(), 0, out))
-                        .unwrap()
+                    let yv = View::rows(&y.buf_arc(), 0, out);
+                    linear::forward(c, &xv, rows, &l.values, l.w, l.b, &yv, &linear::Epilogue::None).unwrap()
                 })
             })
         });

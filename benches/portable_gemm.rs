@@ -90,7 +90,9 @@ fn layer_products(e: &Engine, rows: usize, name: &str, inp: usize, out: usize) -
         Product {
             label: format!("{name} forward {shape}"),
             flops,
-            record: Box::new(move |c| linear::forward(c, &xv, rows, &p1, w, out * inp, &yv).unwrap()),
+            record: Box::new(move |c| {
+                linear::forward(c, &xv, rows, &p1, w, out * inp, &yv, &linear::Epilogue::None).unwrap()
+            }),
         },
         Product {
             label: format!("{name} dX"),

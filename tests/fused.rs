@@ -78,21 +78,11 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let mut c = e.commands("test");
                     let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
                     let xv = rv(&xt, inp);
-                    linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope))
-                        .unwrap();
+                    let act = linear::Epilogue::LeakyRelu(slope);
+                    linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), &act).unwrap();
                     // Both outputs of one kernel: the layer's result and its activation.
-                    linear::forward_dual_act(
-                        &mut c,
-                        &xv,
-                        rows,
-                        &params,
-                        wv,
-                        b_off,
-                        &rv(&h, out),
-                        slope,
-                        &rv(&a, out),
-                    )
-                    .unwrap();
+                    let dual = linear::Epilogue::DualLeakyRelu { slope, act: &rv(&a, out) };
+                    linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), &dual).unwrap();
                     let (dyv, gv) = (rv(&dyt, out), rv(&gt, inp));
                     linear::backward_input_act(
                         &mut c,
@@ -178,7 +168,8 @@ fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     let y = View::rows(&Tensor::empty(e, rows, out).unwrap().buf_arc(), 0, out);
     let wide = View::rows(&Tensor::empty(e, rows, 2 * out).unwrap().buf_arc(), 0, 2 * out);
     for act in [&y, &wide] {
-        let err = linear::forward_dual_act(&mut c, &xv, rows, &params, wv, out * inp, &y, 0.01, act);
+        let dual = linear::Epilogue::DualLeakyRelu { slope: 0.01, act };
+        let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &y, &dual);
         assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
     }
     assert_eq!(c.num_dispatches(), 0);
@@ -207,13 +198,15 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-/// The fused epilogues and the unfused step do the same float operations in the same order,
-/// so they agree bitwise — on every dense-layer path, both first layers, over several steps.
-/// (The fused decode + loss sums in another order: checked to rounding below.)
+/// The fused schedule and the plain tape ops do the same float operations in the same order,
+/// so they agree bitwise — on every dense-layer path and kernel tier, both first layers, over
+/// several steps. (The fused decode + loss sums in another order: checked to rounding below.)
 #[test]
 fn fused_and_unfused_steps_agree_bitwise() {
     for path in PATHS {
-        fused_and_unfused_steps_agree(&path_engine(path, KernelTier::Quick), &format!("{path:?}"));
+        for tier in [KernelTier::Quick, KernelTier::Best] {
+            fused_and_unfused_steps_agree(&path_engine(path, tier), &format!("{path:?} {tier:?}"));
+        }
     }
 }
 
@@ -345,10 +338,11 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 let mut c = e.commands("test");
                 let xv = View::rows(&xt.buf_arc(), 0, inp);
                 let (rv, yv) = (View::rows(&rt.buf_arc(), 0, out), View::rows(&y.buf_arc(), 0, out));
-                linear::forward_res_act(&mut c, &xv, rows, &params, wv, b_off, &rv, slope, &yv).unwrap();
+                let epi = linear::Epilogue::ResidualLeakyRelu { slope, res: &rv };
+                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &yv, &epi).unwrap();
                 // The unfused passes: the same products, then the element-wise kernels.
                 let zv = View::rows(&z.buf_arc(), 0, out);
-                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &zv).unwrap();
+                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &zv, &linear::Epilogue::None).unwrap();
                 let n = rows * out;
                 tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
                 tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
@@ -378,17 +372,9 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
     let mut c = e.commands("test");
     // Another row stride than the output.
     let wide = Tensor::empty(e, rows, 2 * out).unwrap();
-    let err = linear::forward_res_act(
-        &mut c,
-        &xv,
-        rows,
-        &params,
-        wv,
-        out * inp,
-        &View::rows(&wide.buf_arc(), 0, 2 * out),
-        0.01,
-        &yv,
-    );
+    let wide = View::rows(&wide.buf_arc(), 0, 2 * out);
+    let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &wide };
+    let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &yv, &epi);
     assert!(matches!(err, Err(tgraph::Error::Validation { .. })), "{err:?}");
     // The bias in another buffer than the weights.
     let other = e.upload(&vec![0.0f32; out]).unwrap();
@@ -411,14 +397,14 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
         let mut c = e.commands("test");
         let (xv, yv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&y.buf_arc(), 0, out));
         let rv = View::rows(&short, 0, out);
-        let err =
-            linear::forward_res_act(&mut c, &xv, rows, &params, wv, out * inp, &rv, 0.01, &yv).unwrap_err();
+        let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
+        let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &yv, &epi).unwrap_err();
         assert!(err.to_string().contains("binding 3 covers 96 bytes"), "{path:?}: {err}");
         // The bias read through B: a weights' buffer without room for it is refused too.
         let no_bias = e.upload(&vec![0.0f32; out * inp]).unwrap();
         let rv = View::rows(&y.buf_arc(), 0, out);
-        let err =
-            linear::forward_res_act(&mut c, &xv, rows, &no_bias, wv, out * inp, &rv, 0.01, &yv).unwrap_err();
+        let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
+        let err = linear::forward(&mut c, &xv, rows, &no_bias, wv, out * inp, &yv, &epi).unwrap_err();
         assert!(err.to_string().contains("binding 2 covers"), "{path:?}: {err}");
         assert_eq!(c.num_dispatches(), 0, "{path:?}");
     }
@@ -581,110 +567,41 @@ fn the_fused_decode_and_loss_agree_with_the_separate_ops() {
     }
 }
 
-/// The fused ops' own derivative passes (no dense layer reads their output, so nothing takes
-/// the derivative into its dX) and the residual's gradient added into one that exists: the
-/// tape's fused ops against the separate passes, bitwise, with the output's gradient seeded.
+/// The head on a tape it shares with a host model, as one op whose backward is the fused
+/// schedule, against the plain ops (`set_fused(false)`): loss, dL/dF and every parameter
+/// gradient bitwise, with dL/dF both written fresh and added to (the head recorded twice on
+/// the same features), on every dense-layer path and both first layers.
 #[test]
-fn fused_ops_backward_on_their_own_match_the_separate_passes_bitwise() {
-    use tgraph::ops::pair_gather::{PairIndex, PairMode};
-    use tgraph::params::{linear_tensors, ParamSet};
-    let e = engine();
-    let layout = BatchLayout::new(&[0, 2, 5, 9], 9).unwrap();
-    let ix = std::sync::Arc::new(PairIndex::new(e, &layout, PairMode::PairT).unwrap());
-    let (d, h) = (5, 7);
-    let rows = ix.rows;
-    let mut r = rng(41);
-    let (f32s, _) = rand_vec(&mut r, 9 * d);
-    let (dy32, _) = rand_vec(&mut r, rows * h);
-    let (x32, _) = rand_vec(&mut r, rows * h);
-    let (res32, _) = gate_values(&mut r, rows * h);
-    let (g0, _) = rand_vec(&mut r, rows * h);
-    let slope = 0.1f32;
-    let mut results = Vec::new();
-    for fused in [true, false] {
-        let mut params = ParamSet::zeros(e, &linear_tensors(&[("embed", 2 * d, h), ("l", h, h)])).unwrap();
-        params.init_linear_uniform(&mut rng(9)).unwrap();
-        let (pe, pl) = (params.linear("embed").unwrap(), params.linear("l").unwrap());
-        let mut tape = Tape::new(e);
-        let mut c = e.commands("test");
-        params.zero_grads(&mut c);
-        let f = tape.input(Tensor::from_host(e, &f32s, 9, d).unwrap(), true);
-        let x = tape.input(Tensor::from_host(e, &x32, rows, h).unwrap(), true);
-        let res = tape.input(Tensor::from_host(e, &res32, rows, h).unwrap(), true);
-        let (y1, y2) = if fused {
-            (
-                tape.pair_embed_act(&mut c, f, &pe, &ix, slope).unwrap(),
-                tape.linear_res_act(&mut c, x, res, &pl, slope).unwrap(),
-            )
-        } else {
-            let emb = tape.pair_embed(&mut c, f, &pe, &ix).unwrap();
-            let z = tape.linear(&mut c, x, &pl).unwrap();
-            let s = tape.add(&mut c, res, z).unwrap();
-            (tape.leaky_relu(&mut c, emb, slope).unwrap(), tape.leaky_relu(&mut c, s, slope).unwrap())
-        };
-        tape.set_grad(y1, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
-        tape.set_grad(y2, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
-        // The residual already has a gradient: its share is added into it.
-        tape.set_grad(res, Tensor::from_host(e, &g0, rows, h).unwrap()).unwrap();
-        tape.backward(&mut c).unwrap();
-        c.submit().unwrap();
-        let host = |v| bits(&tape.grad(v).unwrap().to_host(e).unwrap());
-        let values = [y1, y2].map(|v| bits(&tape.value(v).to_host(e).unwrap()));
-        let grads: Vec<Vec<u32>> = params.grads().unwrap().iter().map(|g| bits(&g.2)).collect();
-        results.push((values, host(f), host(x), host(res), grads));
+fn the_fused_head_on_a_shared_tape_matches_the_plain_ops_bitwise() {
+    let (layout, f, t, m) = head_batch();
+    for path in PATHS {
+        let e = path_engine(path, KernelTier::Quick);
+        for factorized in [true, false] {
+            for times in [1, 2] {
+                let mut runs = Vec::new();
+                for fused in [true, false] {
+                    let mut head = TGraphHead::new(&e, head_config(factorized)).unwrap();
+                    head.set_fused(fused);
+                    head.set_fused_decode(false);
+                    let mut tape = Tape::new(&e);
+                    let mut c = e.commands("test");
+                    let fv = tape.input(Tensor::from_host(&e, &f, 9, 8).unwrap(), true);
+                    let losses: Vec<_> = (0..times)
+                        .map(|_| head.record_loss(&mut tape, &mut c, fv, &layout, &t, &m).unwrap())
+                        .collect();
+                    tape.backward(&mut c).unwrap();
+                    c.submit().unwrap();
+                    let mut got: Vec<u32> =
+                        losses.iter().flat_map(|&l| bits(&tape.value(l).to_host(&e).unwrap())).collect();
+                    got.extend(bits(&tape.grad(fv).unwrap().to_host(&e).unwrap()));
+                    for g in head.params().grads().unwrap() {
+                        got.extend(bits(&g.2));
+                    }
+                    runs.push(got);
+                }
+                let what = format!("{path:?} factorised {factorized}, recorded {times}×");
+                assert!(runs[0] == runs[1], "{what}: the fused schedule and the plain ops differ");
+            }
+        }
     }
-    assert!(results[0].0 == results[1].0, "forward values differ");
-    assert!(results[0].1 == results[1].1, "dF differs");
-    assert!(results[0].2 == results[1].2, "dX differs");
-    assert!(results[0].3 == results[1].3, "d(residual) differs");
-    assert!(results[0].4 == results[1].4, "parameter gradients differ");
-}
-
-/// block1.3's fused pair of outputs where the activated one has two readers (so no dX can
-/// take its derivative): its gradient joins the other output's through the separate
-/// derivative pass, bitwise as the unfused linear + leaky ReLU give it.
-#[test]
-fn a_dual_output_read_twice_falls_back_to_the_separate_derivative_bitwise() {
-    use tgraph::params::{linear_tensors, ParamSet};
-    let e = engine();
-    let (rows, h) = (11, 8);
-    let mut r = rng(43);
-    let (x32, _) = rand_vec(&mut r, rows * h);
-    let (dy32, _) = rand_vec(&mut r, rows * h);
-    let (g0, _) = gate_values(&mut r, rows * h);
-    let slope = 0.1f32;
-    let mut results = Vec::new();
-    for fused in [true, false] {
-        let shapes = [("l", h, h), ("m", h, h), ("n", h, h)];
-        let mut params = ParamSet::zeros(e, &linear_tensors(&shapes)).unwrap();
-        params.init_linear_uniform(&mut rng(10)).unwrap();
-        let [pl, pm, pn] = ["l", "m", "n"].map(|n| params.linear(n).unwrap());
-        let mut tape = Tape::new(e);
-        let mut c = e.commands("test");
-        params.zero_grads(&mut c);
-        let x = tape.input(Tensor::from_host(e, &x32, rows, h).unwrap(), true);
-        let (hh, a) = if fused {
-            tape.linear_dual_act(&mut c, x, &pl, slope).unwrap()
-        } else {
-            let hh = tape.linear(&mut c, x, &pl).unwrap();
-            (hh, tape.leaky_relu(&mut c, hh, slope).unwrap())
-        };
-        let y1 = tape.linear(&mut c, a, &pm).unwrap();
-        let y2 = tape.linear(&mut c, a, &pn).unwrap();
-        tape.set_grad(y1, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
-        tape.set_grad(y2, Tensor::from_host(e, &dy32, rows, h).unwrap()).unwrap();
-        // The first output's own reader (the residual) gave it a gradient already.
-        tape.set_grad(hh, Tensor::from_host(e, &g0, rows, h).unwrap()).unwrap();
-        tape.backward(&mut c).unwrap();
-        let passes = c.dispatch_labels().iter().filter(|l| l.starts_with("activation::")).count();
-        c.submit().unwrap();
-        let values = [hh, a].map(|v| bits(&tape.value(v).to_host(e).unwrap()));
-        let grads: Vec<Vec<u32>> = params.grads().unwrap().iter().map(|g| bits(&g.2)).collect();
-        results.push((values, bits(&tape.grad(x).unwrap().to_host(e).unwrap()), grads, passes));
-    }
-    assert!(results[0].0 == results[1].0, "forward values differ");
-    assert!(results[0].1 == results[1].1, "dX differs");
-    assert!(results[0].2 == results[1].2, "parameter gradients differ");
-    // Only the forward activation is saved: the derivative pass runs in both.
-    assert_eq!(results[0].3 + 1, results[1].3, "element-wise passes {:?}", (results[0].3, results[1].3));
 }

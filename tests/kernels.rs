@@ -53,7 +53,7 @@ fn record_layer(
     (wv, b_off): (linear::WeightView, usize),
     accumulate_dx: bool,
 ) {
-    linear::forward(c, &v.x, rows, params, wv, b_off, &v.y).unwrap();
+    linear::forward(c, &v.x, rows, params, wv, b_off, &v.y, &linear::Epilogue::None).unwrap();
     linear::backward_input(c, &v.dy, rows, params, wv, &v.dx, accumulate_dx).unwrap();
     linear::backward_weight(c, &v.dy, &v.x, rows, grads, wv, Some(b_off)).unwrap();
 }

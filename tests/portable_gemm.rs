@@ -95,7 +95,7 @@ impl Layer {
             let dyv = View::rows(&dyb, r0 * out, out);
             let yv = View { buf: y.buf_arc(), off: r0 * 2 * out + out, rs: 2 * out, cs: 1 };
             let dxv = View { buf: dx.buf_arc(), off: r0 * 2 * inp + inp, rs: 2 * inp, cs: 1 };
-            linear::forward(&mut c, &xv, n, &params, wv, b_off, &yv).unwrap();
+            linear::forward(&mut c, &xv, n, &params, wv, b_off, &yv, &linear::Epilogue::None).unwrap();
             linear::backward_input(&mut c, &dyv, n, &params, wv, &dxv, true).unwrap();
             linear::backward_weight(&mut c, &dyv, &xv, n, &grads, wv, Some(b_off)).unwrap();
         }
@@ -294,20 +294,21 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
             let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
             let mut c = e.commands("test");
             let xv = rv(&xt, inp);
-            linear::forward_act(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), Some(slope)).unwrap();
-            linear::forward_dual_act(
+            linear::forward(
                 &mut c,
                 &xv,
                 rows,
                 &params,
                 wv,
                 b_off,
-                &rv(&h, out),
-                slope,
-                &rv(&a, out),
+                &rv(&y, out),
+                &linear::Epilogue::LeakyRelu(slope),
             )
             .unwrap();
-            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&z, out)).unwrap();
+            let dual = linear::Epilogue::DualLeakyRelu { slope, act: &rv(&a, out) };
+            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), &dual).unwrap();
+            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&z, out), &linear::Epilogue::None)
+                .unwrap();
             activation::leaky_relu(&mut c, rows * out, slope, &z.binding(), &za.binding()).unwrap();
             let (dyv, gv, resv) = (rv(&dyt, out), rv(&gt, inp), rv(&rt, inp));
             linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, None, &rv(&dz, inp))

@@ -721,7 +721,8 @@ impl<'a> Ctx<'a> {
         let xv = View::rows(x.buf(), 0, inp);
         let dyv = View::rows(dy.buf(), 0, out);
         self.compute(&format!("{name} forward"), shape.clone(), flops, &|c| {
-            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &View::rows(y.buf(), 0, out))
+            let yv = View::rows(y.buf(), 0, out);
+            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &yv, &linear::Epilogue::None)
         })?;
         self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
             linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(dx.buf(), 0, inp), false)

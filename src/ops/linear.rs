@@ -861,72 +861,14 @@ fn reach_col_sum(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     [f32_reach(a), 0, 0, f32_reach(last(p.c_off, 1, 0, n, 1)), 0]
 }
 
-/// `Y = X Wᵀ + b` for `x: [rows, w.inp]`, `y: [rows, w.out]`; W and b live in `params`.
+/// `Y = epi(X Wᵀ + b)` for `x: [rows, w.inp]`, `y: [rows, w.out]`; W and b live in `params`.
+/// The epilogue is applied in the same kernel: [`Epilogue::None`] the plain layer,
+/// [`Epilogue::LeakyRelu`] with its activation, [`Epilogue::ResidualLeakyRelu`] the residual
+/// block's last layer (`lrelu(X Wᵀ + b + R)`, `R` laid out like `y`),
+/// [`Epilogue::DualLeakyRelu`] a layer whose output feeds a residual and an activation
+/// (`H` into `y`, `lrelu(H)` into the epilogue's view).
+#[allow(clippy::too_many_arguments)]
 pub fn forward(
-    cmds: &mut Commands,
-    x: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: usize,
-    y: &View,
-) -> Result<()> {
-    forward_act(cmds, x, rows, params, w, bias_off, y, None)
-}
-
-/// `Y = X Wᵀ + b`, or with `slope` given `Y = lrelu(X Wᵀ + b)` in the same kernel.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_act(
-    cmds: &mut Commands,
-    x: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: usize,
-    y: &View,
-    slope: Option<f32>,
-) -> Result<()> {
-    let epi = slope.map(Epilogue::LeakyRelu).unwrap_or(Epilogue::None);
-    forward_with(cmds, x, rows, params, w, bias_off, y, &epi)
-}
-
-/// `Y = lrelu(X Wᵀ + b + R)` in one kernel, for a residual `res` laid out like `y`
-/// (`[rows, w.out]`): the residual block's last layer with its add and activation.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_res_act(
-    cmds: &mut Commands,
-    x: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: usize,
-    res: &View,
-    slope: f32,
-    y: &View,
-) -> Result<()> {
-    forward_with(cmds, x, rows, params, w, bias_off, y, &Epilogue::ResidualLeakyRelu { slope, res })
-}
-
-/// `H = X Wᵀ + b` into `y` and `A = lrelu(H)` into `act` (laid out like `y`, another
-/// buffer) in one kernel: a layer whose output feeds a residual and an activation.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_dual_act(
-    cmds: &mut Commands,
-    x: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: usize,
-    y: &View,
-    slope: f32,
-    act: &View,
-) -> Result<()> {
-    forward_with(cmds, x, rows, params, w, bias_off, y, &Epilogue::DualLeakyRelu { slope, act })
-}
-
-/// The forward `X Wᵀ + b` (W and b in `params`) with `epi` applied in the kernel.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_with(
     cmds: &mut Commands,
     x: &View,
     rows: usize,

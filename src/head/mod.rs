@@ -13,14 +13,16 @@ use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
-use crate::ops::decode_loss::{self, DecodeWeight};
 use crate::ops::l1_loss::{self, Reduction};
 use crate::ops::pair_gather::PairIndex;
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
 use crate::tape::{LossSpec, Tape, Var};
 use crate::tensor::Tensor;
 use rand::SeedableRng;
+use schedule::FusedHead;
 use std::sync::Arc;
+
+pub(crate) mod schedule;
 
 /// The official module names, in order (a checkpoint must load into the PyTorch module).
 pub const LAYER_NAMES: [&str; 6] =
@@ -398,78 +400,50 @@ impl TGraphHead {
         Ok((0..total).step_by(per_chunk).map(|s| (s, per_chunk.min(total - s))).collect())
     }
 
-    /// Records the head's forward on `tape` for camera features `f` (`[N, D]`) and the rows
-    /// of `ix`, returning the raw MLP output `[rows, 3]` (without the + e3 of pair-t).
-    pub(crate) fn record_forward(
-        &self,
-        tape: &mut Tape,
-        cmds: &mut Commands,
-        f: Var,
-        ix: &Arc<PairIndex>,
-    ) -> Result<Var> {
-        let (h, activated) = self.record_hidden(tape, cmds, f, ix)?;
-        let x = if activated { h } else { tape.leaky_relu(cmds, h, self.config.negative_slope as f32)? };
-        tape.linear(cmds, x, &self.params.linear(LAYER_NAMES[5])?)
+    /// The fused schedule over the rows of `ix` where the fusions are on (their derivatives
+    /// are read from the activations' signs, so they need slope ≥ 0); None: the plain ops.
+    fn schedule(&self, ix: &Arc<PairIndex>) -> Result<Option<FusedHead>> {
+        let slope = self.config.negative_slope as f32;
+        if !self.fused || slope.is_nan() || slope < 0.0 {
+            return Ok(None);
+        }
+        Ok(Some(FusedHead {
+            engine: self.engine.clone(),
+            layers: FusedHead::layers(&self.params)?,
+            ix: ix.clone(),
+            slope,
+            factorized: self.config.factorized,
+        }))
     }
 
-    /// Records the layers before the decode: the residual block's output `h` `[rows, H2]`
-    /// and whether the leaky ReLU that feeds the decode is already applied to it (fused into
-    /// block2.3's epilogue).
-    fn record_hidden(
-        &self,
-        tape: &mut Tape,
-        cmds: &mut Commands,
-        f: Var,
-        ix: &Arc<PairIndex>,
-    ) -> Result<(Var, bool)> {
+    /// Records the head's forward on `tape` as plain ops (the reference the fused schedule is
+    /// checked against, `set_fused(false)`) for camera features `f` (`[N, D]`) and the rows
+    /// of `ix`, returning the raw MLP output `[rows, 3]` (without the + e3 of pair-t).
+    fn record_plain(&self, tape: &mut Tape, cmds: &mut Commands, f: Var, ix: &Arc<PairIndex>) -> Result<Var> {
         let slope = self.config.negative_slope as f32;
-        let p = &self.params;
-        // A dense layer whose output only feeds a leaky ReLU: one fused op (slope ≥ 0).
-        let fused = self.fused && slope >= 0.0;
-        let linear_lrelu = |tape: &mut Tape, cmds: &mut Commands, x: Var, name: &str| -> Result<Var> {
-            let lp = p.linear(name)?;
-            if fused {
-                tape.linear_act(cmds, x, &lp, slope)
-            } else {
-                let y = tape.linear(cmds, x, &lp)?;
-                tape.leaky_relu(cmds, y, slope)
-            }
-        };
-        let x = if self.config.factorized {
-            let lp = p.linear(LAYER_NAMES[0])?;
-            if fused {
-                // The activation in the pair gather-add's epilogue.
-                tape.pair_embed_act(cmds, f, &lp, ix, slope)?
-            } else {
-                let e = tape.pair_embed(cmds, f, &lp, ix)?;
-                tape.leaky_relu(cmds, e, slope)?
-            }
+        let p = |k: usize| self.params.linear(LAYER_NAMES[k]);
+        let e = if self.config.factorized {
+            tape.pair_embed(cmds, f, &p(0)?, ix)?
         } else {
             let x = tape.pair_gather(cmds, f, ix)?;
-            linear_lrelu(tape, cmds, x, LAYER_NAMES[0])?
+            tape.linear(cmds, x, &p(0)?)?
         };
-        let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[1])?;
-        // block1.3's output is read as it is (the residual) and activated (block2.1): both
-        // written by one kernel, the activation's backward in block2.1's dX.
-        let (h, x) = if fused {
-            tape.linear_dual_act(cmds, x, &p.linear(LAYER_NAMES[2])?, slope)?
-        } else {
-            let h = tape.linear(cmds, x, &p.linear(LAYER_NAMES[2])?)?;
-            (h, tape.leaky_relu(cmds, h, slope)?)
-        };
-        let x = linear_lrelu(tape, cmds, x, LAYER_NAMES[3])?;
-        if fused {
-            // The residual add and the activation after it in block2.3's epilogue.
-            Ok((tape.linear_res_act(cmds, x, h, &p.linear(LAYER_NAMES[4])?, slope)?, true))
-        } else {
-            let x = tape.linear(cmds, x, &p.linear(LAYER_NAMES[4])?)?;
-            Ok((tape.add(cmds, h, x)?, false))
-        }
+        let x = tape.leaky_relu(cmds, e, slope)?;
+        let x = tape.linear(cmds, x, &p(1)?)?;
+        let x = tape.leaky_relu(cmds, x, slope)?;
+        let h = tape.linear(cmds, x, &p(2)?)?;
+        let x = tape.leaky_relu(cmds, h, slope)?;
+        let x = tape.linear(cmds, x, &p(3)?)?;
+        let x = tape.leaky_relu(cmds, x, slope)?;
+        let x = tape.linear(cmds, x, &p(4)?)?;
+        let h = tape.add(cmds, h, x)?;
+        let x = tape.leaky_relu(cmds, h, slope)?;
+        tape.linear(cmds, x, &p(5)?)
     }
 
     /// The rows' predictions `[rows, 3]` and whether they include the + e3 of pair-t: the
     /// fused decode's forward (bitwise what the fused training step takes its loss of, + e3
-    /// included), else the separate layers (without it).
+    /// included), else the decode layer's output (without it).
     fn record_prediction(
         &self,
         tape: &mut Tape,
@@ -477,18 +451,11 @@ impl TGraphHead {
         f: Var,
         ix: &Arc<PairIndex>,
     ) -> Result<(Tensor, bool)> {
-        let z = self.z_offset();
-        if self.fused && self.fused_decode {
-            let (h, activated) = self.record_hidden(tape, cmds, f, ix)?;
-            let h = tape.value(h).clone();
-            let p = self.params.linear(LAYER_NAMES[5])?;
-            let slope = self.config.negative_slope as f32;
-            let wt = DecodeWeight { w: p.w, bias_off: p.b, slope, input_activated: activated };
-            let y = Tensor::empty(&self.engine, h.rows, 3)?;
-            decode_loss::predict(cmds, h.rows, h.cols, &h.binding(), &p.values, &wt, z, &y.binding())?;
-            return Ok((y, true));
+        if let Some(head) = self.schedule(ix)? {
+            let acts = head.head_forward(cmds, tape.value(f))?;
+            return head.predict(cmds, &acts, self.z_offset(), self.fused_decode);
         }
-        let y = self.record_forward(tape, cmds, f, ix)?;
+        let y = self.record_plain(tape, cmds, f, ix)?;
         Ok((tape.value(y).clone(), false))
     }
 
@@ -496,25 +463,20 @@ impl TGraphHead {
         self.config.repr.z_offset()
     }
 
-    /// Records forward and loss for the rows of `ix` (targets and mask of those rows only).
-    #[allow(clippy::too_many_arguments)]
-    fn record_rows(
+    /// The loss's view of the rows of `ix`: their targets and mask, uploaded, and where the
+    /// loss kernels find their sequences.
+    fn loss_spec(
         &self,
-        tape: &mut Tape,
-        cmds: &mut Commands,
-        f: Var,
         layout: &BatchLayout,
-        ix: &Arc<PairIndex>,
+        ix: &PairIndex,
         scale: &Tensor,
         targets: &[f32],
         mask: &[f32],
-    ) -> Result<Var> {
+    ) -> Result<LossSpec> {
         let (a, n) = (ix.row_start, ix.rows);
-        let target = Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?;
-        let mask = Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?;
-        let spec = LossSpec {
-            target,
-            mask,
+        Ok(LossSpec {
+            target: Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?,
+            mask: Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?,
             scale: scale.clone(),
             offs: ix.offsets_binding(),
             row_base: layout.num_sequences() + 1,
@@ -522,15 +484,26 @@ impl TGraphHead {
             row_start: a,
             z_offset: self.z_offset(),
             weight: self.config.loss_weight as f32,
-        };
-        if self.fused && self.fused_decode {
-            // Decode, + e3 and loss (forward and backward) in one pass over the rows.
-            let (h, _) = self.record_hidden(tape, cmds, f, ix)?;
-            let decode = self.params.linear(LAYER_NAMES[5])?;
-            return tape.decode_l1_loss(cmds, h, &decode, self.config.negative_slope as f32, spec);
+        })
+    }
+
+    /// Records forward and loss for the rows of `ix` (`spec` holds those rows' targets): the
+    /// fused schedule as one tape op, else the plain ops.
+    fn record_rows(
+        &self,
+        tape: &mut Tape,
+        cmds: &mut Commands,
+        f: Var,
+        ix: &Arc<PairIndex>,
+        spec: LossSpec,
+    ) -> Result<Var> {
+        match self.schedule(ix)? {
+            Some(head) => schedule::record_loss(tape, cmds, head, f, spec, self.fused_decode),
+            None => {
+                let pred = self.record_plain(tape, cmds, f, ix)?;
+                tape.l1_loss(cmds, pred, spec)
+            }
         }
-        let pred = self.record_forward(tape, cmds, f, ix)?;
-        tape.l1_loss(cmds, pred, spec)
     }
 
     /// Records forward and loss on a tape the caller owns (to train the head inside a bigger
@@ -564,7 +537,8 @@ impl TGraphHead {
             });
         }
         self.params.zero_grads(cmds);
-        self.record_rows(tape, cmds, f, layout, &entry.ix, &entry.scale, targets, mask)
+        let spec = self.loss_spec(layout, &entry.ix, &entry.scale, targets, mask)?;
+        self.record_rows(tape, cmds, f, &entry.ix, spec)
     }
 
     /// Records the head's AdamW step (after the tape's backward).
@@ -595,7 +569,8 @@ impl TGraphHead {
             let ix = if chunks.len() == 1 { entry.ix.clone() } else { Arc::new(entry.ix.chunk(start, len)) };
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.clone(), want_df);
-            let l = self.record_rows(&mut tape, cmds, fv, layout, &ix, &entry.scale, targets, mask)?;
+            let spec = self.loss_spec(layout, &ix, &entry.scale, targets, mask)?;
+            let l = self.record_rows(&mut tape, cmds, fv, &ix, spec)?;
             tape.backward(cmds)?;
             // Chunks add up in order, so the result is deterministic.
             let lt = tape.value(l).clone();
