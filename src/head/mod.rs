@@ -262,8 +262,11 @@ impl TGraphHead {
     /// [`crate::ops::decode_loss`]), or records them all as separate passes. The element-wise
     /// fusions do the same float operations in the same order (bitwise equal results); the
     /// fused decode + loss sums in another order (equal to rounding; [`TGraphHead::set_fused_decode`]
-    /// turns it alone off). The default is the engine's (`EngineOptions::fused`: on unless
-    /// `TGRAPH_FUSED=0` where the CLI, the Python package or the tests open the engine).
+    /// turns it alone off). Fused, the step runs the explicit schedule of src/head/schedule.rs
+    /// (one tape op); unfused, the plain tape ops (a negative slope, whose derivative cannot be
+    /// read from the activation's sign, records those too). The default is the engine's
+    /// (`EngineOptions::fused`: on unless `TGRAPH_FUSED=0` where the CLI, the Python package
+    /// or the tests open the engine).
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }
@@ -509,7 +512,8 @@ impl TGraphHead {
     /// Records forward and loss on a tape the caller owns (to train the head inside a bigger
     /// model on the same engine); the caller runs `tape.backward`, then [`TGraphHead::update`].
     /// Zeroes the head's gradients first. Returns the loss value (`1 × 1`). The batch must fit
-    /// in one chunk (see [`TGraphHead::plan_chunks`]).
+    /// in one chunk (see [`TGraphHead::plan_chunks`]). With the fusions on, the head is one op
+    /// of the tape whose backward is the fused schedule; off, its plain ops.
     pub fn record_loss(
         &mut self,
         tape: &mut Tape,
