@@ -208,6 +208,11 @@ impl Tape {
         &self.values[v.0]
     }
 
+    /// How many ops are recorded (the fused T-Graph head counts as one).
+    pub fn num_ops(&self) -> usize {
+        self.ops.len()
+    }
+
     /// The gradient of `v` after `backward` (None if nothing flowed into it).
     pub fn grad(&self, v: Var) -> Option<&Tensor> {
         self.grads[v.0].as_ref()

@@ -589,6 +589,11 @@ fn the_fused_head_on_a_shared_tape_matches_the_plain_ops_bitwise() {
                     let losses: Vec<_> = (0..times)
                         .map(|_| head.record_loss(&mut tape, &mut c, fv, &layout, &t, &m).unwrap())
                         .collect();
+                    // Fused, the head is one op of the tape; unfused, its plain ops: the
+                    // embedding (naive: gather and dense layer), 5 dense layers, 5 leaky ReLUs,
+                    // the add and the loss.
+                    let ops = if fused { 1 } else { 13 + !factorized as usize };
+                    assert_eq!(tape.num_ops(), times * ops, "{path:?} factorised {factorized} fused {fused}");
                     tape.backward(&mut c).unwrap();
                     c.submit().unwrap();
                     let mut got: Vec<u32> =
