@@ -28,68 +28,45 @@ pub const FAMILY: Family = Family {
     requires: wgpu::Features::empty(),
 };
 
+/// A workgroup-tiled family: the tile's invocation rows and outputs per invocation (`WG_M`,
+/// `TM`, shaders/linear_tiled.wgsl) and how A and B are loaded (scalar or vec4).
+macro_rules! tiled_family {
+    ($name:literal, $wg_m:literal, $tm:literal, $ab:literal) => {
+        Family {
+            name: $name,
+            source: concat!(
+                prelude!(),
+                "const WG_M: u32 = ",
+                $wg_m,
+                ";\nconst TM: u32 = ",
+                $tm,
+                ";\n",
+                include_str!("../../shaders/linear_common.wgsl"),
+                include_str!(concat!("../../shaders/", $ab)),
+                include_str!("../../shaders/linear_tiled.wgsl")
+            ),
+            layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
+            params: GEMM_PARAMS,
+            requires: wgpu::Features::empty(),
+        }
+    };
+}
+
 /// The workgroup-tiled kernels of the portable path: 64 × 64 tiles of C, 16 × 16 invocations
 /// of 4 × 4 outputs (shaders/linear_tiled.wgsl).
-pub const TILED_FAMILY: Family = Family {
-    name: "linear_tiled",
-    source: concat!(
-        prelude!(),
-        "const WG_M: u32 = 16u;\nconst TM: u32 = 4u;\n",
-        include_str!("../../shaders/linear_common.wgsl"),
-        include_str!("../../shaders/linear_ab.wgsl"),
-        include_str!("../../shaders/linear_tiled.wgsl")
-    ),
-    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
-    params: GEMM_PARAMS,
-    requires: wgpu::Features::empty(),
-};
+pub const TILED_FAMILY: Family = tiled_family!("linear_tiled", "16u", "4u", "linear_ab.wgsl");
 
 /// The same tiles with 16 × 8 invocations of 8 × 4 outputs, for adapters that allow fewer
 /// than 256 invocations per workgroup (GLES 3.1 guarantees 128).
-pub const TILED128_FAMILY: Family = Family {
-    name: "linear_tiled128",
-    source: concat!(
-        prelude!(),
-        "const WG_M: u32 = 8u;\nconst TM: u32 = 8u;\n",
-        include_str!("../../shaders/linear_common.wgsl"),
-        include_str!("../../shaders/linear_ab.wgsl"),
-        include_str!("../../shaders/linear_tiled.wgsl")
-    ),
-    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
-    params: GEMM_PARAMS,
-    requires: wgpu::Features::empty(),
-};
+pub const TILED128_FAMILY: Family = tiled_family!("linear_tiled128", "8u", "8u", "linear_ab.wgsl");
 
 /// [`TILED_FAMILY`] with vec4 global loads (shaders/linear_ab_vec4.wgsl), for views whose
 /// offsets, strides and contiguous extents are multiples of 4; the same bits.
-pub const TILED_VEC4_FAMILY: Family = Family {
-    name: "linear_tiled_vec4",
-    source: concat!(
-        prelude!(),
-        "const WG_M: u32 = 16u;\nconst TM: u32 = 4u;\n",
-        include_str!("../../shaders/linear_common.wgsl"),
-        include_str!("../../shaders/linear_ab_vec4.wgsl"),
-        include_str!("../../shaders/linear_tiled.wgsl")
-    ),
-    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
-    params: GEMM_PARAMS,
-    requires: wgpu::Features::empty(),
-};
+pub const TILED_VEC4_FAMILY: Family = tiled_family!("linear_tiled_vec4", "16u", "4u", "linear_ab_vec4.wgsl");
 
 /// [`TILED128_FAMILY`] with vec4 global loads.
-pub const TILED128_VEC4_FAMILY: Family = Family {
-    name: "linear_tiled128_vec4",
-    source: concat!(
-        prelude!(),
-        "const WG_M: u32 = 8u;\nconst TM: u32 = 8u;\n",
-        include_str!("../../shaders/linear_common.wgsl"),
-        include_str!("../../shaders/linear_ab_vec4.wgsl"),
-        include_str!("../../shaders/linear_tiled.wgsl")
-    ),
-    layout: &[Uniform, Read, Read, Read, ReadWrite, ReadWrite],
-    params: GEMM_PARAMS,
-    requires: wgpu::Features::empty(),
-};
+pub const TILED128_VEC4_FAMILY: Family =
+    tiled_family!("linear_tiled128_vec4", "8u", "8u", "linear_ab_vec4.wgsl");
 
 const GEMM_PARAMS: crate::gpu::ParamsLayout = params_layout!(GemmParams {
     m,
