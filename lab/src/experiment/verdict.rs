@@ -185,6 +185,18 @@ pub struct Decision {
     pub seeds_needed: Option<usize>,
 }
 
+impl Decision {
+    /// A verdict the rule settles on (no seeds needed): the camera-centre interval, then `rest`.
+    fn settled(verdict: Verdict, cc: &Interval, rest: &str) -> Decision {
+        Decision { verdict, reason: interval_text(cc) + rest, seeds_needed: None }
+    }
+}
+
+/// How every decision's reason begins: the camera-centre interval.
+fn interval_text(cc: &Interval) -> String {
+    format!("95 % interval [{:+.4}, {:+.4}]", cc.ci95[0], cc.ci95[1])
+}
+
 /// Same-seed differences to `none` of every T-Graph variant.
 pub fn paired(runs: &VariantRuns) -> BTreeMap<Variant, Paired> {
     let mut out = BTreeMap::new();
@@ -259,14 +271,11 @@ pub fn decide(p: &Paired, c: &Checks, v: Variant) -> Decision {
     let cc = &p.camera_center;
     let loss = |i: &Interval| i.ci95[1] < 0.0;
     if cc.ci95[0] > 0.0 && !loss(&p.rotation) && !loss(&p.translation) {
-        return Decision {
-            verdict: Verdict::Reproduced,
-            reason: format!(
-                "95 % interval [{:+.4}, {:+.4}] above 0, no significant rotation or translation loss",
-                cc.ci95[0], cc.ci95[1]
-            ),
-            seeds_needed: None,
-        };
+        return Decision::settled(
+            Verdict::Reproduced,
+            cc,
+            " above 0, no significant rotation or translation loss",
+        );
     }
     let fit = c.fit_ratio.get(&v).copied();
     let mut failed = Vec::new();
@@ -291,24 +300,16 @@ pub fn decide(p: &Paired, c: &Checks, v: Variant) -> Decision {
         None => failed.push("λ = 0 was not checked".into()),
     }
     if cc.ci95[1] < MIN_EFFECT && failed.is_empty() {
-        return Decision {
-            verdict: Verdict::Refuted,
-            reason: format!(
-                "95 % interval [{:+.4}, {:+.4}] below +{MIN_EFFECT}, every check holds",
-                cc.ci95[0], cc.ci95[1]
-            ),
-            seeds_needed: None,
-        };
+        return Decision::settled(Verdict::Refuted, cc, &format!(" below +{MIN_EFFECT}, every check holds"));
     }
     if let Some(o) = c.oracle_ratio.get(&v).copied().filter(|o| *o >= FIT_RATIO) {
-        return Decision {
-            verdict: Verdict::Untestable,
-            reason: format!(
-                "95 % interval [{:+.4}, {:+.4}]; the oracle ratio {o:.2} is not below {FIT_RATIO}: even from the ground truth the head fits its targets no better than the per-n constant here",
-                cc.ci95[0], cc.ci95[1]
+        return Decision::settled(
+            Verdict::Untestable,
+            cc,
+            &format!(
+                "; the oracle ratio {o:.2} is not below {FIT_RATIO}: even from the ground truth the head fits its targets no better than the per-n constant here"
             ),
-            seeds_needed: None,
-        };
+        );
     }
     // Seeds that would move the interval past 0 (towards reproduced) or below +0.01
     // (towards refuted) at the observed mean and spread.
@@ -321,7 +322,7 @@ pub fn decide(p: &Paired, c: &Checks, v: Variant) -> Decision {
         (a, b) => a.or(b),
     }
     .filter(|k| *k > cc.k);
-    let mut reason = format!("95 % interval [{:+.4}, {:+.4}]", cc.ci95[0], cc.ci95[1]);
+    let mut reason = interval_text(cc);
     if cc.ci95[0] > 0.0 {
         reason.push_str(" above 0 but a significant rotation or translation loss");
     }
