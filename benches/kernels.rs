@@ -6,7 +6,6 @@ use std::time::Duration;
 use tgraph::gpu::Commands;
 use tgraph::ops::linear;
 use tgraph::ops::pair_gather::{self, PairIndex};
-use tgraph::ops::View;
 use tgraph::params::{linear_tensors, ParamSet};
 use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
 
@@ -35,47 +34,28 @@ fn kernels(cr: &mut Criterion) {
         let dy = Tensor::from_host(&e, &vec![0.5; rows * out], rows, out).unwrap();
         let y = Tensor::empty(&e, rows, out).unwrap();
         let dx = Tensor::empty(&e, rows, inp).unwrap();
-        let (xv, dyv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&dy.buf_arc(), 0, out));
+        let (xv, dyv) = (x.view(), dy.view());
         g.bench_function(format!("{name} forward {rows}x{inp}->{out}"), |b| {
             b.iter(|| {
-                run(&e, &|c| {
-                    let yv = View::rows(&y.buf_arc(), 0, out);
-                    linear::forward(c, &xv, rows, &l.values, l.w, l.b, &yv, &linear::Epilogue::None).unwrap()
-                })
+                run(&e, &|c| linear::forward(c, &xv, &l.values, &y.view(), &linear::Epilogue::None).unwrap())
             })
         });
         g.bench_function(format!("{name} dX"), |b| {
-            b.iter(|| {
-                run(&e, &|c| {
-                    linear::backward_input(
-                        c,
-                        &dyv,
-                        rows,
-                        &l.values,
-                        l.w,
-                        &View::rows(&dx.buf_arc(), 0, inp),
-                        false,
-                    )
-                    .unwrap()
-                })
-            })
+            b.iter(|| run(&e, &|c| linear::backward_input(c, &dyv, &l.values, &dx.view(), false).unwrap()))
         });
         g.bench_function(format!("{name} dW"), |b| {
-            b.iter(|| {
-                run(&e, &|c| linear::backward_weight(c, &dyv, &xv, rows, &l.grads, l.w, Some(l.b)).unwrap())
-            })
+            b.iter(|| run(&e, &|c| linear::backward_weight(c, &dyv, &xv, &l.grads).unwrap()))
         });
     }
     let ix = PairIndex::new(&e, &layout, Repr::PairT.into()).unwrap();
     let ab = Tensor::from_host(&e, &vec![0.5; 176 * 2048], 176, 2048).unwrap();
-    let bias = Tensor::from_host(&e, &vec![0.5; 1024], 1024, 1).unwrap();
+    let bias = Tensor::from_host(&e, &vec![0.5; 1024], 1, 1024).unwrap();
     let emb = Tensor::empty(&e, rows, 1024).unwrap();
     let dab = Tensor::empty(&e, 176, 2048).unwrap();
     g.bench_function("pair_gather_add", |b| {
         b.iter(|| {
             run(&e, &|c| {
-                pair_gather::gather_add(c, &ix, &ab.binding(), 1024, &bias.binding(), 0, &emb.binding())
-                    .unwrap()
+                pair_gather::gather_add(c, &ix, &ab.binding(), &bias.view(), &emb.binding()).unwrap()
             })
         })
     });

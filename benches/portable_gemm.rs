@@ -7,8 +7,8 @@
 //! `cargo bench --bench portable_gemm [-- ROUNDS]`.
 use std::time::Instant;
 use tgraph::gpu::{Binding, Commands, EngineOptions, LinearPath};
-use tgraph::ops::linear::{self, PortableGemm, WeightView};
-use tgraph::ops::View;
+use tgraph::ops::linear::{self, PortableGemm};
+use tgraph::Linear;
 use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
 
 fn wall_ms(e: &Engine, copies: usize, record: &dyn Fn(&mut Commands)) -> f64 {
@@ -28,7 +28,8 @@ fn peak_gflops(e: &Engine) -> f64 {
     let (src, dst) = (Binding::whole(&src), Binding::whole(&dst));
     let mut iters = 8u32;
     loop {
-        let rec = |c: &mut Commands| tgraph::ops::peak::fma(c, len, iters, 0.999, 0.001, &src, &dst).unwrap();
+        let probe = tgraph::ops::peak::FmaProbe { len, iters, x: 0.999, y: 0.001 };
+        let rec = |c: &mut Commands| tgraph::ops::peak::fma(c, &probe, &src, &dst).unwrap();
         wall_ms(e, 1, &rec);
         let ms = (0..3).map(|_| wall_ms(e, 1, &rec)).fold(f64::INFINITY, f64::min);
         if ms >= 20.0 || iters >= 1 << 16 {
@@ -75,36 +76,34 @@ fn layer_products(e: &Engine, rows: usize, name: &str, inp: usize, out: usize) -
     }
     let params = e.upload(&flat).unwrap();
     let grads = e.upload(&vec![0.0f32; flat.len()]).unwrap();
-    let w = WeightView { off: 0, out, inp, ld: inp };
     let x = Tensor::from_host(e, &vec![0.5; rows * inp], rows, inp).unwrap();
     let dy = Tensor::from_host(e, &vec![0.25; rows * out], rows, out).unwrap();
     let y = Tensor::empty(e, rows, out).unwrap();
     let dx = Tensor::empty(e, rows, inp).unwrap();
-    let (xv, dyv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&dy.buf_arc(), 0, out));
-    let (yv, dxv) = (View::rows(&y.buf_arc(), 0, out), View::rows(&dx.buf_arc(), 0, inp));
+    let (xv, dyv) = (x.view(), dy.view());
+    let (yv, dxv) = (y.view(), dx.view());
     let flops = 2.0 * (rows * inp * out) as f64;
     let shape = format!("{rows}x{inp}->{out}");
-    let (p1, p2, p3, g3) = (params.clone(), params.clone(), params, grads);
+    let layer = |buf| Linear::row_major(buf, 0, [out, inp], Some(out * inp));
+    let (p1, p2, p3, g3) = (layer(&params), layer(&params), params.clone(), layer(&grads));
     let (xv2, dyv2) = (xv.clone(), dyv.clone());
     vec![
         Product {
             label: format!("{name} forward {shape}"),
             flops,
-            record: Box::new(move |c| {
-                linear::forward(c, &xv, rows, &p1, w, out * inp, &yv, &linear::Epilogue::None).unwrap()
-            }),
+            record: Box::new(move |c| linear::forward(c, &xv, &p1, &yv, &linear::Epilogue::None).unwrap()),
         },
         Product {
             label: format!("{name} dX"),
             flops,
-            record: Box::new(move |c| linear::backward_input(c, &dyv, rows, &p2, w, &dxv, false).unwrap()),
+            record: Box::new(move |c| linear::backward_input(c, &dyv, &p2, &dxv, false).unwrap()),
         },
         Product {
             label: format!("{name} dW + db"),
             flops,
             record: Box::new(move |c| {
                 let _ = &p3;
-                linear::backward_weight(c, &dyv2, &xv2, rows, &g3, w, Some(out * inp)).unwrap()
+                linear::backward_weight(c, &dyv2, &xv2, &g3).unwrap()
             }),
         },
     ]

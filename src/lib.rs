@@ -55,4 +55,4 @@ pub use gpu::Engine;
 pub use head::{FeatureGrad, Features, HeadConfig, StepOptions, StepOutput, TGraphHead};
 pub use ops::adamw::AdamWConfig;
 pub use ops::l1_loss::Reduction;
-pub use tensor::Tensor;
+pub use tensor::{Linear, Norm, Param, Tensor, TensorView};

@@ -5,7 +5,7 @@ use crate::error::{Error, Result};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands, Engine};
 use crate::ops::adamw::{self, AdamWConfig};
-use crate::ops::linear::WeightView;
+use crate::tensor::{Linear, Norm, Param, TensorView};
 use rand::Rng;
 use std::sync::Arc;
 
@@ -36,25 +36,13 @@ impl ParamSpec {
     }
 }
 
-/// A linear layer's weight and bias inside a [`ParamSet`].
-#[derive(Clone, Debug)]
-pub struct LinearParam {
-    pub values: Arc<GpuBuffer>,
-    pub grads: Arc<GpuBuffer>,
-    pub w: WeightView,
-    pub b: usize,
-}
+/// A linear layer's weight `[out, inp]` and bias `[1, out]` inside a [`ParamSet`]: views
+/// on the values and, at the same offsets, on the gradients.
+pub type LinearParam = Param<Linear>;
 
-/// A LayerNorm's γ (`name.weight`) and β (`name.bias`), both `[d]`, inside a [`ParamSet`]:
-/// element offsets `g` and `b` into `values` (and the same offsets into `grads`).
-#[derive(Clone, Debug)]
-pub struct NormParam {
-    pub values: Arc<GpuBuffer>,
-    pub grads: Arc<GpuBuffer>,
-    pub d: usize,
-    pub g: usize,
-    pub b: usize,
-}
+/// A LayerNorm's γ (`name.weight`) and β (`name.bias`), both `[1, d]`, inside a
+/// [`ParamSet`]: views on the values and, at the same offsets, on the gradients.
+pub type NormParam = Param<Norm>;
 
 /// The parameters of one model, with their gradients and AdamW state on the GPU.
 pub struct ParamSet {
@@ -185,16 +173,25 @@ impl ParamSet {
         &self.engine
     }
 
-    /// The linear layer `name` (`name.weight`, `name.bias`).
+    /// The linear layer `name` (`name.weight` `[out, inp]`, `name.bias` `[out]`).
     pub fn linear(&self, name: &str) -> Result<LinearParam> {
         let w = self.spec(&format!("{name}.weight"))?;
         let b = self.spec(&format!("{name}.bias"))?;
-        Ok(LinearParam {
-            values: self.values.clone(),
-            grads: self.grads.clone(),
-            w: WeightView { off: w.offset, out: w.shape[0], inp: w.shape[1], ld: w.shape[1] },
-            b: b.offset,
-        })
+        let (out, inp) = match (w.shape.as_slice(), b.shape.as_slice()) {
+            (&[out, inp], &[bo]) if bo == out => (out, inp),
+            _ => {
+                return Err(Error::shape(
+                    format!("linear layer {name}"),
+                    "weight [out, in] and bias [out]",
+                    format!("{:?} and {:?}", w.shape, b.shape),
+                ))
+            }
+        };
+        let on = |buf: &Arc<GpuBuffer>| Linear {
+            weight: TensorView::row_major(buf, w.offset, out, inp),
+            bias: Some(TensorView::vector(buf, b.offset, out)),
+        };
+        Ok(Param { values: on(&self.values), grads: on(&self.grads) })
     }
 
     /// The LayerNorm `name` (`name.weight` = γ, `name.bias` = β, both `[d]`).
@@ -208,20 +205,20 @@ impl ParamSet {
                 format!("{:?} and {:?}", g.shape, b.shape),
             ));
         }
-        Ok(NormParam {
-            values: self.values.clone(),
-            grads: self.grads.clone(),
-            d: g.shape[0],
-            g: g.offset,
-            b: b.offset,
-        })
+        let d = g.shape[0];
+        let on = |buf: &Arc<GpuBuffer>| Norm {
+            gain: TensorView::vector(buf, g.offset, d),
+            bias: TensorView::vector(buf, b.offset, d),
+        };
+        Ok(Param { values: on(&self.values), grads: on(&self.grads) })
     }
 
     /// PyTorch `nn.LayerNorm` initialisation of the LayerNorm `name`: γ = 1, β = 0.
     pub fn init_norm(&self, name: &str) -> Result<()> {
-        let p = self.norm(name)?;
-        self.engine.write(&self.values, (p.g * 4) as u64, &vec![1.0f32; p.d])?;
-        self.engine.write(&self.values, (p.b * 4) as u64, &vec![0.0f32; p.d])
+        let p = self.norm(name)?.values;
+        let d = p.width();
+        self.engine.write(&self.values, (p.gain.offset * 4) as u64, &vec![1.0f32; d])?;
+        self.engine.write(&self.values, (p.bias.offset * 4) as u64, &vec![0.0f32; d])
     }
 
     /// Records zeroing the gradients (every backward accumulates into them).
@@ -248,10 +245,12 @@ impl ParamSet {
             cmds,
             cfg,
             self.len,
-            &Binding::whole(&self.values),
-            &Binding::whole(&self.grads),
-            &Binding::whole(&self.m),
-            &Binding::whole(&self.v),
+            &adamw::AdamWTensors {
+                theta: &Binding::whole(&self.values),
+                grad: &Binding::whole(&self.grads),
+                m: &Binding::whole(&self.m),
+                v: &Binding::whole(&self.v),
+            },
             &adamw::AdamWBuffers {
                 state: &Binding::whole(&self.opt_state),
                 table: &Binding::whole(table),

@@ -9,13 +9,13 @@
 //! reaches the tape.
 use crate::error::{Error, Phase, Result};
 use crate::gpu::{Binding, Commands, Engine};
-use crate::ops::attention::{self, SeqIndex};
+use crate::ops::activation;
+use crate::ops::attention::{self, AttentionGrads, SeqIndex};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
 use crate::ops::layer_norm;
 use crate::ops::linear::{self, Epilogue};
-use crate::ops::pair_embed::{self, EmbedWeight};
+use crate::ops::pair_embed;
 use crate::ops::pair_gather::{self, PairIndex};
-use crate::ops::{activation, View};
 use crate::params::{LinearParam, NormParam};
 use crate::tensor::Tensor;
 use std::sync::Arc;
@@ -170,10 +170,6 @@ pub struct Tape {
     ops: Vec<Op>,
 }
 
-fn rows_view(t: &Tensor) -> View {
-    View::rows(&t.buf, 0, t.cols)
-}
-
 fn same_shape(what: &str, a: &Tensor, b: &Tensor) -> Result<()> {
     if (a.rows, a.cols) != (b.rows, b.cols) {
         return Err(Error::shape(what, format!("{}×{}", a.rows, a.cols), format!("{}×{}", b.rows, b.cols)));
@@ -282,12 +278,12 @@ impl Tape {
     /// `y = x Wᵀ + b`.
     pub fn linear(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam) -> Result<Var> {
         let xt = self.values[x.0].clone();
-        if xt.cols != p.w.inp {
-            return Err(Error::shape("linear input columns", p.w.inp, xt.cols));
+        let inp = p.values.in_features();
+        if xt.cols != inp {
+            return Err(Error::shape("linear input columns", inp, xt.cols));
         }
-        let y = self.new_value(xt.rows, p.w.out, true)?;
-        let yv = rows_view(&self.values[y.0]);
-        linear::forward(cmds, &rows_view(&xt), xt.rows, &p.values, p.w, p.b, &yv, &Epilogue::None)?;
+        let y = self.new_value(xt.rows, p.values.out_features(), true)?;
+        linear::forward(cmds, &xt.view(), &p.values, &self.values[y.0].view(), &Epilogue::None)?;
         self.ops.push(Op::Linear { x, y, p: p.clone() });
         Ok(y)
     }
@@ -295,9 +291,9 @@ impl Tape {
     /// dW += dYᵀ X, db += Σ dY, dX (+)= dY W.
     fn linear_backward(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, dy: &Tensor) -> Result<()> {
         let xt = self.values[x.0].clone();
-        linear::backward_weight(cmds, &rows_view(dy), &rows_view(&xt), xt.rows, &p.grads, p.w, Some(p.b))?;
+        linear::backward_weight(cmds, &dy.view(), &xt.view(), &p.grads)?;
         if let Some((dx, acc)) = self.slot_if_needed(x)? {
-            linear::backward_input(cmds, &rows_view(dy), xt.rows, &p.values, p.w, &rows_view(&dx), acc)?;
+            linear::backward_input(cmds, &dy.view(), &p.values, &dx.view(), acc)?;
         }
         Ok(())
     }
@@ -359,7 +355,7 @@ impl Tape {
     }
 
     /// The factorised first layer (docs/spec.md §3): `y[r] = W_a f_a + W_b f_b + b` with
-    /// `W = [W_a | W_b]` (`p.w` is `[H, 2D]`); see [`pair_embed`].
+    /// `W = [W_a | W_b]` (`p`'s weight is `[H, 2D]`); see [`pair_embed`].
     pub fn pair_embed(
         &mut self,
         cmds: &mut Commands,
@@ -369,9 +365,8 @@ impl Tape {
     ) -> Result<Var> {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
-        let y = self.new_value(ix.rows, p.w.out, true)?;
-        let w = EmbedWeight { w: p.w, bias_off: p.b };
-        pair_embed::forward(cmds, ix, &ft.buf, ft.cols, &p.values, w, &self.values[y.0].binding())?;
+        let y = self.new_value(ix.rows, p.values.out_features(), true)?;
+        pair_embed::forward(cmds, ix, &ft.view(), &p.values, &self.values[y.0].view())?;
         self.ops.push(Op::PairEmbed { f, y, p: p.clone(), ix: ix.clone() });
         Ok(y)
     }
@@ -384,23 +379,22 @@ impl Tape {
         dy: &Tensor,
     ) -> Result<()> {
         let ft = self.values[f.0].clone();
-        let df = self.slot_if_needed(f)?;
-        let w = EmbedWeight { w: p.w, bias_off: p.b };
-        let df = df.as_ref().map(|(g, acc)| (&g.buf, *acc));
-        pair_embed::backward(cmds, ix, &ft.buf, ft.cols, &dy.buf, &p.values, &p.grads, w, df)
+        let df = self.slot_if_needed(f)?.map(|(g, acc)| (g.view(), acc));
+        let df = df.as_ref().map(|(g, acc)| (g, *acc));
+        pair_embed::backward(cmds, ix, &ft.view(), &dy.view(), p, df)
     }
 
     /// LayerNorm over the columns of `x` (`[rows, d]`), as `torch.nn.LayerNorm(d, eps)`:
     /// `y = (x − mean)/sqrt(var + eps)·γ + β`; γ, β's gradients go to `p`'s parameter set.
     pub fn layer_norm(&mut self, cmds: &mut Commands, x: Var, p: &NormParam, eps: f32) -> Result<Var> {
         let xt = self.values[x.0].clone();
-        if xt.cols != p.d {
-            return Err(Error::shape("layer norm input columns", p.d, xt.cols));
+        let d = p.values.width();
+        if xt.cols != d {
+            return Err(Error::shape("layer norm input columns", d, xt.cols));
         }
         let stats = Tensor::empty(&self.engine, xt.rows, 2)?;
         let y = self.new_value(xt.rows, xt.cols, true)?;
-        let (xb, sb, yb) = (xt.binding(), stats.binding(), self.values[y.0].binding());
-        layer_norm::forward(cmds, xt.rows, p, eps, &xb, &sb, &yb)?;
+        layer_norm::forward(cmds, &p.values, eps, &xt.view(), &stats.view(), &self.values[y.0].view())?;
         self.ops.push(Op::LayerNorm { x, y, p: p.clone(), eps, stats });
         Ok(y)
     }
@@ -413,9 +407,9 @@ impl Tape {
         dy: &Tensor,
     ) -> Result<()> {
         let xt = self.values[x.0].clone();
-        let dx = self.slot_if_needed(x)?.map(|(g, acc)| (g.binding(), acc));
-        let dx = dx.as_ref().map(|(b, acc)| (b, *acc));
-        layer_norm::backward(cmds, xt.rows, p, eps, &xt.binding(), &stats.binding(), &dy.binding(), dx)
+        let dx = self.slot_if_needed(x)?.map(|(g, acc)| (g.view(), acc));
+        let dx = dx.as_ref().map(|(v, acc)| (v, *acc));
+        layer_norm::backward(cmds, p, eps, &xt.view(), &stats.view(), &dy.view(), dx)
     }
 
     /// Multi-head self-attention within each sequence of `ix`: `qkv` is `[N, 3d]` with column
@@ -438,7 +432,7 @@ impl Tape {
         let d = qt.cols / 3;
         let probs = Tensor::empty(&self.engine, ix.probs_len(heads).max(1), 1)?;
         let y = self.new_value(qt.rows, d, self.needs_grad[qkv.0])?;
-        attention::forward(cmds, ix, d, heads, &qt.binding(), &probs.binding(), &self.values[y.0].binding())?;
+        attention::forward(cmds, ix, heads, &qt.view(), &probs.view(), &self.values[y.0].view())?;
         self.ops.push(Op::Attention { qkv, y, ix: ix.clone(), heads, probs });
         Ok(y)
     }
@@ -453,9 +447,8 @@ impl Tape {
         if let Some((dq, acc)) = self.slot_if_needed(qkv)? {
             let qt = self.values[qkv.0].clone();
             let ds = Tensor::empty(&self.engine, probs.rows, 1)?;
-            let (qb, pb, dyb, dsb, dqb) =
-                (qt.binding(), probs.binding(), dy.binding(), ds.binding(), dq.binding());
-            attention::backward(cmds, ix, qt.cols / 3, heads, &qb, &pb, &dyb, &dsb, &dqb, acc)?;
+            let g = AttentionGrads { dy: &dy.view(), ds: &ds.view(), dqkv: &dq.view(), accumulate: acc };
+            attention::backward(cmds, ix, heads, &qt.view(), &probs.view(), &g)?;
         }
         Ok(())
     }

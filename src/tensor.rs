@@ -1,4 +1,6 @@
-//! A GPU matrix: a pooled (or host-lent) buffer holding `rows × cols` f32s, row-major.
+//! A GPU matrix ([`Tensor`]: a pooled or host-lent buffer holding `rows × cols` f32s,
+//! row-major), the strided view ops take ([`TensorView`]), and the parameter views built on
+//! it ([`Linear`], [`Norm`], each as values and gradients in a [`Param`]).
 use crate::error::{Error, Result};
 use crate::gpu::commands::Binding;
 use crate::gpu::pool::GpuBuffer;
@@ -72,9 +74,9 @@ impl Tensor {
     pub fn exact_binding(&self) -> Binding {
         Binding { buf: self.buf.clone(), offset: 0, size: self.bytes().max(4) }
     }
-    /// The pooled buffer, for building views.
-    pub fn buf_arc(&self) -> std::sync::Arc<GpuBuffer> {
-        self.buf.clone()
+    /// The whole tensor as a row-major `[rows, cols]` view.
+    pub fn view(&self) -> TensorView {
+        TensorView::row_major(&self.buf, 0, self.rows, self.cols)
     }
     /// The underlying wgpu buffer (e.g. for a host to consume a gradient without a copy).
     pub fn buffer(&self) -> &wgpu::Buffer {
@@ -84,4 +86,144 @@ impl Tensor {
     pub fn to_host(&self, engine: &Engine) -> Result<Vec<f32>> {
         engine.read_f32(&self.buf, 0, self.len())
     }
+}
+
+/// A strided `[rows, cols]` matrix of f32s inside a buffer: element (i, j) lives at
+/// `offset + i·strides[0] + j·strides[1]` (elements, not bytes). What ops take; the shape
+/// travels with the view, so an op derives its sizes from its views and checks they agree.
+#[derive(Clone, Debug)]
+pub struct TensorView {
+    pub buffer: Arc<GpuBuffer>,
+    pub offset: usize,
+    pub shape: [usize; 2],
+    pub strides: [usize; 2],
+}
+
+impl TensorView {
+    /// A dense row-major `[rows, cols]` matrix starting at element `offset`.
+    pub fn row_major(buffer: &Arc<GpuBuffer>, offset: usize, rows: usize, cols: usize) -> TensorView {
+        TensorView { buffer: buffer.clone(), offset, shape: [rows, cols], strides: [cols, 1] }
+    }
+    /// A vector of `len` elements at `offset`, as a `[1, len]` row.
+    pub fn vector(buffer: &Arc<GpuBuffer>, offset: usize, len: usize) -> TensorView {
+        TensorView::row_major(buffer, offset, 1, len)
+    }
+    /// The transpose: the same elements with rows and columns swapped.
+    pub fn t(&self) -> TensorView {
+        TensorView {
+            buffer: self.buffer.clone(),
+            offset: self.offset,
+            shape: [self.shape[1], self.shape[0]],
+            strides: [self.strides[1], self.strides[0]],
+        }
+    }
+    pub fn rows(&self) -> usize {
+        self.shape[0]
+    }
+    pub fn cols(&self) -> usize {
+        self.shape[1]
+    }
+    pub fn len(&self) -> usize {
+        self.shape[0] * self.shape[1]
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Columns `start..start + len` of every row.
+    pub fn columns(&self, start: usize, len: usize) -> TensorView {
+        TensorView {
+            offset: self.offset + start * self.strides[1],
+            shape: [self.shape[0], len],
+            ..self.clone()
+        }
+    }
+    /// The same elements seen with another shape and strides (e.g. per-workgroup blocks of
+    /// a partials buffer).
+    pub fn strided(&self, offset: usize, shape: [usize; 2], strides: [usize; 2]) -> TensorView {
+        TensorView { buffer: self.buffer.clone(), offset, shape, strides }
+    }
+    /// Whether this is `[rows, cols]` (an error naming `what` otherwise).
+    pub fn expect_shape(&self, what: &str, rows: usize, cols: usize) -> Result<()> {
+        if self.shape != [rows, cols] {
+            return Err(Error::shape(what, format!("[{rows}, {cols}]"), format!("{:?}", self.shape)));
+        }
+        Ok(())
+    }
+    /// Rows stored one after another from element 0 (`[rows, cols]` with strides `[cols, 1]`
+    /// at offset 0): what the kernels that index a whole binding read and write.
+    pub fn is_dense(&self) -> bool {
+        self.offset == 0 && (self.strides == [self.shape[1], 1] || self.shape[0] <= 1 && self.strides[1] == 1)
+    }
+    /// The whole buffer as a binding (kernels index it with the view's offset and strides).
+    pub fn whole_binding(&self) -> Binding {
+        Binding::whole(&self.buffer)
+    }
+    /// A dense view's elements as a binding, rounded up to 16 bytes where the buffer has room
+    /// (as [`Tensor::binding`]); a view that is not dense is an error naming `op`.
+    pub fn dense_binding(&self, op: &str) -> Result<Binding> {
+        if !self.is_dense() {
+            return Err(Error::Layout {
+                op: op.into(),
+                msg: format!(
+                    "needs a dense row-major view at offset 0, got shape {:?}, strides {:?}, offset {}",
+                    self.shape, self.strides, self.offset
+                ),
+            });
+        }
+        let size = ((self.len() * 4) as u64).max(4).div_ceil(16) * 16;
+        Ok(Binding { buf: self.buffer.clone(), offset: 0, size: size.min(self.buffer.raw().size()) })
+    }
+}
+
+/// A linear layer's parameters as views: `weight` `[out, inp]` and `bias` `[1, out]` (a
+/// [`Param`] holds one on the values and one on the gradients).
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub weight: TensorView,
+    pub bias: Option<TensorView>,
+}
+
+impl Linear {
+    /// A layer as PyTorch stores it in `buffer`: a row-major weight `[out, inp]` at element
+    /// `weight_offset` and, if it has one, the bias `[out]` at `bias_offset`.
+    pub fn row_major(
+        buffer: &Arc<GpuBuffer>,
+        weight_offset: usize,
+        [out, inp]: [usize; 2],
+        bias_offset: Option<usize>,
+    ) -> Linear {
+        Linear {
+            weight: TensorView::row_major(buffer, weight_offset, out, inp),
+            bias: bias_offset.map(|b| TensorView::vector(buffer, b, out)),
+        }
+    }
+    /// Output features (the weight's rows).
+    pub fn out_features(&self) -> usize {
+        self.weight.rows()
+    }
+    /// Input features (the weight's columns).
+    pub fn in_features(&self) -> usize {
+        self.weight.cols()
+    }
+}
+
+/// A LayerNorm's γ (`gain`) and β (`bias`), both `[1, d]`.
+#[derive(Clone, Debug)]
+pub struct Norm {
+    pub gain: TensorView,
+    pub bias: TensorView,
+}
+
+impl Norm {
+    /// The normalised width `d`.
+    pub fn width(&self) -> usize {
+        self.gain.cols()
+    }
+}
+
+/// A parameter's views on the values and, laid out the same, on the gradients.
+#[derive(Clone, Debug)]
+pub struct Param<T> {
+    pub values: T,
+    pub grads: T,
 }

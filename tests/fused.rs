@@ -4,9 +4,10 @@
 mod common;
 use common::*;
 use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
-use tgraph::ops::{linear, View};
+use tgraph::ops::linear;
 use tgraph::tape::Tape;
 use tgraph::{BatchLayout, Features, HeadConfig, Repr, StepOptions, TGraphHead, Tensor};
+use tgraph::{Linear, TensorView};
 
 const PATHS: [LinearPath; 3] = [LinearPath::Portable, LinearPath::CpuSubgroup, LinearPath::CpuNoSubgroup];
 
@@ -19,19 +20,13 @@ fn path_engine(path: LinearPath, tier: KernelTier) -> tgraph::Engine {
 /// Random values with every third one exactly zero (the activation's x = 0 branch) and a
 /// third negative.
 /// `[pad | W | b]` on the GPU, as in the head's flat parameter buffer (vec4-aligned): the
-/// buffer, W's view and b's offset.
-fn padded_params(
-    e: &tgraph::Engine,
-    w32: &[f32],
-    b32: &[f32],
-    out: usize,
-    inp: usize,
-) -> (std::sync::Arc<tgraph::gpu::pool::GpuBuffer>, linear::WeightView, usize) {
+/// layer's views.
+fn padded_params(e: &tgraph::Engine, w32: &[f32], b32: &[f32], out: usize, inp: usize) -> Linear {
     let pad = 4;
     let mut flat = vec![0.5f32; pad];
     flat.extend(w32);
     flat.extend(b32);
-    (e.upload(&flat).unwrap(), linear::WeightView { off: pad, out, inp, ld: inp }, pad + out * inp)
+    Linear::row_major(&e.upload(&flat).unwrap(), pad, [out, inp], Some(pad + out * inp))
 }
 
 fn gate_values(r: &mut rand_chacha::ChaCha8Rng, len: usize) -> (Vec<f32>, Vec<f64>) {
@@ -68,7 +63,7 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let (dy32, dy) = rand_vec(&mut r, rows * out);
                     let (g32, g) = gate_values(&mut r, rows * inp);
                     let (res32, res) = rand_vec(&mut r, rows * inp);
-                    let (params, wv, b_off) = padded_params(&e, &w32, &b32, out, inp);
+                    let layer = padded_params(&e, &w32, &b32, out, inp);
                     let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
                     let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
                     let rt = Tensor::from_host(&e, &res32, rows, inp).unwrap();
@@ -76,40 +71,19 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
                     let [y, h, a] = [(); 3].map(|_| Tensor::empty(&e, rows, out).unwrap());
                     let [dz, dh] = [(); 2].map(|_| Tensor::empty(&e, rows, inp).unwrap());
                     let mut c = e.commands("test");
-                    let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
-                    let xv = rv(&xt, inp);
+                    let xv = xt.view();
                     let act = linear::Epilogue::LeakyRelu(slope);
-                    linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&y, out), &act).unwrap();
+                    linear::forward(&mut c, &xv, &layer, &y.view(), &act).unwrap();
                     // Both outputs of one kernel: the layer's result and its activation.
-                    let dual = linear::Epilogue::DualLeakyRelu { slope, act: &rv(&a, out) };
-                    linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), &dual).unwrap();
-                    let (dyv, gv) = (rv(&dyt, out), rv(&gt, inp));
-                    linear::backward_input_act(
-                        &mut c,
-                        &dyv,
-                        rows,
-                        &params,
-                        wv,
-                        &gv,
-                        slope,
-                        None,
-                        &rv(&dz, inp),
-                    )
-                    .unwrap();
+                    let dual = linear::Epilogue::DualLeakyRelu { slope, act: &a.view() };
+                    linear::forward(&mut c, &xv, &layer, &h.view(), &dual).unwrap();
+                    let (dyv, gv) = (dyt.view(), gt.view());
+                    let grad = linear::ActGrad { slope, gate: &gv, res: None };
+                    linear::backward_input_act(&mut c, &dyv, &layer, &dz.view(), &grad).unwrap();
                     // The same with a gradient already there for the activation's input.
-                    let resv = rv(&rt, inp);
-                    linear::backward_input_act(
-                        &mut c,
-                        &dyv,
-                        rows,
-                        &params,
-                        wv,
-                        &gv,
-                        slope,
-                        Some(&resv),
-                        &rv(&dh, inp),
-                    )
-                    .unwrap();
+                    let resv = rt.view();
+                    let grad = linear::ActGrad { slope, gate: &gv, res: Some(&resv) };
+                    linear::backward_input_act(&mut c, &dyv, &layer, &dh.view(), &grad).unwrap();
                     c.submit().unwrap();
                     let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
                     let want_y = linear::cpu::forward_act(&x, &w, &b, rows, inp, out, slope as f64);
@@ -141,37 +115,45 @@ fn fused_forward_and_derivative_match_f64_on_every_path() {
 fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
     let e = engine();
     let (rows, inp, out) = (4, 8, 4);
-    let params = e.upload(&vec![0.0f32; out * inp]).unwrap();
-    let wv = linear::WeightView { off: 0, out, inp, ld: inp };
+    let layer = Linear::row_major(&e.upload(&vec![0.0f32; out * inp]).unwrap(), 0, [out, inp], None);
     let dy = Tensor::empty(e, rows, out).unwrap();
     let g = Tensor::empty(e, rows, 2 * inp).unwrap();
     let dz = Tensor::empty(e, rows, inp).unwrap();
     let mut c = e.commands("test");
     // A gate with another row stride than dZ.
-    let gv = View::rows(&g.buf_arc(), 0, 2 * inp);
-    let (dyv, dzv) = (View::rows(&dy.buf_arc(), 0, out), View::rows(&dz.buf_arc(), 0, inp));
-    let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, None, &dzv);
+    let gv = g.view().columns(0, inp);
+    let (dyv, dzv) = (dy.view(), dz.view());
+    let grad = linear::ActGrad { slope: 0.01, gate: &gv, res: None };
+    let err = linear::backward_input_act(&mut c, &dyv, &layer, &dzv, &grad);
     assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     let g = Tensor::empty(e, rows, inp).unwrap();
-    let gv = View::rows(&g.buf_arc(), 0, inp);
+    let gv = g.view();
     // An added gradient with another row stride, or in the output's own buffer (which holds
     // the partial sums of the reduction blocks).
-    let wide = View::rows(&Tensor::empty(e, rows, 2 * inp).unwrap().buf_arc(), 0, 2 * inp);
+    let wide = Tensor::empty(e, rows, 2 * inp).unwrap().view().columns(0, inp);
     for res in [&wide, &dzv] {
-        let err = linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, 0.01, Some(res), &dzv);
+        let grad = linear::ActGrad { slope: 0.01, gate: &gv, res: Some(res) };
+        let err = linear::backward_input_act(&mut c, &dyv, &layer, &dzv, &grad);
         assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     }
     // A second output in the first one's buffer, or laid out unlike it.
     let x = Tensor::empty(e, rows, inp).unwrap();
-    let xv = View::rows(&x.buf_arc(), 0, inp);
+    let xv = x.view();
     let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
-    let y = View::rows(&Tensor::empty(e, rows, out).unwrap().buf_arc(), 0, out);
-    let wide = View::rows(&Tensor::empty(e, rows, 2 * out).unwrap().buf_arc(), 0, 2 * out);
+    let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
+    let y = Tensor::empty(e, rows, out).unwrap().view();
+    let wide = Tensor::empty(e, rows, 2 * out).unwrap().view().columns(0, out);
     for act in [&y, &wide] {
         let dual = linear::Epilogue::DualLeakyRelu { slope: 0.01, act };
-        let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &y, &dual);
+        let err = linear::forward(&mut c, &xv, &layer, &y, &dual);
         assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     }
+    // A view whose shape disagrees with the product's is refused, naming the check.
+    let short = Tensor::empty(e, rows - 1, out).unwrap().view();
+    let err = linear::forward(&mut c, &xv, &layer, &short, &linear::Epilogue::None);
+    assert!(matches!(err, Err(tgraph::Error::Shape { ref what, .. }) if what.contains("output")), "{err:?}");
+    let err = linear::forward(&mut c, &y, &layer, &y, &linear::Epilogue::None);
+    assert!(matches!(err, Err(tgraph::Error::Shape { .. })), "{err:?}");
     assert_eq!(c.num_dispatches(), 0);
 }
 
@@ -330,19 +312,17 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 let (w32, w) = rand_vec(&mut r, out * inp);
                 let (b32, b) = rand_vec(&mut r, out);
                 let (res32, res) = gate_values(&mut r, rows * out);
-                let (params, wv, b_off) = padded_params(&e, &w32, &b32, out, inp);
+                let layer = padded_params(&e, &w32, &b32, out, inp);
                 let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
                 let rt = Tensor::from_host(&e, &res32, rows, out).unwrap();
                 let t = || Tensor::empty(&e, rows, out).unwrap();
                 let (y, z, sum, act) = (t(), t(), t(), t());
                 let mut c = e.commands("test");
-                let xv = View::rows(&xt.buf_arc(), 0, inp);
-                let (rv, yv) = (View::rows(&rt.buf_arc(), 0, out), View::rows(&y.buf_arc(), 0, out));
-                let epi = linear::Epilogue::ResidualLeakyRelu { slope, res: &rv };
-                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &yv, &epi).unwrap();
+                let xv = xt.view();
+                let epi = linear::Epilogue::ResidualLeakyRelu { slope, res: &rt.view() };
+                linear::forward(&mut c, &xv, &layer, &y.view(), &epi).unwrap();
                 // The unfused passes: the same products, then the element-wise kernels.
-                let zv = View::rows(&z.buf_arc(), 0, out);
-                linear::forward(&mut c, &xv, rows, &params, wv, b_off, &zv, &linear::Epilogue::None).unwrap();
+                linear::forward(&mut c, &xv, &layer, &z.view(), &linear::Epilogue::None).unwrap();
                 let n = rows * out;
                 tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
                 tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
@@ -350,7 +330,8 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 c.submit().unwrap();
                 let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
                 let got = y.to_host(&e).unwrap();
-                let want = linear::cpu::forward_res_act(&x, &w, &b, &res, rows, inp, out, slope as f64);
+                let dims = linear::cpu::Dims { rows, inp, out };
+                let want = linear::cpu::forward_res_act(&x, (&w, &b), &res, dims, slope as f64);
                 assert_close(&format!("residual forward {what}"), &got, &want, 1e-5);
                 assert!(bits(&got) == bits(&act.to_host(&e).unwrap()), "{what}: fused ≠ separate passes");
             }
@@ -365,46 +346,46 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
     let e = engine();
     let (rows, inp, out) = (4, 8, 8);
     let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
-    let wv = linear::WeightView { off: 0, out, inp, ld: inp };
+    let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
     let x = Tensor::empty(e, rows, inp).unwrap();
     let y = Tensor::empty(e, rows, out).unwrap();
-    let (xv, yv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&y.buf_arc(), 0, out));
+    let (xv, yv) = (x.view(), y.view());
     let mut c = e.commands("test");
     // Another row stride than the output.
-    let wide = Tensor::empty(e, rows, 2 * out).unwrap();
-    let wide = View::rows(&wide.buf_arc(), 0, 2 * out);
+    let wide = Tensor::empty(e, rows, 2 * out).unwrap().view().columns(0, out);
     let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &wide };
-    let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &yv, &epi);
+    let err = linear::forward(&mut c, &xv, &layer, &yv, &epi);
     assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     // The bias in another buffer than the weights.
-    let other = e.upload(&vec![0.0f32; out]).unwrap();
-    let rv = View::rows(&y.buf_arc(), 0, out);
-    let wt = View { buf: params.clone(), off: 0, rs: 1, cs: inp };
+    let other = TensorView::vector(&e.upload(&vec![0.0f32; out]).unwrap(), 0, out);
+    let rv = y.view();
+    let wt = layer.weight.t();
     let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-    let err = linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&other, 0)), false, &epi);
+    let err = linear::gemm_with(&mut c, &xv, &wt, &yv, Some(&other), false, &epi);
     assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    let err =
-        linear::gemm_with(&mut c, rows, out, inp, &xv, &wt, &yv, Some((&params, out * inp)), true, &epi);
+    let err = linear::gemm_with(&mut c, &xv, &wt, &yv, layer.bias.as_ref(), true, &epi);
     assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
     assert_eq!(c.num_dispatches(), 0);
     // A residual of 3 rows for a 4-row output: its binding is a row short.
     for path in PATHS {
         let e = path_engine(path, KernelTier::Quick);
         let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
+        let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
         let x = Tensor::empty(&e, rows, inp).unwrap();
         let y = Tensor::empty(&e, rows, out).unwrap();
         let short = e.storage((3 * out * 4) as u64).unwrap();
         let mut c = e.commands("test");
-        let (xv, yv) = (View::rows(&x.buf_arc(), 0, inp), View::rows(&y.buf_arc(), 0, out));
-        let rv = View::rows(&short, 0, out);
+        let (xv, yv) = (x.view(), y.view());
+        let rv = TensorView::row_major(&short, 0, rows, out);
         let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-        let err = linear::forward(&mut c, &xv, rows, &params, wv, out * inp, &yv, &epi).unwrap_err();
+        let err = linear::forward(&mut c, &xv, &layer, &yv, &epi).unwrap_err();
         assert!(err.to_string().contains("binding 3 covers 96 bytes"), "{path:?}: {err}");
         // The bias read through B: a weights' buffer without room for it is refused too.
         let no_bias = e.upload(&vec![0.0f32; out * inp]).unwrap();
-        let rv = View::rows(&y.buf_arc(), 0, out);
+        let no_bias = Linear::row_major(&no_bias, 0, [out, inp], Some(out * inp));
+        let rv = y.view();
         let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-        let err = linear::forward(&mut c, &xv, rows, &no_bias, wv, out * inp, &yv, &epi).unwrap_err();
+        let err = linear::forward(&mut c, &xv, &no_bias, &yv, &epi).unwrap_err();
         assert!(err.to_string().contains("binding 2 covers"), "{path:?}: {err}");
         assert_eq!(c.num_dispatches(), 0, "{path:?}");
     }
@@ -415,7 +396,7 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
 /// and bitwise equal to the gather-add followed by the element-wise pass.
 #[test]
 fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
-    use tgraph::ops::pair_embed::{self, EmbedWeight};
+    use tgraph::ops::pair_embed;
     use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
     let e = engine();
     let mut r = rng(31);
@@ -435,11 +416,7 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
                     let (b32, b) = rand_vec(&mut r, h);
                     let mut flat = w32.clone();
                     flat.extend(&b32);
-                    let params = e.upload(&flat).unwrap();
-                    let p = EmbedWeight {
-                        w: linear::WeightView { off: 0, out: h, inp: 2 * d, ld: 2 * d },
-                        bias_off: h * 2 * d,
-                    };
+                    let p = Linear::row_major(&e.upload(&flat).unwrap(), 0, [h, 2 * d], Some(h * 2 * d));
                     let ft = Tensor::from_host(e, &f32s, cams, d).unwrap();
                     let (y, e0, e1) = (
                         Tensor::empty(e, rows.len(), h).unwrap(),
@@ -447,18 +424,8 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
                         Tensor::empty(e, rows.len(), h).unwrap(),
                     );
                     let mut c = e.commands("test");
-                    pair_embed::forward_act(
-                        &mut c,
-                        &ix,
-                        &ft.buf_arc(),
-                        d,
-                        &params,
-                        p,
-                        &y.binding(),
-                        Some(slope),
-                    )
-                    .unwrap();
-                    pair_embed::forward(&mut c, &ix, &ft.buf_arc(), d, &params, p, &e0.binding()).unwrap();
+                    pair_embed::forward_act(&mut c, &ix, &ft.view(), &p, &y.view(), Some(slope)).unwrap();
+                    pair_embed::forward(&mut c, &ix, &ft.view(), &p, &e0.view()).unwrap();
                     tgraph::ops::activation::leaky_relu(
                         &mut c,
                         e0.len(),

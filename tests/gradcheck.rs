@@ -85,7 +85,19 @@ fn decode_loss_backward_matches_finite_differences() {
             let scale = l1_loss::tgraph_scales(&layout, repr, red);
             let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
             let run = |h: &[f64], w: &[f64], b: &[f64]| {
-                decode_loss::cpu::decode_loss(h, k, w, b, 0.1, &target, &mask, &ro, &scale, z, 0.5)
+                decode_loss::cpu::decode_loss(&decode_loss::cpu::Inputs {
+                    h,
+                    k,
+                    w,
+                    b,
+                    slope: 0.1,
+                    target: &target,
+                    mask: &mask,
+                    row_offsets: &ro,
+                    scale: &scale,
+                    z_offset: z,
+                    grad_weight: 0.5,
+                })
             };
             let g = run(&h, &w, &b);
             let what = format!("{repr} {red}");

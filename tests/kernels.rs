@@ -4,8 +4,9 @@ use common::*;
 use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
 use tgraph::ops::FAMILIES;
-use tgraph::ops::{activation, adamw, decode_loss, l1_loss, linear, View};
+use tgraph::ops::{activation, adamw, decode_loss, l1_loss, linear};
 use tgraph::Tensor;
+use tgraph::{Linear, TensorView};
 
 #[test]
 fn every_shader_validates_with_naga() {
@@ -36,26 +37,23 @@ const SHAPES: &[(usize, usize, usize)] =
 
 /// The buffers of one dense layer's forward and backward.
 struct LayerViews {
-    x: View,
-    dy: View,
-    y: View,
-    dx: View,
+    x: TensorView,
+    dy: TensorView,
+    y: TensorView,
+    dx: TensorView,
 }
 
 /// Records a layer's forward, dX (accumulating into `dx` if asked) and dW + db, as a
-/// training step does.
+/// training step does (`layer`: the views on the values and on the gradients).
 fn record_layer(
     c: &mut tgraph::gpu::Commands,
     v: &LayerViews,
-    rows: usize,
-    params: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
-    grads: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
-    (wv, b_off): (linear::WeightView, usize),
+    layer: &tgraph::Param<Linear>,
     accumulate_dx: bool,
 ) {
-    linear::forward(c, &v.x, rows, params, wv, b_off, &v.y, &linear::Epilogue::None).unwrap();
-    linear::backward_input(c, &v.dy, rows, params, wv, &v.dx, accumulate_dx).unwrap();
-    linear::backward_weight(c, &v.dy, &v.x, rows, grads, wv, Some(b_off)).unwrap();
+    linear::forward(c, &v.x, &layer.values, &v.y, &linear::Epilogue::None).unwrap();
+    linear::backward_input(c, &v.dy, &layer.values, &v.dx, accumulate_dx).unwrap();
+    linear::backward_weight(c, &v.dy, &v.x, &layer.grads).unwrap();
 }
 
 #[test]
@@ -73,7 +71,6 @@ fn linear_forward_and_backward_match_cpu() {
         flat.extend(&w32);
         flat.extend(&b32);
         let params = e.upload(&flat).unwrap();
-        let wv = linear::WeightView { off: pad, out, inp, ld: inp };
         let b_off = pad + out * inp;
         let xt = Tensor::from_host(e, &x32, rows, inp).unwrap();
         let dyt = Tensor::from_host(e, &dy32, rows, out).unwrap();
@@ -82,13 +79,10 @@ fn linear_forward_and_backward_match_cpu() {
         // Gradient buffer pre-filled with 1s: backward_weight accumulates.
         let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
         let mut c = e.commands("test");
-        let views = LayerViews {
-            x: View::rows(&xt.buf_arc(), 0, inp),
-            dy: View::rows(&dyt.buf_arc(), 0, out),
-            y: View::rows(&y.buf_arc(), 0, out),
-            dx: View::rows(&dx.buf_arc(), 0, inp),
-        };
-        record_layer(&mut c, &views, rows, &params, &grads, (wv, b_off), false);
+        let views = LayerViews { x: xt.view(), dy: dyt.view(), y: y.view(), dx: dx.view() };
+        let on = |buf| Linear::row_major(buf, pad, [out, inp], Some(b_off));
+        let layer = tgraph::Param { values: on(&params), grads: on(&grads) };
+        record_layer(&mut c, &views, &layer, false);
         c.submit().unwrap();
         let shape = format!("rows {rows} in {inp} out {out}");
         assert_close(
@@ -153,7 +147,6 @@ fn linear_paths_and_tiers_match_cpu_and_each_other() {
                 let mut flat = w32.clone();
                 flat.extend(b32);
                 let params = e.upload(&flat).unwrap();
-                let wv = linear::WeightView { off: inp, out, inp, ld: 2 * inp };
                 let b_off = out * 2 * inp;
                 let xt = Tensor::from_host(&e, x32, rows, inp).unwrap();
                 let dyt = Tensor::from_host(&e, dy32, rows, out).unwrap();
@@ -162,12 +155,18 @@ fn linear_paths_and_tiers_match_cpu_and_each_other() {
                 let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
                 let mut c = e.commands("test");
                 let views = LayerViews {
-                    x: View::rows(&xt.buf_arc(), 0, inp),
-                    dy: View::rows(&dyt.buf_arc(), 0, out),
-                    y: View { buf: y.buf_arc(), off: out, rs: 2 * out, cs: 1 },
-                    dx: View { buf: dx.buf_arc(), off: inp, rs: 2 * inp, cs: 1 },
+                    x: xt.view(),
+                    dy: dyt.view(),
+                    y: y.view().columns(out, out),
+                    dx: dx.view().columns(inp, inp),
                 };
-                record_layer(&mut c, &views, rows, &params, &grads, (wv, b_off), true);
+                // W_b: the second half of each row of the [out, 2·inp] matrix.
+                let on = |buf| Linear {
+                    weight: TensorView::row_major(buf, 0, out, 2 * inp).columns(inp, inp),
+                    bias: Some(TensorView::vector(buf, b_off, out)),
+                };
+                let layer = tgraph::Param { values: on(&params), grads: on(&grads) };
+                record_layer(&mut c, &views, &layer, true);
                 c.submit().unwrap();
                 let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out}");
                 let yh = y.to_host(&e).unwrap();
@@ -351,8 +350,8 @@ fn pair_gather_and_scatter_match_cpu() {
                 let emb = Tensor::empty(e, rows.len(), h).unwrap();
                 let dab = Tensor::empty(e, cams, 2 * h).unwrap();
                 let mut c = e.commands("test");
-                pair_gather::gather_add(&mut c, &ix, &abt.binding(), h, &biast.binding(), 2, &emb.binding())
-                    .unwrap();
+                let bv = TensorView::vector(biast.buf(), 2, h);
+                pair_gather::gather_add(&mut c, &ix, &abt.binding(), &bv, &emb.binding()).unwrap();
                 pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
                 c.submit().unwrap();
                 let mut want = vec![0.0; rows.len() * h];
@@ -405,22 +404,11 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
                 let mut c = e.commands("test");
                 pair_gather::gather(&mut c, &ix, &ft.binding(), d, &outs[0].binding()).unwrap();
                 pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &outs[1].binding()).unwrap();
-                let (ab, b) = (abt.binding(), biast.binding());
-                pair_gather::gather_add(&mut c, &ix, &ab, h, &b, bias_off, &outs[2].binding()).unwrap();
-                pair_gather::gather_add_act(
-                    &mut c,
-                    &ix,
-                    &ab,
-                    h,
-                    &b,
-                    bias_off,
-                    &outs[3].binding(),
-                    Some(0.01),
-                )
-                .unwrap();
+                let (ab, b) = (abt.binding(), TensorView::vector(biast.buf(), bias_off, h));
+                pair_gather::gather_add(&mut c, &ix, &ab, &b, &outs[2].binding()).unwrap();
+                pair_gather::gather_add_act(&mut c, &ix, &ab, &b, &outs[3].binding(), Some(0.01)).unwrap();
                 pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &outs[4].binding()).unwrap();
-                pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, h, &b, bias_off, &outs[5].binding())
-                    .unwrap();
+                pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, &b, &outs[5].binding()).unwrap();
                 let labels: Vec<String> = c.dispatch_labels().iter().map(|l| l.to_string()).collect();
                 c.submit().unwrap();
                 (outs.map(|o| o.to_host(e).unwrap()), labels)
@@ -543,19 +531,50 @@ struct DecodeCase<'a> {
     z: f32,
 }
 
+/// Where the decode layer sits in its buffer: W's rows `ld` apart from element `off`, b at
+/// `bias_off`; and the leaky ReLU's slope.
+#[derive(Clone, Copy)]
+struct DecodeAt {
+    off: usize,
+    ld: usize,
+    bias_off: usize,
+    slope: f32,
+}
+
+impl DecodeAt {
+    fn dense(k: usize, slope: f32) -> DecodeAt {
+        DecodeAt { off: 0, ld: k, bias_off: 3 * k, slope }
+    }
+    /// The layer's views in `buf`.
+    fn layer(&self, buf: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>, k: usize) -> Linear {
+        Linear {
+            weight: TensorView::row_major(buf, self.off, 3, self.ld).columns(0, k),
+            bias: Some(TensorView::vector(buf, self.bias_off, 3)),
+        }
+    }
+    fn weight(
+        &self,
+        buf: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
+        k: usize,
+    ) -> decode_loss::DecodeWeight {
+        decode_loss::DecodeWeight { layer: self.layer(buf, k), slope: self.slope, input_activated: false }
+    }
+}
+
 /// Runs the case in `chunks` of rows (as large batches run), with the weight stored at
-/// `wt` inside `values` and its gradients accumulated into a zeroed copy. Also returns the
+/// `at` inside `values` and its gradients accumulated into a zeroed copy. Also returns the
 /// kernel family the forward ran on (the scalar or the vec4 module).
 fn run_decode_loss(
     c: &DecodeCase,
     chunks: &[(usize, usize)],
     values: &[f32],
-    wt: decode_loss::DecodeWeight,
+    at: DecodeAt,
 ) -> (f32, Vec<f32>, Vec<f32>, String) {
     let e = engine();
     let k = c.k;
     let vals = e.upload(values).unwrap();
     let grads = e.upload(&vec![0.0f32; values.len()]).unwrap();
+    let (wt, grad) = (at.weight(&vals, k), at.layer(&grads, k));
     let (mut loss, mut dh, mut family) = (0.0f32, Vec::new(), String::new());
     for &(a, n) in chunks {
         let ht = Tensor::from_host(e, &c.h[a * k..(a + n) * k], n, k).unwrap();
@@ -579,9 +598,9 @@ fn run_decode_loss(
         };
         let mut cm = e.commands("test");
         let (dhb, pb) = (dht.binding(), part.binding());
-        decode_loss::forward(&mut cm, &lr, k, &inputs, &vals, &wt, 0.5, &dhb, &pb).unwrap();
+        decode_loss::forward(&mut cm, &lr, &inputs, &wt, 0.5, &dhb, &pb).unwrap();
         family = cm.dispatch_labels()[0].split("::").next().unwrap().to_string();
-        decode_loss::backward(&mut cm, n, k, part.buf(), &grads, &wt).unwrap();
+        decode_loss::backward(&mut cm, n, &part.view(), &grad).unwrap();
         cm.submit().unwrap();
         loss += part.to_host(e).unwrap()[0];
         dh.extend(dht.to_host(e).unwrap());
@@ -618,43 +637,33 @@ fn decode_loss_matches_cpu() {
                     let scale = l1_loss::tgraph_scales(layout, repr, red);
                     let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
                     let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
-                    let want = decode_loss::cpu::decode_loss(
-                        &to_f64(&h32),
+                    let want = decode_loss::cpu::decode_loss(&decode_loss::cpu::Inputs {
+                        h: &to_f64(&h32),
                         k,
-                        &w,
-                        &b,
-                        slope as f64,
-                        &to_f64(&t32),
-                        &to_f64(&mask32),
-                        &ix.row_offsets,
-                        &to_f64(&scale32),
-                        z as f64,
-                        0.5,
-                    );
+                        w: &w,
+                        b: &b,
+                        slope: slope as f64,
+                        target: &to_f64(&t32),
+                        mask: &to_f64(&mask32),
+                        row_offsets: &ix.row_offsets,
+                        scale: &to_f64(&scale32),
+                        z_offset: z as f64,
+                        grad_weight: 0.5,
+                    });
                     let case =
                         DecodeCase { layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z };
                     // Dense: W then b, as a parameter set stores them. Strided: W rows `ld`
                     // apart at element `off`, b before it at `bo` (multiples of 4 where k is).
                     // (padded to a whole vec4, as the head's parameter buffer is.)
                     let dense: Vec<f32> = w32.iter().chain(&b32).chain(&[7.0]).copied().collect();
-                    let dense_wt = decode_loss::DecodeWeight {
-                        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
-                        bias_off: 3 * k,
-                        slope,
-                        input_activated: false,
-                    };
+                    let dense_wt = DecodeAt::dense(k, slope);
                     let (off, ld, bo) = if k % 4 == 0 { (4, k + 4, 1) } else { (5, k + 3, 2) };
                     let mut strided = vec![7.0f32; off + 3 * ld + 4];
                     for c in 0..3 {
                         strided[off + c * ld..off + c * ld + k].copy_from_slice(&w32[c * k..(c + 1) * k]);
                         strided[bo + c] = b32[c];
                     }
-                    let strided_wt = decode_loss::DecodeWeight {
-                        w: linear::WeightView { off, out: 3, inp: k, ld },
-                        bias_off: bo,
-                        slope,
-                        input_activated: false,
-                    };
+                    let strided_wt = DecodeAt { off, ld, bias_off: bo, slope };
                     let half = rows / 2 + 3;
                     for (chunks, (values, wt)) in [
                         (vec![(0, rows)], (&dense, dense_wt)),
@@ -666,7 +675,8 @@ fn decode_loss_matches_cpu() {
                             tgraph::ops::with_scalar_loads(|| run_decode_loss(&case, &chunks, values, wt));
                         assert_eq!(scalar, "decode_loss", "{what}");
                         let bytes = 4 * values.len() as u64;
-                        assert_eq!(decode_loss::vec4_fits(k, &wt, bytes), k % 4 == 0, "{what}");
+                        let fits = decode_loss::vec4_fits(&wt.weight(&e.upload(values).unwrap(), k), bytes);
+                        assert_eq!(fits, k % 4 == 0, "{what}");
                         if k % 4 == 0 {
                             let (vl, vdh, vg, vec4) = run_decode_loss(&case, &chunks, values, wt);
                             assert_eq!(vec4, "decode_loss_vec4", "{what}");
@@ -676,7 +686,7 @@ fn decode_loss_matches_cpu() {
                         }
                         assert_close(&format!("loss {what}"), &[loss], &[want.loss], 1e-5);
                         assert_close(&format!("dh {what}"), &dh, &want.dh, 1e-5);
-                        let (dw, db): (Vec<f32>, Vec<f32>) = if wt.w.ld == k {
+                        let (dw, db): (Vec<f32>, Vec<f32>) = if wt.ld == k {
                             assert_eq!(g[3 * k + 3], 0.0, "the padding, {what}");
                             (g[..3 * k].to_vec(), g[3 * k..3 * k + 3].to_vec())
                         } else {
@@ -717,12 +727,7 @@ fn decode_loss_is_bitwise_reproducible() {
     let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
     let case =
         DecodeCase { layout: &layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z: 1.0 };
-    let wt = decode_loss::DecodeWeight {
-        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
-        bias_off: 3 * k,
-        slope: 0.01,
-        input_activated: false,
-    };
+    let wt = DecodeAt::dense(k, 0.01);
     let bits = |(l, dh, g, _): (f32, Vec<f32>, Vec<f32>, String)| {
         (
             l.to_bits(),
@@ -751,17 +756,9 @@ fn run_adamw(
     let mut c = e.commands("test");
     let ab =
         adamw::AdamWBuffers { state: &opt.0.binding(), table: &opt.1.binding(), table_len: opt.1.rows / 2 };
-    adamw::step(
-        &mut c,
-        cfg,
-        ts[0].rows,
-        &ts[0].binding(),
-        &g.binding(),
-        &ts[1].binding(),
-        &ts[2].binding(),
-        &ab,
-    )
-    .unwrap();
+    let (theta, grad, m, v) = (ts[0].binding(), g.binding(), ts[1].binding(), ts[2].binding());
+    let t = adamw::AdamWTensors { theta: &theta, grad: &grad, m: &m, v: &v };
+    adamw::step(&mut c, cfg, ts[0].rows, &t, &ab).unwrap();
     c.submit().unwrap();
     let _ = ts[3];
 }
@@ -790,7 +787,7 @@ fn adamw_matches_the_f32_mirror_and_the_formula() {
     assert_close("adamw vs f32 mirror", &got, &to_f64(&cth), 1e-6);
     assert_close("adamw vs f64 formula", &got, &dth, 1e-5);
     assert_close("exp_avg_sq", &v.to_host(e).unwrap(), &dv, 1e-5);
-    let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+    let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
     assert_eq!(state, vec![5, 0]);
 }
 
@@ -816,7 +813,7 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
         run_adamw(e, &cfg, [&theta, &m, &v, &gbt], &gbt, &opt);
         let after = (theta.to_host(e).unwrap(), m.to_host(e).unwrap(), v.to_host(e).unwrap());
         assert_eq!(before, after, "a step with a {bad} gradient changed the state");
-        let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+        let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
         assert_eq!(state, vec![1, 1], "refused step must not count, and must be flagged");
     }
     // The next good step is step 2, with step-2 bias corrections.
@@ -825,7 +822,7 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
     adamw::cpu::step_f32(&cfg, 1, &mut cth, &g32, &mut cm, &mut cv);
     adamw::cpu::step_f32(&cfg, 2, &mut cth, &g32, &mut cm, &mut cv);
     assert_close("theta after refused steps", &theta.to_host(e).unwrap(), &to_f64(&cth), 1e-6);
-    let state: Vec<u32> = e.read(&opt.0.buf_arc(), 0, 2).unwrap();
+    let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
     assert_eq!(state, vec![2, 0]);
 }
 
@@ -874,18 +871,8 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     let a = e.upload(&[1.0f32; 16]).unwrap();
     let b = e.upload(&[1.0f32; 64]).unwrap();
     let out = e.storage(4 * 64).unwrap();
-    let err = linear::gemm(
-        &mut c,
-        4,
-        8,
-        8,
-        &View::rows(&a, 0, 8),
-        &View::rows(&b, 0, 8),
-        &View::rows(&out, 0, 8),
-        None,
-        false,
-    )
-    .unwrap_err();
+    let (av, bv) = (TensorView::row_major(&a, 0, 4, 8), TensorView::row_major(&b, 0, 8, 8));
+    let err = linear::gemm(&mut c, &av, &bv, &TensorView::row_major(&out, 0, 4, 8), None, false).unwrap_err();
     assert!(err.to_string().contains("binding 1 covers 64 bytes"), "{err}");
     assert_eq!(c.num_dispatches(), 1, "a refused dispatch is not recorded");
     // The fused decode + loss with a dL/dh binding one row short (rows of width 6).
@@ -909,18 +896,12 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     };
     let inputs =
         decode_loss::DecodeInputs { h: h.binding(), target: t.binding(), mask: m.binding(), z_offset: 0.0 };
-    let wt = decode_loss::DecodeWeight {
-        w: linear::WeightView { off: 0, out: 3, inp: k, ld: k },
-        bias_off: 3 * k,
-        slope: 0.01,
-        input_activated: false,
-    };
-    let err =
-        decode_loss::forward(&mut c, &lr, k, &inputs, &w, &wt, 1.0, &short.exact_binding(), &part.binding())
-            .unwrap_err();
+    let wt = DecodeAt::dense(k, 0.01).weight(&w, k);
+    let err = decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &short.exact_binding(), &part.binding())
+        .unwrap_err();
     assert!(err.to_string().contains("decode_loss"), "{err}");
     assert!(err.to_string().contains("binding 7 covers"), "{err}");
-    decode_loss::forward(&mut c, &lr, k, &inputs, &w, &wt, 1.0, &h.binding(), &part.binding()).unwrap();
+    decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &h.binding(), &part.binding()).unwrap();
     assert_eq!(c.num_dispatches(), 3, "a refused dispatch is not recorded");
 }
 
@@ -1002,19 +983,8 @@ fn forward_shaped_products_without_a_bias_add_none() {
         let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
         let y = Tensor::empty(&e, rows, out).unwrap();
         let mut c = e.commands("test");
-        let wt = View::cols(&wb, 0, inp);
-        linear::gemm(
-            &mut c,
-            rows,
-            out,
-            inp,
-            &View::rows(&xt.buf_arc(), 0, inp),
-            &wt,
-            &View::rows(&y.buf_arc(), 0, out),
-            None,
-            false,
-        )
-        .unwrap();
+        let wt = TensorView::row_major(&wb, 0, out, inp).t();
+        linear::gemm(&mut c, &xt.view(), &wt, &y.view(), None, false).unwrap();
         c.submit().unwrap();
         let want = linear::cpu::forward(&x, &w, &vec![0.0; out], rows, inp, out);
         assert_close(&format!("{path:?}: X Wᵀ"), &y.to_host(&e).unwrap(), &want, 1e-5);

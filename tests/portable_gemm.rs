@@ -6,8 +6,8 @@ mod common;
 use common::*;
 use tgraph::gpu::{EngineOptions, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
-use tgraph::ops::View;
 use tgraph::Tensor;
+use tgraph::{Linear, TensorView};
 
 fn portable_engine() -> tgraph::Engine {
     quiet_display_probe();
@@ -80,24 +80,30 @@ impl Layer {
         flat.push(0.25);
         flat.extend(&self.b.0);
         let params = e.upload(&nan_tail(&flat)).unwrap();
-        let wv = linear::WeightView { off: inp, out, inp, ld: 2 * inp };
         let b_off = out * 2 * inp + 1;
+        // W: the second half of each row of the [out, 2·inp] matrix.
+        let on = |buf| Linear {
+            weight: TensorView::row_major(&buf, 0, out, 2 * inp).columns(inp, inp),
+            bias: Some(TensorView::vector(&buf, b_off, out)),
+        };
+        let layer = on(params);
         let (xb, dyb) = (e.upload(&nan_tail(&self.x.0)).unwrap(), e.upload(&nan_tail(&self.dy.0)).unwrap());
         let y = Tensor::from_host(e, &vec![7.0; rows * 2 * out], rows, 2 * out).unwrap();
         let dx = Tensor::from_host(e, &vec![7.0; rows * 2 * inp], rows, 2 * inp).unwrap();
         let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
+        let grad = on(grads.clone());
         let mut c = e.commands("test");
         for (r0, n) in [(0, split), (split, rows - split)] {
             if n == 0 {
                 continue;
             }
-            let xv = View::rows(&xb, r0 * inp, inp);
-            let dyv = View::rows(&dyb, r0 * out, out);
-            let yv = View { buf: y.buf_arc(), off: r0 * 2 * out + out, rs: 2 * out, cs: 1 };
-            let dxv = View { buf: dx.buf_arc(), off: r0 * 2 * inp + inp, rs: 2 * inp, cs: 1 };
-            linear::forward(&mut c, &xv, n, &params, wv, b_off, &yv, &linear::Epilogue::None).unwrap();
-            linear::backward_input(&mut c, &dyv, n, &params, wv, &dxv, true).unwrap();
-            linear::backward_weight(&mut c, &dyv, &xv, n, &grads, wv, Some(b_off)).unwrap();
+            let xv = TensorView::row_major(&xb, r0 * inp, n, inp);
+            let dyv = TensorView::row_major(&dyb, r0 * out, n, out);
+            let yv = TensorView::row_major(y.buf(), r0 * 2 * out, n, 2 * out).columns(out, out);
+            let dxv = TensorView::row_major(dx.buf(), r0 * 2 * inp, n, 2 * inp).columns(inp, inp);
+            linear::forward(&mut c, &xv, &layer, &yv, &linear::Epilogue::None).unwrap();
+            linear::backward_input(&mut c, &dyv, &layer, &dxv, true).unwrap();
+            linear::backward_weight(&mut c, &dyv, &xv, &grad).unwrap();
         }
         let labels = c.dispatch_labels().iter().map(|s| s.to_string()).collect();
         c.submit().unwrap();
@@ -307,14 +313,14 @@ fn the_parallel_bias_gradient_matches_f64() {
         let (src32, src) = rand_vec(&mut r, (rows + 40) * (cols + 2));
         let t = e.upload(&src32).unwrap();
         // Rows of `cols` values at stride cols + 2, from element 1.
-        let v = View { buf: t.clone(), off: 1, rs: cols + 2, cs: 1 };
+        let v = TensorView::row_major(&t, 1, rows, cols + 2).columns(0, cols);
         let want: Vec<f64> =
             (0..cols).map(|j| (0..rows).map(|m| src[1 + m * (cols + 2) + j]).sum()).collect();
         let mut got = Vec::new();
         for accumulate in [false, true, false] {
             let dst = e.upload(&vec![2.0f32; cols + 3]).unwrap();
             let mut c = e.commands("test");
-            linear::col_sum(&mut c, &v, rows, cols, &dst, 3, accumulate).unwrap();
+            linear::col_sum(&mut c, &v, &TensorView::vector(&dst, 3, cols), accumulate).unwrap();
             c.submit().unwrap();
             let out = e.read_f32(&dst, 0, cols + 3).unwrap();
             assert!(out[..3] == [2.0; 3], "rows {rows} cols {cols}: wrote before the output");
@@ -344,9 +350,7 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
     let (res32, _) = rand_vec(&mut r, rows * inp);
     let mut flat = w32.clone();
     flat.extend(&b32);
-    let params = e.upload(&flat).unwrap();
-    let wv = linear::WeightView { off: 0, out, inp, ld: inp };
-    let b_off = out * inp;
+    let layer = Linear::row_major(&e.upload(&flat).unwrap(), 0, [out, inp], Some(out * inp));
     let slope = 0.01;
     for &(kernel, splits) in VARIANTS {
         linear::with_portable_gemm(kernel, splits, || {
@@ -356,41 +360,19 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
             let rt = Tensor::from_host(&e, &res32, rows, inp).unwrap();
             let [y, z, za, h, a] = [(); 5].map(|_| Tensor::empty(&e, rows, out).unwrap());
             let [dz, dx, dxa, dh] = [(); 4].map(|_| Tensor::empty(&e, rows, inp).unwrap());
-            let rv = |t: &Tensor, cols| View::rows(&t.buf_arc(), 0, cols);
             let mut c = e.commands("test");
-            let xv = rv(&xt, inp);
-            linear::forward(
-                &mut c,
-                &xv,
-                rows,
-                &params,
-                wv,
-                b_off,
-                &rv(&y, out),
-                &linear::Epilogue::LeakyRelu(slope),
-            )
-            .unwrap();
-            let dual = linear::Epilogue::DualLeakyRelu { slope, act: &rv(&a, out) };
-            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&h, out), &dual).unwrap();
-            linear::forward(&mut c, &xv, rows, &params, wv, b_off, &rv(&z, out), &linear::Epilogue::None)
-                .unwrap();
+            let xv = xt.view();
+            linear::forward(&mut c, &xv, &layer, &y.view(), &linear::Epilogue::LeakyRelu(slope)).unwrap();
+            let dual = linear::Epilogue::DualLeakyRelu { slope, act: &a.view() };
+            linear::forward(&mut c, &xv, &layer, &h.view(), &dual).unwrap();
+            linear::forward(&mut c, &xv, &layer, &z.view(), &linear::Epilogue::None).unwrap();
             activation::leaky_relu(&mut c, rows * out, slope, &z.binding(), &za.binding()).unwrap();
-            let (dyv, gv, resv) = (rv(&dyt, out), rv(&gt, inp), rv(&rt, inp));
-            linear::backward_input_act(&mut c, &dyv, rows, &params, wv, &gv, slope, None, &rv(&dz, inp))
-                .unwrap();
-            linear::backward_input_act(
-                &mut c,
-                &dyv,
-                rows,
-                &params,
-                wv,
-                &gv,
-                slope,
-                Some(&resv),
-                &rv(&dh, inp),
-            )
-            .unwrap();
-            linear::backward_input(&mut c, &dyv, rows, &params, wv, &rv(&dx, inp), false).unwrap();
+            let (dyv, gv, resv) = (dyt.view(), gt.view(), rt.view());
+            let grad = linear::ActGrad { slope, gate: &gv, res: None };
+            linear::backward_input_act(&mut c, &dyv, &layer, &dz.view(), &grad).unwrap();
+            let grad = linear::ActGrad { slope, gate: &gv, res: Some(&resv) };
+            linear::backward_input_act(&mut c, &dyv, &layer, &dh.view(), &grad).unwrap();
+            linear::backward_input(&mut c, &dyv, &layer, &dx.view(), false).unwrap();
             activation::leaky_relu_backward(
                 &mut c,
                 rows * inp,

@@ -10,6 +10,7 @@ use tgraph::ops::layer_norm;
 use tgraph::params::{norm_tensors, NormParam, ParamSet};
 use tgraph::tape::Tape;
 use tgraph::Tensor;
+use tgraph::{Norm, Param, TensorView};
 
 const EPS: f32 = 1e-5;
 
@@ -30,7 +31,9 @@ fn norm_param(gamma: &[f32], beta: &[f32], grad0: &[f32]) -> NormParam {
     flat.extend(beta);
     let mut g = vec![0.0f32; pad];
     g.extend(grad0);
-    NormParam { values: e.upload(&flat).unwrap(), grads: e.upload(&g).unwrap(), d, g: pad, b: pad + d }
+    let on =
+        |buf| Norm { gain: TensorView::vector(&buf, pad, d), bias: TensorView::vector(&buf, pad + d, d) };
+    Param { values: on(e.upload(&flat).unwrap()), grads: on(e.upload(&g).unwrap()) }
 }
 
 #[test]
@@ -54,18 +57,9 @@ fn layer_norm_forward_and_backward_match_cpu() {
         let y = Tensor::empty(e, rows, d).unwrap();
         let dx = Tensor::from_host(e, &dx0_32, rows, d).unwrap();
         let mut c = e.commands("test");
-        layer_norm::forward(&mut c, rows, &p, EPS, &xt.binding(), &stats.binding(), &y.binding()).unwrap();
-        layer_norm::backward(
-            &mut c,
-            rows,
-            &p,
-            EPS,
-            &xt.binding(),
-            &stats.binding(),
-            &dyt.binding(),
-            Some((&dx.binding(), true)),
-        )
-        .unwrap();
+        layer_norm::forward(&mut c, &p.values, EPS, &xt.view(), &stats.view(), &y.view()).unwrap();
+        let (xv, sv, dyv, dxv) = (xt.view(), stats.view(), dyt.view(), dx.view());
+        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some((&dxv, true))).unwrap();
         c.submit().unwrap();
         let what = format!("{rows}×{d}");
         let want_y = layer_norm::cpu::forward(&x, &g, &b, d, EPS as f64);
@@ -73,22 +67,12 @@ fn layer_norm_forward_and_backward_match_cpu() {
         let (wdx, wdg, wdb) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
         let wdx: Vec<f64> = wdx.iter().zip(&dx0).map(|(a, b)| a + b).collect();
         close(&format!("{what} dx (accumulated)"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
-        let grads = e.read_f32(&p.grads, 3, 2 * d).unwrap();
+        let grads = e.read_f32(&p.grads.gain.buffer, 3, 2 * d).unwrap();
         let want: Vec<f64> = wdg.iter().chain(&wdb).zip(&gr).map(|(a, b)| a + b).collect();
         close(&format!("{what} dγ, dβ (accumulated)"), &grads, &want, 2e-5);
         // Overwriting instead of accumulating.
         let mut c = e.commands("test");
-        layer_norm::backward(
-            &mut c,
-            rows,
-            &p,
-            EPS,
-            &xt.binding(),
-            &stats.binding(),
-            &dyt.binding(),
-            Some((&dx.binding(), false)),
-        )
-        .unwrap();
+        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some((&dxv, false))).unwrap();
         c.submit().unwrap();
         let (wdx, _, _) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
         close(&format!("{what} dx"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
@@ -134,20 +118,11 @@ fn attention_forward_and_backward_match_cpu() {
             let y = Tensor::empty(e, n_rows, d).unwrap();
             let dq = Tensor::from_host(e, &g0_32, n_rows, 3 * d).unwrap();
             let mut c = e.commands("test");
-            attention::forward(&mut c, &ix, d, heads, &qt.binding(), &probs.binding(), &y.binding()).unwrap();
-            attention::backward(
-                &mut c,
-                &ix,
-                d,
-                heads,
-                &qt.binding(),
-                &probs.binding(),
-                &dyt.binding(),
-                &ds.binding(),
-                &dq.binding(),
-                true,
-            )
-            .unwrap();
+            let (qv, pv) = (qt.view(), probs.view());
+            attention::forward(&mut c, &ix, heads, &qv, &pv, &y.view()).unwrap();
+            let (dyv, dsv, dqv) = (dyt.view(), ds.view(), dq.view());
+            let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv, accumulate: true };
+            attention::backward(&mut c, &ix, heads, &qv, &pv, &g).unwrap();
             c.submit().unwrap();
             let (wy, wp) = attention::cpu::forward(&qkv, &offsets, d, heads);
             close(&format!("{what}: P"), &probs.to_host(e).unwrap(), &wp, 1e-5);
@@ -156,19 +131,8 @@ fn attention_forward_and_backward_match_cpu() {
             let wacc: Vec<f64> = wd.iter().zip(&g0).map(|(a, b)| a + b).collect();
             close(&format!("{what}: dqkv (accumulated)"), &dq.to_host(e).unwrap(), &wacc, 1e-5);
             let mut c = e.commands("test");
-            attention::backward(
-                &mut c,
-                &ix,
-                d,
-                heads,
-                &qt.binding(),
-                &probs.binding(),
-                &dyt.binding(),
-                &ds.binding(),
-                &dq.binding(),
-                false,
-            )
-            .unwrap();
+            let g = attention::AttentionGrads { accumulate: false, ..g };
+            attention::backward(&mut c, &ix, heads, &qv, &pv, &g).unwrap();
             c.submit().unwrap();
             close(&format!("{what}: dqkv"), &dq.to_host(e).unwrap(), &wd, 1e-5);
         }
@@ -180,11 +144,25 @@ fn attention_rejects_bad_shapes() {
     let e = engine();
     let layout = BatchLayout::new(&[0, 3], 3).unwrap();
     let ix = SeqIndex::new(e, &layout).unwrap();
-    let t = Tensor::empty(e, 3, 30).unwrap();
+    let (q, p, y) = (
+        Tensor::empty(e, 3, 30).unwrap(),
+        Tensor::empty(e, 27, 1).unwrap(),
+        Tensor::empty(e, 3, 10).unwrap(),
+    );
     let mut c = e.commands("test");
+    // No heads, or heads that do not divide the width 10.
     for heads in [0, 3] {
-        assert!(attention::forward(&mut c, &ix, 10, heads, &t.binding(), &t.binding(), &t.binding()).is_err());
+        let err = attention::forward(&mut c, &ix, heads, &q.view(), &p.view(), &y.view()).unwrap_err();
+        assert!(err.to_string().contains("heads"), "{err}");
     }
+    // An output, probabilities or input whose shape disagrees.
+    let err = attention::forward(&mut c, &ix, 2, &q.view(), &p.view(), &q.view()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
+    let err = attention::forward(&mut c, &ix, 5, &q.view(), &p.view(), &y.view()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
+    let err = attention::forward(&mut c, &ix, 2, &y.view(), &p.view(), &y.view()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
+    assert_eq!(c.num_dispatches(), 0);
     let long = BatchLayout::new(&[0, attention::MAX_SEQUENCE + 1], attention::MAX_SEQUENCE + 1).unwrap();
     let err = SeqIndex::new(e, &long).unwrap_err().to_string();
     assert!(err.contains("at most"), "{err}");
@@ -362,8 +340,9 @@ fn layer_norm_matches_pytorch_fixtures() {
             &want("grad.x"),
             PARITY_TOL,
         );
-        let g = e.read_f32(&p.grads, p.g, d).unwrap();
-        let b = e.read_f32(&p.grads, p.b, d).unwrap();
+        let (g, b) = (&p.grads.gain, &p.grads.bias);
+        let g = e.read_f32(&g.buffer, g.offset, d).unwrap();
+        let b = e.read_f32(&b.buffer, b.offset, d).unwrap();
         close(&format!("{name}: grad.weight"), &g, &want("grad.weight"), PARITY_TOL);
         close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
     }
@@ -410,15 +389,13 @@ fn short_bindings_are_refused() {
     let probs = Tensor::empty(e, ix.probs_len(heads), 1).unwrap();
     let short = Tensor::empty(e, ix.probs_len(heads) - 4, 1).unwrap();
     let mut c = e.commands("test");
-    attention::forward(&mut c, &ix, d, heads, &qkv.binding(), &probs.binding(), &y.binding()).unwrap();
-    assert!(
-        attention::forward(&mut c, &ix, d, heads, &qkv.binding(), &short.binding(), &y.binding()).is_err()
-    );
+    attention::forward(&mut c, &ix, heads, &qkv.view(), &probs.view(), &y.view()).unwrap();
+    assert!(attention::forward(&mut c, &ix, heads, &qkv.view(), &short.view(), &y.view()).is_err());
     let p = norm_param(&[1.0; 8], &[0.0; 8], &[0.0; 16]);
     let stats = Tensor::empty(e, 8, 2).unwrap();
     let short_y = Tensor::empty(e, 7, d).unwrap();
-    layer_norm::forward(&mut c, 8, &p, EPS, &y.binding(), &stats.binding(), &qkv.binding()).unwrap();
-    assert!(
-        layer_norm::forward(&mut c, 8, &p, EPS, &y.binding(), &stats.binding(), &short_y.binding()).is_err()
-    );
+    // An output in a larger buffer is fine; one of fewer rows is not.
+    let wide = TensorView::row_major(qkv.buf(), 0, 8, d);
+    layer_norm::forward(&mut c, &p.values, EPS, &y.view(), &stats.view(), &wide).unwrap();
+    assert!(layer_norm::forward(&mut c, &p.values, EPS, &y.view(), &stats.view(), &short_y.view()).is_err());
 }

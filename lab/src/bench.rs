@@ -9,11 +9,11 @@ use tgraph::gpu::{AdapterChoice, Binding, Commands, Engine, EngineOptions, Linea
 use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
-use tgraph::ops::linear::{self, WeightView};
+use tgraph::ops::linear;
 use tgraph::ops::pair_gather::{self, PairIndex};
-use tgraph::ops::{activation, l1_loss, View};
+use tgraph::ops::{activation, l1_loss};
 use tgraph::params::{linear_tensors, norm_tensors, ParamSet};
-use tgraph::tensor::Tensor;
+use tgraph::tensor::{Tensor, TensorView};
 
 /// What to run.
 #[derive(Clone, Debug, Default)]
@@ -545,16 +545,8 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
         let (ms, _) = time_kernel(engine, reps, &|c| {
-            tgraph::ops::peak::fma_form(
-                c,
-                form,
-                len,
-                iters,
-                0.999,
-                0.001,
-                &Binding::whole(&src),
-                &Binding::whole(&dst),
-            )
+            let probe = tgraph::ops::peak::FmaProbe { len, iters, x: 0.999, y: 0.001 };
+            tgraph::ops::peak::fma_form(c, form, &probe, &Binding::whole(&src), &Binding::whole(&dst))
         })?;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
@@ -745,17 +737,15 @@ impl<'a> Ctx<'a> {
         let lp = params.linear("l")?;
         let flops = 2.0 * (m * inp * out) as f64;
         let shape = format!("{m}x{inp}->{out}");
-        let xv = View::rows(x.buf(), 0, inp);
-        let dyv = View::rows(dy.buf(), 0, out);
+        let (xv, dyv) = (x.view(), dy.view());
         self.compute(&format!("{name} forward"), shape.clone(), flops, &|c| {
-            let yv = View::rows(y.buf(), 0, out);
-            linear::forward(c, &xv, m, &lp.values, lp.w, lp.b, &yv, &linear::Epilogue::None)
+            linear::forward(c, &xv, &lp.values, &y.view(), &linear::Epilogue::None)
         })?;
         self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
-            linear::backward_input(c, &dyv, m, &lp.values, lp.w, &View::rows(dx.buf(), 0, inp), false)
+            linear::backward_input(c, &dyv, &lp.values, &dx.view(), false)
         })?;
         self.compute(&format!("{name} dW"), shape, flops, &|c| {
-            linear::backward_weight(c, &dyv, &xv, m, &lp.grads, lp.w, Some(lp.b))
+            linear::backward_weight(c, &dyv, &xv, &lp.grads)
         })
     }
 }
@@ -829,33 +819,26 @@ fn factorised_embed(ctx: &mut Ctx, cams: usize, tag: &str) -> Result<()> {
     let mut params = ParamSet::zeros(e, &linear_tensors(&[("embed_feature", 2 * D, H1)]))?;
     params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(6))?;
     let p = params.linear("embed_feature")?;
-    let halves = [
-        WeightView { off: p.w.off, out: H1, inp: D, ld: 2 * D },
-        WeightView { off: p.w.off + D, out: H1, inp: D, ld: 2 * D },
-    ];
+    // The halves [W_a | W_b] of the [H1, 2D] weight, on the values and on the gradients.
+    let halves = |w: &TensorView| [w.columns(0, D), w.columns(D, D)];
+    let (w, dw) = (halves(&p.values.weight), halves(&p.grads.weight));
     let flops = 2.0 * 2.0 * (cams * D * H1) as f64;
     let shape = format!("{cams}x{D}->2x{H1}");
     ctx.compute(&format!("embed_feature (factorised){tag} forward"), shape.clone(), flops, &|c| {
-        for (k, w) in halves.iter().enumerate() {
-            let wt = View { buf: p.values.clone(), off: w.off, rs: 1, cs: w.ld };
-            let out = View { buf: ab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
-            linear::gemm(c, cams, H1, D, &View::rows(f.buf(), 0, D), &wt, &out, None, false)?;
+        for (k, w) in w.iter().enumerate() {
+            linear::gemm(c, &f.view(), &w.t(), &ab.view().columns(k * H1, H1), None, false)?;
         }
         Ok(())
     })?;
     ctx.compute(&format!("embed_feature (factorised){tag} dX"), shape.clone(), flops, &|c| {
-        for (k, w) in halves.iter().enumerate() {
-            let da = View { buf: dab.buf().clone(), off: k * H1, rs: 2 * H1, cs: 1 };
-            let wv = View { buf: p.values.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, cams, D, H1, &da, &wv, &View::rows(df.buf(), 0, D), None, k == 1)?;
+        for (k, w) in w.iter().enumerate() {
+            linear::gemm(c, &dab.view().columns(k * H1, H1), w, &df.view(), None, k == 1)?;
         }
         Ok(())
     })?;
     ctx.compute(&format!("embed_feature (factorised){tag} dW"), shape, flops, &|c| {
-        for (k, w) in halves.iter().enumerate() {
-            let dt = View { buf: dab.buf().clone(), off: k * H1, rs: 1, cs: 2 * H1 };
-            let dw = View { buf: p.grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(c, H1, D, cams, &dt, &View::rows(f.buf(), 0, D), &dw, None, true)?;
+        for (k, dw) in dw.iter().enumerate() {
+            linear::gemm(c, &dab.view().columns(k * H1, H1).t(), &f.view(), dw, None, true)?;
         }
         Ok(())
     })
@@ -881,7 +864,13 @@ fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result<()>
     let emb = Tensor::empty(e, r, H1)?;
     let dab = Tensor::empty(e, c, 2 * H1)?;
     ctx.memory(&format!("pair_gather_add {tag}"), format!("{r}x{H1}"), (3 * r * H1 * 4) as f64, &|cm| {
-        pair_gather::gather_add(cm, &ix, &ab.binding(), H1, &bias.binding(), 0, &emb.binding())
+        pair_gather::gather_add(
+            cm,
+            &ix,
+            &ab.binding(),
+            &TensorView::vector(bias.buf(), 0, H1),
+            &emb.binding(),
+        )
     })?;
     ctx.memory(
         &format!("pair_scatter_split {tag}"),
@@ -959,7 +948,7 @@ fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result
     let mut params = ParamSet::zeros(e, &linear_tensors(&[("decode.1", h2, 3)]))?;
     params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(15))?;
     let p = params.linear("decode.1")?;
-    let wt = decode_loss::DecodeWeight { w: p.w, bias_off: p.b, slope: 0.01, input_activated: false };
+    let wt = decode_loss::DecodeWeight { layer: p.values.clone(), slope: 0.01, input_activated: false };
     let dh = Tensor::empty(e, r, h2)?;
     let part = Tensor::empty(e, decode_loss::partials_len(r, h2), 1)?;
     let inputs = decode_loss::DecodeInputs {
@@ -971,8 +960,8 @@ fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) -> Result
     let bytes = (2 * r * h2 * 4) as f64;
     let name = format!("decode.1 + l1_loss fused {}", repr.as_str());
     ctx.memory(&name, format!("{r}x{h2}->3"), bytes, &|cm| {
-        decode_loss::forward(cm, &rows, h2, &inputs, &p.values, &wt, 1.0, &dh.binding(), &part.binding())?;
-        decode_loss::backward(cm, r, h2, part.buf(), &p.grads, &wt)
+        decode_loss::forward(cm, &rows, &inputs, &wt, 1.0, &dh.binding(), &part.binding())?;
+        decode_loss::backward(cm, r, &part.view(), &p.grads)
     })
 }
 
@@ -990,20 +979,11 @@ fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result<()> {
     // Useful traffic: x in, y out; x and dy in, dx out (the per-column parameter pass
     // re-reads x and dy).
     ctx.memory("layer_norm forward", shape.clone(), (2 * rows * d * 4) as f64, &|c| {
-        layer_norm::forward(c, rows, &p, 1e-5, &x.binding(), &stats.binding(), &y.binding())
+        layer_norm::forward(c, &p.values, 1e-5, &x.view(), &stats.view(), &y.view())
     })?;
     ctx.memory("layer_norm backward", shape, (3 * rows * d * 4) as f64, &|c| {
-        let dxb = dx.binding();
-        layer_norm::backward(
-            c,
-            rows,
-            &p,
-            1e-5,
-            &x.binding(),
-            &stats.binding(),
-            &dy.binding(),
-            Some((&dxb, false)),
-        )
+        let dxv = dx.view();
+        layer_norm::backward(c, &p, 1e-5, &x.view(), &stats.view(), &dy.view(), Some((&dxv, false)))
     })?;
     let ix = SeqIndex::new(e, layout)?;
     let qkv = rand_tensor(e, rows, 3 * d, 14)?;
@@ -1014,11 +994,12 @@ fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result<()> {
     let flops = 2.0 * (ix.pairs * d) as f64;
     let shape = format!("{rows}x{}->{d} h{heads}", 3 * d);
     ctx.compute("attention forward", shape.clone(), 2.0 * flops, &|c| {
-        attention::forward(c, &ix, d, heads, &qkv.binding(), &probs.binding(), &y.binding())
+        attention::forward(c, &ix, heads, &qkv.view(), &probs.view(), &y.view())
     })?;
     ctx.compute("attention dX", shape, 4.0 * flops, &|c| {
-        let (q, pr, g, s, o) = (qkv.binding(), probs.binding(), dy.binding(), ds.binding(), dqkv.binding());
-        attention::backward(c, &ix, d, heads, &q, &pr, &g, &s, &o, false)
+        let (dyv, dsv, dqv) = (dy.view(), ds.view(), dqkv.view());
+        let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv, accumulate: false };
+        attention::backward(c, &ix, heads, &qkv.view(), &probs.view(), &g)
     })
 }
 

@@ -153,7 +153,8 @@ fn fma_probe_forms_match_the_f64_chains() {
     for form in FmaForm::ALL {
         let dst = tgraph::Tensor::empty(e, len, 4).unwrap();
         let mut c = e.commands("probe check");
-        fma_form(&mut c, form, len, iters, x, y, &src.binding(), &dst.binding()).unwrap();
+        let probe = tgraph::ops::peak::FmaProbe { len, iters, x, y };
+        fma_form(&mut c, form, &probe, &src.binding(), &dst.binding()).unwrap();
         c.submit().unwrap().wait().unwrap();
         let got = dst.to_host(e).unwrap();
         for i in [0usize, 1, 77, len - 1] {

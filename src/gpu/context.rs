@@ -371,6 +371,18 @@ impl std::fmt::Debug for Engine {
     }
 }
 
+/// A device as tgraph opened it (or as the host lent it): its handles, the features and
+/// limits it runs with, and the slots its uncaptured-error and device-lost callbacks fill.
+struct Opened {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    features: wgpu::Features,
+    limits: wgpu::Limits,
+    uncaptured: Arc<Mutex<Option<String>>>,
+    lost: Arc<Mutex<Option<String>>>,
+}
+
 impl Engine {
     /// Opens the adapter named by `WGPU_ADAPTER_NAME` (substring match) or the best one.
     pub fn new() -> Result<Engine> {
@@ -430,7 +442,7 @@ impl Engine {
                 }
             }
         });
-        Self::assemble(device, queue, info, features, limits, uncaptured, lost, opts)
+        Self::assemble(Opened { device, queue, info, features, limits, uncaptured, lost }, opts)
     }
 
     /// Wraps a device the host already owns, so that tgraph shares its buffers.
@@ -446,29 +458,15 @@ impl Engine {
         let info = device.adapter_info();
         let features = device.features();
         let limits = device.limits();
+        let (uncaptured, lost) = (Arc::new(Mutex::new(None)), Arc::new(Mutex::new(None)));
         Self::assemble(
-            device,
-            queue,
-            info,
-            features,
-            limits,
-            Arc::new(Mutex::new(None)),
-            Arc::new(Mutex::new(None)),
+            Opened { device, queue, info, features, limits, uncaptured, lost },
             &EngineOptions::default(),
         )
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn assemble(
-        device: wgpu::Device,
-        queue: wgpu::Queue,
-        info: wgpu::AdapterInfo,
-        features: wgpu::Features,
-        limits: wgpu::Limits,
-        uncaptured: Arc<Mutex<Option<String>>>,
-        lost: Arc<Mutex<Option<String>>>,
-        opts: &EngineOptions,
-    ) -> Result<Engine> {
+    fn assemble(opened: Opened, opts: &EngineOptions) -> Result<Engine> {
+        let Opened { device, queue, info, features, limits, uncaptured, lost } = opened;
         let report = AdapterReport::new(&info, &limits, features);
         let mut max_binding = (limits.max_storage_buffer_binding_size).min(limits.max_buffer_size);
         if let Some(cap) = opts.max_binding_override {

@@ -14,10 +14,10 @@ use super::LAYER_NAMES;
 use crate::error::{Error, Phase, Result};
 use crate::gpu::{Commands, Engine};
 use crate::ops::decode_loss::{self, DecodeInputs, DecodeWeight};
-use crate::ops::linear::{self, Epilogue};
-use crate::ops::pair_embed::{self, EmbedWeight};
+use crate::ops::linear::{self, ActGrad, Epilogue};
+use crate::ops::pair_embed;
 use crate::ops::pair_gather::{self, PairIndex};
-use crate::ops::{activation, l1_loss, View};
+use crate::ops::{activation, l1_loss};
 use crate::params::{LinearParam, ParamSet};
 use crate::tape::{has_non_finite, CustomLoss, GradSlot, LossSpec, Tape, Var};
 use crate::tensor::Tensor;
@@ -66,10 +66,6 @@ pub(crate) enum Decode {
     Separate { pred: Tensor },
 }
 
-fn rows(t: &Tensor) -> View {
-    View::rows(&t.buf, 0, t.cols)
-}
-
 impl FusedHead {
     /// The six layers of `params`, in [`LAYER_NAMES`] order.
     pub fn layers(params: &ParamSet) -> Result<[LinearParam; 6]> {
@@ -83,14 +79,14 @@ impl FusedHead {
 
     /// `y = x Wᵀ + b` with `epi` applied, into a fresh `[rows of x, out]` tensor.
     fn dense(&self, cmds: &mut Commands, x: &Tensor, p: &LinearParam, epi: &Epilogue) -> Result<Tensor> {
-        let y = self.empty(x.rows, p.w.out)?;
-        linear::forward(cmds, &rows(x), x.rows, &p.values, p.w, p.b, &rows(&y), epi)?;
+        let y = self.empty(x.rows, p.values.out_features())?;
+        linear::forward(cmds, &x.view(), &p.values, &y.view(), epi)?;
         Ok(y)
     }
 
     /// dW += dYᵀ X and db += Σ dY of layer `p` with input `x`.
     fn dense_dw(&self, cmds: &mut Commands, dy: &Tensor, x: &Tensor, p: &LinearParam) -> Result<()> {
-        linear::backward_weight(cmds, &rows(dy), &rows(x), x.rows, &p.grads, p.w, Some(p.b))
+        linear::backward_weight(cmds, &dy.view(), &x.view(), &p.grads)
     }
 
     /// dZ = (dY W) ⊙ lrelu'(x) (+ res) for a layer whose input `x` is a leaky ReLU's output:
@@ -104,9 +100,9 @@ impl FusedHead {
         res: Option<&Tensor>,
     ) -> Result<Tensor> {
         let dz = self.empty(x.rows, x.cols)?;
-        let res = res.map(rows);
-        let (dyv, xv, dzv) = (rows(dy), rows(x), rows(&dz));
-        linear::backward_input_act(cmds, &dyv, x.rows, &p.values, p.w, &xv, self.slope, res.as_ref(), &dzv)?;
+        let res = res.map(Tensor::view);
+        let act = ActGrad { slope: self.slope, gate: &x.view(), res: res.as_ref() };
+        linear::backward_input_act(cmds, &dy.view(), &p.values, &dz.view(), &act)?;
         Ok(dz)
     }
 
@@ -120,9 +116,8 @@ impl FusedHead {
         let act = Epilogue::LeakyRelu(slope);
         let (pairs, e) = if self.factorized {
             // e [R, H1] = lrelu(W_a f_a + W_b f_b + b): per-camera products, gather-add + act
-            let e = self.empty(ix.rows, l0.w.out)?;
-            let w = EmbedWeight { w: l0.w, bias_off: l0.b };
-            pair_embed::forward_act(cmds, ix, &f.buf, f.cols, &l0.values, w, &e.binding(), Some(slope))?;
+            let e = self.empty(ix.rows, l0.values.out_features())?;
+            pair_embed::forward_act(cmds, ix, &f.view(), &l0.values, &e.view(), Some(slope))?;
             (None, e)
         } else {
             // pairs [R, 2D] = [f_a ; f_b]
@@ -135,20 +130,25 @@ impl FusedHead {
         // a1 [R, H1] = lrelu(e [R, H1] · W1ᵀ [H1, H1] + b1)
         let a1 = self.dense(cmds, &e, l1, &act)?;
         // h [R, H2] = a1 [R, H1] · W2ᵀ [H1, H2] + b2, and a2 [R, H2] = lrelu(h), one kernel
-        let (h, a2) = (self.empty(a1.rows, l2.w.out)?, self.empty(a1.rows, l2.w.out)?);
-        let dual = Epilogue::DualLeakyRelu { slope, act: &rows(&a2) };
-        linear::forward(cmds, &rows(&a1), a1.rows, &l2.values, l2.w, l2.b, &rows(&h), &dual)?;
+        let h2 = l2.values.out_features();
+        let (h, a2) = (self.empty(a1.rows, h2)?, self.empty(a1.rows, h2)?);
+        linear::forward(
+            cmds,
+            &a1.view(),
+            &l2.values,
+            &h.view(),
+            &Epilogue::DualLeakyRelu { slope, act: &a2.view() },
+        )?;
         // a3 [R, H2] = lrelu(a2 [R, H2] · W3ᵀ [H2, H2] + b3)
         let a3 = self.dense(cmds, &a2, l3, &act)?;
         // y [R, H2] = lrelu(a3 [R, H2] · W4ᵀ [H2, H2] + b4 + h [R, H2])
-        let y = self.dense(cmds, &a3, l4, &Epilogue::ResidualLeakyRelu { slope, res: &rows(&h) })?;
+        let y = self.dense(cmds, &a3, l4, &Epilogue::ResidualLeakyRelu { slope, res: &h.view() })?;
         Ok(Activations { f: f.clone(), pairs, e, a1, h, a2, a3, y })
     }
 
     fn decode_weight(&self) -> DecodeWeight {
-        let l5 = &self.layers[5];
         // y is already activated (block2.3's epilogue); the kernel still masks dY by lrelu'.
-        DecodeWeight { w: l5.w, bias_off: l5.b, slope: self.slope, input_activated: true }
+        DecodeWeight { layer: self.layers[5].values.clone(), slope: self.slope, input_activated: true }
     }
 
     /// The predictions `[R, 3]` of the rows, with the `+ e3` of pair-t (`z_offset`) where the
@@ -164,17 +164,7 @@ impl FusedHead {
         if fused_decode {
             // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5 + z·e3
             let pred = self.empty(y.rows, 3)?;
-            let (l5, wt) = (&self.layers[5], self.decode_weight());
-            decode_loss::predict(
-                cmds,
-                y.rows,
-                y.cols,
-                &y.binding(),
-                &l5.values,
-                &wt,
-                z_offset,
-                &pred.binding(),
-            )?;
+            decode_loss::predict(cmds, &y.view(), &self.decode_weight(), z_offset, &pred.binding())?;
             return Ok((pred, true));
         }
         // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5
@@ -201,9 +191,8 @@ impl FusedHead {
                 mask: spec.mask.binding(),
                 z_offset: spec.z_offset,
             };
-            let (l5, wt, lr) = (&self.layers[5], self.decode_weight(), spec.rows(y.rows));
-            let (dyb, pb) = (dy.binding(), part.binding());
-            decode_loss::forward(cmds, &lr, y.cols, &inputs, &l5.values, &wt, spec.weight, &dyb, &pb)?;
+            let (wt, lr) = (self.decode_weight(), spec.rows(y.rows));
+            decode_loss::forward(cmds, &lr, &inputs, &wt, spec.weight, &dy.binding(), &part.binding())?;
             // The loss is element 0 of the partials (the value shares their buffer).
             let loss = Tensor { buf: part.buf.clone(), rows: 1, cols: 1 };
             return Ok((loss, Decode::Fused { dy, part }));
@@ -231,7 +220,7 @@ impl FusedHead {
         let dz4 = match decode {
             Decode::Fused { dy, part } => {
                 // dW5, db5 [3, H2 + 1] += Σ part (the kernel's per-workgroup partial sums)
-                decode_loss::backward(cmds, dy.rows, dy.cols, &part.buf, &l5.grads, &self.decode_weight())?;
+                decode_loss::backward(cmds, dy.rows, &part.view(), &l5.grads)?;
                 dy.clone()
             }
             Decode::Separate { pred } => {
@@ -265,9 +254,15 @@ impl FusedHead {
         match &a.pairs {
             None => {
                 // dW0 [H1, 2D], db0 += the per-camera sums of de; dF [N, D] (+)= dA W_a + dB W_b
-                let w = EmbedWeight { w: l0.w, bias_off: l0.b };
-                let df = df.map(|s| (&s.grad.buf, s.accumulate));
-                pair_embed::backward(cmds, &self.ix, &f.buf, f.cols, &de.buf, &l0.values, &l0.grads, w, df)
+                let df = df.map(|s| (s.grad.view(), s.accumulate));
+                pair_embed::backward(
+                    cmds,
+                    &self.ix,
+                    &f.view(),
+                    &de.view(),
+                    l0,
+                    df.as_ref().map(|(v, a)| (v, *a)),
+                )
             }
             Some(pairs) => {
                 // dW0 [H1, 2D] += deᵀ · pairs, db0 += Σ de
@@ -275,8 +270,7 @@ impl FusedHead {
                 let Some(df) = df else { return Ok(()) };
                 // dpairs [R, 2D] = de · W0
                 let dpairs = self.empty(pairs.rows, pairs.cols)?;
-                let dpv = rows(&dpairs);
-                linear::backward_input(cmds, &rows(&de), de.rows, &l0.values, l0.w, &dpv, false)?;
+                linear::backward_input(cmds, &de.view(), &l0.values, &dpairs.view(), false)?;
                 // dF [N, D] (+)= the scatter-add of dpairs onto the cameras
                 if !df.accumulate {
                     return pair_gather::gather_backward(

@@ -42,17 +42,22 @@ fn reach(p: &EltParams, groups: [u32; 3], uses_y: bool) -> [u64; 3] {
     [n, if uses_y { n } else { 0 }, n]
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run(
-    cmds: &mut Commands,
-    k: Kernel,
+/// One element-wise pass: `len` elements, the leaky ReLU's slope, whether `out` is added to.
+struct Elt {
     len: usize,
     slope: f32,
     acc: bool,
+}
+
+fn run(
+    cmds: &mut Commands,
+    k: Kernel,
+    e: Elt,
     x: &Binding,
     y: Option<&Binding>,
     out: &Binding,
 ) -> Result<()> {
+    let Elt { len, slope, acc } = e;
     let vecs = len.div_ceil(4);
     let params = EltParams { len: u32_of("elements", vecs)?, flags: acc as u32, slope, _p0: 0 };
     let groups = grid_1d(vecs, WG);
@@ -63,7 +68,7 @@ fn run(
 
 /// `out = x > 0 ? x : slope·x` over `len` elements.
 pub fn leaky_relu(cmds: &mut Commands, len: usize, slope: f32, x: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, LEAKY_RELU, len, slope, false, x, None, out)
+    run(cmds, LEAKY_RELU, Elt { len, slope, acc: false }, x, None, out)
 }
 
 /// `dx (+)= dy · (x > 0 ? 1 : slope)` over `len` elements.
@@ -76,12 +81,12 @@ pub fn leaky_relu_backward(
     dx: &Binding,
     accumulate: bool,
 ) -> Result<()> {
-    run(cmds, LEAKY_RELU_BACKWARD, len, slope, accumulate, x, Some(dy), dx)
+    run(cmds, LEAKY_RELU_BACKWARD, Elt { len, slope, acc: accumulate }, x, Some(dy), dx)
 }
 
 /// `out = a + b` over `len` elements.
 pub fn add(cmds: &mut Commands, len: usize, a: &Binding, b: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, ADD, len, 0.0, false, a, Some(b), out)
+    run(cmds, ADD, Elt { len, slope: 0.0, acc: false }, a, Some(b), out)
 }
 
 /// `out (+)= src` over `len` elements: copies a gradient, or adds it into one that already
@@ -93,7 +98,7 @@ pub fn accumulate(
     out: &Binding,
     add_into: bool,
 ) -> Result<()> {
-    run(cmds, ACCUMULATE, len, 0.0, add_into, src, None, out)
+    run(cmds, ACCUMULATE, Elt { len, slope: 0.0, acc: add_into }, src, None, out)
 }
 
 pub mod cpu {

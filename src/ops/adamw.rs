@@ -91,19 +91,25 @@ pub struct AdamWBuffers<'a> {
     pub table_len: usize,
 }
 
+/// What one step reads and updates, laid out alike: the parameters `theta`, their gradients
+/// `grad`, and AdamW's moments `m` (`exp_avg`) and `v` (`exp_avg_sq`).
+pub struct AdamWTensors<'a> {
+    pub theta: &'a Binding,
+    pub grad: &'a Binding,
+    pub m: &'a Binding,
+    pub v: &'a Binding,
+}
+
 /// Records one guarded AdamW step over `len` parameters: reset the flag, flag non-finite
 /// gradients, step (skipped when flagged), count the step if it was applied.
-#[allow(clippy::too_many_arguments)]
 pub fn step(
     cmds: &mut Commands,
     cfg: &AdamWConfig,
     len: usize,
-    theta: &Binding,
-    grad: &Binding,
-    m: &Binding,
-    v: &Binding,
+    t: &AdamWTensors,
     opt: &AdamWBuffers,
 ) -> Result<()> {
+    let AdamWTensors { theta, grad, m, v } = *t;
     if !len.is_multiple_of(4) {
         return Err(crate::Error::InvalidInput(format!(
             "AdamW runs on vec4s; {len} parameters is not a multiple of 4"

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{grid_1d, invocations, Binding, Commands, Engine};
+use crate::tensor::TensorView;
 use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
@@ -165,47 +166,81 @@ fn run(
     cmds.dispatch(k, p, &bindings, &reach(k, ix, p, groups), groups)
 }
 
-/// Shapes: qkv `[N, 3d]`, probs `[heads·Σn²]` (kept for the backward), y `[N, d]`.
+/// Checks `qkv` `[N, 3d]` (N the batch's rows), `probs` of at least `heads·Σn²` elements and `y` (the
+/// output, or its gradient) `[N, d]`, all dense, and returns d and their bindings.
+fn bind(
+    ix: &SeqIndex,
+    heads: usize,
+    qkv: &TensorView,
+    probs: &TensorView,
+    y: &TensorView,
+) -> Result<(usize, [Binding; 3])> {
+    if qkv.rows() != ix.rows {
+        return Err(Error::shape("attention input rows (cameras)", ix.rows, qkv.rows()));
+    }
+    if !qkv.cols().is_multiple_of(3) {
+        return Err(Error::shape("attention input columns (q | k | v)", "a multiple of 3", qkv.cols()));
+    }
+    let d = qkv.cols() / 3;
+    if heads > 0 && probs.len() < ix.probs_len(heads) {
+        return Err(Error::shape(
+            "attention probabilities",
+            format!("≥ {}", ix.probs_len(heads)),
+            probs.len(),
+        ));
+    }
+    y.expect_shape("attention output", ix.rows, d)?;
+    let b =
+        [qkv.dense_binding("attention")?, probs.dense_binding("attention")?, y.dense_binding("attention")?];
+    Ok((d, b))
+}
+
+/// Shapes: qkv `[N, 3d]`, probs `heads·Σn²` elements (kept for the backward), y `[N, d]`.
 /// `P = softmax(q kᵀ/sqrt(dh))` per sequence and head, `y = P v`.
 pub fn forward(
     cmds: &mut Commands,
     ix: &SeqIndex,
-    d: usize,
     heads: usize,
-    qkv: &Binding,
-    probs: &Binding,
-    y: &Binding,
+    qkv: &TensorView,
+    probs: &TensorView,
+    y: &TensorView,
 ) -> Result<()> {
+    let (d, [qkv, probs, y]) = bind(ix, heads, qkv, probs, y)?;
     let p = params(ix, d, heads, false)?;
     let offs = Binding::whole(&ix.offs);
     let g = grid(ix, heads);
     // Unused read slots bind qkv again (read-only aliasing is allowed).
-    run(cmds, PROBS_FORWARD, ix, &p, [&offs, qkv, qkv, qkv, qkv, probs], g)?;
-    run(cmds, OUTPUT_FORWARD, ix, &p, [&offs, qkv, probs, qkv, qkv, y], g)
+    run(cmds, PROBS_FORWARD, ix, &p, [&offs, &qkv, &qkv, &qkv, &qkv, &probs], g)?;
+    run(cmds, OUTPUT_FORWARD, ix, &p, [&offs, &qkv, &probs, &qkv, &qkv, &y], g)
 }
 
-/// Backward of [`forward`]: `dS = P ⊙ (dy vᵀ − rowsum(P ⊙ dy vᵀ))` into the scratch `ds`
-/// (`[heads·Σn²]`), then `dq = dS k/sqrt(dh)`, `dk = dSᵀ q/sqrt(dh)`, `dv = Pᵀ dy` into
-/// dqkv `[N, 3d]` (added if `accumulate`).
-#[allow(clippy::too_many_arguments)]
+/// The gradients of one backward: `dy` `[N, d]` w.r.t. the output, the scratch `ds`
+/// (`heads·Σn²` elements), and `dqkv` `[N, 3d]`, written or (`accumulate`) added to.
+pub struct AttentionGrads<'a> {
+    pub dy: &'a TensorView,
+    pub ds: &'a TensorView,
+    pub dqkv: &'a TensorView,
+    pub accumulate: bool,
+}
+
+/// Backward of [`forward`]: `dS = P ⊙ (dy vᵀ − rowsum(P ⊙ dy vᵀ))` into `g.ds`, then
+/// `dq = dS k/sqrt(dh)`, `dk = dSᵀ q/sqrt(dh)`, `dv = Pᵀ dy` into `g.dqkv`.
 pub fn backward(
     cmds: &mut Commands,
     ix: &SeqIndex,
-    d: usize,
     heads: usize,
-    qkv: &Binding,
-    probs: &Binding,
-    dy: &Binding,
-    ds: &Binding,
-    dqkv: &Binding,
-    accumulate: bool,
+    qkv: &TensorView,
+    probs: &TensorView,
+    g: &AttentionGrads,
 ) -> Result<()> {
+    let (d, [qkv, probs, dy]) = bind(ix, heads, qkv, probs, g.dy)?;
+    let (_, [dqkv, ds, _]) = bind(ix, heads, g.dqkv, g.ds, g.dy)?;
     let p = params(ix, d, heads, false)?;
     let offs = Binding::whole(&ix.offs);
-    let g = grid(ix, heads);
-    run(cmds, SCORES_BACKWARD, ix, &p, [&offs, qkv, probs, dy, qkv, ds], g)?;
-    let p = params(ix, d, heads, accumulate)?;
-    run(cmds, QKV_BACKWARD, ix, &p, [&offs, qkv, probs, dy, ds, dqkv], g)
+    let grid = grid(ix, heads);
+    run(cmds, SCORES_BACKWARD, ix, &p, [&offs, &qkv, &probs, &dy, &qkv, &ds], grid)?;
+    let p = params(ix, d, heads, g.accumulate)?;
+    run(cmds, QKV_BACKWARD, ix, &p, [&offs, &qkv, &probs, &dy, &ds, &dqkv], grid)
 }
 
 /// f64 references; `offsets` are the batch's CSR offsets, qkv is `[N, 3d]`.

@@ -7,12 +7,12 @@
 //! loads and stores of h, W, dH and the partials where the widths and offsets allow (what the
 //! head's layers give), one with scalar ones for any shape; they agree bitwise.
 use super::l1_loss::LossRows;
-use super::linear::{self, WeightView};
-use super::{f32_reach, u32_of, View};
+use super::linear;
+use super::{f32_reach, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
-use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands};
+use crate::tensor::{Linear, TensorView};
 use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
@@ -67,11 +67,13 @@ const PREDICT: Kernel = Kernel::new(&FAMILY, "decode_predict");
 /// Whether the vec4 module can run this layer with its parameters in a buffer of
 /// `values_bytes`: k and W's offset and row stride multiples of 4, and the buffer holding the
 /// whole vec4 around the bias (binding offsets are aligned far beyond 16 bytes by the device).
-pub fn vec4_fits(k: usize, wt: &DecodeWeight, values_bytes: u64) -> bool {
-    let bias_vec4_end = (((wt.bias_off + 2) | 3) + 1) as u64 * 4;
-    k.is_multiple_of(4)
-        && wt.w.off.is_multiple_of(4)
-        && wt.w.ld.is_multiple_of(4)
+pub fn vec4_fits(wt: &DecodeWeight, values_bytes: u64) -> bool {
+    let w = &wt.layer.weight;
+    let bias_off = wt.layer.bias.as_ref().map_or(0, |b| b.offset);
+    let bias_vec4_end = (((bias_off + 2) | 3) + 1) as u64 * 4;
+    w.cols().is_multiple_of(4)
+        && w.offset.is_multiple_of(4)
+        && w.strides[0].is_multiple_of(4)
         && bias_vec4_end <= values_bytes
 }
 
@@ -99,15 +101,14 @@ struct DecodeLossParams {
     _p2: u32,
 }
 
-/// The decode layer inside a parameter buffer: `W` `[3, k]` at `w`, `b` `[3]` at element
-/// `bias_off`, and the slope of the leaky ReLU applied to its input — by this op, or already
-/// by the kernel that wrote the input (`input_activated`: block2.3's fused epilogue); dH is
-/// then the gradient w.r.t. that kernel's pre-activation either way (lrelu' read from the
-/// input's sign, which the activation keeps).
-#[derive(Clone, Copy, Debug)]
+/// The decode layer's views on its values (`W` `[3, k]` with row-major rows, `b` `[1, 3]`,
+/// in one buffer), and the slope of the leaky ReLU applied to its input — by this op, or
+/// already by the kernel that wrote the input (`input_activated`: block2.3's fused epilogue);
+/// dH is then the gradient w.r.t. that kernel's pre-activation either way (lrelu' read from
+/// the input's sign, which the activation keeps).
+#[derive(Clone, Debug)]
 pub struct DecodeWeight {
-    pub w: WeightView,
-    pub bias_off: usize,
+    pub layer: Linear,
     pub slope: f32,
     pub input_activated: bool,
 }
@@ -132,22 +133,18 @@ pub fn partials_len(rows: usize, k: usize) -> usize {
     4 + groups_of(rows) * (3 * k + 4)
 }
 
-fn params(
-    rows: &LossRows,
-    k: usize,
-    wt: &DecodeWeight,
-    z_offset: f32,
-    grad_weight: f32,
-) -> Result<DecodeLossParams> {
+fn params(rows: &LossRows, wt: &DecodeWeight, z_offset: f32, grad_weight: f32) -> Result<DecodeLossParams> {
+    let (w, bias) = check_weight(&wt.layer)?;
+    let k = w.cols();
     Ok(DecodeLossParams {
         rows: u32_of("decode rows", rows.rows)?,
         k: u32_of("decode input width", k)?,
         b: u32_of("sequences", rows.sequences)?,
         row_base: u32_of("offset", rows.row_base)?,
         row_start: u32_of("row offset", rows.row_start)?,
-        w_off: u32_of("offset", wt.w.off)?,
-        w_ld: u32_of("stride", wt.w.ld)?,
-        b_off: u32_of("offset", wt.bias_off)?,
+        w_off: u32_of("offset", w.offset)?,
+        w_ld: u32_of("stride", w.strides[0])?,
+        b_off: u32_of("offset", bias.offset)?,
         slope: wt.slope,
         z_offset,
         grad_weight,
@@ -192,23 +189,21 @@ fn reach_total(p: &DecodeLossParams) -> [u64; 8] {
 /// `Σ_s scale_s Σ_rows mask · Σ |lrelu(h) Wᵀ + b + z·e3 − target|` (unweighted), `dh` `[rows, k]`
 /// = dL/dh times `grad_weight` (written, never accumulated), and the dW / db partials in
 /// `part` (`[partials_len]`) for [`backward`].
-#[allow(clippy::too_many_arguments)]
+/// `k` is the weight's columns.
 pub fn forward(
     cmds: &mut Commands,
     rows: &LossRows,
-    k: usize,
     x: &DecodeInputs,
-    values: &Arc<GpuBuffer>,
     wt: &DecodeWeight,
     grad_weight: f32,
     dh: &Binding,
     part: &Binding,
 ) -> Result<()> {
-    check_weight(k, wt)?;
+    let p = params(rows, wt, x.z_offset, grad_weight)?;
+    let values = &wt.layer.weight.buffer;
     // The vec4 module where the shapes allow ([`super::with_scalar_loads`] forces the other).
-    let vec4 = super::vec4_loads(vec4_fits(k, wt, values.size()));
+    let vec4 = super::vec4_loads(vec4_fits(wt, values.size()));
     let family = if vec4 { &VEC4_FAMILY } else { &FAMILY };
-    let p = params(rows, k, wt, x.z_offset, grad_weight)?;
     let b = [
         rows.offs.clone(),
         rows.scale.clone(),
@@ -240,33 +235,43 @@ fn grid(rows: usize) -> [u32; 3] {
     [x as u32, groups.div_ceil(x) as u32, 1]
 }
 
-fn check_weight(k: usize, wt: &DecodeWeight) -> Result<()> {
-    if wt.w.out != 3 || wt.w.inp != k || wt.w.ld < k {
-        return Err(Error::shape(
-            "decode weight",
-            format!("[3, {k}]"),
-            format!("[{}, {}]", wt.w.out, wt.w.inp),
-        ));
+/// The layer's weight `[3, k]` (rows row-major, not overlapping) and bias `[1, 3]`
+/// (contiguous, in the weight's buffer: the kernels bind it once).
+fn check_weight(layer: &Linear) -> Result<(&TensorView, &TensorView)> {
+    let w = &layer.weight;
+    let k = w.cols();
+    if w.rows() != 3 {
+        return Err(Error::shape("decode weight", format!("[3, {k}]"), format!("{:?}", w.shape)));
     }
-    Ok(())
+    let layout = |msg: &str| Error::Layout { op: "decode_loss".into(), msg: msg.into() };
+    if w.strides[1] != 1 || w.strides[0] < k {
+        return Err(layout("the weight's rows must be row-major and not overlap"));
+    }
+    let bias = layer.bias.as_ref().ok_or_else(|| layout("the decode layer needs a bias"))?;
+    bias.expect_shape("decode bias", 1, 3)?;
+    if bias.strides[1] != 1 || !Arc::ptr_eq(&bias.buffer, &w.buffer) {
+        return Err(layout("the bias must be contiguous, in the weight's buffer"));
+    }
+    Ok((w, bias))
 }
 
 /// The forward alone: `y = lrelu(h) Wᵀ + b + z·e3` `[rows, 3]`, bitwise the prediction the
-/// fused forward takes its loss of. `h` is `[rows, k]`.
-#[allow(clippy::too_many_arguments)]
+/// fused forward takes its loss of. `h` is a dense `[rows, k]`.
 pub fn predict(
     cmds: &mut Commands,
-    rows: usize,
-    k: usize,
-    h: &Binding,
-    values: &Arc<GpuBuffer>,
+    h: &TensorView,
     wt: &DecodeWeight,
     z_offset: f32,
     y: &Binding,
 ) -> Result<()> {
-    check_weight(k, wt)?;
+    let (rows, k) = (h.rows(), h.cols());
+    if wt.layer.in_features() != k {
+        return Err(Error::shape("decode input columns", wt.layer.in_features(), k));
+    }
+    let values = &wt.layer.weight.buffer;
+    let h = &h.dense_binding("decode_loss")?;
     let none = LossRows { offs: h.clone(), row_base: 0, sequences: 0, rows, row_start: 0, scale: h.clone() };
-    let p = params(&none, k, wt, z_offset, 0.0)?;
+    let p = params(&none, wt, z_offset, 0.0)?;
     // The unused slots bind read-only inputs again and a scratch vec4 for the partials.
     let scratch = cmds.engine().storage(16)?;
     let b = [
@@ -282,26 +287,25 @@ pub fn predict(
     cmds.dispatch(PREDICT, &p, &b, &reach_predict(&p), grid(rows))
 }
 
-/// Backward of the parameters: `dW += Σ_g dW_g`, `db += Σ_g db_g` over the workgroup blocks of
-/// `part` in order (the dense layers' deterministic column sum).
-pub fn backward(
-    cmds: &mut Commands,
-    rows: usize,
-    k: usize,
-    part: &Arc<GpuBuffer>,
-    grads: &Arc<GpuBuffer>,
-    wt: &DecodeWeight,
-) -> Result<()> {
+/// Backward of the parameters for the `rows` rows of the forward: `dW += Σ_g dW_g`,
+/// `db += Σ_g db_g` over the workgroup blocks of `part` (the forward's partials) in order
+/// (the dense layers' deterministic column sum), into `grad` (the layer's views on the
+/// gradients).
+pub fn backward(cmds: &mut Commands, rows: usize, part: &TensorView, grad: &Linear) -> Result<()> {
+    let (w, bias) = check_weight(grad)?;
+    let k = w.cols();
     let (g, stride) = (groups_of(rows), 3 * k + 4);
-    let blocks = |off: usize| View { buf: part.clone(), off: 4 + off, rs: stride, cs: 1 };
-    if wt.w.ld == k && wt.bias_off == wt.w.off + 3 * k {
+    let blocks = |off: usize, cols: usize| part.strided(part.offset + 4 + off, [g, cols], [stride, 1]);
+    if w.strides[0] == k && bias.offset == w.offset + 3 * k {
         // Weight and bias contiguous (as a parameter set lays them out): one sum.
-        return linear::col_sum(cmds, &blocks(0), g, 3 * k + 3, grads, wt.w.off, true);
+        let both = w.strided(w.offset, [1, 3 * k + 3], [3 * k + 3, 1]);
+        return linear::col_sum(cmds, &blocks(0, 3 * k + 3), &both, true);
     }
     for c in 0..3 {
-        linear::col_sum(cmds, &blocks(c * k), g, k, grads, wt.w.off + c * wt.w.ld, true)?;
+        let row = w.strided(w.offset + c * w.strides[0], [1, k], [k, 1]);
+        linear::col_sum(cmds, &blocks(c * k, k), &row, true)?;
     }
-    linear::col_sum(cmds, &blocks(3 * k), g, 3, grads, wt.bias_off, true)
+    linear::col_sum(cmds, &blocks(3 * k, 3), bias, true)
 }
 
 pub mod cpu {
@@ -317,22 +321,27 @@ pub mod cpu {
         pub y: Vec<f64>,
     }
 
-    /// Rows of sequence s are `row_offsets[s]..row_offsets[s+1]`; `w` is `[3, k]` dense.
+    /// One evaluation's inputs: `h` `[rows, k]`, `w` `[3, k]` dense, `b` `[3]`, the leaky
+    /// ReLU's `slope`, `target` `[rows, 3]`, `mask` `[rows]`; rows of sequence s are
+    /// `row_offsets[s]..row_offsets[s+1]`, scaled by `scale[s]`.
+    #[derive(Clone, Copy)]
+    pub struct Inputs<'a> {
+        pub h: &'a [f64],
+        pub k: usize,
+        pub w: &'a [f64],
+        pub b: &'a [f64],
+        pub slope: f64,
+        pub target: &'a [f64],
+        pub mask: &'a [f64],
+        pub row_offsets: &'a [usize],
+        pub scale: &'a [f64],
+        pub z_offset: f64,
+        pub grad_weight: f64,
+    }
+
     #[allow(clippy::needless_range_loop)]
-    #[allow(clippy::too_many_arguments)]
-    pub fn decode_loss(
-        h: &[f64],
-        k: usize,
-        w: &[f64],
-        b: &[f64],
-        slope: f64,
-        target: &[f64],
-        mask: &[f64],
-        row_offsets: &[usize],
-        scale: &[f64],
-        z_offset: f64,
-        grad_weight: f64,
-    ) -> DecodeLoss {
+    pub fn decode_loss(x: &Inputs) -> DecodeLoss {
+        let Inputs { h, k, w, b, slope, target, mask, row_offsets, scale, z_offset, grad_weight } = *x;
         let rows = mask.len();
         let a = super::super::activation::cpu::leaky_relu(h, slope);
         let mut y = super::linear::cpu::forward(&a, w, b, rows, k, 3);

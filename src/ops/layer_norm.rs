@@ -5,7 +5,8 @@ use super::{f32_reach, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
-use crate::params::NormParam;
+use crate::tensor::{Norm, Param, TensorView};
+use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
     name: "layer_norm",
@@ -36,15 +37,28 @@ struct NormParams {
     _p1: u32,
 }
 
-fn params(rows: usize, p: &NormParam, eps: f32, accumulate: bool) -> Result<NormParams> {
+/// Checks `p` (γ and β contiguous `[1, d]` rows of one buffer) and `x` `[rows, d]`, and
+/// returns the kernels' parameters.
+fn params(x: &TensorView, p: &Norm, eps: f32, accumulate: bool) -> Result<NormParams> {
     if !(eps > 0.0 && eps.is_finite()) {
         return Err(Error::InvalidInput(format!("layer norm eps must be positive and finite, got {eps}")));
     }
+    let d = p.width();
+    p.bias.expect_shape("layer norm bias (β)", 1, d)?;
+    p.gain.expect_shape("layer norm gain (γ)", 1, d)?;
+    let contiguous = |v: &TensorView| d <= 1 || v.strides[1] == 1;
+    if !Arc::ptr_eq(&p.gain.buffer, &p.bias.buffer) || !contiguous(&p.gain) || !contiguous(&p.bias) {
+        return Err(Error::Layout {
+            op: "layer_norm".into(),
+            msg: "γ and β must be contiguous rows of one buffer".into(),
+        });
+    }
+    x.expect_shape("layer norm input", x.rows(), d)?;
     Ok(NormParams {
-        rows: u32_of("rows", rows)?,
-        d: u32_of("columns", p.d)?,
-        g_off: u32_of("offset", p.g)?,
-        b_off: u32_of("offset", p.b)?,
+        rows: u32_of("rows", x.rows())?,
+        d: u32_of("columns", d)?,
+        g_off: u32_of("offset", p.gain.offset)?,
+        b_off: u32_of("offset", p.bias.offset)?,
         eps,
         flags: accumulate as u32,
         _p0: 0,
@@ -90,45 +104,68 @@ pub fn stats_len(rows: usize) -> usize {
     2 * rows
 }
 
-/// Shapes: x `[rows, d]`, γ/β `[d]` in `p`, y `[rows, d]`, stats `[rows, 2]` (mean, rstd).
-/// `y = (x − mean)/sqrt(var + eps)·γ + β`; `stats` is kept for [`backward`].
+/// Shapes: x `[rows, d]`, γ/β `[1, d]` in `p`, y `[rows, d]`, stats `[rows, 2]` (mean,
+/// rstd), x, stats and y dense. `y = (x − mean)/sqrt(var + eps)·γ + β`; `stats` is kept for
+/// [`backward`].
 pub fn forward(
     cmds: &mut Commands,
-    rows: usize,
-    p: &NormParam,
+    p: &Norm,
     eps: f32,
-    x: &Binding,
-    stats: &Binding,
-    y: &Binding,
+    x: &TensorView,
+    stats: &TensorView,
+    y: &TensorView,
 ) -> Result<()> {
-    let prm = params(rows, p, eps, false)?;
-    let vals = Binding::whole(&p.values);
+    let prm = params(x, p, eps, false)?;
+    let rows = x.rows();
+    stats.expect_shape("layer norm statistics", rows, 2)?;
+    y.expect_shape("layer norm output", rows, p.width())?;
+    let (x, stats, y) =
+        (x.dense_binding("layer_norm")?, stats.dense_binding("layer_norm")?, y.dense_binding("layer_norm")?);
+    let vals = p.gain.whole_binding();
     let grid = grid_1d(rows, WG);
     // Unused read slots bind x again (read-only aliasing is allowed).
-    run(cmds, STATS, &prm, [x, x, x, x, stats], grid)?;
-    run(cmds, FORWARD, &prm, [x, &vals, x, stats, y], grid)
+    run(cmds, STATS, &prm, [&x, &x, &x, &x, &stats], grid)?;
+    run(cmds, FORWARD, &prm, [&x, &vals, &x, &stats, &y], grid)
 }
 
 /// Backward of [`forward`]: `dx (+)= rstd·(g − mean(g) − x̂·mean(g·x̂))` with `g = dy·γ`
-/// (only if `dx` is given), and `dγ += Σ_rows dy·x̂`, `dβ += Σ_rows dy` into `p.grads`.
-#[allow(clippy::too_many_arguments)]
+/// (only if `dx` is given as `(view, accumulate)`), and `dγ += Σ_rows dy·x̂`, `dβ += Σ_rows dy`
+/// into `p.grads`.
 pub fn backward(
     cmds: &mut Commands,
-    rows: usize,
-    p: &NormParam,
+    p: &Param<Norm>,
     eps: f32,
-    x: &Binding,
-    stats: &Binding,
-    dy: &Binding,
-    dx: Option<(&Binding, bool)>,
+    x: &TensorView,
+    stats: &TensorView,
+    dy: &TensorView,
+    dx: Option<(&TensorView, bool)>,
 ) -> Result<()> {
-    let prm = params(rows, p, eps, false)?;
-    let grads = Binding::whole(&p.grads);
-    run(cmds, BACKWARD_PARAMS, &prm, [x, x, dy, stats, &grads], grid_1d(p.d, WG))?;
+    let prm = params(x, &p.values, eps, false)?;
+    let gprm = params(x, &p.grads, eps, false)?;
+    if (gprm.g_off, gprm.b_off) != (prm.g_off, prm.b_off) {
+        return Err(Error::Layout {
+            op: "layer_norm".into(),
+            msg: "the gradients' γ and β must sit at the values' offsets".into(),
+        });
+    }
+    let (rows, d) = (x.rows(), p.values.width());
+    stats.expect_shape("layer norm statistics", rows, 2)?;
+    dy.expect_shape("layer norm output gradient", rows, d)?;
+    let (xb, sb, dyb) =
+        (x.dense_binding("layer_norm")?, stats.dense_binding("layer_norm")?, dy.dense_binding("layer_norm")?);
+    let grads = p.grads.gain.whole_binding();
+    run(cmds, BACKWARD_PARAMS, &prm, [&xb, &xb, &dyb, &sb, &grads], grid_1d(d, WG))?;
     if let Some((dx, accumulate)) = dx {
-        let prm = params(rows, p, eps, accumulate)?;
-        let vals = Binding::whole(&p.values);
-        run(cmds, BACKWARD_INPUT, &prm, [x, &vals, dy, stats, dx], grid_1d(rows, WG))?;
+        dx.expect_shape("layer norm input gradient", rows, d)?;
+        let prm = params(x, &p.values, eps, accumulate)?;
+        let vals = p.values.gain.whole_binding();
+        run(
+            cmds,
+            BACKWARD_INPUT,
+            &prm,
+            [&xb, &vals, &dyb, &sb, &dx.dense_binding("layer_norm")?],
+            grid_1d(rows, WG),
+        )?;
     }
     Ok(())
 }

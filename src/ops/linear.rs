@@ -6,11 +6,12 @@
 //! (`Y = lrelu(X Wᵀ + b + R)`); a layer whose output feeds a residual and an activation
 //! writes both (`H = X Wᵀ + b`, `A = lrelu(H)`), and the dX of the layer reading `A` adds the
 //! residual's share of `H`'s gradient in its epilogue (`dH = (dY W) ⊙ lrelu'(A) + R`).
-use super::{f32_reach, shapes, u32_of, View};
-use crate::error::Result;
+use super::{f32_reach, shapes, u32_of};
+use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{grid_1d, invocations, Binding, Commands, LinearPath};
+use crate::tensor::{Linear, TensorView};
 use bytemuck::Zeroable;
 use std::sync::Arc;
 
@@ -159,15 +160,15 @@ pub enum Epilogue<'a> {
     /// agree bitwise.
     LeakyReluGrad {
         slope: f32,
-        gate: &'a View,
-        res: Option<&'a View>,
+        gate: &'a TensorView,
+        res: Option<&'a TensorView>,
     },
     /// `y = v` into C and `lrelu(v)` into `act` (laid out like C, in another buffer): a layer
     /// whose output is read both as it is (a residual) and through its activation. Not with
     /// accumulation.
     DualLeakyRelu {
         slope: f32,
-        act: &'a View,
+        act: &'a TensorView,
     },
     /// `y = lrelu(v + r)` with `r` the element of `res` at the output's position (`res`
     /// has C's offset and row stride): the residual block's add and activation. Needs the
@@ -175,7 +176,7 @@ pub enum Epilogue<'a> {
     /// accumulation. `v + r` is the element-wise add's arithmetic, so results agree bitwise.
     ResidualLeakyRelu {
         slope: f32,
-        res: &'a View,
+        res: &'a TensorView,
     },
 }
 
@@ -201,7 +202,7 @@ impl Epilogue<'_> {
     }
     /// What the aux binding holds: the second output or the added gradient (else C again,
     /// unused).
-    fn aux(&self) -> Option<&View> {
+    fn aux(&self) -> Option<&TensorView> {
         match self {
             Epilogue::LeakyReluGrad { res, .. } => *res,
             Epilogue::DualLeakyRelu { act, .. } => Some(act),
@@ -210,17 +211,79 @@ impl Epilogue<'_> {
     }
 }
 
-/// A weight matrix `[out, inp]` inside a flat buffer: row `o` starts at `off + o·ld`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct WeightView {
-    pub off: usize,
-    pub out: usize,
-    pub inp: usize,
-    pub ld: usize,
+/// The derivative epilogue of a dX whose layer reads a leaky ReLU's output `gate` (see
+/// [`Epilogue::LeakyReluGrad`]): `dZ = (dY W) ⊙ lrelu'(gate) (+ res)`.
+#[derive(Clone, Copy, Debug)]
+pub struct ActGrad<'a> {
+    pub slope: f32,
+    /// The activation's output, laid out like dZ.
+    pub gate: &'a TensorView,
+    /// A gradient the activation's input already has (a residual's share), laid out like dZ.
+    pub res: Option<&'a TensorView>,
+}
+
+/// One product `C (+)= A·B (+ bias)` with its epilogue; `m`, `n`, `k` from the views' shapes
+/// (A `[m, k]`, B `[k, n]`, C `[m, n]`, the bias `[1, n]`), checked to agree.
+struct Product<'a> {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &'a TensorView,
+    b: &'a TensorView,
+    c: &'a TensorView,
+    bias: Option<&'a TensorView>,
+    accumulate: bool,
+    epi: &'a Epilogue<'a>,
+}
+
+fn layout_error(msg: impl Into<String>) -> Error {
+    Error::Layout { op: "linear".into(), msg: msg.into() }
+}
+
+impl<'a> Product<'a> {
+    fn new(
+        (a, b, c): (&'a TensorView, &'a TensorView, &'a TensorView),
+        bias: Option<&'a TensorView>,
+        accumulate: bool,
+        epi: &'a Epilogue<'a>,
+    ) -> Result<Product<'a>> {
+        let (m, k, n) = (a.rows(), a.cols(), b.cols());
+        if b.rows() != k {
+            return Err(Error::shape("gemm B rows (A's columns)", k, b.rows()));
+        }
+        c.expect_shape("gemm output C", m, n)?;
+        if c.strides[1] != 1 {
+            return Err(layout_error(format!("the output must be row-major, got strides {:?}", c.strides)));
+        }
+        if let Some(bias) = bias {
+            bias.expect_shape("gemm bias", 1, n)?;
+            if n > 1 && bias.strides[1] != 1 {
+                return Err(layout_error("the bias must be contiguous"));
+            }
+        }
+        let operands = match epi {
+            Epilogue::LeakyReluGrad { gate, res, .. } => [Some(*gate), *res],
+            Epilogue::DualLeakyRelu { act, .. } => [Some(*act), None],
+            Epilogue::ResidualLeakyRelu { res, .. } => [Some(*res), None],
+            Epilogue::None | Epilogue::LeakyRelu(_) => [None, None],
+        };
+        for x in operands.into_iter().flatten() {
+            x.expect_shape("epilogue operand (C's shape)", m, n)?;
+        }
+        Ok(Product { m, n, k, a, b, c, bias, accumulate, epi })
+    }
 }
 
 fn whole(buf: &Arc<GpuBuffer>) -> Binding {
     Binding::whole(buf)
+}
+
+/// A view's (row, column) strides.
+fn rs(v: &TensorView) -> usize {
+    v.strides[0]
+}
+fn cs(v: &TensorView) -> usize {
+    v.strides[1]
 }
 
 /// The three shapes of product the CPU kernels (shaders/linear_cpu.rs) are written for.
@@ -260,22 +323,16 @@ fn aligned(v: usize) -> bool {
 }
 
 /// The CPU kernel that computes this product, if the views fit its vec4 layout.
-fn cpu_op(
-    n: usize,
-    k: usize,
-    a: &View,
-    b: &View,
-    c: &View,
-    bias: Option<usize>,
-    epi: &Epilogue,
-) -> Option<CpuOp> {
-    let out_ok = aligned(n) && aligned(c.rs) && aligned(c.off) && c.cs == 1;
-    let a_rows = a.cs == 1 && aligned(a.rs) && aligned(a.off) && aligned(k);
-    let op = if a_rows && b.rs == 1 && aligned(b.cs) && aligned(b.off) {
+fn cpu_op(p: &Product) -> Option<CpuOp> {
+    let (n, k, a, b, c) = (p.n, p.k, p.a, p.b, p.c);
+    let (bias, epi) = (p.bias.map(|x| x.offset), p.epi);
+    let out_ok = aligned(n) && aligned(rs(c)) && aligned(c.offset) && cs(c) == 1;
+    let a_rows = cs(a) == 1 && aligned(rs(a)) && aligned(a.offset) && aligned(k);
+    let op = if a_rows && rs(b) == 1 && aligned(cs(b)) && aligned(b.offset) {
         CpuOp::Fwd
-    } else if a_rows && b.cs == 1 && aligned(b.rs) && aligned(b.off) {
+    } else if a_rows && cs(b) == 1 && aligned(rs(b)) && aligned(b.offset) {
         CpuOp::Dx
-    } else if a.rs == 1 && b.cs == 1 && aligned(b.rs) && aligned(b.off) {
+    } else if rs(a) == 1 && cs(b) == 1 && aligned(rs(b)) && aligned(b.offset) {
         CpuOp::Dw
     } else {
         return None;
@@ -298,20 +355,9 @@ fn cpu_op(
 }
 
 /// `C (+)= A·B (+ bias)` on the CPU-tuned kernels.
-#[allow(clippy::too_many_arguments)]
-fn gemm_cpu(
-    cmds: &mut Commands,
-    op: CpuOp,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &View,
-    b: &View,
-    c: &View,
-    bias: Option<(&Arc<GpuBuffer>, usize)>,
-    accumulate: bool,
-    epi: &Epilogue,
-) -> Result<()> {
+fn gemm_cpu(cmds: &mut Commands, op: CpuOp, p: &Product) -> Result<()> {
+    let (m, n, k, a, b, c) = (p.m, p.n, p.k, p.a, p.b, p.c);
+    let (bias, accumulate, epi) = (p.bias, p.accumulate, p.epi);
     let engine = cmds.engine().clone();
     let family = match engine.linear_path() {
         LinearPath::CpuSubgroup => &CPU_FAMILY,
@@ -329,19 +375,19 @@ fn gemm_cpu(
             m: u32_of("gemm rows", m)?,
             n: u32_of("block", rb)?,
             k: u32_of("gemm depth", k)?,
-            a_off: u32_of("offset", a.off)?,
-            a_rs: u32_of("stride", a.rs)?,
-            a_cs: u32_of("stride", a.cs)?,
+            a_off: u32_of("offset", a.offset)?,
+            a_rs: u32_of("stride", rs(a))?,
+            a_cs: u32_of("stride", cs(a))?,
             ..GemmParams::zeroed()
         };
-        let bind = [whole(&a.buf), whole(&a.buf), whole(&a.buf), whole(&packed), whole(&packed)];
+        let bind = [whole(&a.buffer), whole(&a.buffer), whole(&a.buffer), whole(&packed), whole(&packed)];
         let groups = grid_1d(blocks * m * rb, 64);
         cmds.dispatch(PACK_BLOCKS, &params, &bind, &reach_pack(&params, groups), groups)?;
         (packed, 0, 0)
     } else {
-        (a.buf.clone(), a.off, a.rs)
+        (a.buffer.clone(), a.offset, rs(a))
     };
-    let (ldb, b_off) = if op == CpuOp::Fwd { (b.cs, b.off) } else { (b.rs, b.off) };
+    let (ldb, b_off) = if op == CpuOp::Fwd { (cs(b), b.offset) } else { (rs(b), b.offset) };
     let params = CpuParams {
         m: u32_of("gemm rows", m)?,
         k: u32_of("gemm depth", k)?,
@@ -349,25 +395,25 @@ fn gemm_cpu(
         flags: if accumulate { ACCUMULATE } else { 0 } | if bias.is_some() { BIAS } else { 0 } | epi.flag(),
         lda: u32_of("stride", lda)?,
         ldb: u32_of("stride", ldb)?,
-        ldc: u32_of("stride", c.rs)?,
+        ldc: u32_of("stride", rs(c))?,
         a_off: u32_of("offset", a_off)?,
         b_off: u32_of("offset", b_off)?,
-        c_off: u32_of("offset", c.off)?,
-        bias_off: u32_of("offset", bias.map(|x| x.1).unwrap_or(0))?,
+        c_off: u32_of("offset", c.offset)?,
+        bias_off: u32_of("offset", bias.map(|x| x.offset).unwrap_or(0))?,
         slope: epi.slope(),
     };
     let bias_buf = match (bias, epi) {
-        (_, Epilogue::ResidualLeakyRelu { res, .. }) => res.buf.clone(),
-        (Some(x), _) => x.0.clone(),
-        (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buf.clone(),
-        (None, _) => b.buf.clone(),
+        (_, Epilogue::ResidualLeakyRelu { res, .. }) => res.buffer.clone(),
+        (Some(x), _) => x.buffer.clone(),
+        (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buffer.clone(),
+        (None, _) => b.buffer.clone(),
     };
-    let aux_buf = epi.aux().map_or(&c.buf, |v| &v.buf);
+    let aux_buf = epi.aux().map_or(&c.buffer, |v| &v.buffer);
     // One workgroup (one SIMD vector) per 64 output columns, streaming every row.
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a_buf), whole(&b.buf), whole(&bias_buf), whole(&c.buf), whole(aux_buf)],
+        &[whole(&a_buf), whole(&b.buffer), whole(&bias_buf), whole(&c.buffer), whole(aux_buf)],
         &reach_cpu(&params, op, rb),
         [n.div_ceil(64) as u32, 1, 1],
     )
@@ -436,79 +482,66 @@ struct CpuParams {
     slope: f32,
 }
 
-/// `C[m, n] (+)= Σ_k A[m, k] B[k, n] (+ bias[n])`; C must be row-major (`c.cs == 1`).
-/// Runs the engine's dense-layer path: the CPU-tuned kernels where the views allow, else
-/// the portable strided kernel.
-#[allow(clippy::too_many_arguments)]
+/// `C[m, n] (+)= Σ_k A[m, k] B[k, n] (+ bias[n])` for A `[m, k]`, B `[k, n]`, a row-major
+/// C `[m, n]` and a bias `[1, n]` (shapes checked). Runs the engine's dense-layer path: the
+/// CPU-tuned kernels where the views allow, else the portable strided kernel.
 pub fn gemm(
     cmds: &mut Commands,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &View,
-    b: &View,
-    c: &View,
-    bias: Option<(&Arc<GpuBuffer>, usize)>,
+    a: &TensorView,
+    b: &TensorView,
+    c: &TensorView,
+    bias: Option<&TensorView>,
     accumulate: bool,
 ) -> Result<()> {
-    gemm_with(cmds, m, n, k, a, b, c, bias, accumulate, &Epilogue::None)
+    gemm_with(cmds, a, b, c, bias, accumulate, &Epilogue::None)
 }
 
 /// [`gemm`] with an epilogue applied to each complete output element.
-#[allow(clippy::too_many_arguments)]
 pub fn gemm_with(
     cmds: &mut Commands,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &View,
-    b: &View,
-    c: &View,
-    bias: Option<(&Arc<GpuBuffer>, usize)>,
+    a: &TensorView,
+    b: &TensorView,
+    c: &TensorView,
+    bias: Option<&TensorView>,
     accumulate: bool,
     epi: &Epilogue,
 ) -> Result<()> {
-    debug_assert_eq!(c.cs, 1);
+    let p = Product::new((a, b, c), bias, accumulate, epi)?;
+    let (m, n, k) = (p.m, p.n, p.k);
     if let Epilogue::ResidualLeakyRelu { res, .. } = epi {
-        let bias_in_b = bias.is_none_or(|(buf, _)| Arc::ptr_eq(buf, &b.buf));
+        let bias_in_b = bias.is_none_or(|x| Arc::ptr_eq(&x.buffer, &b.buffer));
         if accumulate || !bias_in_b || !laid_out_like(res, c) {
-            return Err(crate::error::Error::Layout {
-                op: "linear".into(),
-                msg: "a fused residual needs a fresh output, the bias in the weights' buffer, and a \
-                      residual laid out like the output"
-                    .into(),
-            });
+            return Err(layout_error(
+                "a fused residual needs a fresh output, the bias in the weights' buffer, and a \
+                 residual laid out like the output",
+            ));
         }
     }
     if let Epilogue::LeakyReluGrad { gate, .. } = epi {
         if accumulate || bias.is_some() || !laid_out_like(gate, c) {
-            return Err(crate::error::Error::Layout {
-                op: "linear".into(),
-                msg: "a fused activation derivative needs a fresh output without a bias, and a gate \
-                      laid out like it"
-                    .into(),
-            });
+            return Err(layout_error(
+                "a fused activation derivative needs a fresh output without a bias, and a gate \
+                 laid out like it",
+            ));
         }
     }
     // The aux binding is written (dual) or read at C's indices while C holds the partial sums
     // of the CPU kernels' reduction blocks: it must be another buffer laid out like C.
     if let Some(x) = epi.aux() {
-        if accumulate || !laid_out_like(x, c) || Arc::ptr_eq(&x.buf, &c.buf) {
-            return Err(crate::error::Error::Layout {
-                op: "linear".into(),
-                msg: "a second output or an added gradient needs a fresh output and another buffer \
-                      laid out like it"
-                    .into(),
-            });
+        if accumulate || !laid_out_like(x, c) || Arc::ptr_eq(&x.buffer, &c.buffer) {
+            return Err(layout_error(
+                "a second output or an added gradient needs a fresh output and another buffer \
+                 laid out like it",
+            ));
         }
     }
     if cmds.engine().linear_path() != LinearPath::Portable {
-        if let Some(op) = cpu_op(n, k, a, b, c, bias.map(|x| x.1), epi) {
+        if let Some(op) = cpu_op(&p) {
             // dW packs dYᵀ into a scratch buffer first; where that would not fit in one
             // binding (checked for the best tier, whose blocks pad the most), the portable
             // kernel reads dY in place instead.
             if op != CpuOp::Dw || packed_bytes(m, k, BEST_RB) <= cmds.engine().max_binding() {
-                return gemm_cpu(cmds, op, m, n, k, a, b, c, bias, accumulate, epi);
+                return gemm_cpu(cmds, op, &p);
             }
         }
     }
@@ -524,28 +557,28 @@ pub fn gemm_with(
         n: u32_of("gemm columns", n)?,
         k: u32_of("gemm depth", k)?,
         flags,
-        a_off: u32_of("offset", a.off)?,
-        a_rs: u32_of("stride", a.rs)?,
-        a_cs: u32_of("stride", a.cs)?,
-        bias_off: u32_of("offset", bias.map(|b| b.1).unwrap_or(0))?,
-        b_off: u32_of("offset", b.off)?,
-        b_rs: u32_of("stride", b.rs)?,
-        b_cs: u32_of("stride", b.cs)?,
+        a_off: u32_of("offset", a.offset)?,
+        a_rs: u32_of("stride", rs(a))?,
+        a_cs: u32_of("stride", cs(a))?,
+        bias_off: u32_of("offset", bias.map(|b| b.offset).unwrap_or(0))?,
+        b_off: u32_of("offset", b.offset)?,
+        b_rs: u32_of("stride", rs(b))?,
+        b_cs: u32_of("stride", cs(b))?,
         slope: epi.slope(),
-        c_off: u32_of("offset", c.off)?,
-        c_rs: u32_of("stride", c.rs)?,
+        c_off: u32_of("offset", c.offset)?,
+        c_rs: u32_of("stride", rs(c))?,
         k_split: 0,
         splits: 0,
     };
     // Unused bias slot: bind A again (read-only aliasing is allowed); the gate or the
     // residual takes it.
     let bias_buf = match (bias, epi) {
-        (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buf,
-        (Some(b), _) => b.0,
-        (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buf,
-        (None, _) => &a.buf,
+        (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buffer,
+        (Some(b), _) => &b.buffer,
+        (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buffer,
+        (None, _) => &a.buffer,
     };
-    let aux_buf = epi.aux().map_or(&c.buf, |v| &v.buf);
+    let aux_buf = epi.aux().map_or(&c.buffer, |v| &v.buffer);
     // At most 4 output columns (the decode layer): one invocation per row keeps every SIMD
     // lane busy, where 4×4 tiles would leave all but one column tile idle.
     let choice = portable_choice(cmds.engine());
@@ -558,11 +591,14 @@ pub fn gemm_with(
     if let (Some((scalar, vec4)), Some(entry), true) = (tiled, layout, n > 4) {
         // vec4 loads where the views allow them, A and B then bound as whole vec4s.
         let max_binding = cmds.engine().max_binding();
-        let wide =
-            (vec4_fit(entry, &params), wide_binding(&a.buf, max_binding), wide_binding(&b.buf, max_binding));
+        let wide = (
+            vec4_fit(entry, &params),
+            wide_binding(&a.buffer, max_binding),
+            wide_binding(&b.buffer, max_binding),
+        );
         let (family, ab) = match wide {
             (true, Some(wa), Some(wb)) if super::vec4_loads(true) => (vec4, [wa, wb]),
-            _ => (scalar, [whole(&a.buf), whole(&b.buf)]),
+            _ => (scalar, [whole(&a.buffer), whole(&b.buffer)]),
         };
         let [a_bind, b_bind] = ab;
         let kernel = Kernel::new(family, entry);
@@ -578,7 +614,7 @@ pub fn gemm_with(
             return cmds.dispatch(
                 kernel,
                 &params,
-                &[a_bind, b_bind, whole(bias_buf), whole(&c.buf), whole(aux_buf)],
+                &[a_bind, b_bind, whole(bias_buf), whole(&c.buffer), whole(aux_buf)],
                 &reach,
                 grid,
             );
@@ -601,7 +637,7 @@ pub fn gemm_with(
             &reach_tiled(&partial, groups),
             groups,
         )?;
-        return split_sum(cmds, &scratch, splits, params, &b.buf, bias_buf, &c.buf, aux_buf);
+        return split_sum(cmds, &scratch, splits, params, [&b.buffer, bias_buf, &c.buffer, aux_buf]);
     }
     let (kernel, groups) = if n <= 4 {
         (SKINNY, grid_1d(m, 64))
@@ -612,24 +648,21 @@ pub fn gemm_with(
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a.buf), whole(&b.buf), whole(bias_buf), whole(&c.buf), whole(aux_buf)],
+        &[whole(&a.buffer), whole(&b.buffer), whole(bias_buf), whole(&c.buffer), whole(aux_buf)],
         &reach,
         groups,
     )
 }
 
 /// `split_sum`: `C (+)= Σ_z scratch[z·m·n + e] (+ bias)` and `params`' epilogue, for slices
-/// laid out as the tiled kernels write them (`params` those of the whole product).
-#[allow(clippy::too_many_arguments)]
+/// laid out as the tiled kernels write them (`params` those of the whole product), binding
+/// `[b, bias, c, aux]` as the product does.
 fn split_sum(
     cmds: &mut Commands,
     scratch: &Arc<GpuBuffer>,
     splits: usize,
     params: GemmParams,
-    b: &Arc<GpuBuffer>,
-    bias: &Arc<GpuBuffer>,
-    c: &Arc<GpuBuffer>,
-    aux: &Arc<GpuBuffer>,
+    [b, bias, c, aux]: [&Arc<GpuBuffer>; 4],
 ) -> Result<()> {
     let p = GemmParams { a_off: 0, k_split: 0, splits: u32_of("splits", splits)?, ..params };
     let groups = grid_1d(p.m as usize * p.n as usize, 64);
@@ -737,8 +770,8 @@ fn portable_choice(engine: &crate::gpu::Engine) -> PortableChoice {
 
 /// The tiled kernels' entry point for these views' layout, if one fits: A k- or
 /// m-contiguous, B k- or n-contiguous (C is always row-major).
-fn tiled_layout(a: &View, b: &View) -> Option<&'static str> {
-    match (a.cs == 1, a.rs == 1, b.rs == 1, b.cs == 1) {
+fn tiled_layout(a: &TensorView, b: &TensorView) -> Option<&'static str> {
+    match (cs(a) == 1, rs(a) == 1, rs(b) == 1, cs(b) == 1) {
         (true, _, true, _) => Some("tiled_fwd"),
         (true, _, _, true) => Some("tiled_dx"),
         (_, true, _, true) => Some("tiled_dw"),
@@ -785,8 +818,8 @@ fn split_k(tiles: usize, k: usize) -> usize {
 }
 
 /// `x` has C's offset and row stride and is row-major: read or written at C's indices.
-fn laid_out_like(x: &View, c: &View) -> bool {
-    x.off == c.off && x.rs == c.rs && x.cs == 1
+fn laid_out_like(x: &TensorView, c: &TensorView) -> bool {
+    x.offset == c.offset && rs(x) == rs(c) && cs(x) == 1
 }
 
 /// The last element of a strided view that rows `< rows` and columns `< cols` reach.
@@ -894,107 +927,86 @@ fn reach_col_sum(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     [f32_reach(a), 0, 0, f32_reach(last(p.c_off, 1, 0, n, 1)), 0]
 }
 
-/// `Y = epi(X Wᵀ + b)` for `x: [rows, w.inp]`, `y: [rows, w.out]`; W and b live in `params`.
-/// The epilogue is applied in the same kernel: [`Epilogue::None`] the plain layer,
-/// [`Epilogue::LeakyRelu`] with its activation, [`Epilogue::ResidualLeakyRelu`] the residual
-/// block's last layer (`lrelu(X Wᵀ + b + R)`, `R` laid out like `y`),
-/// [`Epilogue::DualLeakyRelu`] a layer whose output feeds a residual and an activation
-/// (`H` into `y`, `lrelu(H)` into the epilogue's view).
-#[allow(clippy::too_many_arguments)]
+/// `Y = epi(X Wᵀ + b)` for `x: [rows, inp]`, `y: [rows, out]` and `layer`'s weight
+/// `[out, inp]` and bias `[1, out]` (shapes checked). The epilogue is applied in the same
+/// kernel: [`Epilogue::None`] the plain layer, [`Epilogue::LeakyRelu`] with its activation,
+/// [`Epilogue::ResidualLeakyRelu`] the residual block's last layer (`lrelu(X Wᵀ + b + R)`,
+/// `R` laid out like `y`), [`Epilogue::DualLeakyRelu`] a layer whose output feeds a residual
+/// and an activation (`H` into `y`, `lrelu(H)` into the epilogue's view).
 pub fn forward(
     cmds: &mut Commands,
-    x: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: usize,
-    y: &View,
+    x: &TensorView,
+    layer: &Linear,
+    y: &TensorView,
     epi: &Epilogue,
 ) -> Result<()> {
-    let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
-    gemm_with(cmds, rows, w.out, w.inp, x, &wt, y, Some((params, bias_off)), false, epi)
+    gemm_with(cmds, x, &layer.weight.t(), y, layer.bias.as_ref(), false, epi)
 }
 
-/// `dX (+)= dY W` for `dy: [rows, w.out]`, `dx: [rows, w.inp]`.
+/// `dX (+)= dY W` for `dy: [rows, out]`, `dx: [rows, inp]`.
 pub fn backward_input(
     cmds: &mut Commands,
-    dy: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    dx: &View,
+    dy: &TensorView,
+    layer: &Linear,
+    dx: &TensorView,
     accumulate: bool,
 ) -> Result<()> {
-    let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
-    gemm(cmds, rows, w.inp, w.out, dy, &wv, dx, None, accumulate)
+    gemm(cmds, dy, &layer.weight, dx, None, accumulate)
 }
 
-/// `dZ = (dY W) ⊙ lrelu'(X) (+ R)` for a layer whose input `x` is a leaky ReLU's output
-/// (slope ≥ 0): the gradient w.r.t. the activation's input, in the dX kernel's epilogue,
-/// plus a gradient `res` that input already has (a residual's share), in another buffer.
-/// `dz` is written (never accumulated); `x` and `res` are laid out like it.
-#[allow(clippy::too_many_arguments)]
+/// `dZ = (dY W) ⊙ lrelu'(gate) (+ res)` for a layer whose input `act.gate` is a leaky ReLU's
+/// output (slope ≥ 0): the gradient w.r.t. the activation's input, in the dX kernel's
+/// epilogue, plus a gradient `act.res` that input already has (a residual's share), in
+/// another buffer. `dz` is written (never accumulated); `gate` and `res` are laid out like it.
 pub fn backward_input_act(
     cmds: &mut Commands,
-    dy: &View,
-    rows: usize,
-    params: &Arc<GpuBuffer>,
-    w: WeightView,
-    x: &View,
-    slope: f32,
-    res: Option<&View>,
-    dz: &View,
+    dy: &TensorView,
+    layer: &Linear,
+    dz: &TensorView,
+    act: &ActGrad,
 ) -> Result<()> {
-    let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
-    let epi = Epilogue::LeakyReluGrad { slope, gate: x, res };
-    gemm_with(cmds, rows, w.inp, w.out, dy, &wv, dz, None, false, &epi)
+    let epi = Epilogue::LeakyReluGrad { slope: act.slope, gate: act.gate, res: act.res };
+    gemm_with(cmds, dy, &layer.weight, dz, None, false, &epi)
 }
 
-/// `dW += dYᵀ X` into the gradient buffer at `w`'s layout, and `db += Σ_rows dY` if given.
-#[allow(clippy::too_many_arguments)]
-pub fn backward_weight(
-    cmds: &mut Commands,
-    dy: &View,
-    x: &View,
-    rows: usize,
-    grads: &Arc<GpuBuffer>,
-    w: WeightView,
-    bias_off: Option<usize>,
-) -> Result<()> {
-    let dyt = View { buf: dy.buf.clone(), off: dy.off, rs: dy.cs, cs: dy.rs };
-    let dw = View { buf: grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-    gemm(cmds, w.out, w.inp, rows, &dyt, x, &dw, None, true)?;
-    if let Some(b) = bias_off {
-        col_sum(cmds, dy, rows, w.out, grads, b, true)?;
+/// `dW += dYᵀ X` into `grad.weight`, and `db += Σ_rows dY` into `grad.bias` if it has one
+/// (`grad`: the layer's views on the gradients).
+pub fn backward_weight(cmds: &mut Commands, dy: &TensorView, x: &TensorView, grad: &Linear) -> Result<()> {
+    gemm(cmds, &dy.t(), x, &grad.weight, None, true)?;
+    if let Some(db) = &grad.bias {
+        col_sum(cmds, dy, db, true)?;
     }
     Ok(())
 }
 
-/// `dst[n] (+)= Σ_m src[m, n]` for a row-major view `src` (`src.cs == 1`).
-pub fn col_sum(
-    cmds: &mut Commands,
-    src: &View,
-    rows: usize,
-    cols: usize,
-    dst: &Arc<GpuBuffer>,
-    dst_off: usize,
-    accumulate: bool,
-) -> Result<()> {
-    debug_assert_eq!(src.cs, 1);
+/// `dst[n] (+)= Σ_m src[m, n]` for a row-major view `src` `[rows, cols]` into a contiguous
+/// `dst` `[1, cols]`.
+pub fn col_sum(cmds: &mut Commands, src: &TensorView, dst: &TensorView, accumulate: bool) -> Result<()> {
+    let (rows, cols) = (src.rows(), src.cols());
+    if cs(src) != 1 && cols > 1 {
+        return Err(layout_error(format!(
+            "a column sum reads row-major rows, got strides {:?}",
+            src.strides
+        )));
+    }
+    dst.expect_shape("column sum output", 1, cols)?;
+    if cs(dst) != 1 && cols > 1 {
+        return Err(layout_error("a column sum writes a contiguous row"));
+    }
     let params = GemmParams {
         m: u32_of("rows", rows)?,
         n: u32_of("columns", cols)?,
         k: 0,
         flags: if accumulate { ACCUMULATE } else { 0 },
-        a_off: u32_of("offset", src.off)?,
-        a_rs: u32_of("stride", src.rs)?,
+        a_off: u32_of("offset", src.offset)?,
+        a_rs: u32_of("stride", rs(src))?,
         a_cs: 1,
         bias_off: 0,
         b_off: 0,
         b_rs: 0,
         b_cs: 0,
         slope: 0.0,
-        c_off: u32_of("offset", dst_off)?,
+        c_off: u32_of("offset", dst.offset)?,
         c_rs: 0,
         k_split: 0,
         splits: 0,
@@ -1011,18 +1023,18 @@ pub fn col_sum(
         cmds.dispatch(
             COL_PARTIAL,
             &first,
-            &[whole(&src.buf), whole(&src.buf), whole(&src.buf), whole(&scratch), whole(&scratch)],
+            &[whole(&src.buffer), whole(&src.buffer), whole(&src.buffer), whole(&scratch), whole(&scratch)],
             &reach_col_partial(&first, groups),
             groups,
         )?;
         let sum = GemmParams { m: 1, a_rs: 0, c_rs: params.n, ..params };
-        return split_sum(cmds, &scratch, chunks, sum, &scratch, &scratch, dst, dst);
+        return split_sum(cmds, &scratch, chunks, sum, [&scratch, &scratch, &dst.buffer, &dst.buffer]);
     }
     let groups = [cols.div_ceil(64) as u32, 1, 1];
     cmds.dispatch(
         COL_SUM,
         &params,
-        &[whole(&src.buf), whole(&src.buf), whole(&src.buf), whole(dst), whole(dst)],
+        &[whole(&src.buffer), whole(&src.buffer), whole(&src.buffer), whole(&dst.buffer), whole(&dst.buffer)],
         &reach_col_sum(&params, groups),
         groups,
     )
@@ -1058,18 +1070,23 @@ pub mod cpu {
         crate::ops::activation::cpu::leaky_relu(&forward(x, w, b, rows, inp, out), slope)
     }
 
+    /// A layer's sizes: `x` `[rows, inp]`, `w` `[out, inp]`.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Dims {
+        pub rows: usize,
+        pub inp: usize,
+        pub out: usize,
+    }
+
     /// `y = lrelu(x wᵀ + b + res)`.
-    #[allow(clippy::too_many_arguments)]
     pub fn forward_res_act(
         x: &[f64],
-        w: &[f64],
-        b: &[f64],
+        (w, b): (&[f64], &[f64]),
         res: &[f64],
-        rows: usize,
-        inp: usize,
-        out: usize,
+        dims: Dims,
         slope: f64,
     ) -> Vec<f64> {
+        let Dims { rows, inp, out } = dims;
         let v: Vec<f64> = forward(x, w, b, rows, inp, out).iter().zip(res).map(|(v, r)| v + r).collect();
         crate::ops::activation::cpu::leaky_relu(&v, slope)
     }

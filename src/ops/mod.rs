@@ -24,8 +24,6 @@ pub mod peak;
 mod prelude;
 
 use crate::gpu::kernels::Family;
-use crate::gpu::pool::GpuBuffer;
-use std::sync::Arc;
 
 /// Every kernel family of the engine (the tests validate, compile and check each one).
 pub const FAMILIES: &[Family] = &[
@@ -56,26 +54,6 @@ pub fn family(name: &str) -> Option<&'static Family> {
 /// Shapes and entry names of the generated kernels, written by build.rs from the generators.
 pub(crate) mod shapes {
     include!(concat!(env!("OUT_DIR"), "/kernel_shapes.rs"));
-}
-
-/// A strided matrix view into a buffer: element (i, j) lives at `off + i·rs + j·cs` (f32s).
-#[derive(Clone, Debug)]
-pub struct View {
-    pub buf: Arc<GpuBuffer>,
-    pub off: usize,
-    pub rs: usize,
-    pub cs: usize,
-}
-
-impl View {
-    /// A dense row-major matrix with `cols` columns starting at element `off`.
-    pub fn rows(buf: &Arc<GpuBuffer>, off: usize, cols: usize) -> View {
-        View { buf: buf.clone(), off, rs: cols, cs: 1 }
-    }
-    /// The transpose of a dense row-major matrix with `cols` columns.
-    pub fn cols(buf: &Arc<GpuBuffer>, off: usize, cols: usize) -> View {
-        View { buf: buf.clone(), off, rs: 1, cs: cols }
-    }
 }
 
 thread_local! {

@@ -3,120 +3,105 @@
 //! projections `[A | B] = F [W_a; W_b]ᵀ` gathered per row — equal to
 //! `linear(pair_gather(f))`, with Σn instead of 2P products. No kernels of its own: dense
 //! layers (`linear`) and the gather-add and its scatter (`pair_gather`).
-use super::linear::{self, WeightView};
+use super::linear;
 use super::pair_gather::{self, PairIndex};
-use super::View;
 use crate::error::{Error, Result};
-use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands};
-use std::sync::Arc;
+use crate::tensor::{Linear, Param, TensorView};
 
-/// The layer's weight `w` (`[H, 2D]`) and bias (`[H]` at element `bias_off`) inside a flat
-/// parameter buffer.
-#[derive(Clone, Copy, Debug)]
-pub struct EmbedWeight {
-    pub w: WeightView,
-    pub bias_off: usize,
+/// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight.
+fn halves(w: &TensorView) -> [TensorView; 2] {
+    let d = w.cols() / 2;
+    [w.columns(0, d), w.columns(d, d)]
 }
 
-/// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight, as strided views.
-fn halves(w: WeightView) -> [WeightView; 2] {
-    let d = w.inp / 2;
-    [
-        WeightView { off: w.off, out: w.out, inp: d, ld: w.ld },
-        WeightView { off: w.off + d, out: w.out, inp: d, ld: w.ld },
-    ]
-}
-
-fn check(p: &EmbedWeight, d: usize) -> Result<()> {
-    if p.w.inp != 2 * d {
-        return Err(Error::shape("pair_embed input columns", p.w.inp, 2 * d));
+/// Checks `f` `[ix.cameras, d]` dense and the layer's weight `[H, 2d]` with a bias `[1, H]`;
+/// returns the bias.
+fn check<'a>(ix: &PairIndex, f: &TensorView, layer: &'a Linear) -> Result<&'a TensorView> {
+    let d = f.cols();
+    if layer.in_features() != 2 * d {
+        return Err(Error::shape("pair_embed input columns", layer.in_features(), 2 * d));
     }
-    Ok(())
+    if f.rows() != ix.cameras {
+        return Err(Error::shape("pair_embed feature rows (cameras)", ix.cameras, f.rows()));
+    }
+    dense(f)?;
+    layer
+        .bias
+        .as_ref()
+        .ok_or_else(|| Error::Layout { op: "pair_embed".into(), msg: "the layer needs a bias".into() })
 }
 
-/// Forward: `f: [cams, d]` row-major, `y: [ix.rows, H]` (`H = p.w.out`).
+/// The whole buffer of a dense view (the scatter and gather kernels index it from 0).
+fn dense(v: &TensorView) -> Result<Binding> {
+    if !v.is_dense() {
+        v.dense_binding("pair_embed")?;
+    }
+    Ok(v.whole_binding())
+}
+
+/// Forward: `f: [cams, d]` dense, `y: [ix.rows, H]` dense (`H` the layer's outputs).
 pub fn forward(
     cmds: &mut Commands,
     ix: &PairIndex,
-    f: &Arc<GpuBuffer>,
-    d: usize,
-    params: &Arc<GpuBuffer>,
-    p: EmbedWeight,
-    y: &Binding,
+    f: &TensorView,
+    layer: &Linear,
+    y: &TensorView,
 ) -> Result<()> {
-    forward_act(cmds, ix, f, d, params, p, y, None)
+    forward_act(cmds, ix, f, layer, y, None)
 }
 
 /// [`forward`], with `slope` given followed by the leaky ReLU in the gather-add's epilogue:
 /// `y = lrelu(embed(x))`. Its derivative is applied where the gradient w.r.t. `y` is
 /// produced (the dX of the dense layer reading `y`), so [`backward`] takes `dy` w.r.t. the
 /// activation's input either way.
-#[allow(clippy::too_many_arguments)]
 pub fn forward_act(
     cmds: &mut Commands,
     ix: &PairIndex,
-    f: &Arc<GpuBuffer>,
-    d: usize,
-    params: &Arc<GpuBuffer>,
-    p: EmbedWeight,
-    y: &Binding,
+    f: &TensorView,
+    layer: &Linear,
+    y: &TensorView,
     slope: Option<f32>,
 ) -> Result<()> {
-    check(&p, d)?;
-    let (cams, h) = (ix.cameras, p.w.out);
+    let bias = check(ix, f, layer)?;
+    let (cams, h) = (ix.cameras, layer.out_features());
+    y.expect_shape("pair_embed output", ix.rows, h)?;
     // [A | B] = F [W_a; W_b]ᵀ: [cams, 2H], a scratch buffer that lives until the submission.
     let ab = cmds.engine().storage((cams * 2 * h * 4) as u64)?;
-    for (half, w) in halves(p.w).into_iter().enumerate() {
-        let wt = View { buf: params.clone(), off: w.off, rs: 1, cs: w.ld };
-        let c = View { buf: ab.clone(), off: half * h, rs: 2 * h, cs: 1 };
-        linear::gemm(cmds, cams, h, d, &View::rows(f, 0, d), &wt, &c, None, false)?;
+    let abv = TensorView::row_major(&ab, 0, cams, 2 * h);
+    for (half, w) in halves(&layer.weight).iter().enumerate() {
+        linear::gemm(cmds, f, &w.t(), &abv.columns(half * h, h), None, false)?;
     }
-    pair_gather::gather_add_act(
-        cmds,
-        ix,
-        &Binding::whole(&ab),
-        h,
-        &Binding::whole(params),
-        p.bias_off,
-        y,
-        slope,
-    )
+    pair_gather::gather_add_act(cmds, ix, &Binding::whole(&ab), bias, &y.dense_binding("pair_embed")?, slope)
 }
 
 /// Backward of [`forward`] for `dy: [ix.rows, H]`: `dW += [dAᵀ F | dBᵀ F]` and `db += Σ dy`
-/// into `grads`, and `dF (+)= dA W_a + dB W_b` into `df` if given (`(buffer, accumulate)`),
+/// into `layer.grads`, and `dF (+)= dA W_a + dB W_b` into `df` if given (`(view, accumulate)`),
 /// where `dA`, `dB` are the per-camera sums of the rows' gradients.
-#[allow(clippy::too_many_arguments)]
 pub fn backward(
     cmds: &mut Commands,
     ix: &PairIndex,
-    f: &Arc<GpuBuffer>,
-    d: usize,
-    dy: &Arc<GpuBuffer>,
-    params: &Arc<GpuBuffer>,
-    grads: &Arc<GpuBuffer>,
-    p: EmbedWeight,
-    df: Option<(&Arc<GpuBuffer>, bool)>,
+    f: &TensorView,
+    dy: &TensorView,
+    layer: &Param<Linear>,
+    df: Option<(&TensorView, bool)>,
 ) -> Result<()> {
-    check(&p, d)?;
-    let (cams, h) = (ix.cameras, p.w.out);
+    check(ix, f, &layer.values)?;
+    let db = check(ix, f, &layer.grads)?;
+    let (cams, h) = (ix.cameras, layer.values.out_features());
+    dy.expect_shape("pair_embed output gradient", ix.rows, h)?;
     let dab = cmds.engine().storage((cams * 2 * h * 4) as u64)?;
-    pair_gather::gather_add_backward(cmds, ix, &Binding::whole(dy), h, &Binding::whole(&dab))?;
-    linear::col_sum(cmds, &View::rows(dy, 0, h), ix.rows, h, grads, p.bias_off, true)?;
-    let halves = halves(p.w);
-    for (half, w) in halves.iter().enumerate() {
+    let dabv = TensorView::row_major(&dab, 0, cams, 2 * h);
+    pair_gather::gather_add_backward(cmds, ix, &dense(dy)?, h, &Binding::whole(&dab))?;
+    linear::col_sum(cmds, dy, db, true)?;
+    for (half, dw) in halves(&layer.grads.weight).iter().enumerate() {
         // dW_a = dAᵀ F, dW_b = dBᵀ F, written in place into [dW_a | dW_b].
-        let dt = View { buf: dab.clone(), off: half * h, rs: 1, cs: 2 * h };
-        let dw = View { buf: grads.clone(), off: w.off, rs: w.ld, cs: 1 };
-        linear::gemm(cmds, h, d, cams, &dt, &View::rows(f, 0, d), &dw, None, true)?;
+        linear::gemm(cmds, &dabv.columns(half * h, h).t(), f, dw, None, true)?;
     }
     if let Some((df, acc)) = df {
         // dF = dA W_a + dB W_b.
-        for (half, w) in halves.iter().enumerate() {
-            let da = View { buf: dab.clone(), off: half * h, rs: 2 * h, cs: 1 };
-            let wv = View { buf: params.clone(), off: w.off, rs: w.ld, cs: 1 };
-            linear::gemm(cmds, cams, d, h, &da, &wv, &View::rows(df, 0, d), None, acc || half == 1)?;
+        for (half, w) in halves(&layer.values.weight).iter().enumerate() {
+            linear::gemm(cmds, &dabv.columns(half * h, h), w, df, None, acc || half == 1)?;
         }
     }
     Ok(())

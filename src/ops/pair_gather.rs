@@ -5,10 +5,11 @@
 //! share the kernels' logic and agree bitwise.
 use super::{f32_reach, u32_of};
 use crate::batch::{BatchLayout, Repr};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands, Engine};
+use crate::tensor::TensorView;
 use std::sync::Arc;
 
 pub const FAMILY: Family = Family {
@@ -339,32 +340,36 @@ pub fn gather_backward(
     )
 }
 
-/// Factorised first layer: `out[r] = ab[a, :h] + ab[b, h:] + bias` for `ab: [cams, 2h]`.
+/// Factorised first layer: `out[r] = ab[a, :h] + ab[b, h:] + bias` for `ab: [cams, 2h]` and
+/// a contiguous `bias` `[1, h]` (its buffer bound whole, read from its offset).
 pub fn gather_add(
     cmds: &mut Commands,
     ix: &PairIndex,
     ab: &Binding,
-    h: usize,
-    bias: &Binding,
-    bias_off: usize,
+    bias: &TensorView,
     out: &Binding,
 ) -> Result<()> {
-    gather_add_act(cmds, ix, ab, h, bias, bias_off, out, None)
+    gather_add_act(cmds, ix, ab, bias, out, None)
 }
 
 /// [`gather_add`], with `slope` given followed by the leaky ReLU in the same kernel:
 /// `out[r] = lrelu(ab[a, :h] + ab[b, h:] + bias)`.
-#[allow(clippy::too_many_arguments)]
 pub fn gather_add_act(
     cmds: &mut Commands,
     ix: &PairIndex,
     ab: &Binding,
-    h: usize,
-    bias: &Binding,
-    bias_off: usize,
+    bias: &TensorView,
     out: &Binding,
     slope: Option<f32>,
 ) -> Result<()> {
+    let (h, bias_off) = (bias.cols(), bias.offset);
+    if bias.rows() != 1 || (h > 1 && bias.strides[1] != 1) {
+        return Err(Error::Layout {
+            op: "pair_gather".into(),
+            msg: format!("the bias must be one contiguous row, got shape {:?}", bias.shape),
+        });
+    }
+    let bias = &bias.whole_binding();
     let mut p = params(ix, h, h, 2 * h, bias_off)?;
     if let Some(s) = slope {
         p.flags = 1;

@@ -60,32 +60,31 @@ struct PeakParams {
     y: f32,
 }
 
-/// `len` invocations of `iters` iterations of the FMA chains (`x` < 1 and `y` small keep
-/// them finite); each writes one vec4 of `dst` (`16·len` bytes) so nothing is folded away.
-pub fn fma(
-    cmds: &mut Commands,
-    len: usize,
-    iters: u32,
-    x: f32,
-    y: f32,
-    src: &Binding,
-    dst: &Binding,
-) -> Result<()> {
-    fma_form(cmds, FmaForm::Fused, len, iters, x, y, src, dst)
+/// One throughput probe: `len` invocations of `iters` iterations of the FMA chains (`x` < 1
+/// and `y` small keep them finite).
+#[derive(Clone, Copy, Debug)]
+pub struct FmaProbe {
+    pub len: usize,
+    pub iters: u32,
+    pub x: f32,
+    pub y: f32,
+}
+
+/// Runs `probe` with `fma(a, x, y)`; each invocation writes one vec4 of `dst`
+/// (`16·len` bytes) so nothing is folded away.
+pub fn fma(cmds: &mut Commands, probe: &FmaProbe, src: &Binding, dst: &Binding) -> Result<()> {
+    fma_form(cmds, FmaForm::Fused, probe, src, dst)
 }
 
 /// [`fma`] with the multiply-adds written as `form`.
-#[allow(clippy::too_many_arguments)]
 pub fn fma_form(
     cmds: &mut Commands,
     form: FmaForm,
-    len: usize,
-    iters: u32,
-    x: f32,
-    y: f32,
+    probe: &FmaProbe,
     src: &Binding,
     dst: &Binding,
 ) -> Result<()> {
+    let FmaProbe { len, iters, x, y } = *probe;
     let kernel = match form {
         FmaForm::Fused => FMA,
         FmaForm::MulAdd => MAD,
