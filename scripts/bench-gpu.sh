@@ -24,11 +24,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo=$(pwd)
-# The engine's GPU-relevant test targets: kernels against f64 references, backward passes
-# against finite differences, the fused layers, the whole head, the portable dense layers'
-# variants (tile sizes, split-K, vec4 loads).
+# The engine's GPU-relevant test targets: every op against its f64 reference and finite
+# differences, the fused kernels and the portable dense layers' variants (tile sizes, split-K,
+# vec4 loads) (ops); the whole head's gradients (gradcheck); the fused schedule against the
+# tape (fused); the whole head (head).
 # Time limits (seconds), 300 in all: adapters 10 + 10, tests 90 together, bench 170, chart 20.
-gpu_tests=(kernels gradcheck fused head portable_gemm)
+gpu_tests=(ops gradcheck fused head)
 
 if [ "${1:-}" = "--prepare" ]; then
   dir="${2:?--prepare DIR}"

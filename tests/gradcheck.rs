@@ -1,100 +1,12 @@
-//! Every backward against central finite differences of an f64 CPU model of the same op,
-//! and the whole head's GPU gradients against an f64 CPU model checked the same way.
-//! (tests/kernels.rs ties each GPU kernel to these CPU references.)
+//! The whole head's GPU gradients against an f64 CPU model of the head built from the ops' CPU
+//! references, itself checked against central finite differences (each op's own backward is
+//! checked the same way in tests/ops/).
 mod common;
 use common::*;
 use tgraph::batch::BatchLayout;
-use tgraph::ops::pair_gather::{cpu as pg, PairMode};
-use tgraph::ops::{activation, decode_loss, l1_loss, linear};
+use tgraph::ops::pair_gather::cpu as pg;
+use tgraph::ops::{activation, l1_loss, linear};
 use tgraph::{Features, HeadConfig, Reduction, Repr, TGraphHead};
-
-#[test]
-fn linear_backward_matches_finite_differences() {
-    let mut r = rng(10);
-    let (rows, inp, out) = (4, 5, 3);
-    let (x, w, b, u) =
-        (randv(&mut r, rows * inp), randv(&mut r, out * inp), randv(&mut r, out), randv(&mut r, rows * out));
-    // L = Σ u ⊙ (x Wᵀ + b), so dL/dy = u.
-    let dx = linear::cpu::backward_input(&u, &w, rows, inp, out);
-    let (dw, db) = linear::cpu::backward_weight(&u, &x, rows, inp, out);
-    assert_grad("dx", &dx, &numeric_grad(&|x| dot(&u, &linear::cpu::forward(x, &w, &b, rows, inp, out)), &x));
-    assert_grad("dw", &dw, &numeric_grad(&|w| dot(&u, &linear::cpu::forward(&x, w, &b, rows, inp, out)), &w));
-    assert_grad("db", &db, &numeric_grad(&|b| dot(&u, &linear::cpu::forward(&x, &w, b, rows, inp, out)), &b));
-}
-
-#[test]
-fn leaky_relu_backward_matches_finite_differences() {
-    let mut r = rng(11);
-    // Keep away from the kink at 0, where the derivative is one-sided.
-    let x: Vec<f64> = randv(&mut r, 40).into_iter().map(|v| if v.abs() < 1e-3 { 0.5 } else { v }).collect();
-    let u = randv(&mut r, 40);
-    let dx = activation::cpu::leaky_relu_backward(&x, &u, 0.01);
-    assert_grad("leaky_relu", &dx, &numeric_grad(&|x| dot(&u, &activation::cpu::leaky_relu(x, 0.01)), &x));
-}
-
-#[test]
-fn pair_gather_backward_matches_finite_differences() {
-    let mut r = rng(12);
-    let layout = BatchLayout::new(&[0, 2, 5, 9], 9).unwrap();
-    for mode in [PairMode::RelativeT, PairMode::PairT, PairMode::Anchor] {
-        let rows = pg::row_cameras(&layout, mode);
-        let d = 3;
-        let f = randv(&mut r, 9 * d);
-        let u = randv(&mut r, rows.len() * 2 * d);
-        let df = pg::gather_backward(&rows, &u, d, 9);
-        assert_grad(&format!("{mode:?}"), &df, &numeric_grad(&|f| dot(&u, &pg::gather(&rows, f, d)), &f));
-    }
-}
-
-#[test]
-fn l1_loss_backward_matches_finite_differences() {
-    let mut r = rng(13);
-    let layout = BatchLayout::new(&[0, 3, 7], 7).unwrap();
-    for repr in [Repr::PairT, Repr::RelativeT] {
-        for red in [Reduction::Mean, Reduction::Sum] {
-            let ro = layout.row_offsets(repr);
-            let rows = ro[ro.len() - 1];
-            let pred = randv(&mut r, rows * 3);
-            let target = randv(&mut r, rows * 3);
-            let mask: Vec<f64> = (0..rows).map(|k| (k % 3 != 1) as u8 as f64).collect();
-            let scale = l1_loss::tgraph_scales(&layout, repr, red);
-            let (_, g) = l1_loss::cpu::loss_and_grad(&pred, &target, &mask, &ro, &scale, 1.0);
-            let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
-            assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));
-        }
-    }
-}
-
-/// The fused decode + loss reference (which tests/kernels.rs holds the GPU kernel to): dL/dh,
-/// dW and db against finite differences of its loss, with λ = 0.5.
-#[test]
-fn decode_loss_backward_matches_finite_differences() {
-    let mut r = rng(15);
-    let layout = BatchLayout::new(&[0, 3, 5], 5).unwrap();
-    let k = 5;
-    for repr in [Repr::PairT, Repr::RelativeT] {
-        for red in [Reduction::Mean, Reduction::Sum] {
-            let ro = layout.row_offsets(repr);
-            let rows = ro[ro.len() - 1];
-            // Away from the activation's kink.
-            let h: Vec<f64> =
-                randv(&mut r, rows * k).into_iter().map(|v| if v.abs() < 1e-3 { 0.5 } else { v }).collect();
-            let (w, b) = (randv(&mut r, 3 * k), randv(&mut r, 3));
-            let target = randv(&mut r, rows * 3);
-            let mask: Vec<f64> = (0..rows).map(|q| (q % 3 != 1) as u8 as f64).collect();
-            let scale = l1_loss::tgraph_scales(&layout, repr, red);
-            let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
-            let run = |h: &[f64], w: &[f64], b: &[f64]| {
-                decode_loss::cpu::decode_loss(h, k, w, b, 0.1, &target, &mask, &ro, &scale, z, 0.5)
-            };
-            let g = run(&h, &w, &b);
-            let what = format!("{repr} {red}");
-            assert_grad(&format!("dh {what}"), &g.dh, &numeric_grad(&|h| 0.5 * run(h, &w, &b).loss, &h));
-            assert_grad(&format!("dW {what}"), &g.dw, &numeric_grad(&|w| 0.5 * run(&h, w, &b).loss, &w));
-            assert_grad(&format!("db {what}"), &g.db, &numeric_grad(&|b| 0.5 * run(&h, &w, b).loss, &b));
-        }
-    }
-}
 
 /// The head in f64 on the CPU: forward and backward built from the ops' CPU references.
 struct CpuHead {

@@ -131,3 +131,26 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 pub fn randv(r: &mut impl Rng, n: usize) -> Vec<f64> {
     (0..n).map(|_| r.random_range(-1.0..1.0)).collect()
 }
+
+/// The three dense-layer paths.
+pub const PATHS: [tgraph::gpu::LinearPath; 3] = [
+    tgraph::gpu::LinearPath::Portable,
+    tgraph::gpu::LinearPath::CpuSubgroup,
+    tgraph::gpu::LinearPath::CpuNoSubgroup,
+];
+
+/// An engine on one dense-layer path and kernel tier.
+pub fn path_engine(path: tgraph::gpu::LinearPath, tier: tgraph::gpu::KernelTier) -> tgraph::Engine {
+    quiet_display_probe();
+    tgraph::Engine::with_options(tgraph::gpu::EngineOptions {
+        linear: Some(path),
+        tier: Some(tier),
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+/// The bits of each value, for bitwise comparisons.
+pub fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}

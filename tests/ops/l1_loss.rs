@@ -1,0 +1,108 @@
+//! The T-Graph L1 loss (`l1_loss`): loss and gradient against f64 on ragged batches, both
+//! representations and reductions, masks and exact ties, whole and in row chunks; the
+//! gradient against finite differences.
+use super::common::*;
+use super::layouts;
+use tgraph::batch::BatchLayout;
+use tgraph::ops::l1_loss;
+use tgraph::ops::pair_gather::PairIndex;
+use tgraph::{Reduction, Repr, Tensor};
+
+#[test]
+fn l1_loss_matches_cpu() {
+    let e = engine();
+    let mut r = rng(4);
+    for layout in layouts() {
+        for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
+            for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
+                let ix = PairIndex::new(e, &layout, repr.into()).unwrap();
+                let rows = ix.rows;
+                let (p32, _) = rand_vec(&mut r, rows * 3);
+                let (mut t32, _) = rand_vec(&mut r, rows * 3);
+                let z = if repr == tgraph::Repr::PairT { 1.0f32 } else { 0.0 };
+                // Some exact ties: sign(0) = 0 must give a zero gradient.
+                t32[0] = p32[0];
+                t32[2] = p32[2] + z;
+                let mask32: Vec<f32> = (0..rows).map(|k| if k % 4 == 3 { 0.0 } else { 1.0 }).collect();
+                let scale = l1_loss::tgraph_scales(&layout, repr, red);
+                let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
+                let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
+                // The whole batch at once, and in two chunks of rows (as large batches run).
+                let mut results = Vec::new();
+                for chunks in [vec![(0, rows)], vec![(0, rows / 2), (rows / 2, rows - rows / 2)]] {
+                    let (mut loss_sum, mut g) = (0.0f32, Vec::new());
+                    for (a, n) in chunks {
+                        if n == 0 {
+                            continue;
+                        }
+                        let pt = Tensor::from_host(e, &p32[3 * a..3 * (a + n)], n, 3).unwrap();
+                        let tt = Tensor::from_host(e, &t32[3 * a..3 * (a + n)], n, 3).unwrap();
+                        let mt = Tensor::from_host(e, &mask32[a..a + n], n, 1).unwrap();
+                        let grad = Tensor::empty(e, n, 3).unwrap();
+                        let partial = Tensor::empty(e, scale.len(), 1).unwrap();
+                        let loss = Tensor::empty(e, 1, 1).unwrap();
+                        let lr = l1_loss::LossRows {
+                            offs: ix.offsets_binding(),
+                            row_base: layout.num_sequences() + 1,
+                            sequences: layout.num_sequences(),
+                            rows: n,
+                            row_start: a,
+                            scale: st.binding(),
+                        };
+                        let li = l1_loss::LossInputs {
+                            pred: pt.binding(),
+                            target: tt.binding(),
+                            mask: mt.binding(),
+                            z_offset: z,
+                        };
+                        let mut c = e.commands("test");
+                        l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
+                        l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding())
+                            .unwrap();
+                        c.submit().unwrap();
+                        loss_sum += loss.to_host(e).unwrap()[0];
+                        g.extend(grad.to_host(e).unwrap());
+                    }
+                    results.push((loss_sum, g));
+                }
+                let scale_f: Vec<f64> = scale32.iter().map(|&v| v as f64).collect();
+                let (want_loss, want_grad) = l1_loss::cpu::loss_and_grad(
+                    &to_f64(&p32),
+                    &to_f64(&t32),
+                    &to_f64(&mask32),
+                    &ix.row_offsets,
+                    &scale_f,
+                    z as f64,
+                );
+                let what = format!("{repr} {red} {:?}", layout.offsets());
+                let want_grad: Vec<f64> = want_grad.iter().map(|v| 0.5 * v).collect();
+                for (k, (loss, g)) in results.iter().enumerate() {
+                    let what = format!("{what} chunking #{k}");
+                    assert_close(&format!("loss {what}"), &[*loss], &[want_loss], 1e-6);
+                    assert_close(&format!("grad {what}"), g, &want_grad, 1e-6);
+                    assert_eq!(g[0], 0.0, "sign(0) must be 0");
+                    assert_eq!(g[2], 0.0, "sign(0) must be 0 after the + e3 offset");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn l1_loss_backward_matches_finite_differences() {
+    let mut r = rng(13);
+    let layout = BatchLayout::new(&[0, 3, 7], 7).unwrap();
+    for repr in [Repr::PairT, Repr::RelativeT] {
+        for red in [Reduction::Mean, Reduction::Sum] {
+            let ro = layout.row_offsets(repr);
+            let rows = ro[ro.len() - 1];
+            let pred = randv(&mut r, rows * 3);
+            let target = randv(&mut r, rows * 3);
+            let mask: Vec<f64> = (0..rows).map(|k| (k % 3 != 1) as u8 as f64).collect();
+            let scale = l1_loss::tgraph_scales(&layout, repr, red);
+            let (_, g) = l1_loss::cpu::loss_and_grad(&pred, &target, &mask, &ro, &scale, 1.0);
+            let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
+            assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));
+        }
+    }
+}

@@ -1,0 +1,115 @@
+//! LayerNorm (`layer_norm`): forward and backward against f64 on awkward shapes, accumulating
+//! and overwriting; the backward against finite differences; the PyTorch fixtures
+//! (`nn.LayerNorm`, tests/fixtures/make_op_fixtures.py).
+use super::common::*;
+use super::{close, norm_param, op_fixture, EPS, PARITY_TOL};
+use tgraph::ops::layer_norm;
+use tgraph::tape::Tape;
+use tgraph::Tensor;
+
+#[test]
+fn layer_norm_forward_and_backward_match_cpu() {
+    let e = engine();
+    let mut r = rng(31);
+    for &(rows, d) in &[(1, 1), (3, 5), (17, 7), (33, 128), (5, 3), (64, 20), (2, 130)] {
+        let (x32, _) = rand_vec(&mut r, rows * d);
+        // Rows with different means and spreads, so that the normalisation does something.
+        let x32: Vec<f32> = x32.iter().enumerate().map(|(k, v)| v * (1.0 + (k / d) as f32) + 0.3).collect();
+        let x = to_f64(&x32);
+        let (g32, g) = rand_vec(&mut r, d);
+        let (b32, b) = rand_vec(&mut r, d);
+        let (dy32, dy) = rand_vec(&mut r, rows * d);
+        let (gr32, gr) = rand_vec(&mut r, 2 * d);
+        let (dx0_32, dx0) = rand_vec(&mut r, rows * d);
+        let p = norm_param(&g32, &b32, &gr32);
+        let xt = Tensor::from_host(e, &x32, rows, d).unwrap();
+        let dyt = Tensor::from_host(e, &dy32, rows, d).unwrap();
+        let stats = Tensor::empty(e, rows, 2).unwrap();
+        let y = Tensor::empty(e, rows, d).unwrap();
+        let dx = Tensor::from_host(e, &dx0_32, rows, d).unwrap();
+        let mut c = e.commands("test");
+        layer_norm::forward(&mut c, rows, &p, EPS, &xt.binding(), &stats.binding(), &y.binding()).unwrap();
+        layer_norm::backward(
+            &mut c,
+            rows,
+            &p,
+            EPS,
+            &xt.binding(),
+            &stats.binding(),
+            &dyt.binding(),
+            Some((&dx.binding(), true)),
+        )
+        .unwrap();
+        c.submit().unwrap();
+        let what = format!("{rows}×{d}");
+        let want_y = layer_norm::cpu::forward(&x, &g, &b, d, EPS as f64);
+        close(&format!("{what} y"), &y.to_host(e).unwrap(), &want_y, 2e-5);
+        let (wdx, wdg, wdb) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
+        let wdx: Vec<f64> = wdx.iter().zip(&dx0).map(|(a, b)| a + b).collect();
+        close(&format!("{what} dx (accumulated)"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
+        let grads = e.read_f32(&p.grads, 3, 2 * d).unwrap();
+        let want: Vec<f64> = wdg.iter().chain(&wdb).zip(&gr).map(|(a, b)| a + b).collect();
+        close(&format!("{what} dγ, dβ (accumulated)"), &grads, &want, 2e-5);
+        // Overwriting instead of accumulating.
+        let mut c = e.commands("test");
+        layer_norm::backward(
+            &mut c,
+            rows,
+            &p,
+            EPS,
+            &xt.binding(),
+            &stats.binding(),
+            &dyt.binding(),
+            Some((&dx.binding(), false)),
+        )
+        .unwrap();
+        c.submit().unwrap();
+        let (wdx, _, _) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
+        close(&format!("{what} dx"), &dx.to_host(e).unwrap(), &wdx, 2e-5);
+    }
+}
+
+#[test]
+fn layer_norm_backward_matches_finite_differences() {
+    let mut r = rng(33);
+    let (rows, d, eps) = (4, 5, 1e-5);
+    let (x, g, b, u) = (randv(&mut r, rows * d), randv(&mut r, d), randv(&mut r, d), randv(&mut r, rows * d));
+    let (dx, dg, db) = layer_norm::cpu::backward(&x, &g, &u, d, eps);
+    let f = layer_norm::cpu::forward;
+    assert_grad("dx", &dx, &numeric_grad(&|x| dot(&u, &f(x, &g, &b, d, eps)), &x));
+    assert_grad("dγ", &dg, &numeric_grad(&|g| dot(&u, &f(&x, g, &b, d, eps)), &g));
+    assert_grad("dβ", &db, &numeric_grad(&|b| dot(&u, &f(&x, &g, b, d, eps)), &b));
+}
+
+#[test]
+fn layer_norm_matches_pytorch_fixtures() {
+    let e = engine();
+    for name in ["layer_norm_d20", "layer_norm_d7_eps"] {
+        let f = op_fixture(name);
+        assert_eq!(f.meta("op").unwrap(), "layer_norm");
+        let eps: f32 = f.meta_parse("eps").unwrap();
+        let (shape, x) = f.f32("x").unwrap();
+        let (rows, d) = (shape[0], shape[1]);
+        let p = norm_param(&f.f32("weight").unwrap().1, &f.f32("bias").unwrap().1, &vec![0.0; 2 * d]);
+        let xt = Tensor::from_host(e, &x, rows, d).unwrap();
+        let mut c = e.commands("test");
+        let mut tape = Tape::new(e);
+        let xv = tape.input(xt, true);
+        let y = tape.layer_norm(&mut c, xv, &p, eps).unwrap();
+        tape.set_grad(y, Tensor::from_host(e, &f.f32("u").unwrap().1, rows, d).unwrap()).unwrap();
+        tape.backward(&mut c).unwrap();
+        c.submit().unwrap();
+        let want = |k: &str| f.f64(k).unwrap().1;
+        close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
+        close(
+            &format!("{name}: grad.x"),
+            &tape.grad(xv).unwrap().to_host(e).unwrap(),
+            &want("grad.x"),
+            PARITY_TOL,
+        );
+        let g = e.read_f32(&p.grads, p.g, d).unwrap();
+        let b = e.read_f32(&p.grads, p.b, d).unwrap();
+        close(&format!("{name}: grad.weight"), &g, &want("grad.weight"), PARITY_TOL);
+        close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
+    }
+}
