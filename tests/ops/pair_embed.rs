@@ -82,3 +82,81 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
         }
     }
 }
+
+/// The layer's backward (the scatter of dy per camera, then dW, db and dF from the per-camera
+/// sums) against the naive layer's f64 references — `linear(pair_gather(f))`: dW and db
+/// added to what the gradient buffer holds, dF written fresh and added to — on ragged batches
+/// and widths that are not multiples of 4; the naive layer's gradients against finite
+/// differences.
+#[test]
+fn pair_embed_backward_matches_the_naive_layer_in_f64() {
+    use tgraph::ops::pair_embed::{self, EmbedWeight};
+    use tgraph::ops::pair_gather::{cpu as pg, PairIndex, PairMode};
+    let e = engine();
+    let mut r = rng(36);
+    let layouts = [
+        BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(),
+        BatchLayout::new(&[0, 8, 10], 10).unwrap(),
+    ];
+    for layout in &layouts {
+        for mode in [PairMode::PairT, PairMode::RelativeT] {
+            for (d, h) in [(5, 7), (3, 13), (8, 6), (4, 8)] {
+                let cams = layout.num_cameras();
+                let ix = PairIndex::new(e, layout, mode).unwrap();
+                let rows = pg::row_cameras(layout, mode);
+                let m = rows.len();
+                let (f32s, f) = rand_vec(&mut r, cams * d);
+                let (w32, w) = rand_vec(&mut r, h * 2 * d);
+                let (b32, _) = rand_vec(&mut r, h);
+                let (dy32, dy) = rand_vec(&mut r, m * h);
+                let (df0_32, df0) = rand_vec(&mut r, cams * d);
+                // [pad | W | b], the gradient buffer pre-filled with 1s (dW and db add to it).
+                let pad = 3;
+                let mut flat = vec![0.5f32; pad];
+                flat.extend(&w32);
+                flat.extend(&b32);
+                let params = e.upload(&flat).unwrap();
+                let grads = e.upload(&vec![1.0f32; flat.len()]).unwrap();
+                let p = EmbedWeight {
+                    w: linear::WeightView { off: pad, out: h, inp: 2 * d, ld: 2 * d },
+                    bias_off: pad + h * 2 * d,
+                };
+                let ft = Tensor::from_host(e, &f32s, cams, d).unwrap();
+                let dyb = e.upload(&dy32).unwrap();
+                let df_fresh = Tensor::from_host(e, &vec![7.0; cams * d], cams, d).unwrap();
+                let df_added = Tensor::from_host(e, &df0_32, cams, d).unwrap();
+                let mut c = e.commands("test");
+                let (fb, dff, dfa) = (ft.buf_arc(), df_fresh.buf_arc(), df_added.buf_arc());
+                pair_embed::backward(&mut c, &ix, &fb, d, &dyb, &params, &grads, p, Some((&dff, false)))
+                    .unwrap();
+                pair_embed::backward(&mut c, &ix, &fb, d, &dyb, &params, &grads, p, Some((&dfa, true)))
+                    .unwrap();
+                c.submit().unwrap();
+                let x0 = pg::gather(&rows, &f, d);
+                let (dw, db) = linear::cpu::backward_weight(&dy, &x0, m, 2 * d, h);
+                let dx0 = linear::cpu::backward_input(&dy, &w, m, 2 * d, h);
+                let want_df = pg::gather_backward(&rows, &dx0, d, cams);
+                let what = format!("{mode:?} n {:?} D {d} H {h}", layout.offsets());
+                let g = e.read_f32(&grads, 0, flat.len()).unwrap();
+                assert!(g[..pad].iter().all(|&v| v == 1.0), "{what}: wrote before dW");
+                // Two backward passes, each adding once to the 1s.
+                let twice = |v: &[f64]| v.iter().map(|x| 1.0 + 2.0 * x).collect::<Vec<_>>();
+                assert_close(&format!("dW {what}"), &g[pad..p.bias_off], &twice(&dw), 1e-5);
+                assert_close(&format!("db {what}"), &g[p.bias_off..], &twice(&db), 1e-5);
+                assert_close(&format!("dF {what}"), &df_fresh.to_host(e).unwrap(), &want_df, 1e-5);
+                let want: Vec<f64> = want_df.iter().zip(&df0).map(|(a, b)| a + b).collect();
+                assert_close(&format!("dF added {what}"), &df_added.to_host(e).unwrap(), &want, 1e-5);
+                if layout.num_cameras() == 10 && d == 3 {
+                    // The naive layer's own gradients against finite differences.
+                    let b = to_f64(&b32);
+                    let u = &dy;
+                    let y = |f: &[f64], w: &[f64]| {
+                        dot(u, &linear::cpu::forward(&pg::gather(&rows, f, d), w, &b, m, 2 * d, h))
+                    };
+                    assert_grad(&format!("dF {what}"), &want_df, &numeric_grad(&|f| y(f, &w), &f));
+                    assert_grad(&format!("dW {what}"), &dw, &numeric_grad(&|w| y(&f, w), &w));
+                }
+            }
+        }
+    }
+}
