@@ -155,8 +155,9 @@ fn step_dispatches(e: &tgraph::Engine, factorized: bool, fused: bool, fused_deco
 /// The fused decode + loss records its main pass, the loss total and the column sums of dW and
 /// db in place of the separate ops' decode forward, loss (partials, total, backward), decode
 /// dW, db and dX (the separate path's leaky ReLU before the decode is already fused into
-/// block2.3). On every dense-layer path the fused step records fewer dispatches: at least two fewer on the CPU paths, whose dW packs its blocks first, and at
-/// least one on the portable path, whose dW is one dispatch.
+/// block2.3). On every dense-layer path the fused step records fewer dispatches: at least two
+/// fewer on the CPU paths, whose dW packs its blocks first, and at least one on the portable
+/// path, whose dW is one dispatch.
 #[test]
 fn the_fused_decode_and_loss_replace_the_separate_decode_and_loss_dispatches() {
     for (path, fewer) in

@@ -212,8 +212,8 @@ fn decode_loss_is_bitwise_reproducible() {
     assert!(a == b, "two runs of decode + loss differ");
 }
 
-/// The fused decode + loss reference (which tests/kernels.rs holds the GPU kernel to): dL/dh,
-/// dW and db against finite differences of its loss, with λ = 0.5.
+/// The fused decode + loss reference (the one `decode_loss_matches_cpu` holds the kernel to):
+/// dL/dh, dW and db against finite differences of its loss, with λ = 0.5.
 #[test]
 fn decode_loss_backward_matches_finite_differences() {
     let mut r = rng(15);

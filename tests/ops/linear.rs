@@ -12,6 +12,8 @@ use tgraph::ops::linear::{self, PortableGemm};
 use tgraph::ops::View;
 use tgraph::Tensor;
 
+// ---- every dense-layer path and tier ---------------------------------------------------
+
 const SHAPES: &[(usize, usize, usize)] =
     &[(1, 1, 1), (3, 5, 17), (17, 129, 5), (129, 3, 33), (5, 17, 3), (64, 64, 64), (33, 4, 8)];
 
@@ -258,8 +260,8 @@ fn linear_backward_matches_finite_differences() {
     assert_grad("db", &db, &numeric_grad(&|b| dot(&u, &linear::cpu::forward(&x, &w, b, rows, inp, out)), &b));
 }
 
-/// Random values with every third one exactly zero (the activation's x = 0 branch) and a
-/// third negative.
+// ---- fused epilogues --------------------------------------------------------------------
+
 /// `[pad | W | b]` on the GPU, as in the head's flat parameter buffer (vec4-aligned): the
 /// buffer, W's view and b's offset.
 fn padded_params(
@@ -276,6 +278,8 @@ fn padded_params(
     (e.upload(&flat).unwrap(), linear::WeightView { off: pad, out, inp, ld: inp }, pad + out * inp)
 }
 
+/// Random values with every third one exactly zero (the activation's x = 0 branch) and a
+/// third negative.
 fn gate_values(r: &mut rand_chacha::ChaCha8Rng, len: usize) -> (Vec<f32>, Vec<f64>) {
     let (mut v32, _) = rand_vec(r, len);
     for (k, v) in v32.iter_mut().enumerate() {
@@ -518,6 +522,8 @@ fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
         assert_eq!(c.num_dispatches(), 0, "{path:?}");
     }
 }
+
+// ---- the portable path's kernels ------------------------------------------------------
 
 fn portable_engine() -> tgraph::Engine {
     quiet_display_probe();

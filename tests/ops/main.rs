@@ -32,7 +32,8 @@ fn layouts() -> Vec<BatchLayout> {
 
 const EPS: f32 = 1e-5;
 
-/// `assert_close` that also fails on non-finite GPU values (its max-fold skips NaN).
+/// `assert_close` that names a non-finite GPU value as such (`rel_err` already reads one as an
+/// infinite error, so this changes the message, not the outcome).
 #[track_caller]
 fn close(what: &str, a: &[f32], b: &[f64], tol: f64) {
     assert!(a.iter().all(|v| v.is_finite()), "{what}: non-finite values");
