@@ -1,161 +1,13 @@
-//! Fused epilogues: a dense layer with its leaky ReLU in the forward kernel, and the
-//! activation's derivative in the dX kernel of the layer that reads it — against f64
-//! references on every dense-layer path, and the fused head step against the unfused one.
+//! The fused head schedule against the plain tape ops: whole steps bitwise equal on every
+//! dense-layer path, kernel tier and portable variant, the head as one op on a shared tape,
+//! the element-wise passes the fusions remove, and the fused decode + loss against the
+//! separate ops. (Each fused kernel against f64 and its separate passes: tests/ops/.)
 mod common;
 use common::*;
-use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
+use tgraph::gpu::{KernelTier, LinearPath};
 use tgraph::ops::linear;
 use tgraph::tape::Tape;
 use tgraph::{BatchLayout, Features, HeadConfig, Repr, StepOptions, TGraphHead, Tensor};
-use tgraph::{Linear, TensorView};
-
-const PATHS: [LinearPath; 3] = [LinearPath::Portable, LinearPath::CpuSubgroup, LinearPath::CpuNoSubgroup];
-
-fn path_engine(path: LinearPath, tier: KernelTier) -> tgraph::Engine {
-    quiet_display_probe();
-    tgraph::Engine::with_options(EngineOptions { linear: Some(path), tier: Some(tier), ..Default::default() })
-        .unwrap()
-}
-
-/// Random values with every third one exactly zero (the activation's x = 0 branch) and a
-/// third negative.
-/// `[pad | W | b]` on the GPU, as in the head's flat parameter buffer (vec4-aligned): the
-/// layer's views.
-fn padded_params(e: &tgraph::Engine, w32: &[f32], b32: &[f32], out: usize, inp: usize) -> Linear {
-    let pad = 4;
-    let mut flat = vec![0.5f32; pad];
-    flat.extend(w32);
-    flat.extend(b32);
-    Linear::row_major(&e.upload(&flat).unwrap(), pad, [out, inp], Some(pad + out * inp))
-}
-
-fn gate_values(r: &mut rand_chacha::ChaCha8Rng, len: usize) -> (Vec<f32>, Vec<f64>) {
-    let (mut v32, _) = rand_vec(r, len);
-    for (k, v) in v32.iter_mut().enumerate() {
-        if k % 3 == 0 {
-            *v = 0.0;
-        }
-    }
-    let v64 = to_f64(&v32);
-    (v32, v64)
-}
-
-#[test]
-fn fused_forward_and_derivative_match_f64_on_every_path() {
-    // Aligned shapes take the CPU kernels (k = 132, 256: several reduction blocks, so the
-    // epilogue must wait for the last), the others the portable ones; n = 3 the skinny one.
-    let shapes: &[(usize, usize, usize)] =
-        &[(12, 8, 16), (70, 132, 68), (129, 256, 64), (5, 17, 3), (9, 6, 10)];
-    // Both tiers (reduction blocks of 32 and 128) on one CPU path; the quick tier on the others.
-    let runs = PATHS
-        .map(|p| (p, KernelTier::Quick))
-        .into_iter()
-        .chain([(LinearPath::CpuSubgroup, KernelTier::Best)]);
-    for (path, tier) in runs {
-        {
-            let e = path_engine(path, tier);
-            let mut r = rng(21);
-            for &(rows, inp, out) in shapes {
-                for slope in [0.01f32, 0.0] {
-                    let (x32, x) = rand_vec(&mut r, rows * inp);
-                    let (w32, w) = rand_vec(&mut r, out * inp);
-                    let (b32, b) = rand_vec(&mut r, out);
-                    let (dy32, dy) = rand_vec(&mut r, rows * out);
-                    let (g32, g) = gate_values(&mut r, rows * inp);
-                    let (res32, res) = rand_vec(&mut r, rows * inp);
-                    let layer = padded_params(&e, &w32, &b32, out, inp);
-                    let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
-                    let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
-                    let rt = Tensor::from_host(&e, &res32, rows, inp).unwrap();
-                    let dyt = Tensor::from_host(&e, &dy32, rows, out).unwrap();
-                    let [y, h, a] = [(); 3].map(|_| Tensor::empty(&e, rows, out).unwrap());
-                    let [dz, dh] = [(); 2].map(|_| Tensor::empty(&e, rows, inp).unwrap());
-                    let mut c = e.commands("test");
-                    let xv = xt.view();
-                    let act = linear::Epilogue::LeakyRelu(slope);
-                    linear::forward(&mut c, &xv, &layer, &y.view(), &act).unwrap();
-                    // Both outputs of one kernel: the layer's result and its activation.
-                    let dual = linear::Epilogue::DualLeakyRelu { slope, act: &a.view() };
-                    linear::forward(&mut c, &xv, &layer, &h.view(), &dual).unwrap();
-                    let (dyv, gv) = (dyt.view(), gt.view());
-                    let grad = linear::ActGrad { slope, gate: &gv, res: None };
-                    linear::backward_input_act(&mut c, &dyv, &layer, &dz.view(), &grad).unwrap();
-                    // The same with a gradient already there for the activation's input.
-                    let resv = rt.view();
-                    let grad = linear::ActGrad { slope, gate: &gv, res: Some(&resv) };
-                    linear::backward_input_act(&mut c, &dyv, &layer, &dh.view(), &grad).unwrap();
-                    c.submit().unwrap();
-                    let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
-                    let want_y = linear::cpu::forward_act(&x, &w, &b, rows, inp, out, slope as f64);
-                    let got_y = y.to_host(&e).unwrap();
-                    assert_close(&format!("forward {what}"), &got_y, &want_y, 1e-5);
-                    let want_h = linear::cpu::forward(&x, &w, &b, rows, inp, out);
-                    assert_close(&format!("dual forward {what}"), &h.to_host(&e).unwrap(), &want_h, 1e-5);
-                    assert!(
-                        bits(&a.to_host(&e).unwrap()) == bits(&got_y),
-                        "{what}: dual activation ≠ fused forward"
-                    );
-                    let dx = linear::cpu::backward_input(&dy, &w, rows, inp, out);
-                    let want_dz = tgraph::ops::activation::cpu::leaky_relu_backward(&g, &dx, slope as f64);
-                    let got_dz = dz.to_host(&e).unwrap();
-                    assert_close(&format!("dz {what}"), &got_dz, &want_dz, 1e-5);
-                    let want_dh: Vec<f64> = want_dz.iter().zip(&res).map(|(d, r)| d + r).collect();
-                    let got_dh = dh.to_host(&e).unwrap();
-                    assert_close(&format!("dz + res {what}"), &got_dh, &want_dh, 1e-5);
-                    // The accumulating backward's arithmetic: the derivative's product, then the add.
-                    let sum: Vec<f32> = got_dz.iter().zip(&res32).map(|(d, r)| d + r).collect();
-                    assert!(bits(&got_dh) == bits(&sum), "{what}: dz + res ≠ the separate add");
-                }
-            }
-        }
-    }
-}
-
-#[test]
-fn a_fused_derivative_refuses_accumulation_and_foreign_layouts() {
-    let e = engine();
-    let (rows, inp, out) = (4, 8, 4);
-    let layer = Linear::row_major(&e.upload(&vec![0.0f32; out * inp]).unwrap(), 0, [out, inp], None);
-    let dy = Tensor::empty(e, rows, out).unwrap();
-    let g = Tensor::empty(e, rows, 2 * inp).unwrap();
-    let dz = Tensor::empty(e, rows, inp).unwrap();
-    let mut c = e.commands("test");
-    // A gate with another row stride than dZ.
-    let gv = g.view().columns(0, inp);
-    let (dyv, dzv) = (dy.view(), dz.view());
-    let grad = linear::ActGrad { slope: 0.01, gate: &gv, res: None };
-    let err = linear::backward_input_act(&mut c, &dyv, &layer, &dzv, &grad);
-    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    let g = Tensor::empty(e, rows, inp).unwrap();
-    let gv = g.view();
-    // An added gradient with another row stride, or in the output's own buffer (which holds
-    // the partial sums of the reduction blocks).
-    let wide = Tensor::empty(e, rows, 2 * inp).unwrap().view().columns(0, inp);
-    for res in [&wide, &dzv] {
-        let grad = linear::ActGrad { slope: 0.01, gate: &gv, res: Some(res) };
-        let err = linear::backward_input_act(&mut c, &dyv, &layer, &dzv, &grad);
-        assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    }
-    // A second output in the first one's buffer, or laid out unlike it.
-    let x = Tensor::empty(e, rows, inp).unwrap();
-    let xv = x.view();
-    let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
-    let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
-    let y = Tensor::empty(e, rows, out).unwrap().view();
-    let wide = Tensor::empty(e, rows, 2 * out).unwrap().view().columns(0, out);
-    for act in [&y, &wide] {
-        let dual = linear::Epilogue::DualLeakyRelu { slope: 0.01, act };
-        let err = linear::forward(&mut c, &xv, &layer, &y, &dual);
-        assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    }
-    // A view whose shape disagrees with the product's is refused, naming the check.
-    let short = Tensor::empty(e, rows - 1, out).unwrap().view();
-    let err = linear::forward(&mut c, &xv, &layer, &short, &linear::Epilogue::None);
-    assert!(matches!(err, Err(tgraph::Error::Shape { ref what, .. }) if what.contains("output")), "{err:?}");
-    let err = linear::forward(&mut c, &y, &layer, &y, &linear::Epilogue::None);
-    assert!(matches!(err, Err(tgraph::Error::Shape { .. })), "{err:?}");
-    assert_eq!(c.num_dispatches(), 0);
-}
 
 fn head_batch() -> (BatchLayout, Vec<f32>, Vec<f32>, Vec<f32>) {
     let layout = BatchLayout::new(&[0, 3, 7, 9], 9).unwrap();
@@ -174,10 +26,6 @@ fn head_config(factorized: bool) -> HeadConfig {
     c.seed = 3;
     c.factorized = factorized;
     c
-}
-
-fn bits(v: &[f32]) -> Vec<u32> {
-    v.iter().map(|x| x.to_bits()).collect()
 }
 
 /// The fused schedule and the plain tape ops do the same float operations in the same order,
@@ -290,172 +138,6 @@ fn the_default_fused_step_dispatches_no_element_wise_kernel() {
     }
 }
 
-/// The residual block's last layer with its add and activation in the epilogue
-/// (`lrelu(X Wᵀ + b + R)`) against f64 on every dense-layer path, and bitwise equal there to
-/// the separate passes it replaces (dense layer, add, leaky ReLU).
-#[test]
-fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
-    // Aligned shapes take the CPU kernels (k = 132, 256: several reduction blocks), the
-    // others the portable ones; n = 3 the skinny one.
-    let shapes: &[(usize, usize, usize)] =
-        &[(12, 8, 16), (70, 132, 68), (129, 256, 64), (5, 17, 3), (9, 6, 10), (7, 13, 5)];
-    let runs = PATHS
-        .map(|p| (p, KernelTier::Quick))
-        .into_iter()
-        .chain([(LinearPath::CpuSubgroup, KernelTier::Best)]);
-    for (path, tier) in runs {
-        let e = path_engine(path, tier);
-        let mut r = rng(23);
-        for &(rows, inp, out) in shapes {
-            for slope in [0.01f32, 0.0] {
-                let (x32, x) = rand_vec(&mut r, rows * inp);
-                let (w32, w) = rand_vec(&mut r, out * inp);
-                let (b32, b) = rand_vec(&mut r, out);
-                let (res32, res) = gate_values(&mut r, rows * out);
-                let layer = padded_params(&e, &w32, &b32, out, inp);
-                let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
-                let rt = Tensor::from_host(&e, &res32, rows, out).unwrap();
-                let t = || Tensor::empty(&e, rows, out).unwrap();
-                let (y, z, sum, act) = (t(), t(), t(), t());
-                let mut c = e.commands("test");
-                let xv = xt.view();
-                let epi = linear::Epilogue::ResidualLeakyRelu { slope, res: &rt.view() };
-                linear::forward(&mut c, &xv, &layer, &y.view(), &epi).unwrap();
-                // The unfused passes: the same products, then the element-wise kernels.
-                linear::forward(&mut c, &xv, &layer, &z.view(), &linear::Epilogue::None).unwrap();
-                let n = rows * out;
-                tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
-                tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
-                    .unwrap();
-                c.submit().unwrap();
-                let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
-                let got = y.to_host(&e).unwrap();
-                let dims = linear::cpu::Dims { rows, inp, out };
-                let want = linear::cpu::forward_res_act(&x, (&w, &b), &res, dims, slope as f64);
-                assert_close(&format!("residual forward {what}"), &got, &want, 1e-5);
-                assert!(bits(&got) == bits(&act.to_host(&e).unwrap()), "{what}: fused ≠ separate passes");
-            }
-        }
-    }
-}
-
-/// A fused residual refuses accumulation, a bias outside the weights' buffer and a residual
-/// laid out unlike the output; one whose binding is too short is refused by the reach check.
-#[test]
-fn a_fused_residual_refuses_foreign_layouts_and_short_bindings() {
-    let e = engine();
-    let (rows, inp, out) = (4, 8, 8);
-    let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
-    let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
-    let x = Tensor::empty(e, rows, inp).unwrap();
-    let y = Tensor::empty(e, rows, out).unwrap();
-    let (xv, yv) = (x.view(), y.view());
-    let mut c = e.commands("test");
-    // Another row stride than the output.
-    let wide = Tensor::empty(e, rows, 2 * out).unwrap().view().columns(0, out);
-    let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &wide };
-    let err = linear::forward(&mut c, &xv, &layer, &yv, &epi);
-    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    // The bias in another buffer than the weights.
-    let other = TensorView::vector(&e.upload(&vec![0.0f32; out]).unwrap(), 0, out);
-    let rv = y.view();
-    let wt = layer.weight.t();
-    let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-    let err = linear::gemm_with(&mut c, &xv, &wt, &yv, Some(&other), false, &epi);
-    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    let err = linear::gemm_with(&mut c, &xv, &wt, &yv, layer.bias.as_ref(), true, &epi);
-    assert!(matches!(err, Err(tgraph::Error::Layout { .. })), "{err:?}");
-    assert_eq!(c.num_dispatches(), 0);
-    // A residual of 3 rows for a 4-row output: its binding is a row short.
-    for path in PATHS {
-        let e = path_engine(path, KernelTier::Quick);
-        let params = e.upload(&vec![0.0f32; out * inp + out]).unwrap();
-        let layer = Linear::row_major(&params, 0, [out, inp], Some(out * inp));
-        let x = Tensor::empty(&e, rows, inp).unwrap();
-        let y = Tensor::empty(&e, rows, out).unwrap();
-        let short = e.storage((3 * out * 4) as u64).unwrap();
-        let mut c = e.commands("test");
-        let (xv, yv) = (x.view(), y.view());
-        let rv = TensorView::row_major(&short, 0, rows, out);
-        let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-        let err = linear::forward(&mut c, &xv, &layer, &yv, &epi).unwrap_err();
-        assert!(err.to_string().contains("binding 3 covers 96 bytes"), "{path:?}: {err}");
-        // The bias read through B: a weights' buffer without room for it is refused too.
-        let no_bias = e.upload(&vec![0.0f32; out * inp]).unwrap();
-        let no_bias = Linear::row_major(&no_bias, 0, [out, inp], Some(out * inp));
-        let rv = y.view();
-        let epi = linear::Epilogue::ResidualLeakyRelu { slope: 0.01, res: &rv };
-        let err = linear::forward(&mut c, &xv, &no_bias, &yv, &epi).unwrap_err();
-        assert!(err.to_string().contains("binding 2 covers"), "{path:?}: {err}");
-        assert_eq!(c.num_dispatches(), 0, "{path:?}");
-    }
-}
-
-/// The factorised first layer with its leaky ReLU in the gather-add's epilogue, against f64
-/// on ragged batches (n = 2..8) and widths that are not multiples of 4, both representations,
-/// and bitwise equal to the gather-add followed by the element-wise pass.
-#[test]
-fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
-    use tgraph::ops::pair_embed;
-    use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
-    let e = engine();
-    let mut r = rng(31);
-    let layouts = [
-        BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(),
-        BatchLayout::new(&[0, 8, 10], 10).unwrap(),
-    ];
-    for layout in &layouts {
-        for mode in [PairMode::PairT, PairMode::RelativeT] {
-            for (d, h) in [(5, 7), (3, 13), (8, 6), (4, 8)] {
-                for slope in [0.01f32, 0.0] {
-                    let cams = layout.num_cameras();
-                    let ix = PairIndex::new(e, layout, mode).unwrap();
-                    let rows = pair_gather::cpu::row_cameras(layout, mode);
-                    let (f32s, f) = rand_vec(&mut r, cams * d);
-                    let (w32, w) = rand_vec(&mut r, h * 2 * d);
-                    let (b32, b) = rand_vec(&mut r, h);
-                    let mut flat = w32.clone();
-                    flat.extend(&b32);
-                    let p = Linear::row_major(&e.upload(&flat).unwrap(), 0, [h, 2 * d], Some(h * 2 * d));
-                    let ft = Tensor::from_host(e, &f32s, cams, d).unwrap();
-                    let (y, e0, e1) = (
-                        Tensor::empty(e, rows.len(), h).unwrap(),
-                        Tensor::empty(e, rows.len(), h).unwrap(),
-                        Tensor::empty(e, rows.len(), h).unwrap(),
-                    );
-                    let mut c = e.commands("test");
-                    pair_embed::forward_act(&mut c, &ix, &ft.view(), &p, &y.view(), Some(slope)).unwrap();
-                    pair_embed::forward(&mut c, &ix, &ft.view(), &p, &e0.view()).unwrap();
-                    tgraph::ops::activation::leaky_relu(
-                        &mut c,
-                        e0.len(),
-                        slope,
-                        &e0.binding(),
-                        &e1.binding(),
-                    )
-                    .unwrap();
-                    c.submit().unwrap();
-                    // [A | B] per camera in f64, then the gather-add with its activation.
-                    let mut ab = vec![0.0; cams * 2 * h];
-                    for cam in 0..cams {
-                        for k in 0..h {
-                            for half in 0..2 {
-                                ab[cam * 2 * h + half * h + k] =
-                                    (0..d).map(|j| f[cam * d + j] * w[k * 2 * d + half * d + j]).sum();
-                            }
-                        }
-                    }
-                    let want = pair_gather::cpu::gather_add(&rows, &ab, h, &b, Some(slope as f64));
-                    let what = format!("{mode:?} n {:?} D {d} H {h} slope {slope}", layout.offsets());
-                    let got = y.to_host(e).unwrap();
-                    assert_close(&format!("embed act {what}"), &got, &want, 1e-5);
-                    assert!(bits(&got) == bits(&e1.to_host(e).unwrap()), "{what}: fused ≠ separate passes");
-                }
-            }
-        }
-    }
-}
-
 /// Dispatches a head's loss and backward record (with the given fusions).
 fn step_dispatches(e: &tgraph::Engine, factorized: bool, fused: bool, fused_decode: bool) -> usize {
     let (layout, f, t, m) = head_batch();
@@ -473,8 +155,9 @@ fn step_dispatches(e: &tgraph::Engine, factorized: bool, fused: bool, fused_deco
 /// The fused decode + loss records its main pass, the loss total and the column sums of dW and
 /// db in place of the separate ops' decode forward, loss (partials, total, backward), decode
 /// dW, db and dX (the separate path's leaky ReLU before the decode is already fused into
-/// block2.3). On every dense-layer path the fused step records fewer dispatches: at least two fewer on the CPU paths, whose dW packs its blocks first, and at
-/// least one on the portable path, whose dW is one dispatch.
+/// block2.3). On every dense-layer path the fused step records fewer dispatches: at least two
+/// fewer on the CPU paths, whose dW packs its blocks first, and at least one on the portable
+/// path, whose dW is one dispatch.
 #[test]
 fn the_fused_decode_and_loss_replace_the_separate_decode_and_loss_dispatches() {
     for (path, fewer) in
