@@ -32,11 +32,10 @@ fn check<'a>(ix: &PairIndex, f: &TensorView, layer: &'a Linear) -> Result<&'a Te
         .ok_or_else(|| Error::Layout { op: "pair_embed".into(), msg: "the layer needs a bias".into() })
 }
 
-/// The whole buffer of a dense view (the scatter and gather kernels index it from 0).
+/// The whole buffer of a dense view (the scatter and gather kernels index it from 0); a
+/// view that is not dense is an `Error::Layout`.
 fn dense(v: &TensorView) -> Result<Binding> {
-    if !v.is_dense() {
-        v.dense_binding("pair_embed")?;
-    }
+    v.dense_binding("pair_embed")?;
     Ok(v.whole_binding())
 }
 

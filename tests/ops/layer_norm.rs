@@ -95,3 +95,23 @@ fn layer_norm_matches_pytorch_fixtures() {
         close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
     }
 }
+
+/// A view the kernels cannot index from element 0 of its binding (rows not one after another,
+/// or an offset) is an `Error::Layout`, before anything is recorded; a dense one in a larger
+/// buffer runs.
+#[test]
+fn layer_norm_refuses_views_that_are_not_dense() {
+    let e = engine();
+    let p = norm_param(&[1.0; 4], &[0.0; 4], &[0.0; 8]);
+    let x = Tensor::empty(e, 3, 8).unwrap();
+    let (stats, y) = (Tensor::empty(e, 3, 2).unwrap(), Tensor::empty(e, 3, 4).unwrap());
+    let mut c = e.commands("test");
+    for xv in [x.view().columns(0, 4), x.view().columns(4, 4)] {
+        let err = layer_norm::forward(&mut c, &p.values, EPS, &xv, &stats.view(), &y.view()).unwrap_err();
+        assert!(matches!(err, tgraph::Error::Layout { .. }), "{err}");
+    }
+    assert_eq!(c.num_dispatches(), 0);
+    let xv = tgraph::TensorView::row_major(x.buf(), 0, 3, 4);
+    layer_norm::forward(&mut c, &p.values, EPS, &xv, &stats.view(), &y.view()).unwrap();
+    assert_eq!(c.num_dispatches(), 2);
+}
