@@ -93,9 +93,13 @@ impl Tensor {
 /// travels with the view, so an op derives its sizes from its views and checks they agree.
 #[derive(Clone, Debug)]
 pub struct TensorView {
+    /// The buffer holding the elements.
     pub buffer: Arc<GpuBuffer>,
+    /// Element (0, 0), in f32s from the buffer's start.
     pub offset: usize,
+    /// `[rows, cols]`.
     pub shape: [usize; 2],
+    /// f32s from one row to the next, and from one column to the next.
     pub strides: [usize; 2],
 }
 
@@ -117,15 +121,19 @@ impl TensorView {
             strides: [self.strides[1], self.strides[0]],
         }
     }
+    /// Rows (`shape[0]`).
     pub fn rows(&self) -> usize {
         self.shape[0]
     }
+    /// Columns (`shape[1]`).
     pub fn cols(&self) -> usize {
         self.shape[1]
     }
+    /// Elements the view covers.
     pub fn len(&self) -> usize {
         self.shape[0] * self.shape[1]
     }
+    /// Whether the view covers no element.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -179,7 +187,9 @@ impl TensorView {
 /// [`Param`] holds one on the values and one on the gradients).
 #[derive(Clone, Debug)]
 pub struct Linear {
+    /// `[out, inp]`.
     pub weight: TensorView,
+    /// `[1, out]`, if the layer has one.
     pub bias: Option<TensorView>,
 }
 
@@ -210,7 +220,9 @@ impl Linear {
 /// A LayerNorm's γ (`gain`) and β (`bias`), both `[1, d]`.
 #[derive(Clone, Debug)]
 pub struct Norm {
+    /// γ, `[1, d]`.
     pub gain: TensorView,
+    /// β, `[1, d]`.
     pub bias: TensorView,
 }
 
@@ -224,6 +236,8 @@ impl Norm {
 /// A parameter's views on the values and, laid out the same, on the gradients.
 #[derive(Clone, Debug)]
 pub struct Param<T> {
+    /// The views on the parameter values.
     pub values: T,
+    /// The same views on the gradients (what a backward adds into).
     pub grads: T,
 }

@@ -215,6 +215,7 @@ impl Epilogue<'_> {
 /// [`Epilogue::LeakyReluGrad`]): `dZ = (dY W) ⊙ lrelu'(gate) (+ res)`.
 #[derive(Clone, Copy, Debug)]
 pub struct ActGrad<'a> {
+    /// The leaky ReLU's slope (≥ 0: the derivative is read from the output's sign).
     pub slope: f32,
     /// The activation's output, laid out like dZ.
     pub gate: &'a TensorView,

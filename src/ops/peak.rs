@@ -64,9 +64,13 @@ struct PeakParams {
 /// and `y` small keep them finite).
 #[derive(Clone, Copy, Debug)]
 pub struct FmaProbe {
+    /// Invocations.
     pub len: usize,
+    /// Iterations of each invocation's chains.
     pub iters: u32,
+    /// The multiplier (< 1).
     pub x: f32,
+    /// The addend (small).
     pub y: f32,
 }
 
