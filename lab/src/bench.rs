@@ -1184,12 +1184,13 @@ pub fn experiment_steps(
     peaks: &mut Vec<f64>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Vec<ExperimentStepResult>> {
+    use crate::experiment::config::Variant;
     use crate::experiment::data::Dataset;
-    use crate::experiment::run::{Trainer, Variant};
     use crate::experiment::scene::RigChoice;
+    use crate::experiment::trainer::Trainer;
     let (b, n) = (16, 8);
     progress("experiment data (orbit rig)");
-    let cfg = crate::experiment::run::ExperimentConfig::quick();
+    let cfg = crate::experiment::config::ExperimentConfig::quick();
     let data = Dataset::new(&RigChoice::Orbit, &cfg.scene, &cfg.observe, &cfg.data)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     let batch = data.train.batch(n, b, cfg.scene.random_world, &mut rng)?;

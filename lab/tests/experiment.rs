@@ -8,11 +8,13 @@ use std::process::Command;
 use std::sync::OnceLock;
 use tgraph::geometry::pose::Pose;
 use tgraph::{BatchLayout, Engine};
+use tgraph_lab::experiment::eval::EvalSets;
 use tgraph_lab::experiment::frame::{HostTargets, NormFrame};
 use tgraph_lab::experiment::model::project_to_so3;
 use tgraph_lab::experiment::observe::{input_dim, observe};
 use tgraph_lab::experiment::report;
-use tgraph_lab::experiment::run::{run_one, training_batch, EvalSets};
+use tgraph_lab::experiment::seed_run::run_one;
+use tgraph_lab::experiment::trainer::training_batch;
 use tgraph_lab::experiment::verdict::{self, Checks, Interval, Paired, Verdict};
 use tgraph_lab::experiment::workers::run_jobs;
 use tgraph_lab::experiment::{
@@ -415,7 +417,7 @@ fn each_seed_draws_its_own_templates_tracks_and_test_sequences() {
     let m = cfg.scene.landmarks;
     assert_ne!(object_template(3, m, Some(0.5), 0).points, object_template(3, m, Some(0.5), 1).points);
     assert_ne!(facade_template(3, m, Some(0.05), 0).points, facade_template(3, m, Some(0.05), 1).points);
-    assert_eq!(tgraph_lab::experiment::run::data_seed(5), 5);
+    assert_eq!(tgraph_lab::experiment::scheduler::data_seed(5), 5);
 }
 
 #[test]

@@ -6,11 +6,12 @@
 //! (3), the sequence's T-Graph target normaliser in that frame (1: the largest norm of the
 //! representation's valid rows, `Targets::scale`) and a one-hot of n (7, n = 2..8), then
 //! zeros up to the feature width. They enter the tape as inputs without gradient (detached).
+use super::config::ExperimentConfig;
 use super::data::{Batch, Dataset};
 use super::fit::{fit_ratio, PerNConstant};
 use super::frame::NormFrame;
-use super::run::{training_batch, ExperimentConfig};
 use super::scene::MAX_VIEWS;
+use super::trainer::training_batch;
 use tgraph::batch::Repr;
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
@@ -72,7 +73,7 @@ pub fn oracle_ratio(
     let mut hc = HeadConfig::new(d, t.tgraph_hidden.0, t.tgraph_hidden.1, repr);
     hc.loss_weight = 1.0;
     hc.adamw = t.adamw(0);
-    hc.seed = super::run::batch_seed(seed, u64::MAX - 1);
+    hc.seed = super::trainer::batch_seed(seed, u64::MAX - 1);
     let reduction = hc.reduction;
     let mut head = TGraphHead::new(engine, hc)?;
     let constant = PerNConstant::of_seed(data, cfg, seed, repr, reduction)?;

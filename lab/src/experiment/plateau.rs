@@ -8,8 +8,10 @@
 //! (the plateau's own level in that run, after the warm-up). S = 400 for the 600-step
 //! schedule, 2/3 of the steps otherwise. Steps are the 0-based step indices of the logged
 //! points (`LossPoint::step`).
+use super::config::{ExperimentConfig, Variant};
 use super::data::Dataset;
-use super::run::{data_seed, ExperimentConfig, LossPoint, Progress, Trainer, Variant};
+use super::scheduler::data_seed;
+use super::trainer::{LossPoint, Progress, Trainer};
 use std::collections::BTreeMap;
 use tgraph::gpu::Engine;
 use tgraph::{Error, Result};

@@ -3,7 +3,10 @@
 //! Statistics over seeds: the mean and the sample standard deviation (n − 1 in the
 //! denominator; 0 for a single seed) of each per-n accuracy; paired differences and their
 //! 95 % t-intervals in `super::verdict`.
-use super::run::{mean_3_8, RigRun, SeedRun, Variant, VariantRuns};
+use super::config::Variant;
+use super::eval::mean_3_8;
+use super::scheduler::{RigRun, VariantRuns};
+use super::seed_run::SeedRun;
 use super::verdict::{self, Acc, Checks, Decision, Interval, Paired, Verdict};
 use crate::plot::{BarChart, Chart, Color, Figure, LineChart, Series, PALETTE};
 use serde_json::{json, Map, Value};
@@ -148,9 +151,9 @@ pub fn table_of(run: &RigRun, lambda: f64, runs: &VariantRuns) -> String {
         t.batch_size,
         lambda_label(lambda),
         match run.config.tgraph_features {
-            super::run::FeatureTap::Post => "post-transformer",
-            super::run::FeatureTap::Pre => "pre-transformer",
-            super::run::FeatureTap::Oracle => "oracle",
+            super::config::FeatureTap::Post => "post-transformer",
+            super::config::FeatureTap::Pre => "pre-transformer",
+            super::config::FeatureTap::Oracle => "oracle",
         },
         run.split.0,
         run.split.1,

@@ -19,7 +19,10 @@
 //!    spread.
 //!
 //! The fit ratios (head and oracle) compare with the best per-n constant (`super::fit`).
-use super::run::{mean_3_8, SeedRun, Variant, VariantRuns};
+use super::config::Variant;
+use super::eval::mean_3_8;
+use super::scheduler::VariantRuns;
+use super::seed_run::SeedRun;
 use std::collections::BTreeMap;
 use tgraph::geometry::metrics::NMetrics;
 
