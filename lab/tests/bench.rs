@@ -63,18 +63,19 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
 /// any last-level cache in bindings the engine allows.
 #[test]
 fn probes_are_sized_beyond_a_large_gpu() {
-    use tgraph_lab::bench::{copy_probe_size, fma_invocations};
+    use tgraph_lab::bench::{copy_probe_size, fma_invocations, CopyProbeSize};
     let n = fma_invocations(wgpu::Limits::default().max_compute_workgroups_per_dimension);
     assert_eq!(n, 2 << 20);
     assert_eq!(tgraph::gpu::grid_1d(n, 64)[1], 1, "one grid row: every counted invocation runs");
     assert_eq!(fma_invocations(1000), 64_000);
     let mib = 1u64 << 20;
-    assert_eq!(copy_probe_size(128 * mib), (128 * mib, 2));
-    assert_eq!(copy_probe_size(4096 * mib), (128 * mib, 2));
-    let (chunk, k) = copy_probe_size(100 * mib);
+    let two_halves = CopyProbeSize { chunk: 128 * mib, buffers: 2 };
+    assert_eq!(copy_probe_size(128 * mib), two_halves);
+    assert_eq!(copy_probe_size(4096 * mib), two_halves);
+    let CopyProbeSize { chunk, buffers: k } = copy_probe_size(100 * mib);
     assert!(chunk <= 100 * mib && chunk % 64 == 0 && chunk * k as u64 >= 256 * mib, "{chunk} × {k}");
     let e = engine();
-    let (chunk, _) = copy_probe_size(e.max_binding());
+    let chunk = copy_probe_size(e.max_binding()).chunk;
     assert!(chunk <= e.max_binding());
 }
 

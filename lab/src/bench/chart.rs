@@ -1,8 +1,16 @@
 //! The bench's chart: every kernel as a share of the adapter's measured peak.
 use super::BenchReport;
 
+/// Where a compute kernel's bar goes: its layer's group on the axis, its series.
+struct ChartSlot {
+    /// Short layer label (`emb.f`, `emb.n`, `b1.1`, `dec`, `attn`…).
+    group: String,
+    /// `forward`, `dX` or `dW`.
+    op: String,
+}
+
 /// Short group label of a kernel result name (pair-t and shared kernels only).
-fn chart_group(name: &str) -> Option<(String, String)> {
+fn chart_group(name: &str) -> Option<ChartSlot> {
     if name.contains("relative-t") {
         return None;
     }
@@ -15,7 +23,7 @@ fn chart_group(name: &str) -> Option<(String, String)> {
         "attention" => "attn".to_string(),
         l => l.replace("block", "b"),
     };
-    Some((short, op.to_string()))
+    Some(ChartSlot { group: short, op: op.to_string() })
 }
 
 /// Two panels per adapter: every matmul's forward, dX and dW as a percentage of the FMA
@@ -31,7 +39,7 @@ pub fn chart(report: &BenchReport) -> crate::plot::Figure {
         let mut mem = Vec::new();
         for k in &a.kernels {
             if k.gflops.is_some() {
-                let Some((g, op)) = chart_group(&k.name) else { continue };
+                let Some(ChartSlot { group: g, op }) = chart_group(&k.name) else { continue };
                 if !groups.contains(&g) {
                     groups.push(g.clone());
                     for (_, v) in by_op.iter_mut() {

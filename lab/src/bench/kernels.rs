@@ -2,7 +2,7 @@
 //! share of the probes: the dense layers on every dense-layer path of the adapter, the
 //! memory-bound gathers, scatters, activations and losses, LayerNorm, attention, AdamW.
 use super::probes::peak_gflops;
-use super::timing::{time_kernel_spread, Timing};
+use super::timing::{time_kernel, KernelTime, Timing};
 use super::{KernelResult, D, H1};
 use rand::{Rng, SeedableRng};
 use tgraph::batch::{BatchLayout, Repr};
@@ -37,10 +37,10 @@ pub(super) struct Ctx<'a> {
 
 impl<'a> Ctx<'a> {
     /// Times `record`, noting whether GPU timestamps timed it.
-    fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<(f64, f64)> {
-        let (ms, med, how) = time_kernel_spread(self.engine, self.reps, record)?;
-        self.all_timestamps &= how == Timing::GpuTimestamps;
-        Ok((ms, med))
+    fn timed(&mut self, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<KernelTime> {
+        let t = time_kernel(self.engine, self.reps, record)?;
+        self.all_timestamps &= t.timing == Timing::GpuTimestamps;
+        Ok(t)
     }
 
     /// One more FMA peak probe, between two groups of kernels.
@@ -55,7 +55,7 @@ impl<'a> Ctx<'a> {
         flops: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let (ms, ms_median) = self.timed(record)?;
+        let KernelTime { ms, ms_median, .. } = self.timed(record)?;
         let gflops = flops / (ms * 1e-3) / 1e9;
         // Provisional: `rescale_to_best_peak` redoes it over every probe of the run.
         self.out.push(KernelResult {
@@ -78,7 +78,7 @@ impl<'a> Ctx<'a> {
         bytes: f64,
         record: &dyn Fn(&mut Commands) -> Result<()>,
     ) -> Result<()> {
-        let (ms, ms_median) = self.timed(record)?;
+        let KernelTime { ms, ms_median, .. } = self.timed(record)?;
         let gbps = bytes / (ms * 1e-3) / 1e9;
         self.out.push(KernelResult {
             name: name.into(),

@@ -22,14 +22,14 @@ pub use chart::chart;
 pub use kernels::{dense_layer_rows, linear_path_name, other_linear_engines};
 pub use probes::{
     copy_probe_size, fma_invocations, fma_probe_invocations, peak_gbps, peak_gflops, peak_gflops_form,
-    probe_failures, CPU_FMA_INVOCATIONS,
+    probe_failures, CopyProbeSize, CPU_FMA_INVOCATIONS,
 };
 pub use pytorch::{check_pytorch_device, find_pytorch, PyTorch, Timed, TorchDevice};
 pub use steps::{experiment_steps, step_flops};
 pub use timing::Timing;
 
 use kernels::{adamw_kernel, decode_loss_kernel, factorised_embed, memory_kernels, transformer_kernels, Ctx};
-use steps::{bench_steps, cold_start};
+use steps::{bench_steps, cold_start, StepConfig};
 use timing::median;
 
 /// What to run.
@@ -239,14 +239,14 @@ pub fn bench_adapter(
     let peak_gflops = peak_gflops(engine, reps)?;
     progress("peak copy");
     let peak_gbps = peak_gbps(engine, reps)?;
-    let (copy_chunk, copy_buffers) = copy_probe_size(engine.max_binding());
+    let copy = copy_probe_size(engine.max_binding());
     let probe_sizes = ProbeSizes {
         fma_invocations: tgraph::gpu::invocations(
             tgraph::gpu::grid_1d(fma_probe_invocations(engine), 64),
             64,
         ),
-        copy_bytes: copy_chunk * copy_buffers as u64,
-        copy_buffers,
+        copy_bytes: copy.chunk * copy.buffers as u64,
+        copy_buffers: copy.buffers,
     };
     // Start PyTorch before the kernels, so that a device it cannot use fails the run at once.
     let mut pytorch = match &opts.pytorch {
@@ -302,22 +302,20 @@ pub fn bench_adapter(
     let timing = if ctx.all_timestamps { "gpu-timestamps" } else { "wall" };
     let mut kernels = ctx.out;
 
-    // (repr, B, n, factorised, fused): the fused step next to the unfused one.
-    let configs: Vec<(Repr, usize, usize, bool, bool)> = if opts.quick {
-        vec![
-            (Repr::PairT, 22, 8, true, true),
-            (Repr::PairT, 22, 8, true, false),
-            (Repr::PairT, 22, 8, false, true),
-        ]
+    // The fused step next to the unfused one.
+    let official = |repr| StepConfig { repr, b: 22, n: 8, factorized: true, fused: true };
+    let configs: Vec<StepConfig> = if opts.quick {
+        let pair_t = official(Repr::PairT);
+        vec![pair_t, StepConfig { fused: false, ..pair_t }, StepConfig { factorized: false, ..pair_t }]
     } else {
         let mut v = Vec::new();
         for repr in [Repr::PairT, Repr::RelativeT] {
             for (b, n) in [(22, 8), (22, 4), (8, 8), (16, 8)] {
                 for fact in [true, false] {
-                    v.push((repr, b, n, fact, true));
+                    v.push(StepConfig { b, n, factorized: fact, ..official(repr) });
                 }
             }
-            v.push((repr, 22, 8, true, false));
+            v.push(StepConfig { fused: false, ..official(repr) });
         }
         v
     };

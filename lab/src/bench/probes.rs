@@ -54,7 +54,7 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
     let mut iters = 1u32;
     loop {
         // x < 1 and y small keep the chains finite and away from denormals.
-        let (ms, _) = time_kernel(engine, reps, &|c| {
+        let ms = time_kernel(engine, reps, &|c| {
             tgraph::ops::peak::fma_form(
                 c,
                 form,
@@ -65,7 +65,8 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
                 &Binding::whole(&src),
                 &Binding::whole(&dst),
             )
-        })?;
+        })?
+        .ms;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
         if ms >= 20.0 || iters >= 1 << 16 {
             let per_iter = form.flops_per_iteration() as f64;
@@ -79,18 +80,27 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
 /// Bytes the copy probe moves per pass, and in how many buffers: at least 256 MiB (beyond
 /// any GPU's last-level cache: 50 MB on H100, 256 MB of Infinity Cache on MI300X), in
 /// buffers no larger than the engine's storage binding limit, at most 128 MiB each.
-pub fn copy_probe_size(max_binding: u64) -> (u64, usize) {
+pub fn copy_probe_size(max_binding: u64) -> CopyProbeSize {
     const TOTAL: u64 = 256 << 20;
     // Whole multiples of 4 vec4s (one invocation's work).
     let chunk = max_binding.min(128 << 20) / 64 * 64;
     let buffers = TOTAL.div_ceil(chunk.max(64)) as usize;
-    (chunk, buffers)
+    CopyProbeSize { chunk, buffers }
+}
+
+/// The copy probe's buffers (see [`copy_probe_size`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CopyProbeSize {
+    /// Bytes of each buffer, a whole multiple of 64.
+    pub chunk: u64,
+    /// How many buffers are copied, one dispatch each.
+    pub buffers: usize,
 }
 
 /// Copy bandwidth in GB/s (bytes read + written), vec4 loads and stores, over
 /// [`copy_probe_size`]'s buffers, one dispatch each, in one submission.
 pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
-    let (chunk, buffers) = copy_probe_size(engine.max_binding());
+    let CopyProbeSize { chunk, buffers } = copy_probe_size(engine.max_binding());
     let n4 = (chunk / 16) as usize;
     let ones = vec![1.0f32; (chunk / 4) as usize];
     let mut pairs = Vec::with_capacity(buffers);
@@ -98,12 +108,13 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
         pairs.push((engine.upload(&ones)?, engine.storage(chunk)?));
     }
     drop(ones);
-    let (ms, _) = time_kernel(engine, reps, &|c| {
+    let ms = time_kernel(engine, reps, &|c| {
         for (src, dst) in &pairs {
             tgraph::ops::peak::copy(c, n4, &Binding::whole(src), &Binding::whole(dst))?;
         }
         Ok(())
-    })?;
+    })?
+    .ms;
     Ok(2.0 * (chunk as f64) * buffers as f64 / (ms * 1e-3) / 1e9)
 }
 

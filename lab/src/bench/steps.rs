@@ -74,12 +74,36 @@ pub fn experiment_steps(
         .collect())
 }
 
-fn step_inputs(layout: &BatchLayout, repr: Repr) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+/// One head step's host inputs at the official feature width.
+struct StepInputs {
+    /// `[cameras, D]` features.
+    features: Vec<f32>,
+    /// `[rows, 3]` T-Graph targets.
+    targets: Vec<f32>,
+    /// One per row: every target counts.
+    mask: Vec<f32>,
+}
+
+fn step_inputs(layout: &BatchLayout, repr: Repr) -> StepInputs {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
     let f = (0..layout.num_cameras() * D).map(|_| rng.random_range(-1.0f32..1.0)).collect();
     let r = layout.num_rows(repr);
     let t = (0..3 * r).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-    (f, t, vec![1.0; r])
+    StepInputs { features: f, targets: t, mask: vec![1.0; r] }
+}
+
+/// One head step configuration of [`bench_steps`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) struct StepConfig {
+    pub(super) repr: Repr,
+    /// Sequences per batch.
+    pub(super) b: usize,
+    /// Views per sequence.
+    pub(super) n: usize,
+    /// The factorised first layer (else the naive one).
+    pub(super) factorized: bool,
+    /// Leaky ReLUs fused into the dense layers (`TGraphHead::set_fused`).
+    pub(super) fused: bool,
 }
 
 /// What the PyTorch side of [`bench_steps`] measured.
@@ -93,11 +117,11 @@ pub(super) struct TorchSummary {
 
 /// One step configuration being timed.
 struct StepRun {
-    /// (repr, B, n, factorised, fused), as given.
-    config: (Repr, usize, usize, bool, bool),
+    /// As given.
+    config: StepConfig,
     layout: BatchLayout,
     head: TGraphHead,
-    inputs: (Vec<f32>, Vec<f32>, Vec<f32>),
+    inputs: StepInputs,
     /// The features, resident on the device (as PyTorch's are): uploaded once, read in
     /// place by every step.
     features: std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
@@ -118,7 +142,7 @@ struct StepRun {
 /// compute their gradient there (PyTorch's features require grad).
 pub(super) fn bench_steps(
     engine: &Engine,
-    configs: &[(Repr, usize, usize, bool, bool)],
+    configs: &[StepConfig],
     peaks: &mut Vec<f64>,
     reps: usize,
     mut pytorch: Option<&mut PyTorch>,
@@ -132,7 +156,8 @@ pub(super) fn bench_steps(
     // Per precision: (wall, event) sgemm samples; copy samples.
     let mut torch_peaks: Vec<Vec<Timed>> = vec![Vec::new(); precisions.len()];
     let mut torch_copies = Vec::new();
-    for &(repr, b, n, factorized, fused) in configs {
+    for &config in configs {
+        let StepConfig { repr, b, n, factorized, fused } = config;
         progress(&format!(
             "step {repr} B={b} n={n} {} {} (warm-up)",
             if factorized { "factorised" } else { "naive" },
@@ -144,13 +169,13 @@ pub(super) fn bench_steps(
         let inputs = step_inputs(&layout, repr);
         let mut head = TGraphHead::new(engine, cfg)?;
         head.set_fused(fused);
-        let features = engine.upload(&inputs.0)?;
+        let features = engine.upload(&inputs.features)?;
         for _ in 0..2 {
-            head.step(&layout, Features::device(features.raw()), &inputs.1, &inputs.2, &opts)?;
+            head.step(&layout, Features::device(features.raw()), &inputs.targets, &inputs.mask, &opts)?;
             engine.finish_background_compiles();
         }
         runs.push(StepRun {
-            config: (repr, b, n, factorized, fused),
+            config,
             layout,
             head,
             inputs,
@@ -168,14 +193,14 @@ pub(super) fn bench_steps(
             let (buf0, sub0) = (engine.buffers_created(), engine.submissions());
             let bg0 = engine.bind_groups_created();
             let t0 = Instant::now();
-            let (_, t, m) = &r.inputs;
-            r.head.step(&r.layout, Features::device(r.features.raw()), t, m, &opts)?;
+            let StepInputs { targets, mask, .. } = &r.inputs;
+            r.head.step(&r.layout, Features::device(r.features.raw()), targets, mask, &opts)?;
             r.samples.push(t0.elapsed().as_secs_f64() * 1e3);
             r.buffers += engine.buffers_created() - buf0;
             r.bind_groups += engine.bind_groups_created() - bg0;
             r.submissions += engine.submissions() - sub0;
             if let Some(py) = pytorch.as_deref_mut() {
-                let (repr, b, n, factorized, _) = r.config;
+                let StepConfig { repr, b, n, factorized, .. } = r.config;
                 for (p, samples) in precisions.iter().zip(&mut r.torch_samples) {
                     samples.push(py.step(repr, b, n, factorized, p)?);
                 }
@@ -206,7 +231,7 @@ pub(super) fn bench_steps(
     }
     let mut steps = Vec::with_capacity(runs.len());
     for r in runs {
-        let (repr, b, n, factorized, fused) = r.config;
+        let StepConfig { repr, b, n, factorized, fused } = r.config;
         for (p, samples) in precisions.iter().zip(&r.torch_samples) {
             // fused/unfused is tgraph's switch: PyTorch's step is the same for both.
             if !fused {
@@ -257,7 +282,7 @@ pub(super) fn bench_steps(
 pub(super) fn cold_start(engine: &Engine) -> Result<f64> {
     let name = engine.adapter().label();
     let layout = BatchLayout::uniform(22, 8)?;
-    let (f, t, m) = step_inputs(&layout, Repr::PairT);
+    let StepInputs { features: f, targets: t, mask: m } = step_inputs(&layout, Repr::PairT);
     let t0 = Instant::now();
     // The same kernels as the engine being benchmarked.
     let fresh = Engine::with_options(EngineOptions {

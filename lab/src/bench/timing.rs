@@ -24,6 +24,17 @@ pub enum Timing {
     Wall,
 }
 
+/// What [`time_kernel`] measured.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) struct KernelTime {
+    /// The fastest repetition, milliseconds.
+    pub(super) ms: f64,
+    /// The median repetition, milliseconds (how noisy the machine was).
+    pub(super) ms_median: f64,
+    /// How the repetitions were timed.
+    pub(super) timing: Timing,
+}
+
 fn wall_ms(engine: &Engine, copies: usize, record: &dyn Fn(&mut Commands) -> Result<()>) -> Result<f64> {
     let mut c = engine.commands("bench");
     for _ in 0..copies {
@@ -38,22 +49,13 @@ fn wall_ms(engine: &Engine, copies: usize, record: &dyn Fn(&mut Commands) -> Res
 /// each dispatch (summed per repetition) where the adapter has them and they agree with the
 /// wall clock, else the wall clock of a submission — with short kernels repeated inside one
 /// submission so that its overhead does not count. CPU implementations' timestamps can read
-/// near zero for long kernels, hence the cross-check.
+/// near zero for long kernels, hence the cross-check. The median of the same samples comes
+/// with it.
 pub(super) fn time_kernel(
     engine: &Engine,
     reps: usize,
     record: &dyn Fn(&mut Commands) -> Result<()>,
-) -> Result<(f64, Timing)> {
-    let (ms, _, how) = time_kernel_spread(engine, reps, record)?;
-    Ok((ms, how))
-}
-
-/// [`time_kernel`] with the median of the same samples: `(fastest, median, timing)`.
-pub(super) fn time_kernel_spread(
-    engine: &Engine,
-    reps: usize,
-    record: &dyn Fn(&mut Commands) -> Result<()>,
-) -> Result<(f64, f64, Timing)> {
+) -> Result<KernelTime> {
     // Warm-up: compiles the pipelines (and lets slow-compiling tiers finish), settles the pool.
     for _ in 0..2 {
         let mut c = engine.commands("bench warm-up");
@@ -82,8 +84,8 @@ pub(super) fn time_kernel_spread(
         let sums: Vec<f64> = t.chunks(per_rep.max(1)).map(|ch| ch.iter().map(|d| d.ms).sum()).collect();
         let gpu = fastest(&sums);
         if gpu.is_finite() && gpu > 0.5 * wall && gpu < 1.5 * wall {
-            return Ok((gpu, median(sums), Timing::GpuTimestamps));
+            return Ok(KernelTime { ms: gpu, ms_median: median(sums), timing: Timing::GpuTimestamps });
         }
     }
-    Ok((wall, median(walls), Timing::Wall))
+    Ok(KernelTime { ms: wall, ms_median: median(walls), timing: Timing::Wall })
 }

@@ -3,7 +3,7 @@
 use super::config::{ExperimentConfig, Variant};
 use super::data::Dataset;
 use super::eval::EvalSets;
-use super::trainer::{EvalPoint, LossPoint, Progress, Trainer};
+use super::trainer::{EvalPoint, LossPoint, Progress, Trainer, TrainingLog};
 use std::collections::BTreeMap;
 use std::time::Instant;
 use tgraph::geometry::metrics::NMetrics;
@@ -63,7 +63,7 @@ pub fn run_one(
         trainer.constant = Some(super::fit::PerNConstant::of_seed(data, cfg, seed, c.repr, c.reduction)?);
     }
     let t0 = Instant::now();
-    let (losses, evals) = trainer.train(data, cfg, sets, seed, progress)?;
+    let TrainingLog { losses, evals } = trainer.train(data, cfg, sets, seed, progress)?;
     engine.wait()?;
     let train_seconds = t0.elapsed().as_secs_f64();
     // The first point with the highest validation score (ties keep the earlier step).

@@ -168,9 +168,26 @@ impl Host {
     }
 }
 
-/// `(L_ori, L_T-Graph, L_const)` of one step's batch: the host's loss, and for the T-Graph
-/// variants the head's (unweighted) loss and the best constant prediction's.
-pub type StepLosses = (f32, Option<f32>, Option<f32>);
+/// The losses of one step's batch (as [`LossPoint`] logs them).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepLosses {
+    /// `L_ori`: the host's loss (rotation + translation).
+    pub l_ori: f32,
+    /// `L_T-Graph`, unweighted, for the T-Graph variants.
+    pub l_tgraph: Option<f32>,
+    /// The T-Graph loss of the best per-n constant on the same batch, for the T-Graph
+    /// variants.
+    pub l_tgraph_const: Option<f32>,
+}
+
+/// What a training run logged: the loss curve and the validation points.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainingLog {
+    /// Losses logged every `log_every` steps (and at the last step).
+    pub losses: Vec<LossPoint>,
+    /// Every validation point (none when nothing was scored).
+    pub evals: Vec<EvalPoint>,
+}
 
 /// The model being trained: the host and, for the T-Graph variants, the head.
 pub struct Trainer {
@@ -287,7 +304,7 @@ impl Trainer {
             }
             _ => None,
         };
-        Ok(Some((l_ori, l_tg, l_const)))
+        Ok(Some(StepLosses { l_ori, l_tgraph: l_tg, l_tgraph_const: l_const }))
     }
 
     /// Accuracies per n of the host's predictions on one set (the T-Graph head is a
@@ -314,7 +331,7 @@ impl Trainer {
         sets: &EvalSets,
         seed: u64,
         progress: &mut dyn FnMut(Progress),
-    ) -> Result<(Vec<LossPoint>, Vec<EvalPoint>)> {
+    ) -> Result<TrainingLog> {
         self.run_steps(data, cfg, Some(sets), seed, progress)
     }
 
@@ -327,7 +344,7 @@ impl Trainer {
         seed: u64,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<Vec<LossPoint>> {
-        Ok(self.run_steps(data, cfg, None, seed, progress)?.0)
+        Ok(self.run_steps(data, cfg, None, seed, progress)?.losses)
     }
 
     fn run_steps(
@@ -337,7 +354,7 @@ impl Trainer {
         sets: Option<&EvalSets>,
         seed: u64,
         progress: &mut dyn FnMut(Progress),
-    ) -> Result<(Vec<LossPoint>, Vec<EvalPoint>)> {
+    ) -> Result<TrainingLog> {
         let steps = self.cfg.steps;
         let eval_steps = if sets.is_some() { self.cfg.eval_steps() } else { Vec::new() };
         let mut losses = Vec::new();
@@ -345,7 +362,7 @@ impl Trainer {
         for step in 0..steps {
             let batch = training_batch(data, cfg, seed, step)?;
             let read = step % self.cfg.log_every == 0 || step + 1 == steps;
-            if let Some((l_ori, l_tgraph, l_tgraph_const)) = self.step(&batch, step, read)? {
+            if let Some(StepLosses { l_ori, l_tgraph, l_tgraph_const }) = self.step(&batch, step, read)? {
                 if !l_ori.is_finite() {
                     return Err(Error::Anomaly {
                         op: "experiment step".into(),
@@ -367,6 +384,6 @@ impl Trainer {
             }
             progress(Progress::Step { step: step + 1, steps });
         }
-        Ok((losses, evals))
+        Ok(TrainingLog { losses, evals })
     }
 }
