@@ -23,6 +23,9 @@ fn experiment_steps_time_every_variant_and_probe_the_peak_each_round() {
     }
 }
 
+/// A small dense layer for the row tests.
+const LAYER: tgraph_lab::bench::LayerShape = tgraph_lab::bench::LayerShape { rows: 64, inp: 128, out: 96 };
+
 /// The kernel section's dense-layer rows on both paths of a CPU adapter: the engine's own
 /// (the CPU kernels on lavapipe) and the portable one, tagged by name and field.
 #[test]
@@ -39,7 +42,7 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
     assert_eq!(others.len(), 1);
     assert_eq!(others[0].linear_path(), LinearPath::Portable);
     assert_eq!(others[0].adapter().label(), e.adapter().label());
-    let rows = tgraph_lab::bench::dense_layer_rows(e, &others, 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &others, 1, 1.0, "l", LAYER).unwrap();
     let own = tgraph_lab::bench::linear_path_name(e.linear_path());
     let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
     let want: Vec<String> = [own, "portable"]
@@ -53,7 +56,7 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
         assert!(r.ms > 0.0 && r.gflops.is_some_and(|g| g > 0.0), "{r:?}");
     }
     // One path alone: names as before, no path field.
-    let rows = tgraph_lab::bench::dense_layer_rows(e, &[], 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &[], 1, 1.0, "l", LAYER).unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["l forward", "l dX", "l dW"]);
     assert!(rows.iter().all(|r| r.linear_path.is_none()));

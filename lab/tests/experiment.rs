@@ -774,7 +774,7 @@ fn the_plateau_measure_follows_its_definition() {
         let seeds = &r.runs[&v];
         assert_eq!(seeds.iter().map(|s| s.seed).collect::<Vec<_>>(), vec![0, 1]);
         assert!(seeds.iter().all(|s| s.left.is_some() && s.level.unwrap() > 0.0));
-        assert_eq!(r.left(v).1, 2);
+        assert_eq!(r.left(v).measured, 2);
     }
     let p = r.fisher_p().unwrap();
     assert!((0.0..=1.0).contains(&p));

@@ -181,16 +181,28 @@ pub fn other_linear_engines(engine: &Engine) -> Result<Vec<Engine>> {
     Ok(vec![Engine::with_options(opts)?])
 }
 
-/// Forward, dX and dW rows of one `[out, inp]` dense layer over `m` rows on `engine`'s own
-/// path and on every path of `others` (see [`other_linear_engines`]); `%` of `peak_gflops`.
+/// The shape of one dense layer's product: `rows` rows through an `[out, inp]` weight.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LayerShape {
+    /// Rows of the input (M).
+    pub rows: usize,
+    /// Input width (K).
+    pub inp: usize,
+    /// Output width (N).
+    pub out: usize,
+}
+
+/// Forward, dX and dW rows of one dense layer on `engine`'s own path and on every path of
+/// `others` (see [`other_linear_engines`]); `%` of `peak_gflops`.
 pub fn dense_layer_rows(
     engine: &Engine,
     others: &[Engine],
     reps: usize,
     peak_gflops: f64,
     name: &str,
-    (m, inp, out): (usize, usize, usize),
+    shape: LayerShape,
 ) -> Result<Vec<KernelResult>> {
+    let LayerShape { rows: m, inp, out } = shape;
     let mut ctx = Ctx {
         engine,
         reps,

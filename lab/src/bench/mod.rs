@@ -19,7 +19,7 @@ mod steps;
 mod timing;
 
 pub use chart::chart;
-pub use kernels::{dense_layer_rows, linear_path_name, other_linear_engines};
+pub use kernels::{dense_layer_rows, linear_path_name, other_linear_engines, LayerShape};
 pub use probes::{
     copy_probe_size, fma_invocations, fma_probe_invocations, peak_gbps, peak_gflops, peak_gflops_form,
     probe_failures, CopyProbeSize, CPU_FMA_INVOCATIONS,

@@ -71,8 +71,15 @@ fn rel_to_max(a: &[f32], b: &[f64]) -> f64 {
     a.iter().zip(b).fold(0.0f64, |m, (x, y)| m.max((*x as f64 - y).abs())) / scale
 }
 
+/// One replayed tensor's largest relative deviation from the expected one, and its tolerance.
+struct Deviation {
+    name: String,
+    err: f64,
+    tol: f64,
+}
+
 fn compare(out: &ReplayOutput, want: &TensorFile) -> anyhow::Result<()> {
-    let mut worst: Vec<(String, f64, f64)> = Vec::new();
+    let mut worst: Vec<Deviation> = Vec::new();
     let (_, loss) = want.f64("loss")?;
     anyhow::ensure!(
         loss.len() == out.loss.len(),
@@ -85,16 +92,19 @@ fn compare(out: &ReplayOutput, want: &TensorFile) -> anyhow::Result<()> {
         .iter()
         .zip(&loss)
         .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs() / b.abs().max(1e-30)));
-    worst.push(("loss".into(), lrel, 1e-5));
-    worst.push(("grad.features".into(), rel_to_max(&out.grad_features, &want.f64("grad.features")?.1), 1e-4));
+    worst.push(Deviation { name: "loss".into(), err: lrel, tol: 1e-5 });
+    let err = rel_to_max(&out.grad_features, &want.f64("grad.features")?.1);
+    worst.push(Deviation { name: "grad.features".into(), err, tol: 1e-4 });
     for (n, _, g) in &out.grads {
-        worst.push((format!("grad.{n}"), rel_to_max(g, &want.f64(&format!("grad.{n}"))?.1), 1e-4));
+        let err = rel_to_max(g, &want.f64(&format!("grad.{n}"))?.1);
+        worst.push(Deviation { name: format!("grad.{n}"), err, tol: 1e-4 });
     }
     for (n, _, p) in &out.final_params {
-        worst.push((format!("final.{n}"), rel_to_max(p, &want.f64(&format!("final.{n}"))?.1), 1e-5));
+        let err = rel_to_max(p, &want.f64(&format!("final.{n}"))?.1);
+        worst.push(Deviation { name: format!("final.{n}"), err, tol: 1e-5 });
     }
     let mut failed = 0;
-    for (name, err, tol) in &worst {
+    for Deviation { name, err, tol } in &worst {
         let ok = err <= tol;
         failed += !ok as usize;
         println!("  {:<28} {:>10.3e}  (tolerance {:.0e}) {}", name, err, tol, if ok { "ok" } else { "FAIL" });

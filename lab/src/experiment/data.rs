@@ -19,7 +19,7 @@
 use super::observe::{input_dim, observe, ObserveConfig};
 use super::scene::{
     cloud_template, facade_cameras, facade_template, object_template, orbit_track, randomise_world,
-    rig_cloud, rig_frames, RigChoice, RigSplit, Scene, SceneConfig, MAX_VIEWS,
+    rig_cloud, rig_frames, RigChoice, RigCloud, RigSplit, Scene, SceneConfig, MAX_VIEWS,
 };
 use glam::DVec3;
 use rand::seq::index::sample;
@@ -289,7 +289,7 @@ impl Dataset {
                 let rig = load_rig(path)?;
                 let split = rig_frames(&rig, views)?;
                 let gap = split.gap;
-                let (center, size) = rig_cloud(&rig);
+                let RigCloud { center, radius: size } = rig_cloud(&rig);
                 let tpl = cloud_template(m, data_seed);
                 let landmarks = tpl.points.iter().map(|p| center + size * *p).collect();
                 let s = Scene { poses: rig.poses.clone(), landmarks, normals: None, anchor: center };

@@ -96,12 +96,22 @@ pub struct PlateauResult {
     pub runs: BTreeMap<Variant, Vec<PlateauSeed>>,
 }
 
+/// Of one variant's seeds: how many left the plateau, of how many measured (a seed whose
+/// windows hold no logged step is not measured).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LeftCount {
+    /// Seeds that left the plateau.
+    pub left: u64,
+    /// Seeds measured.
+    pub measured: u64,
+}
+
 impl PlateauResult {
     /// Seeds that left the plateau, and seeds measured, of one variant.
-    pub fn left(&self, v: Variant) -> (u64, u64) {
+    pub fn left(&self, v: Variant) -> LeftCount {
         let seeds = self.runs.get(&v).map(Vec::as_slice).unwrap_or(&[]);
         let measured = seeds.iter().filter_map(|s| s.left).collect::<Vec<_>>();
-        (measured.iter().filter(|l| **l).count() as u64, measured.len() as u64)
+        LeftCount { left: measured.iter().filter(|l| **l).count() as u64, measured: measured.len() as u64 }
     }
 
     /// The two-sided Fisher exact test of `none` against the T-Graph variant (None without
@@ -109,7 +119,8 @@ impl PlateauResult {
     pub fn fisher_p(&self) -> Option<f64> {
         let mut vs = self.runs.keys().copied();
         let (a, b) = (vs.next()?, vs.next()?);
-        let ((la, na), (lb, nb)) = (self.left(a), self.left(b));
+        let (LeftCount { left: la, measured: na }, LeftCount { left: lb, measured: nb }) =
+            (self.left(a), self.left(b));
         Some(fisher_exact(la, na - la, lb, nb - lb))
     }
 
@@ -129,7 +140,7 @@ impl PlateauResult {
             self.lambda
         );
         for (v, seeds) in &self.runs {
-            let (l, n) = self.left(*v);
+            let LeftCount { left: l, measured: n } = self.left(*v);
             let marks: Vec<String> = seeds
                 .iter()
                 .map(|s| match (s.left, s.level, s.late) {
@@ -155,7 +166,7 @@ impl PlateauResult {
     pub fn json(&self) -> serde_json::Value {
         let mut variants = serde_json::Map::new();
         for (v, seeds) in &self.runs {
-            let (l, n) = self.left(*v);
+            let LeftCount { left: l, measured: n } = self.left(*v);
             variants.insert(
                 v.as_str().into(),
                 serde_json::json!({

@@ -260,15 +260,24 @@ pub struct Template {
 impl Template {
     /// The template with one instance's per-axis scale and per-landmark jitter (normals
     /// transformed to match): a CO3D object of the category.
-    pub fn instance(&self, cfg: &SceneConfig, rng: &mut ChaCha8Rng) -> (Vec<DVec3>, Option<Vec<DVec3>>) {
+    pub fn instance(&self, cfg: &SceneConfig, rng: &mut ChaCha8Rng) -> Instance {
         let (lo, hi) = cfg.shape_scale;
         let s = DVec3::new(rng.random_range(lo..=hi), rng.random_range(lo..=hi), rng.random_range(lo..=hi));
         let j = cfg.landmark_jitter;
         let pts = self.points.iter().map(|p| *p * s + j * gaussian3(rng)).collect();
         // Scaling points by S maps surface normals by S⁻¹ (then renormalised).
         let normals = self.normals.as_ref().map(|ns| ns.iter().map(|v| (*v / s).normalize_or(*v)).collect());
-        (pts, normals)
+        Instance { points: pts, normals }
     }
+}
+
+/// One instance of a template ([`Template::instance`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Instance {
+    /// The landmarks, in the template's frame.
+    pub points: Vec<DVec3>,
+    /// Their surface normals, where the template has them.
+    pub normals: Option<Vec<DVec3>>,
 }
 
 /// Seed of template `index` of a family (`salt` tells the families apart).
@@ -387,7 +396,7 @@ pub fn orbit_track(
     frames: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<Scene> {
-    let (points, normals) = template.instance(cfg, rng);
+    let Instance { points, normals } = template.instance(cfg, rng);
     let normals = if cfg.self_occlusion { normals } else { None };
     // The object's own orientation: upright (CO3D objects stand on the ground), random yaw.
     let yaw = DMat3::from_rotation_z(rng.random_range(0.0..std::f64::consts::TAU));
@@ -448,7 +457,7 @@ pub fn facade_cameras(
 /// camera distance to it. For nearly parallel axes the least-squares point is ill-posed;
 /// then (or when it lies behind most cameras) the cloud goes in front of the mean camera,
 /// at a distance of twice the rig's extent.
-pub fn rig_cloud(rig: &Rig) -> (DVec3, f64) {
+pub fn rig_cloud(rig: &Rig) -> RigCloud {
     let centers: Vec<DVec3> = rig.poses.iter().map(Pose::center).collect();
     let mean_c = centers.iter().copied().sum::<DVec3>() / centers.len().max(1) as f64;
     let extent = centers.iter().map(|c| (*c - mean_c).length()).fold(0.0, f64::max).max(1e-6);
@@ -461,7 +470,16 @@ pub fn rig_cloud(rig: &Rig) -> (DVec3, f64) {
     let mut dist: Vec<f64> = centers.iter().map(|c| (*c - center).length()).collect();
     dist.sort_by(f64::total_cmp);
     let median = dist.get(dist.len() / 2).copied().unwrap_or(1.0).max(1e-6);
-    (center, median / 3.0)
+    RigCloud { center, radius: median / 3.0 }
+}
+
+/// Where a real rig's landmark cloud goes ([`rig_cloud`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RigCloud {
+    /// The cloud's centre, in the rig's world frame.
+    pub center: DVec3,
+    /// Its radius: the unit template cloud is scaled by it.
+    pub radius: f64,
 }
 
 /// The point nearest to all optical axes, `Σ (I − d dᵀ) x = Σ (I − d dᵀ) C`, or `None`
