@@ -23,6 +23,9 @@ fn experiment_steps_time_every_variant_and_probe_the_peak_each_round() {
     }
 }
 
+/// A small dense layer for the row tests.
+const LAYER: tgraph_lab::bench::LayerShape = tgraph_lab::bench::LayerShape { rows: 64, inp: 128, out: 96 };
+
 /// The kernel section's dense-layer rows on both paths of a CPU adapter: the engine's own
 /// (the CPU kernels on lavapipe) and the portable one, tagged by name and field.
 #[test]
@@ -39,7 +42,7 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
     assert_eq!(others.len(), 1);
     assert_eq!(others[0].linear_path(), LinearPath::Portable);
     assert_eq!(others[0].adapter().label(), e.adapter().label());
-    let rows = tgraph_lab::bench::dense_layer_rows(e, &others, 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &others, 1, 1.0, "l", LAYER).unwrap();
     let own = tgraph_lab::bench::linear_path_name(e.linear_path());
     let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
     let want: Vec<String> = [own, "portable"]
@@ -53,7 +56,7 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
         assert!(r.ms > 0.0 && r.gflops.is_some_and(|g| g > 0.0), "{r:?}");
     }
     // One path alone: names as before, no path field.
-    let rows = tgraph_lab::bench::dense_layer_rows(e, &[], 1, 1.0, "l", (64, 128, 96)).unwrap();
+    let rows = tgraph_lab::bench::dense_layer_rows(e, &[], 1, 1.0, "l", LAYER).unwrap();
     let names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["l forward", "l dX", "l dW"]);
     assert!(rows.iter().all(|r| r.linear_path.is_none()));
@@ -63,18 +66,19 @@ fn dense_layer_rows_cover_both_linear_paths_on_a_cpu_adapter() {
 /// any last-level cache in bindings the engine allows.
 #[test]
 fn probes_are_sized_beyond_a_large_gpu() {
-    use tgraph_lab::bench::{copy_probe_size, fma_invocations};
+    use tgraph_lab::bench::{copy_probe_size, fma_invocations, CopyProbeSize};
     let n = fma_invocations(wgpu::Limits::default().max_compute_workgroups_per_dimension);
     assert_eq!(n, 2 << 20);
     assert_eq!(tgraph::gpu::grid_1d(n, 64)[1], 1, "one grid row: every counted invocation runs");
     assert_eq!(fma_invocations(1000), 64_000);
     let mib = 1u64 << 20;
-    assert_eq!(copy_probe_size(128 * mib), (128 * mib, 2));
-    assert_eq!(copy_probe_size(4096 * mib), (128 * mib, 2));
-    let (chunk, k) = copy_probe_size(100 * mib);
+    let two_halves = CopyProbeSize { chunk: 128 * mib, buffers: 2 };
+    assert_eq!(copy_probe_size(128 * mib), two_halves);
+    assert_eq!(copy_probe_size(4096 * mib), two_halves);
+    let CopyProbeSize { chunk, buffers: k } = copy_probe_size(100 * mib);
     assert!(chunk <= 100 * mib && chunk % 64 == 0 && chunk * k as u64 >= 256 * mib, "{chunk} × {k}");
     let e = engine();
-    let (chunk, _) = copy_probe_size(e.max_binding());
+    let chunk = copy_probe_size(e.max_binding()).chunk;
     assert!(chunk <= e.max_binding());
 }
 
