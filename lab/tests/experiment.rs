@@ -8,11 +8,13 @@ use std::process::Command;
 use std::sync::OnceLock;
 use tgraph::geometry::pose::Pose;
 use tgraph::{BatchLayout, Engine};
+use tgraph_lab::experiment::eval::EvalSets;
 use tgraph_lab::experiment::frame::{HostTargets, NormFrame};
 use tgraph_lab::experiment::model::project_to_so3;
 use tgraph_lab::experiment::observe::{input_dim, observe};
 use tgraph_lab::experiment::report;
-use tgraph_lab::experiment::run::{run_one, training_batch, EvalSets};
+use tgraph_lab::experiment::seed_run::run_one;
+use tgraph_lab::experiment::trainer::training_batch;
 use tgraph_lab::experiment::verdict::{self, Checks, Interval, Paired, Verdict};
 use tgraph_lab::experiment::workers::run_jobs;
 use tgraph_lab::experiment::{
@@ -415,7 +417,7 @@ fn each_seed_draws_its_own_templates_tracks_and_test_sequences() {
     let m = cfg.scene.landmarks;
     assert_ne!(object_template(3, m, Some(0.5), 0).points, object_template(3, m, Some(0.5), 1).points);
     assert_ne!(facade_template(3, m, Some(0.05), 0).points, facade_template(3, m, Some(0.05), 1).points);
-    assert_eq!(tgraph_lab::experiment::run::data_seed(5), 5);
+    assert_eq!(tgraph_lab::experiment::scheduler::data_seed(5), 5);
 }
 
 #[test]
@@ -772,7 +774,7 @@ fn the_plateau_measure_follows_its_definition() {
         let seeds = &r.runs[&v];
         assert_eq!(seeds.iter().map(|s| s.seed).collect::<Vec<_>>(), vec![0, 1]);
         assert!(seeds.iter().all(|s| s.left.is_some() && s.level.unwrap() > 0.0));
-        assert_eq!(r.left(v).1, 2);
+        assert_eq!(r.left(v).measured, 2);
     }
     let p = r.fisher_p().unwrap();
     assert!((0.0..=1.0).contains(&p));
