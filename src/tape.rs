@@ -261,13 +261,13 @@ impl Tape {
         }
         let tmp = Tensor::empty(&self.engine, g.rows, g.cols)?;
         write(cmds, &tmp)?;
-        activation::accumulate(cmds, g.len(), &tmp.binding(), &g.binding(), true)
+        activation::accumulate(cmds, &tmp.view(), &g.view(), true)
     }
 
     /// `dv (+)= dy` where `v` needs a gradient.
     fn pass_on(&mut self, cmds: &mut Commands, v: Var, dy: &Tensor) -> Result<()> {
         if let Some((dv, acc)) = self.slot_if_needed(v)? {
-            activation::accumulate(cmds, dy.len(), &dy.binding(), &dv.binding(), acc)?;
+            activation::accumulate(cmds, &dy.view(), &dv.view(), acc)?;
         }
         Ok(())
     }
@@ -302,7 +302,7 @@ impl Tape {
     pub fn leaky_relu(&mut self, cmds: &mut Commands, x: Var, slope: f32) -> Result<Var> {
         let xt = self.values[x.0].clone();
         let y = self.new_value(xt.rows, xt.cols, self.needs_grad[x.0])?;
-        activation::leaky_relu(cmds, xt.len(), slope, &xt.binding(), &self.values[y.0].binding())?;
+        activation::leaky_relu(cmds, slope, &xt.view(), &self.values[y.0].view())?;
         self.ops.push(Op::LeakyRelu { x, y, slope });
         Ok(y)
     }
@@ -311,8 +311,7 @@ impl Tape {
     fn leaky_relu_backward(&mut self, cmds: &mut Commands, x: Var, slope: f32, dy: &Tensor) -> Result<()> {
         let xt = self.values[x.0].clone();
         if let Some((dx, acc)) = self.slot_if_needed(x)? {
-            let (xb, dyb, dxb) = (xt.binding(), dy.binding(), dx.binding());
-            activation::leaky_relu_backward(cmds, xt.len(), slope, &xb, &dyb, &dxb, acc)?;
+            activation::leaky_relu_backward(cmds, slope, &xt.view(), &dy.view(), &dx.view(), acc)?;
         }
         Ok(())
     }
@@ -322,7 +321,7 @@ impl Tape {
         let (at, bt) = (self.values[a.0].clone(), self.values[b.0].clone());
         same_shape("add", &at, &bt)?;
         let y = self.new_value(at.rows, at.cols, self.needs_grad[a.0] || self.needs_grad[b.0])?;
-        activation::add(cmds, at.len(), &at.binding(), &bt.binding(), &self.values[y.0].binding())?;
+        activation::add(cmds, &at.view(), &bt.view(), &self.values[y.0].view())?;
         self.ops.push(Op::Add { a, b, y });
         Ok(y)
     }

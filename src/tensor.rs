@@ -158,9 +158,11 @@ impl TensorView {
         Ok(())
     }
     /// Rows stored one after another from element 0 (`[rows, cols]` with strides `[cols, 1]`
-    /// at offset 0): what the kernels that index a whole binding read and write.
+    /// at offset 0; the stride of a dimension of size 1 does not matter): what the kernels
+    /// that index a whole binding read and write.
     pub fn is_dense(&self) -> bool {
-        self.offset == 0 && (self.strides == [self.shape[1], 1] || self.shape[0] <= 1 && self.strides[1] == 1)
+        let [rows, cols] = self.shape;
+        self.offset == 0 && (rows <= 1 || self.strides[0] == cols) && (cols <= 1 || self.strides[1] == 1)
     }
     /// The whole buffer as a binding (kernels index it with the view's offset and strides).
     pub fn whole_binding(&self) -> Binding {

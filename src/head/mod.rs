@@ -580,14 +580,12 @@ impl TGraphHead {
             let lt = tape.value(l).clone();
             match &loss {
                 None => loss = Some(lt),
-                Some(total) => activation::accumulate(cmds, 1, &lt.binding(), &total.binding(), true)?,
+                Some(total) => activation::accumulate(cmds, &lt.view(), &total.view(), true)?,
             }
             if let Some(g) = tape.grad(fv).cloned() {
                 match &df {
                     None => df = Some(g),
-                    Some(total) => {
-                        activation::accumulate(cmds, g.len(), &g.binding(), &total.binding(), true)?
-                    }
+                    Some(total) => activation::accumulate(cmds, &g.view(), &total.view(), true)?,
                 }
             }
             tapes.push(tape);

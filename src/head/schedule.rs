@@ -283,7 +283,7 @@ impl FusedHead {
                 }
                 let tmp = self.empty(f.rows, f.cols)?;
                 pair_gather::gather_backward(cmds, &self.ix, &dpairs.binding(), f.cols, &tmp.binding())?;
-                activation::accumulate(cmds, tmp.len(), &tmp.binding(), &df.grad.binding(), true)
+                activation::accumulate(cmds, &tmp.view(), &df.grad.view(), true)
             }
         }
     }

@@ -1,12 +1,14 @@
 //! LeakyReLU forward/backward and the element-wise adds of the residual block and of
 //! gradient accumulation (`shaders/activation.wgsl`). The kernels work in vec4s: a length
 //! that is not a multiple of 4 computes its last vec4 into the padding of the bindings,
-//! which must therefore cover whole vec4s (`Tensor::binding` rounds up to 16 bytes inside
-//! pooled buffers; a binding without that room is refused, never overrun).
+//! which must therefore cover whole vec4s (a dense view's binding rounds up to 16 bytes
+//! inside pooled buffers; a host buffer without that room is refused, never overrun). The
+//! ops take dense views of equally many elements, whatever their shapes.
 use super::u32_of;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
-use crate::gpu::{grid_1d, invocations, Binding, Commands};
+use crate::gpu::{grid_1d, invocations, Commands};
+use crate::tensor::TensorView;
 
 pub const FAMILY: Family = Family {
     name: "activation",
@@ -42,63 +44,66 @@ fn reach(p: &EltParams, groups: [u32; 3], uses_y: bool) -> [u64; 3] {
     [n, if uses_y { n } else { 0 }, n]
 }
 
-/// One element-wise pass: `len` elements, the leaky ReLU's slope, whether `out` is added to.
+/// One element-wise pass: the leaky ReLU's slope, whether `out` is added to.
 struct Elt {
-    len: usize,
     slope: f32,
     acc: bool,
 }
 
+/// Runs `k` over the elements of `x` (and `y`, `out`: dense views of as many elements,
+/// whatever their shapes), each bound as its elements rounded up to whole vec4s.
 fn run(
     cmds: &mut Commands,
     k: Kernel,
     e: Elt,
-    x: &Binding,
-    y: Option<&Binding>,
-    out: &Binding,
+    x: &TensorView,
+    y: Option<&TensorView>,
+    out: &TensorView,
 ) -> Result<()> {
-    let Elt { len, slope, acc } = e;
+    let Elt { slope, acc } = e;
+    let len = x.len();
+    for v in y.into_iter().chain([out]) {
+        if v.len() != len {
+            return Err(Error::shape("element-wise operand elements", len, v.len()));
+        }
+    }
+    let what = "activation";
+    let (xb, yb, ob) =
+        (x.dense_binding(what)?, y.map(|y| y.dense_binding(what)).transpose()?, out.dense_binding(what)?);
     let vecs = len.div_ceil(4);
     let params = EltParams { len: u32_of("elements", vecs)?, flags: acc as u32, slope, _p0: 0 };
     let groups = grid_1d(vecs, WG);
     // An unused y_in slot binds x again (read-only aliasing is allowed).
-    let bindings = [x.clone(), y.unwrap_or(x).clone(), out.clone()];
-    cmds.dispatch(k, &params, &bindings, &reach(&params, groups, y.is_some()), groups)
+    let uses_y = yb.is_some();
+    let bindings = [xb.clone(), yb.unwrap_or(xb), ob];
+    cmds.dispatch(k, &params, &bindings, &reach(&params, groups, uses_y), groups)
 }
 
-/// `out = x > 0 ? x : slope·x` over `len` elements.
-pub fn leaky_relu(cmds: &mut Commands, len: usize, slope: f32, x: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, LEAKY_RELU, Elt { len, slope, acc: false }, x, None, out)
+/// `out = x > 0 ? x : slope·x`.
+pub fn leaky_relu(cmds: &mut Commands, slope: f32, x: &TensorView, out: &TensorView) -> Result<()> {
+    run(cmds, LEAKY_RELU, Elt { slope, acc: false }, x, None, out)
 }
 
-/// `dx (+)= dy · (x > 0 ? 1 : slope)` over `len` elements.
+/// `dx (+)= dy · (x > 0 ? 1 : slope)`.
 pub fn leaky_relu_backward(
     cmds: &mut Commands,
-    len: usize,
     slope: f32,
-    x: &Binding,
-    dy: &Binding,
-    dx: &Binding,
+    x: &TensorView,
+    dy: &TensorView,
+    dx: &TensorView,
     accumulate: bool,
 ) -> Result<()> {
-    run(cmds, LEAKY_RELU_BACKWARD, Elt { len, slope, acc: accumulate }, x, Some(dy), dx)
+    run(cmds, LEAKY_RELU_BACKWARD, Elt { slope, acc: accumulate }, x, Some(dy), dx)
 }
 
-/// `out = a + b` over `len` elements.
-pub fn add(cmds: &mut Commands, len: usize, a: &Binding, b: &Binding, out: &Binding) -> Result<()> {
-    run(cmds, ADD, Elt { len, slope: 0.0, acc: false }, a, Some(b), out)
+/// `out = a + b`.
+pub fn add(cmds: &mut Commands, a: &TensorView, b: &TensorView, out: &TensorView) -> Result<()> {
+    run(cmds, ADD, Elt { slope: 0.0, acc: false }, a, Some(b), out)
 }
 
-/// `out (+)= src` over `len` elements: copies a gradient, or adds it into one that already
-/// exists.
-pub fn accumulate(
-    cmds: &mut Commands,
-    len: usize,
-    src: &Binding,
-    out: &Binding,
-    add_into: bool,
-) -> Result<()> {
-    run(cmds, ACCUMULATE, Elt { len, slope: 0.0, acc: add_into }, src, None, out)
+/// `out (+)= src`: copies a gradient, or adds it into one that already exists.
+pub fn accumulate(cmds: &mut Commands, src: &TensorView, out: &TensorView, add_into: bool) -> Result<()> {
+    run(cmds, ACCUMULATE, Elt { slope: 0.0, acc: add_into }, src, None, out)
 }
 
 pub mod cpu {

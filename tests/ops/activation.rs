@@ -20,18 +20,9 @@ fn leaky_relu_and_adds_match_cpu() {
         let sum = Tensor::empty(e, len, 1).unwrap();
         let slope = 0.01f32;
         let mut c = e.commands("test");
-        activation::leaky_relu(&mut c, len, slope, &xt.binding(), &y.binding()).unwrap();
-        activation::leaky_relu_backward(
-            &mut c,
-            len,
-            slope,
-            &xt.binding(),
-            &dyt.binding(),
-            &dx.binding(),
-            true,
-        )
-        .unwrap();
-        activation::add(&mut c, len, &xt.binding(), &dyt.binding(), &sum.binding()).unwrap();
+        activation::leaky_relu(&mut c, slope, &xt.view(), &y.view()).unwrap();
+        activation::leaky_relu_backward(&mut c, slope, &xt.view(), &dyt.view(), &dx.view(), true).unwrap();
+        activation::add(&mut c, &xt.view(), &dyt.view(), &sum.view()).unwrap();
         c.submit().unwrap();
         let s = slope as f64;
         assert_close("leaky_relu", &y.to_host(e).unwrap(), &activation::cpu::leaky_relu(&x, s), 1e-7);
@@ -57,8 +48,8 @@ fn accumulate_copies_or_adds_into_its_output() {
         let copy = Tensor::from_host(e, &old32, len, 1).unwrap();
         let sum = Tensor::from_host(e, &old32, len, 1).unwrap();
         let mut c = e.commands("test");
-        activation::accumulate(&mut c, len, &srct.binding(), &copy.binding(), false).unwrap();
-        activation::accumulate(&mut c, len, &srct.binding(), &sum.binding(), true).unwrap();
+        activation::accumulate(&mut c, &srct.view(), &copy.view(), false).unwrap();
+        activation::accumulate(&mut c, &srct.view(), &sum.view(), true).unwrap();
         c.submit().unwrap();
         assert_close(&format!("accumulate copy, {len}"), &copy.to_host(e).unwrap(), &src, 0.0);
         let want: Vec<f64> = src.iter().zip(&old).map(|(a, b)| a + b).collect();
@@ -80,4 +71,23 @@ fn leaky_relu_backward_matches_finite_differences() {
     let u = randv(&mut r, 40);
     let dx = activation::cpu::leaky_relu_backward(&x, &u, 0.01);
     assert_grad("leaky_relu", &dx, &numeric_grad(&|x| dot(&u, &activation::cpu::leaky_relu(x, 0.01)), &x));
+}
+
+/// The element-wise ops take dense views of equally many elements, whatever their shapes
+/// (`[n, 1]` and `[1, n]` alike); other counts, or a view that is not dense, are refused
+/// before anything is recorded.
+#[test]
+fn element_wise_ops_refuse_operands_of_other_lengths() {
+    let e = engine();
+    let (x, y) = (Tensor::empty(e, 7, 1).unwrap(), Tensor::empty(e, 1, 8).unwrap());
+    let mut c = e.commands("test");
+    let err = activation::leaky_relu(&mut c, 0.01, &x.view(), &y.view()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
+    let err = activation::add(&mut c, &x.view(), &y.view(), &x.view()).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
+    let err = activation::accumulate(&mut c, &y.view().columns(1, 7), &x.view(), true).unwrap_err();
+    assert!(matches!(err, tgraph::Error::Layout { .. }), "{err}");
+    assert_eq!(c.num_dispatches(), 0);
+    activation::accumulate(&mut c, &y.view().columns(0, 7).t(), &x.view(), true).unwrap();
+    assert_eq!(c.num_dispatches(), 1);
 }

@@ -422,10 +422,8 @@ fn fused_residual_matches_f64_and_the_separate_passes_bitwise_on_every_path() {
                 linear::forward(&mut c, &xv, &layer, &y.view(), &epi).unwrap();
                 // The unfused passes: the same products, then the element-wise kernels.
                 linear::forward(&mut c, &xv, &layer, &z.view(), &linear::Epilogue::None).unwrap();
-                let n = rows * out;
-                tgraph::ops::activation::add(&mut c, n, &rt.binding(), &z.binding(), &sum.binding()).unwrap();
-                tgraph::ops::activation::leaky_relu(&mut c, n, slope, &sum.binding(), &act.binding())
-                    .unwrap();
+                tgraph::ops::activation::add(&mut c, &rt.view(), &z.view(), &sum.view()).unwrap();
+                tgraph::ops::activation::leaky_relu(&mut c, slope, &sum.view(), &act.view()).unwrap();
                 c.submit().unwrap();
                 let what = format!("{path:?} {tier:?} rows {rows} in {inp} out {out} slope {slope}");
                 let got = y.to_host(&e).unwrap();
@@ -845,23 +843,15 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
             let dual = linear::Epilogue::DualLeakyRelu { slope, act: &a.view() };
             linear::forward(&mut c, &xv, &layer, &h.view(), &dual).unwrap();
             linear::forward(&mut c, &xv, &layer, &z.view(), &linear::Epilogue::None).unwrap();
-            activation::leaky_relu(&mut c, rows * out, slope, &z.binding(), &za.binding()).unwrap();
+            activation::leaky_relu(&mut c, slope, &z.view(), &za.view()).unwrap();
             let (dyv, gv, resv) = (dyt.view(), gt.view(), rt.view());
             let grad = linear::ActGrad { slope, gate: &gv, res: None };
             linear::backward_input_act(&mut c, &dyv, &layer, &dz.view(), &grad).unwrap();
             let grad = linear::ActGrad { slope, gate: &gv, res: Some(&resv) };
             linear::backward_input_act(&mut c, &dyv, &layer, &dh.view(), &grad).unwrap();
             linear::backward_input(&mut c, &dyv, &layer, &dx.view(), false).unwrap();
-            activation::leaky_relu_backward(
-                &mut c,
-                rows * inp,
-                slope,
-                &gt.binding(),
-                &dx.binding(),
-                &dxa.binding(),
-                false,
-            )
-            .unwrap();
+            activation::leaky_relu_backward(&mut c, slope, &gt.view(), &dx.view(), &dxa.view(), false)
+                .unwrap();
             c.submit().unwrap();
             let what = format!("{kernel:?} splits {splits:?}");
             let host = |t: &Tensor| t.to_host(&e).unwrap();

@@ -39,14 +39,7 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
                     let mut c = e.commands("test");
                     pair_embed::forward_act(&mut c, &ix, &ft.view(), &p, &y.view(), Some(slope)).unwrap();
                     pair_embed::forward(&mut c, &ix, &ft.view(), &p, &e0.view()).unwrap();
-                    tgraph::ops::activation::leaky_relu(
-                        &mut c,
-                        e0.len(),
-                        slope,
-                        &e0.binding(),
-                        &e1.binding(),
-                    )
-                    .unwrap();
+                    tgraph::ops::activation::leaky_relu(&mut c, slope, &e0.view(), &e1.view()).unwrap();
                     c.submit().unwrap();
                     // [A | B] per camera in f64, then the gather-add with its activation.
                     let mut ab = vec![0.0; cams * 2 * h];

@@ -101,12 +101,20 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     let x = Tensor::from_host(e, &[1.0; 7], 7, 1).unwrap();
     let y = Tensor::empty(e, 7, 1).unwrap();
     let mut c = e.commands("test");
-    let err = activation::leaky_relu(&mut c, 7, 0.01, &x.exact_binding(), &y.binding()).unwrap_err();
+    // A host's buffer of exactly 28 bytes.
+    let host = e.device().create_buffer(&wgpu::BufferDescriptor {
+        label: None,
+        size: 28,
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let exact = Tensor::from_buffer(&host, 7, 1).unwrap();
+    let err = activation::leaky_relu(&mut c, 0.01, &exact.view(), &y.view()).unwrap_err();
     assert!(matches!(err, tgraph::Error::Layout { .. }), "{err:?}");
     assert!(err.to_string().contains("activation::leaky_relu"), "{err}");
     assert!(err.to_string().contains("binding 1 covers 28 bytes"), "{err}");
     // Rounded up to whole vec4s it runs.
-    activation::leaky_relu(&mut c, 7, 0.01, &x.binding(), &y.binding()).unwrap();
+    activation::leaky_relu(&mut c, 0.01, &x.view(), &y.view()).unwrap();
     // A dense layer whose input view runs past its buffer: 4 rows of 8 in a 16-element buffer.
     let a = e.upload(&[1.0f32; 16]).unwrap();
     let b = e.upload(&[1.0f32; 64]).unwrap();

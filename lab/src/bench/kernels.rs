@@ -287,10 +287,10 @@ pub(super) fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) ->
     let len = r * H1;
     let y = Tensor::empty(e, r, H1)?;
     ctx.memory(&format!("leaky_relu {tag}"), format!("{r}x{H1}"), (2 * len * 4) as f64, &|cm| {
-        activation::leaky_relu(cm, len, 0.01, &emb.binding(), &y.binding())
+        activation::leaky_relu(cm, 0.01, &emb.view(), &y.view())
     })?;
     ctx.memory(&format!("leaky_relu backward {tag}"), format!("{r}x{H1}"), (3 * len * 4) as f64, &|cm| {
-        activation::leaky_relu_backward(cm, len, 0.01, &emb.binding(), &emb.binding(), &y.binding(), false)
+        activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &y.view(), false)
     })?;
     let pred = rand_tensor(e, r, 3, 10)?;
     let target = rand_tensor(e, r, 3, 11)?;
