@@ -3,54 +3,11 @@
 //! Collecting first lets every dispatch's parameters live in one uniform buffer that is
 //! written with a single `write_buffer` right before the single `submit`.
 use crate::error::{Error, Result};
+pub use crate::gpu::bind_groups::Binding;
 use crate::gpu::context::Engine;
 use crate::gpu::kernels::{Compiled, Kernel};
 use crate::gpu::pool::GpuBuffer;
-use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
-
-/// A buffer range bound to one storage binding.
-#[derive(Clone)]
-pub struct Binding {
-    pub buf: Arc<GpuBuffer>,
-    pub offset: u64,
-    pub size: u64,
-}
-
-impl Binding {
-    pub fn whole(buf: &Arc<GpuBuffer>) -> Self {
-        Binding { buf: buf.clone(), offset: 0, size: buf.size() }
-    }
-}
-
-/// What a bind group binds: its family (one layout per family) and, per binding, the buffer,
-/// offset and size. Equal keys can share one bind group.
-#[derive(PartialEq, Eq, Hash)]
-struct BindKey {
-    family: &'static str,
-    entries: Vec<(u32, wgpu::Buffer, u64, u64)>,
-}
-
-/// Bind groups kept across submissions: a step that repeats an earlier step's dispatches
-/// over the same pooled buffers binds the groups it made then, and creates none.
-///
-/// A cached group holds its buffers alive; past [`BindGroupCache::CAPACITY`] groups the cache
-/// is emptied (a warm step needs a few hundred), which bounds what it holds — a host's
-/// buffers that tgraph read once included.
-#[derive(Default)]
-pub(crate) struct BindGroupCache {
-    groups: Mutex<HashMap<BindKey, wgpu::BindGroup>>,
-    created: AtomicU64,
-}
-
-impl BindGroupCache {
-    const CAPACITY: usize = 4096;
-
-    pub fn created(&self) -> u64 {
-        self.created.load(Ordering::Relaxed)
-    }
-}
+use std::sync::Arc;
 
 enum Pending {
     Dispatch {
@@ -325,8 +282,7 @@ impl Commands {
         let ops = self.ops;
         let readbacks = self.readbacks;
         let mut labels = Vec::new();
-        let cache = &engine.inner.bind_groups;
-        let mut bind_groups = cache.groups.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let mut bind_groups = engine.inner.bind_groups.lock();
         engine.scoped(label, || {
             let device = engine.device();
             let mut enc =
@@ -371,49 +327,18 @@ impl Commands {
                             if let Pending::Dispatch { pipeline, family, label, params, bindings, groups } =
                                 op
                             {
-                                let mut key =
-                                    BindKey { family, entries: Vec::with_capacity(bindings.len() + 1) };
-                                if let (Some((off, size)), Some(a)) = (params, &arena) {
-                                    key.entries.push((0, a.raw().clone(), *off, *size));
-                                }
-                                for (k, b) in bindings.iter().enumerate() {
-                                    key.entries.push((
-                                        k as u32 + 1,
-                                        b.buf.raw().clone(),
-                                        b.offset,
-                                        b.size.max(4),
-                                    ));
-                                }
-                                let bg = match bind_groups.get(&key) {
-                                    Some(bg) => bg.clone(),
-                                    None => {
-                                        let entries: Vec<wgpu::BindGroupEntry> = key
-                                            .entries
-                                            .iter()
-                                            .map(|(binding, buffer, offset, size)| wgpu::BindGroupEntry {
-                                                binding: *binding,
-                                                resource: wgpu::BindingResource::Buffer(
-                                                    wgpu::BufferBinding {
-                                                        buffer,
-                                                        offset: *offset,
-                                                        size: wgpu::BufferSize::new(*size),
-                                                    },
-                                                ),
-                                            })
-                                            .collect();
-                                        let bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                                            label: Some(label),
-                                            layout: &pipeline.bind_group_layout,
-                                            entries: &entries,
-                                        });
-                                        cache.created.fetch_add(1, Ordering::Relaxed);
-                                        if bind_groups.len() >= BindGroupCache::CAPACITY {
-                                            bind_groups.clear();
-                                        }
-                                        bind_groups.insert(key, bg.clone());
-                                        bg
-                                    }
+                                let uniform = match (params, &arena) {
+                                    (Some((off, size)), Some(a)) => Some((a.raw(), *off, *size)),
+                                    _ => None,
                                 };
+                                let bg = bind_groups.get_or_create(
+                                    device,
+                                    &pipeline.bind_group_layout,
+                                    family,
+                                    label,
+                                    uniform,
+                                    bindings,
+                                );
                                 pass.set_pipeline(&pipeline.pipeline);
                                 pass.set_bind_group(0, &bg, &[]);
                                 pass.dispatch_workgroups(groups[0], groups[1], groups[2]);

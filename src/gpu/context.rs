@@ -1,7 +1,7 @@
 //! Adapter choice, device creation and the error scopes that turn wgpu's validation and
 //! out-of-memory errors into `Result`s. The only place that creates wgpu devices.
 use crate::error::{Error, Result};
-use crate::gpu::commands::BindGroupCache;
+use crate::gpu::bind_groups::BindGroupCache;
 use crate::gpu::kernels::{layout_entries, Compiled, CompiledModule, Kernel, KernelCache, KernelNeeds};
 use crate::gpu::pool::{BufferPool, GpuBuffer, ParamArena};
 use std::sync::{Arc, Mutex};

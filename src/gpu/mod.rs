@@ -1,13 +1,15 @@
 //! The only place that talks to wgpu: device, pipelines, buffers, command recording.
 //! Generic machinery only: the kernel families belong to their ops (`crate::ops`).
 //! Dependencies run one way: `commands` → `context` → `kernels`, `pool`.
+pub mod bind_groups;
 pub mod commands;
 pub mod context;
 pub mod kernels;
 pub mod pool;
 pub mod shared;
 
-pub use commands::{Binding, Commands, DispatchTime, ReadbackId, Submitted};
+pub use bind_groups::Binding;
+pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
     list_adapters, select_adapter, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, Kernels,
     LimitsRequest, LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
