@@ -6,7 +6,7 @@ use std::time::Duration;
 use tgraph::gpu::Commands;
 use tgraph::ops::linear;
 use tgraph::ops::pair_gather::{self, PairIndex};
-use tgraph::params::{linear_tensors, ParamSet};
+use tgraph::{linear_tensors, ParamSet};
 use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
 
 fn run(engine: &Engine, record: &dyn Fn(&mut Commands)) {

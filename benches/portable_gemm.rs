@@ -112,7 +112,7 @@ fn layer_products(e: &Engine, rows: usize, name: &str, inp: usize, out: usize) -
 fn main() {
     let rounds: usize = std::env::args().skip(1).find_map(|a| a.parse().ok()).unwrap_or(3);
     // SAFETY: before any GPU is opened, on the only thread.
-    unsafe { tgraph::gpu::context::quiet_device_select_without_display() };
+    unsafe { tgraph::gpu::quiet_device_select_without_display() };
     let cpu = Engine::new().expect("no adapter");
     let portable =
         Engine::with_options(EngineOptions { linear: Some(LinearPath::Portable), ..Default::default() })

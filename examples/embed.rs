@@ -15,11 +15,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::geometry::Pose;
-use tgraph::params::{linear_tensors, ParamSet};
-use tgraph::tape::Tape;
 use tgraph::{
-    AdamWConfig, BatchLayout, Engine, FeatureGrad, Features, HeadConfig, Repr, StepOptions, TGraphHead,
-    Tensor,
+    linear_tensors, AdamWConfig, BatchLayout, Engine, FeatureGrad, Features, HeadConfig, ParamSet, Repr,
+    StepOptions, TGraphHead, Tape, Tensor,
 };
 
 const OBS: usize = 24; // observation size per camera (stands in for an image)

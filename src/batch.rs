@@ -32,6 +32,7 @@ impl Repr {
             Repr::RelativeT => 0.0,
         }
     }
+    /// The name used on the command line and in files: `relative-t` or `pair-t`.
     pub fn as_str(self) -> &'static str {
         match self {
             Repr::PairT => "pair-t",
@@ -132,12 +133,15 @@ impl BatchLayout {
         Self::new(&offsets, b * n)
     }
 
+    /// Where each sequence starts, with the total camera count last (`B + 1` entries).
     pub fn offsets(&self) -> &[usize] {
         &self.offsets
     }
+    /// Sequences in the batch (B).
     pub fn num_sequences(&self) -> usize {
         self.offsets.len() - 1
     }
+    /// Cameras in the batch (N, over all sequences).
     pub fn num_cameras(&self) -> usize {
         self.offsets[self.offsets.len() - 1]
     }

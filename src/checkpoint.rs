@@ -16,6 +16,7 @@ use crate::io::{write_atomic, TensorFile, TensorWriter, WriteStage};
 use crate::params::ParamSpec;
 use std::path::Path;
 
+/// The `format` metadata value of a tgraph checkpoint.
 pub const FORMAT: &str = "tgraph-checkpoint-v1";
 const EXP_AVG: &str = "optimizer.exp_avg.";
 const EXP_AVG_SQ: &str = "optimizer.exp_avg_sq.";
@@ -136,6 +137,7 @@ impl TGraphHead {
         Self::from_file_as(engine, &file, repr)
     }
 
+    /// Builds a head from an already-read checkpoint file (see [`TGraphHead::load`]).
     pub fn from_file(engine: &Engine, file: &TensorFile, config: Option<HeadConfig>) -> Result<TGraphHead> {
         let (d, h1, h2) = infer_sizes(file, "")?;
         let cfg = match (stored_config(file)?, config) {
@@ -147,6 +149,7 @@ impl TGraphHead {
         Self::from_file_with(engine, file, cfg, (d, h1, h2))
     }
 
+    /// Builds a head from an already-read checkpoint file (see [`TGraphHead::load_as`]).
     pub fn from_file_as(engine: &Engine, file: &TensorFile, repr: Option<Repr>) -> Result<TGraphHead> {
         let (d, h1, h2) = infer_sizes(file, "")?;
         let cfg = match (stored_config(file)?, repr) {

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 /// One tensor as stored: dtype, shape and little-endian bytes.
 #[derive(Clone, Debug)]
 pub struct StoredTensor {
+    /// Its element type.
     pub dtype: Dtype,
+    /// Its shape.
     pub shape: Vec<usize>,
     bytes: Vec<u8>,
 }
@@ -18,8 +20,11 @@ pub struct StoredTensor {
 /// A safetensors file read into memory.
 #[derive(Clone, Debug)]
 pub struct TensorFile {
+    /// Where it was read from.
     pub path: PathBuf,
+    /// Its tensors, by name.
     pub tensors: BTreeMap<String, StoredTensor>,
+    /// Its `__metadata__` entries.
     pub metadata: HashMap<String, String>,
 }
 
@@ -70,10 +75,12 @@ impl TensorFile {
         Error::Safetensors { path: self.path.clone(), msg }
     }
 
+    /// Whether it holds a tensor named `name`.
     pub fn has(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
     }
 
+    /// The tensor named `name`.
     pub fn get(&self, name: &str) -> Result<&StoredTensor> {
         self.tensors.get(name).ok_or_else(|| {
             let names: Vec<&str> = self.tensors.keys().map(|s| s.as_str()).take(12).collect();
@@ -156,12 +163,15 @@ pub struct TensorWriter {
 }
 
 impl TensorWriter {
+    /// An empty file.
     pub fn new() -> Self {
         Self::default()
     }
+    /// Adds an f32 tensor.
     pub fn f32(&mut self, name: &str, shape: &[usize], data: &[f32]) -> &mut Self {
         self.push(name, Dtype::F32, shape, bytemuck::cast_slice(data))
     }
+    /// Adds an f64 tensor.
     pub fn f64(&mut self, name: &str, shape: &[usize], data: &[f64]) -> &mut Self {
         self.push(name, Dtype::F64, shape, bytemuck::cast_slice(data))
     }
@@ -175,6 +185,7 @@ impl TensorWriter {
         let h: Vec<half::bf16> = data.iter().map(|&v| half::bf16::from_f32(v)).collect();
         self.push(name, Dtype::BF16, shape, bytemuck::cast_slice(&h))
     }
+    /// Adds an i64 tensor.
     pub fn i64(&mut self, name: &str, shape: &[usize], data: &[i64]) -> &mut Self {
         self.push(name, Dtype::I64, shape, bytemuck::cast_slice(data))
     }
@@ -182,10 +193,12 @@ impl TensorWriter {
         self.tensors.push((name.to_string(), dtype, shape.to_vec(), bytes.to_vec()));
         self
     }
+    /// Sets a metadata entry.
     pub fn meta(&mut self, key: &str, value: impl ToString) -> &mut Self {
         self.metadata.insert(key.to_string(), value.to_string());
         self
     }
+    /// Removes a metadata entry.
     pub fn remove_meta(&mut self, key: &str) -> &mut Self {
         self.metadata.remove(key);
         self

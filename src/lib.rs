@@ -36,23 +36,60 @@
 //! # Ok(())
 //! # }
 //! ```
-pub mod batch;
+//!
+//! # The API on one page
+//!
+//! - **The head**: [`TGraphHead`] with its [`HeadConfig`]; one [`TGraphHead::step`] takes a
+//!   [`BatchLayout`], [`Features`], targets and a mask under [`StepOptions`] and gives a
+//!   [`StepOutput`]; [`Repr`] picks relative-t or pair-t, [`Reduction`] the loss's reduction,
+//!   [`AdamWConfig`] the head's optimizer. Checkpoints: [`TGraphHead::save`] /
+//!   [`TGraphHead::load`], and [`checkpoint`] for reading the official module's files.
+//! - **The engine**: [`Engine`] (a device of its own, or a host's through
+//!   [`Engine::from_device`]) with [`EngineOptions`]; [`gpu`] has adapter selection and
+//!   [`gpu::Commands`], the recording of one submission.
+//! - **A host model on the GPU**: [`Tape`] records [`Var`]s through the ops a host model uses
+//!   (dense layers over a [`LinearParam`] of a [`ParamSet`], leaky ReLU, LayerNorm, ragged
+//!   attention, the pair gather and embedding, L1 losses, a [`CustomLoss`]) and runs their
+//!   backward; the kernels themselves, one module each, are in [`ops`].
+//! - **Geometry**: [`geometry`] (poses, rigs, sampling, targets, RelPose++ metrics).
+//! - **Files**: [`io`] (safetensors read/write, atomic writes).
+//! - **Errors**: [`Error`], [`Phase`], [`Result`].
+#![warn(missing_docs)]
+
+mod batch;
 pub mod checkpoint;
-pub mod error;
+mod error;
 pub mod geometry;
 pub mod gpu;
-pub mod head;
+mod head;
 pub mod io;
-pub mod layout_cache;
+mod layout_cache;
 pub mod ops;
-pub mod params;
-pub mod tape;
-pub mod tensor;
+mod params;
+mod tape;
+mod tensor;
 
-pub use batch::{BatchLayout, Repr};
+pub use batch::{num_pairs, pairs, BatchLayout, Repr};
 pub use error::{Error, Phase, Result};
-pub use gpu::Engine;
-pub use head::{FeatureGrad, Features, HeadConfig, StepOptions, StepOutput, TGraphHead};
+pub use gpu::{Engine, EngineOptions};
+pub use head::{
+    check_finite_slice, layer_sizes, tgraph_scales, FeatureGrad, Features, HeadConfig, Reduction,
+    StepOptions, StepOutput, TGraphHead, LAYER_NAMES,
+};
+pub use layout_cache::LayoutCache;
 pub use ops::adamw::AdamWConfig;
-pub use ops::l1_loss::Reduction;
+pub use ops::attention::SeqIndex;
+pub use ops::pair_gather::{PairIndex, PairMode};
+pub use params::{
+    linear_tensors, norm_tensors, LinearParam, NamedTensor, NormParam, ParamSet, ParamSpec, TensorSource,
+};
+pub use tape::{CustomLoss, GradSlot, LossSpec, Tape, Var};
 pub use tensor::{Linear, Norm, Param, Tensor, TensorView};
+
+/// What this crate's own integration tests and benches reach below the API: kernel families,
+/// their compilation and reflection, module choices. Not part of the API; no stability.
+#[doc(hidden)]
+pub mod internals {
+    pub use crate::gpu::kernels::{Bind, Family, Kernel, KernelNeeds, ParamsLayout};
+    pub use crate::ops::{family, with_scalar_loads, FAMILIES};
+}

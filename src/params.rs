@@ -20,6 +20,7 @@ pub type TensorSource<'a> = &'a dyn Fn(&ParamSpec) -> Result<Vec<f32>>;
 /// One named tensor of the flat buffer.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ParamSpec {
+    /// The official name (`block1.0.weight`, …).
     pub name: String,
     /// PyTorch shape: `[out, in]` for weights, `[out]` for biases.
     pub shape: Vec<usize>,
@@ -28,9 +29,11 @@ pub struct ParamSpec {
 }
 
 impl ParamSpec {
+    /// Elements in the tensor.
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Whether it has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -138,9 +141,11 @@ impl ParamSet {
             .unwrap_or(1)
     }
 
+    /// Every tensor's name, shape and place, in order.
     pub fn specs(&self) -> &[ParamSpec] {
         &self.specs
     }
+    /// The tensor named `name`.
     pub fn spec(&self, name: &str) -> Result<&ParamSpec> {
         self.specs
             .iter()
@@ -169,6 +174,7 @@ impl ParamSet {
         let s: Vec<u32> = self.engine.read(&self.opt_state, 0, 2)?;
         Ok((s[0] as u64, s[1] != 0))
     }
+    /// The engine the buffers live on.
     pub fn engine(&self) -> &Engine {
         &self.engine
     }
@@ -273,9 +279,11 @@ impl ParamSet {
             .collect()
     }
 
+    /// Every tensor's values, read back (blocks).
     pub fn values(&self) -> Result<Vec<NamedTensor>> {
         Ok(self.named(&self.read(&self.values)?))
     }
+    /// Every tensor's gradient, read back (blocks).
     pub fn grads(&self) -> Result<Vec<NamedTensor>> {
         Ok(self.named(&self.read(&self.grads)?))
     }

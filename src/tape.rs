@@ -28,14 +28,21 @@ pub struct Var(usize);
 /// offsets buffer holding its row offsets.
 #[derive(Clone)]
 pub struct LossSpec {
+    /// The targets, `[rows, 3]`.
     pub target: Tensor,
+    /// The mask, `[rows]`.
     pub mask: Tensor,
+    /// The per-sequence scales, `[B]`.
     pub scale: Tensor,
+    /// The u32 buffer holding the row offsets.
     pub offs: Binding,
+    /// Where the row offsets start in it.
     pub row_base: usize,
+    /// Sequences of the batch (B).
     pub sequences: usize,
     /// Global row of the prediction's first row (non-zero for a chunk of a large batch).
     pub row_start: usize,
+    /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
     pub z_offset: f32,
     /// Multiplies the gradient (λ of `L_full = L_ori + λ·L_T-Graph`); the reported loss is
     /// not weighted.
@@ -83,7 +90,9 @@ impl LossSpec {
 /// Where a backward puts an input's gradient: written into `grad`, or added to what it holds
 /// where `accumulate`.
 pub struct GradSlot {
+    /// The gradient's tensor.
     pub grad: Tensor,
+    /// Whether the backward adds to it rather than writes it.
     pub accumulate: bool,
 }
 
@@ -178,6 +187,7 @@ fn same_shape(what: &str, a: &Tensor, b: &Tensor) -> Result<()> {
 }
 
 impl Tape {
+    /// An empty tape on `engine`.
     pub fn new(engine: &Engine) -> Tape {
         Tape {
             engine: engine.clone(),
@@ -200,6 +210,7 @@ impl Tape {
         Var(self.values.len() - 1)
     }
 
+    /// The value of `v`.
     pub fn value(&self, v: Var) -> &Tensor {
         &self.values[v.0]
     }

@@ -7,10 +7,13 @@ use crate::gpu::pool::GpuBuffer;
 use crate::gpu::Engine;
 use std::sync::Arc;
 
+/// A `rows × cols` row-major f32 matrix in a GPU buffer (pooled, or a host's).
 #[derive(Clone, Debug)]
 pub struct Tensor {
     pub(crate) buf: Arc<GpuBuffer>,
+    /// Rows.
     pub rows: usize,
+    /// Columns.
     pub cols: usize,
 }
 
@@ -55,12 +58,15 @@ impl Tensor {
         Ok(Tensor { buf: Arc::new(g), rows, cols })
     }
 
+    /// Elements (`rows × cols`).
     pub fn len(&self) -> usize {
         self.rows * self.cols
     }
+    /// Whether it has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// Bytes of its elements.
     pub fn bytes(&self) -> u64 {
         (self.len() * 4) as u64
     }

@@ -14,8 +14,8 @@ use naga::valid::{ModuleInfo, ValidationFlags};
 use naga::{Module, ResourceBinding, ShaderStage};
 use std::path::Path;
 use std::process::Command;
-use tgraph::gpu::{Bind, Family, Kernel};
-use tgraph::ops::FAMILIES;
+use tgraph::internals::FAMILIES;
+use tgraph::internals::{Bind, Family, Kernel};
 
 /// A target language and version, as one of wgpu's backends would ask naga for it.
 #[derive(Clone, Copy, Debug)]

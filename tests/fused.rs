@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use tgraph::gpu::{KernelTier, LinearPath};
 use tgraph::ops::linear;
-use tgraph::tape::Tape;
+use tgraph::Tape;
 use tgraph::{BatchLayout, Features, HeadConfig, Repr, StepOptions, TGraphHead, Tensor};
 
 fn head_batch() -> (BatchLayout, Vec<f32>, Vec<f32>, Vec<f32>) {

@@ -8,7 +8,6 @@ use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
-use tgraph::batch::pairs;
 use tgraph::geometry::metrics::{
     aggregate_by_n, align_translations, align_translations_lstsq, batch_metrics, sequence_metrics, umeyama,
     Thresholds,
@@ -22,6 +21,7 @@ use tgraph::geometry::rigs::{
 use tgraph::geometry::sample::{sample_sequences, sample_sequences_from, split_frames, SampleOptions};
 use tgraph::geometry::targets::{build_targets, pair_t, relative_t, TargetOptions};
 use tgraph::geometry::tensors::{parse_pose_batch, read_pose_batch, write_pose_batch, PoseBatch};
+use tgraph::pairs;
 use tgraph::{BatchLayout, Error, Repr};
 
 // ---- helpers ------------------------------------------------------------------------------

@@ -3,9 +3,9 @@
 //! checked the same way in tests/ops/).
 mod common;
 use common::*;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::cpu as pg;
 use tgraph::ops::{activation, l1_loss, linear};
+use tgraph::BatchLayout;
 use tgraph::{Features, HeadConfig, Reduction, Repr, TGraphHead};
 
 /// The head in f64 on the CPU: forward and backward built from the ops' CPU references.
@@ -117,7 +117,7 @@ fn head_gradients_match_an_f64_model_checked_by_finite_differences() {
                 };
                 let rows = pg::row_cameras(&layout, repr.into());
                 let ro = layout.row_offsets(repr);
-                let scale: Vec<f64> = l1_loss::tgraph_scales(&layout, repr, Reduction::Sum)
+                let scale: Vec<f64> = tgraph::tgraph_scales(&layout, repr, Reduction::Sum)
                     .iter()
                     .map(|&v| v as f32 as f64)
                     .collect();

@@ -3,8 +3,9 @@
 //! device created with `Limits::downlevel_defaults()`.
 mod common;
 use common::*;
-use tgraph::gpu::{EngineOptions, Kernel, KernelNeeds, LimitsRequest};
-use tgraph::ops::FAMILIES;
+use tgraph::gpu::{EngineOptions, LimitsRequest};
+use tgraph::internals::FAMILIES;
+use tgraph::internals::{Kernel, KernelNeeds};
 use tgraph::{BatchLayout, Engine, Error, Features, HeadConfig, Repr, StepOptions, TGraphHead};
 
 /// The families that bind more storage buffers than `downlevel_defaults` allows (4 per
@@ -74,7 +75,7 @@ fn every_kernel_states_its_needs_and_fits_webgpu_default_limits() {
     // The reflection sees what each entry point uses: the decode + loss binds 8 storage
     // buffers and runs 64 invocations; its main entry keeps red (3072 f32s), dys (48) and
     // lossr (16) in workgroup memory, the prediction entry red alone, the total tot (64).
-    let decode = tgraph::ops::family("decode_loss").unwrap();
+    let decode = tgraph::internals::family("decode_loss").unwrap();
     let needs = decode.needs().unwrap();
     let of = |entry: &str| needs.iter().find(|(n, _)| n == entry).unwrap_or_else(|| panic!("{needs:?}")).1;
     assert_eq!((of("decode_loss").storage_buffers, of("decode_loss").invocations()), (8, 64));
@@ -120,7 +121,7 @@ fn on_downlevel_limits_exactly_the_documented_kernels_fail_with_one_line_naming_
         .iter()
         .copied()
         .filter(|(name, _)| {
-            let fam = tgraph::ops::family(name).unwrap_or_else(|| panic!("no family {name}"));
+            let fam = tgraph::internals::family(name).unwrap_or_else(|| panic!("no family {name}"));
             e.features().contains(fam.requires)
         })
         .collect();

@@ -4,7 +4,7 @@
 //! sequence, `torch.optim.AdamW`).
 use burn::tensor::activation::leaky_relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use tgraph::head::LAYER_NAMES;
+use tgraph::LAYER_NAMES;
 use tgraph::{AdamWConfig, BatchLayout, HeadConfig, Reduction, Repr};
 
 use crate::{Error, Result};

@@ -77,7 +77,7 @@ fn run_plain(shared: &SharedDevice) -> Run {
         head.update(&grads).unwrap();
     }
     let mut out = Vec::new();
-    for (k, name) in tgraph::head::LAYER_NAMES.iter().enumerate() {
+    for (k, name) in tgraph::LAYER_NAMES.iter().enumerate() {
         out.push((
             format!("{name}.weight"),
             head.weights[k].value.clone().into_data().try_to_vec::<f32>().unwrap(),

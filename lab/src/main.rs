@@ -35,7 +35,7 @@ enum Command {
 
 fn main() {
     // SAFETY: the first thing the program does, before any thread exists.
-    unsafe { tgraph::gpu::context::quiet_device_select_without_display() };
+    unsafe { tgraph::gpu::quiet_device_select_without_display() };
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Adapters(a) => cli::adapters::run(a),

@@ -2,15 +2,15 @@
 //! targets, mask, initial parameters and hyper-parameters in one safetensors file) and
 //! writes what tgraph computes, in the same layout PyTorch's expected file uses. The input's
 //! `repr` metadata states the representation; it is required.
-use tgraph::batch::{BatchLayout, Repr};
 use tgraph::checkpoint::{infer_sizes, load_params};
-use tgraph::error::{Error, Result};
 use tgraph::gpu::Engine;
-use tgraph::head::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
 use tgraph::io::{TensorFile, TensorWriter};
 use tgraph::ops::adamw::AdamWConfig;
-use tgraph::ops::l1_loss::Reduction;
-use tgraph::params::NamedTensor;
+use tgraph::NamedTensor;
+use tgraph::Reduction;
+use tgraph::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::{BatchLayout, Repr};
+use tgraph::{Error, Result};
 
 /// A replay input, checked.
 pub struct ReplayInput {

@@ -422,7 +422,7 @@ fn each_seed_draws_its_own_templates_tracks_and_test_sequences() {
 
 #[test]
 fn the_spread_statistic_is_the_registered_one() {
-    use tgraph::batch::Repr;
+    use tgraph::Repr;
     use tgraph_lab::experiment::spread::{family_spread, spread_of};
     // Median (0, 0, 1); deviations 1 (x of the last row); magnitudes 1 + 1 + 2.
     let rows = [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]];
@@ -564,8 +564,8 @@ fn the_rule_is_applied_in_order() {
 #[test]
 fn the_per_n_constant_is_the_weighted_l1_minimum() {
     use rand::Rng;
-    use tgraph::batch::Repr;
     use tgraph::Reduction;
+    use tgraph::Repr;
     use tgraph_lab::experiment::fit::{fit_ratio, weighted_median, ConstantBuilder};
     assert_eq!(weighted_median(&mut [(3.0, 1.0), (1.0, 1.0), (2.0, 1.0)]), 2.0);
     assert_eq!(weighted_median(&mut [(0.0, 1.0), (10.0, 3.0)]), 10.0);
@@ -589,7 +589,7 @@ fn the_per_n_constant_is_the_weighted_l1_minimum() {
     assert_eq!(c.by_n.keys().copied().collect::<Vec<_>>(), vec![2, 3]);
     // Brute force: the objective Σ over batches of that n of the head's loss formula is
     // piecewise linear and convex in each coordinate, so its minimum is at a data value.
-    let scales = |l: &BatchLayout| tgraph::ops::l1_loss::tgraph_scales(l, repr, red);
+    let scales = |l: &BatchLayout| tgraph::tgraph_scales(l, repr, red);
     for (&n, best) in &c.by_n {
         for k in 0..3 {
             let objective = |x: f64| -> f64 {
@@ -637,7 +637,7 @@ fn the_per_n_constant_is_the_weighted_l1_minimum() {
 
 #[test]
 fn the_oracle_features_hold_the_ground_truth_in_the_registered_layout() {
-    use tgraph::batch::Repr;
+    use tgraph::Repr;
     use tgraph_lab::experiment::oracle::{oracle_features, ORACLE_FEATURES};
     assert_eq!(ORACLE_FEATURES, 20);
     let cfg = ExperimentConfig::quick();

@@ -17,7 +17,7 @@ use tgraph::geometry::metrics::{aggregate_by_n, batch_metrics, Thresholds};
 use tgraph::geometry::pose::{mat3_from_rows, mat3_to_rows};
 use tgraph::geometry::targets::TargetOptions;
 use tgraph::geometry::Pose;
-use tgraph::gpu::context::AdapterChoice;
+use tgraph::gpu::AdapterChoice;
 use tgraph::gpu::{shared_engine_with, EngineOptions};
 use tgraph::{AdamWConfig, BatchLayout, FeatureGrad, Features, HeadConfig, StepOptions};
 
@@ -313,7 +313,7 @@ impl Head {
             }
             host_values.insert(name.clone(), host(name, &a)?);
         }
-        let get = |s: &tgraph::params::ParamSpec| -> tgraph::Result<Vec<f32>> {
+        let get = |s: &tgraph::ParamSpec| -> tgraph::Result<Vec<f32>> {
             host_values
                 .get(&s.name)
                 .cloned()

@@ -44,7 +44,9 @@ pub struct Commands {
 /// Per-dispatch GPU time, when the submission was profiled.
 #[derive(Clone, Debug)]
 pub struct DispatchTime {
+    /// The dispatch's label.
     pub label: String,
+    /// Its GPU time, from timestamp queries.
     pub ms: f64,
 }
 
@@ -102,6 +104,7 @@ impl Commands {
         self.profile = on && self.engine.has_timestamps();
     }
 
+    /// The engine this recording submits to.
     pub fn engine(&self) -> &Engine {
         &self.engine
     }

@@ -14,18 +14,31 @@ On other systems install a Vulkan, Metal, DX12 or OpenGL driver for your GPU.";
 /// What `tgraph adapters` prints about one adapter.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct AdapterReport {
+    /// The adapter's name.
     pub name: String,
+    /// Its backend (Vulkan, Metal, Dx12, Gl).
     pub backend: String,
+    /// Discrete, integrated, virtual or CPU.
     pub device_type: String,
+    /// The driver's name.
     pub driver: String,
+    /// The driver's version text.
     pub driver_info: String,
+    /// Largest storage binding, in bytes.
     pub max_storage_binding: u64,
+    /// Largest buffer, in bytes.
     pub max_buffer_size: u64,
+    /// Workgroup memory, in bytes.
     pub max_workgroup_memory: u32,
+    /// Invocations per workgroup.
     pub max_invocations_per_workgroup: u32,
+    /// Smallest subgroup size (0 when subgroups are not offered).
     pub subgroup_min_size: u32,
+    /// Largest subgroup size.
     pub subgroup_max_size: u32,
+    /// Whether it has timestamp queries.
     pub timestamps: bool,
+    /// Whether it has `shader-f16`.
     pub shader_f16: bool,
 }
 
@@ -264,6 +277,7 @@ impl LimitsRequest {
 /// Optional tweaks for opening an engine.
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {
+    /// Which adapter to open.
     pub adapter: AdapterChoice,
     /// Pretend the adapter's max storage binding is this small (bytes); tests chunking.
     pub max_binding_override: Option<u64>,
@@ -397,6 +411,7 @@ impl Engine {
         })
     }
 
+    /// An engine on the adapter and with the kernel choices `opts` names.
     pub fn with_options(opts: EngineOptions) -> Result<Engine> {
         let (_instance, adapter) = select_adapter(&opts.adapter)?;
         Self::open(&adapter, &opts)
@@ -498,18 +513,23 @@ impl Engine {
         })
     }
 
+    /// The wgpu device.
     pub fn device(&self) -> &wgpu::Device {
         &self.inner.device
     }
+    /// Its queue.
     pub fn queue(&self) -> &wgpu::Queue {
         &self.inner.queue
     }
+    /// What the adapter is and offers.
     pub fn adapter(&self) -> &AdapterReport {
         &self.inner.report
     }
+    /// The device's limits (as requested).
     pub fn limits(&self) -> &wgpu::Limits {
         &self.inner.limits
     }
+    /// The device's features.
     pub fn features(&self) -> wgpu::Features {
         self.inner.features
     }
@@ -521,6 +541,7 @@ impl Engine {
     pub fn linear_path(&self) -> LinearPath {
         self.inner.linear
     }
+    /// Which compiled form of the CPU GEMM kernels this engine uses.
     pub fn kernel_tier(&self) -> KernelTier {
         self.inner.tier
     }

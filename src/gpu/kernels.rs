@@ -7,8 +7,11 @@ use std::sync::{Arc, Mutex};
 /// How a family's binding is declared: binding 0 is always the uniform parameter block.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Bind {
+    /// A uniform buffer (the params struct, binding 0).
     Uniform,
+    /// A read-only storage buffer.
     Read,
+    /// A read-write storage buffer.
     ReadWrite,
 }
 
@@ -16,8 +19,11 @@ pub enum Bind {
 /// byte offset, in declaration order (checked against the WGSL struct by the tests).
 #[derive(Clone, Copy, Debug)]
 pub struct ParamsLayout {
+    /// The Rust struct's name.
     pub rust_type: &'static str,
+    /// Its size in bytes.
     pub size: usize,
+    /// Its fields and their byte offsets, in order.
     pub fields: &'static [(&'static str, usize)],
 }
 
@@ -38,9 +44,13 @@ pub(crate) use params_layout;
 /// parameter struct, so a dispatch binds the same slots whichever entry point it runs.
 #[derive(Debug)]
 pub struct Family {
+    /// The family's name (its WGSL file's).
     pub name: &'static str,
+    /// The WGSL source.
     pub source: &'static str,
+    /// The bindings, in order.
     pub layout: &'static [Bind],
+    /// The params struct's layout.
     pub params: ParamsLayout,
     /// Device features its entry points need.
     pub requires: wgpu::Features,
@@ -49,7 +59,9 @@ pub struct Family {
 /// One entry point of one family.
 #[derive(Clone, Copy)]
 pub struct Kernel {
+    /// The family.
     pub family: &'static Family,
+    /// The entry point.
     pub entry: &'static str,
 }
 
@@ -58,12 +70,16 @@ pub struct Kernel {
 /// arrays it uses. Read from the WGSL by naga, so it cannot drift from the kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct KernelNeeds {
+    /// Storage buffers it binds.
     pub storage_buffers: u32,
+    /// Its workgroup size.
     pub workgroup_size: [u32; 3],
+    /// Workgroup memory it declares, in bytes.
     pub workgroup_bytes: u64,
 }
 
 impl KernelNeeds {
+    /// Invocations per workgroup.
     pub fn invocations(&self) -> u64 {
         self.workgroup_size.iter().map(|&d| d as u64).product()
     }
@@ -137,6 +153,7 @@ impl Family {
 }
 
 impl Kernel {
+    /// The entry point `entry` of `family`.
     pub const fn new(family: &'static Family, entry: &'static str) -> Self {
         Kernel { family, entry }
     }

@@ -1,20 +1,21 @@
 //! The only place that talks to wgpu: device, pipelines, buffers, command recording.
 //! Generic machinery only: the kernel families belong to their ops (`crate::ops`).
 //! Dependencies run one way: `commands` → `context` → `kernels`, `pool`.
-pub mod bind_groups;
-pub mod commands;
-pub mod context;
-pub mod kernels;
-pub mod pool;
-pub mod shared;
+mod bind_groups;
+pub(crate) mod commands;
+pub(crate) mod context;
+pub(crate) mod kernels;
+pub(crate) mod pool;
+mod shared;
 
 pub use bind_groups::Binding;
 pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
-    list_adapters, select_adapter, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelTier, Kernels,
-    LimitsRequest, LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
+    list_adapters, quiet_device_select_without_display, select_adapter, AdapterChoice, AdapterReport, Engine,
+    EngineOptions, KernelTier, Kernels, LimitsRequest, LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
 };
-pub use kernels::{Bind, Family, Kernel, KernelNeeds, ParamsLayout};
+pub(crate) use kernels::ParamsLayout;
+pub use pool::GpuBuffer;
 pub use shared::{shared_engine, shared_engine_with};
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D

@@ -43,10 +43,12 @@ pub struct GpuBuffer {
 }
 
 impl GpuBuffer {
+    /// The wgpu buffer.
     pub fn raw(&self) -> &wgpu::Buffer {
         // `raw` is only taken in `drop`.
         self.raw.as_ref().expect("buffer used after drop")
     }
+    /// Its usable size in bytes (a pooled buffer may be larger).
     pub fn size(&self) -> u64 {
         self.size
     }

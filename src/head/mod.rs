@@ -13,8 +13,7 @@ use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
-use crate::ops::l1_loss::{self, Reduction};
-use crate::ops::pair_gather::PairIndex;
+use crate::ops::pair_gather::{PairIndex, PairMode};
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
 use crate::tape::{LossSpec, Tape, Var};
 use crate::tensor::Tensor;
@@ -22,7 +21,10 @@ use rand::SeedableRng;
 use schedule::FusedHead;
 use std::sync::Arc;
 
+mod loss_scales;
 pub(crate) mod schedule;
+
+pub use loss_scales::{tgraph_scales, Reduction};
 
 /// The official module names, in order (a checkpoint must load into the PyTorch module).
 pub const LAYER_NAMES: [&str; 6] =
@@ -37,11 +39,15 @@ pub struct HeadConfig {
     pub hidden1: usize,
     /// H2 (official 512).
     pub hidden2: usize,
+    /// Relative-t or pair-t.
     pub repr: Repr,
+    /// How the loss reduces over sequences (`mean`, the official code's; `sum`, the paper's).
     pub reduction: Reduction,
     /// λ in `L_full = L_ori + λ·L_T-Graph`: scales the gradients the head produces.
     pub loss_weight: f64,
+    /// The leaky ReLU's negative slope (0.01).
     pub negative_slope: f64,
+    /// The head's AdamW (PyTorch's defaults).
     pub adamw: AdamWConfig,
     /// Seed of the PyTorch-style uniform initialisation.
     pub seed: u64,
@@ -56,6 +62,7 @@ impl HeadConfig {
         Self::new(2096, 1024, 512, repr)
     }
 
+    /// A head of feature dim `feature_dim` and widths `hidden1` / `hidden2`, the rest at the official values.
     pub fn new(feature_dim: usize, hidden1: usize, hidden2: usize, repr: Repr) -> Self {
         HeadConfig {
             feature_dim,
@@ -71,6 +78,7 @@ impl HeadConfig {
         }
     }
 
+    /// Checks the sizes and settings: non-zero sizes, finite hyper-parameters, AdamW betas in [0, 1).
     pub fn validate(&self) -> Result<()> {
         if self.feature_dim == 0 || self.hidden1 == 0 || self.hidden2 == 0 {
             return Err(Error::InvalidInput(format!(
@@ -123,6 +131,7 @@ pub fn layer_sizes(d: usize, h1: usize, h2: usize) -> [(&'static str, usize, usi
 /// Features of a batch: a host matrix or a buffer on the engine's device (`[N, D]` f32).
 #[derive(Clone, Copy)]
 pub enum Features<'a> {
+    /// `[N, D]` row-major f32 on the host.
     Host(&'a [f32]),
     /// `[N, D]` f32 at byte `offset` of a buffer on the engine's device (a host model's
     /// tensor, possibly a sub-allocation of a larger buffer). At offset 0 the kernels read
@@ -131,7 +140,9 @@ pub enum Features<'a> {
     /// the `N × D` features into a buffer of its own, in the same submission (per-camera
     /// data only; the pair rows, which dominate a step, are never copied).
     Device {
+        /// The buffer.
         buffer: &'a wgpu::Buffer,
+        /// Where the features start, in bytes.
         offset: u64,
     },
 }
@@ -178,6 +189,7 @@ pub enum FeatureGrad {
 pub struct StepOptions {
     /// Read the loss back (a readback waits for the GPU; do it every N steps).
     pub read_loss: bool,
+    /// Where dL/dfeatures goes (host, device, or not computed).
     pub feature_grad: FeatureGrad,
     /// Wait for the step and fail if its gradients were not finite, naming the first op
     /// that produced a non-finite value. Parameters are protected either way: the GPU skips
@@ -239,15 +251,19 @@ impl TGraphHead {
         })
     }
 
+    /// The head's configuration.
     pub fn config(&self) -> &HeadConfig {
         &self.config
     }
+    /// The engine it runs on.
     pub fn engine(&self) -> &Engine {
         &self.engine
     }
+    /// Its parameters (official names), gradients and AdamW state.
     pub fn params(&self) -> &ParamSet {
         &self.params
     }
+    /// Its parameters, to set or load values.
     pub fn params_mut(&mut self) -> &mut ParamSet {
         &mut self.params
     }
@@ -270,6 +286,7 @@ impl TGraphHead {
     pub fn set_fused(&mut self, on: bool) {
         self.fused = on;
     }
+    /// Whether steps record the fused schedule (else the plain tape ops).
     pub fn fused(&self) -> bool {
         self.fused
     }
@@ -294,7 +311,7 @@ impl TGraphHead {
         self.layouts.get_or_build(layout, |layout| {
             let ix = Arc::new(PairIndex::new(engine, layout, cfg.repr.into())?);
             let scale: Vec<f32> =
-                l1_loss::tgraph_scales(layout, cfg.repr, cfg.reduction).iter().map(|&v| v as f32).collect();
+                tgraph_scales(layout, cfg.repr, cfg.reduction).iter().map(|&v| v as f32).collect();
             let scale = Tensor::from_host(engine, &scale, scale.len(), 1)?;
             Ok(LayoutEntry { ix, scale })
         })
@@ -731,5 +748,15 @@ pub fn check_finite_slice(what: &str, x: &[f32]) -> Result<()> {
     match x.iter().position(|v| !v.is_finite()) {
         Some(k) => Err(Error::NonFinite { what: what.to_string(), index: k, value: x[k] as f64 }),
         None => Ok(()),
+    }
+}
+
+/// The pair rows a representation makes: one per pair (relative-t) or two (pair-t).
+impl From<Repr> for PairMode {
+    fn from(r: Repr) -> Self {
+        match r {
+            Repr::PairT => PairMode::PairT,
+            Repr::RelativeT => PairMode::RelativeT,
+        }
     }
 }

@@ -10,7 +10,7 @@ use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Commands};
 use crate::tensor::TensorView;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "activation",
     source: concat!(prelude!(), include_str!("../../shaders/activation.wgsl")),
     layout: &[Uniform, Read, Read, ReadWrite],
@@ -106,6 +106,7 @@ pub fn accumulate(cmds: &mut Commands, src: &TensorView, out: &TensorView, add_i
     run(cmds, ACCUMULATE, Elt { slope: 0.0, acc: add_into }, src, None, out)
 }
 
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     pub fn leaky_relu(x: &[f64], slope: f64) -> Vec<f64> {
         x.iter().map(|&v| if v > 0.0 { v } else { slope * v }).collect()

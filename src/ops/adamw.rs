@@ -5,7 +5,7 @@ use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "adamw",
     source: include_str!("../../shaders/adamw.wgsl"),
     layout: &[Uniform, ReadWrite, Read, ReadWrite, ReadWrite, ReadWrite, Read],
@@ -31,10 +31,15 @@ const ADAMW: Kernel = Kernel::new(&FAMILY, "adamw");
 /// Hyper-parameters (docs/spec.md §5 defaults).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AdamWConfig {
+    /// Learning rate.
     pub lr: f64,
+    /// β₁, the first moment's decay.
     pub beta1: f64,
+    /// β₂, the second moment's decay.
     pub beta2: f64,
+    /// ε, added to the second moment's square root.
     pub eps: f64,
+    /// Decoupled weight decay.
     pub weight_decay: f64,
 }
 
@@ -86,17 +91,24 @@ pub fn table(c: &AdamWConfig, steps: u64) -> Vec<f32> {
 /// The GPU side of the optimizer: `state = [steps applied, non-finite flag]` (u32) and the
 /// scalar table for steps `1..=table_len`.
 pub struct AdamWBuffers<'a> {
+    /// `[steps applied, non-finite flag]`, u32.
     pub state: &'a Binding,
+    /// The per-step scalars, for steps `1..=table_len`.
     pub table: &'a Binding,
+    /// Steps the table covers.
     pub table_len: usize,
 }
 
 /// What one step reads and updates, laid out alike: the parameters `theta`, their gradients
 /// `grad`, and AdamW's moments `m` (`exp_avg`) and `v` (`exp_avg_sq`).
 pub struct AdamWTensors<'a> {
+    /// The parameters.
     pub theta: &'a Binding,
+    /// Their gradients.
     pub grad: &'a Binding,
+    /// The first moment (`exp_avg`).
     pub m: &'a Binding,
+    /// The second moment (`exp_avg_sq`).
     pub v: &'a Binding,
 }
 
@@ -160,6 +172,7 @@ fn reach(p: &AdamWParams, e: Entry, groups: [u32; 3]) -> [u64; 6] {
     }
 }
 
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     use super::AdamWConfig;
     /// The same step in f32, operation by operation (what the kernel computes).

@@ -13,7 +13,7 @@ use crate::gpu::{grid_1d, invocations, Binding, Commands, Engine};
 use crate::tensor::TensorView;
 use std::sync::Arc;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "attention",
     source: include_str!("../../shaders/attention.wgsl"),
     layout: &[Uniform, Read, Read, Read, Read, Read, ReadWrite],
@@ -37,6 +37,7 @@ pub const MAX_SEQUENCE: usize = 1024;
 /// sequence of each row [N]]` as u32, with `p_off[s] = Σ_{t<s} n_t²`.
 #[derive(Clone, Debug)]
 pub struct SeqIndex {
+    /// Sequences of the batch (B).
     pub sequences: usize,
     /// Rows (cameras) of the batch.
     pub rows: usize,
@@ -217,9 +218,13 @@ pub fn forward(
 /// The gradients of one backward: `dy` `[N, d]` w.r.t. the output, the scratch `ds`
 /// (`heads·Σn²` elements), and `dqkv` `[N, 3d]`, written or (`accumulate`) added to.
 pub struct AttentionGrads<'a> {
+    /// The gradient w.r.t. the output, `[N, d]`.
     pub dy: &'a TensorView,
+    /// Scratch for the scores' gradient, `heads·Σn²` elements.
     pub ds: &'a TensorView,
+    /// The gradient w.r.t. the packed q, k, v, `[N, 3d]`.
     pub dqkv: &'a TensorView,
+    /// Whether `dqkv` is added to rather than written.
     pub accumulate: bool,
 }
 
@@ -244,6 +249,7 @@ pub fn backward(
 }
 
 /// f64 references; `offsets` are the batch's CSR offsets, qkv is `[N, 3d]`.
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     /// `(y [N, d], P)` with P in the kernels' layout.
     pub fn forward(qkv: &[f64], offsets: &[usize], d: usize, heads: usize) -> (Vec<f64>, Vec<f64>) {

@@ -15,7 +15,7 @@ use crate::gpu::{Binding, Commands};
 use crate::tensor::{Linear, TensorView};
 use std::sync::Arc;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "decode_loss",
     source: concat!(
         prelude!(),
@@ -28,7 +28,7 @@ pub const FAMILY: Family = Family {
 };
 
 /// The same kernels with vec4 elements (k, W's offset and row stride multiples of 4).
-pub const VEC4_FAMILY: Family = Family {
+pub(crate) const VEC4_FAMILY: Family = Family {
     name: "decode_loss_vec4",
     source: concat!(
         prelude!(),
@@ -108,16 +108,22 @@ struct DecodeLossParams {
 /// the input's sign, which the activation keeps).
 #[derive(Clone, Debug)]
 pub struct DecodeWeight {
+    /// The decode layer `[3, k]` and its bias.
     pub layer: Linear,
+    /// The leaky ReLU's slope on the layer's input.
     pub slope: f32,
+    /// Whether the input is already activated (by the kernel that wrote it).
     pub input_activated: bool,
 }
 
 /// The per-row inputs of one evaluation: `h` `[rows, k]` (before the activation), `target`
 /// `[rows, 3]`, `mask` `[rows]`.
 pub struct DecodeInputs {
+    /// The decode layer's input, `[rows, k]`.
     pub h: Binding,
+    /// The targets, `[rows, 3]`.
     pub target: Binding,
+    /// The mask, `[rows]`.
     pub mask: Binding,
     /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
     pub z_offset: f32,
@@ -308,6 +314,7 @@ pub fn backward(cmds: &mut Commands, rows: usize, part: &TensorView, grad: &Line
     linear::col_sum(cmds, &blocks(3 * k, 3), bias, true)
 }
 
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     /// Everything the fused op produces, in f64.
     pub struct DecodeLoss {

@@ -2,14 +2,11 @@
 //! `sign(pred − target)·mask·scale` (sign(0) = 0), and a fixed-order reduction
 //! (`shaders/l1_loss.wgsl`).
 use super::{f32_reach, u32_of};
-use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
-use std::fmt;
-use std::str::FromStr;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "l1_loss",
     source: include_str!("../../shaders/l1_loss.wgsl"),
     layout: &[Uniform, Read, Read, Read, Read, Read, ReadWrite, ReadWrite],
@@ -20,59 +17,6 @@ pub const FAMILY: Family = Family {
 const BACKWARD: Kernel = Kernel::new(&FAMILY, "l1_backward");
 const PARTIAL: Kernel = Kernel::new(&FAMILY, "l1_partial");
 const TOTAL: Kernel = Kernel::new(&FAMILY, "l1_total");
-
-/// How per-element errors become the loss (docs/spec.md §4).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Reduction {
-    /// `(1/B) Σ_s k_s · Σ |·| / (3 r_s)`: the official code's mean for uniform n.
-    #[default]
-    Mean,
-    /// `Σ_s k_s · Σ |·|`: the paper's equation.
-    Sum,
-}
-
-impl Reduction {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Reduction::Mean => "mean",
-            Reduction::Sum => "sum",
-        }
-    }
-}
-
-impl fmt::Display for Reduction {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-impl FromStr for Reduction {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "mean" => Ok(Reduction::Mean),
-            "sum" => Ok(Reduction::Sum),
-            o => Err(Error::InvalidInput(format!("unknown reduction {o:?} (expected \"mean\" or \"sum\")"))),
-        }
-    }
-}
-
-/// Per-sequence multipliers of the T-Graph loss: `k_s / (3 r_s B)` (mean) or `k_s` (sum),
-/// with `k_s = n_s / r_s`.
-pub fn tgraph_scales(layout: &BatchLayout, repr: Repr, reduction: Reduction) -> Vec<f64> {
-    let b = layout.num_sequences() as f64;
-    (0..layout.num_sequences())
-        .map(|s| {
-            let k = layout.k(s, repr);
-            let r = (crate::batch::num_pairs(layout.n(s)) * repr.rows_per_pair()) as f64;
-            match reduction {
-                Reduction::Mean => k / (3.0 * r * b),
-                Reduction::Sum => k,
-            }
-        })
-        .collect()
-}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -91,18 +35,27 @@ struct L1Params {
 /// the row offsets of the batch, and the per-sequence scales (f32, `[B]`). The tensors hold
 /// global rows `row_start..row_start + rows` (a chunk, or all rows with `row_start = 0`).
 pub struct LossRows {
+    /// The u32 offsets buffer.
     pub offs: Binding,
+    /// Where the batch's row offsets start in it.
     pub row_base: usize,
+    /// Sequences of the batch (B).
     pub sequences: usize,
+    /// Rows the tensors hold.
     pub rows: usize,
+    /// The global row of their first row.
     pub row_start: usize,
+    /// The per-sequence scales, f32 `[B]`.
     pub scale: Binding,
 }
 
 /// The tensors of one loss evaluation: `pred`, `target` `[rows, 3]`, `mask` `[rows]`.
 pub struct LossInputs {
+    /// The predictions, `[rows, 3]`.
     pub pred: Binding,
+    /// The targets, `[rows, 3]`.
     pub target: Binding,
+    /// The mask, `[rows]`.
     pub mask: Binding,
     /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
     pub z_offset: f32,
@@ -200,6 +153,7 @@ pub fn forward(
     cmds.dispatch(TOTAL, &p, &b, &total_reach, [1, 1, 1])
 }
 
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     /// Loss and gradient in f64: rows of sequence s are `row_offsets[s]..row_offsets[s+1]`.
     #[allow(clippy::needless_range_loop)]

@@ -8,7 +8,7 @@ use crate::gpu::{grid_1d, invocations, Binding, Commands};
 use crate::tensor::{Norm, Param, TensorView};
 use std::sync::Arc;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "layer_norm",
     source: include_str!("../../shaders/layer_norm.wgsl"),
     layout: &[Uniform, Read, Read, Read, Read, ReadWrite],
@@ -171,6 +171,7 @@ pub fn backward(
 }
 
 /// f64 references, row-major `[rows, d]`.
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     fn row_stats(x: &[f64], eps: f64) -> (f64, f64) {
         let d = x.len() as f64;

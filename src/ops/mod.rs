@@ -26,6 +26,7 @@ mod prelude;
 use crate::gpu::kernels::Family;
 
 /// Every kernel family of the engine (the tests validate, compile and check each one).
+#[doc(hidden)] // reached through `internals`
 pub const FAMILIES: &[Family] = &[
     linear::FAMILY,
     linear::CPU_FAMILY,
@@ -47,6 +48,7 @@ pub const FAMILIES: &[Family] = &[
 ];
 
 /// The family named `name`.
+#[doc(hidden)] // reached through `internals`
 pub fn family(name: &str) -> Option<&'static Family> {
     FAMILIES.iter().find(|f| f.name == name)
 }
@@ -64,6 +66,7 @@ thread_local! {
 /// the vec4 one where the shapes allow; `f` runs with the scalar one for every such op it
 /// records on this thread (both give the same bits: for tests that compare the modules).
 /// The choice is restored however `f` ends.
+#[doc(hidden)] // reached through `internals`
 pub fn with_scalar_loads<T>(f: impl FnOnce() -> T) -> T {
     struct Restore(bool);
     impl Drop for Restore {

@@ -4,7 +4,7 @@
 //! widths and offsets are multiples of 4 (the head's layers), else scalar ones; both modules
 //! share the kernels' logic and agree bitwise.
 use super::{f32_reach, u32_of};
-use crate::batch::{BatchLayout, Repr};
+use crate::batch::BatchLayout;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
@@ -12,7 +12,7 @@ use crate::gpu::{Binding, Commands, Engine};
 use crate::tensor::TensorView;
 use std::sync::Arc;
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "pair_gather",
     source: concat!(
         prelude!(),
@@ -25,7 +25,7 @@ pub const FAMILY: Family = Family {
 };
 
 /// The same kernels with vec4 elements (widths, row strides and offsets multiples of 4).
-pub const VEC4_FAMILY: Family = Family {
+pub(crate) const VEC4_FAMILY: Family = Family {
     name: "pair_gather_vec4",
     source: concat!(
         prelude!(),
@@ -96,24 +96,19 @@ impl PairMode {
     }
 }
 
-impl From<Repr> for PairMode {
-    fn from(r: Repr) -> Self {
-        match r {
-            Repr::PairT => PairMode::PairT,
-            Repr::RelativeT => PairMode::RelativeT,
-        }
-    }
-}
-
 /// The batch's offsets on the GPU: `[cam_off[0..=B], row_off[0..=B]]` as u32, and the
 /// range of rows this index covers (all of them, or one chunk).
 #[derive(Clone, Debug)]
 pub struct PairIndex {
+    /// Which rows the pairs make (relative-t, pair-t, or anchor).
     pub mode: PairMode,
+    /// Sequences of the batch (B).
     pub sequences: usize,
+    /// Cameras of the batch (N).
     pub cameras: usize,
     /// Rows covered: global rows `row_start..row_start + rows`.
     pub rows: usize,
+    /// The global row of the first row covered.
     pub row_start: usize,
     /// Row offsets of the whole batch, `[B+1]`.
     pub row_offsets: Vec<usize>,
@@ -406,6 +401,7 @@ pub fn gather_add_backward(
     )
 }
 
+#[doc(hidden)] // the tests' f64 oracle, not part of the API
 pub mod cpu {
     use super::PairMode;
     use crate::batch::{pairs, BatchLayout};

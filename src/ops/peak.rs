@@ -5,7 +5,7 @@ use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
 
-pub const FAMILY: Family = Family {
+pub(crate) const FAMILY: Family = Family {
     name: "peak",
     source: include_str!(concat!(env!("OUT_DIR"), "/peak.wgsl")),
     layout: &[Uniform, Read, ReadWrite],
@@ -29,6 +29,7 @@ pub enum FmaForm {
 }
 
 impl FmaForm {
+    /// Every form, in the order the bench reports them.
     pub const ALL: [FmaForm; 3] = [FmaForm::Fused, FmaForm::MulAdd, FmaForm::MulAddShort];
 
     /// Multiply-add steps of each chain per iteration.

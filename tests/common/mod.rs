@@ -26,7 +26,7 @@ pub fn quiet_display_probe() {
     static QUIET: std::sync::Once = std::sync::Once::new();
     // SAFETY: every GPU the tests open is opened after this; the other test threads read the
     // environment through std, which locks it against this write.
-    QUIET.call_once(|| unsafe { tgraph::gpu::context::quiet_device_select_without_display() });
+    QUIET.call_once(|| unsafe { tgraph::gpu::quiet_device_select_without_display() });
 }
 
 /// The engine options of the tests: the defaults with the variables the CLI and the Python

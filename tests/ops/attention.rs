@@ -4,9 +4,9 @@
 use super::common::*;
 use super::{close, op_fixture, PARITY_TOL};
 use std::sync::Arc;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::attention::{self, SeqIndex};
-use tgraph::tape::Tape;
+use tgraph::BatchLayout;
+use tgraph::Tape;
 use tgraph::Tensor;
 
 /// Batches of the attention tests: n = 2..8 mixed, a single pair, n = 33, n = 64 beside 3.

@@ -3,9 +3,9 @@
 //! bitwise equal to the scalar one; run to run bitwise; the reference against finite
 //! differences.
 use super::common::*;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::ops::{decode_loss, l1_loss};
+use tgraph::BatchLayout;
 use tgraph::{Linear, Reduction, Repr, Tensor, TensorView};
 
 /// One evaluation of the fused decode + loss on the GPU: (loss, dh, dW, db).
@@ -35,7 +35,7 @@ impl DecodeAt {
         DecodeAt { off: 0, ld: k, bias_off: 3 * k, slope }
     }
     /// The layer's views in `buf`.
-    pub(crate) fn layer(&self, buf: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>, k: usize) -> Linear {
+    pub(crate) fn layer(&self, buf: &std::sync::Arc<tgraph::gpu::GpuBuffer>, k: usize) -> Linear {
         Linear {
             weight: TensorView::row_major(buf, self.off, 3, self.ld).columns(0, k),
             bias: Some(TensorView::vector(buf, self.bias_off, 3)),
@@ -43,7 +43,7 @@ impl DecodeAt {
     }
     pub(crate) fn weight(
         &self,
-        buf: &std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
+        buf: &std::sync::Arc<tgraph::gpu::GpuBuffer>,
         k: usize,
     ) -> decode_loss::DecodeWeight {
         decode_loss::DecodeWeight { layer: self.layer(buf, k), slope: self.slope, input_activated: false }
@@ -113,7 +113,7 @@ fn decode_loss_matches_cpu() {
     for layout in &layouts {
         for (k, slope) in [(13, 0.01f32), (70, 0.2), (12, 0.2), (68, 0.01)] {
             for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
-                for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
+                for red in [tgraph::Reduction::Mean, tgraph::Reduction::Sum] {
                     let ix = PairIndex::new(e, layout, repr.into()).unwrap();
                     let rows = ix.rows;
                     let (mut h32, _) = rand_vec(&mut r, rows * k);
@@ -123,7 +123,7 @@ fn decode_loss_matches_cpu() {
                     let (b32, b) = rand_vec(&mut r, 3);
                     let mask32: Vec<f32> = (0..rows).map(|q| if q % 5 == 2 { 0.0 } else { 1.0 }).collect();
                     let z = if repr == tgraph::Repr::PairT { 1.0f32 } else { 0.0 };
-                    let scale = l1_loss::tgraph_scales(layout, repr, red);
+                    let scale = tgraph::tgraph_scales(layout, repr, red);
                     let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
                     let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
                     let want = decode_loss::cpu::decode_loss(&decode_loss::cpu::Inputs {
@@ -160,8 +160,9 @@ fn decode_loss_matches_cpu() {
                     ] {
                         let what =
                             format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
-                        let (loss, dh, g, scalar) =
-                            tgraph::ops::with_scalar_loads(|| run_decode_loss(&case, &chunks, values, wt));
+                        let (loss, dh, g, scalar) = tgraph::internals::with_scalar_loads(|| {
+                            run_decode_loss(&case, &chunks, values, wt)
+                        });
                         assert_eq!(scalar, "decode_loss", "{what}");
                         let bytes = 4 * values.len() as u64;
                         let fits = decode_loss::vec4_fits(&wt.weight(&e.upload(values).unwrap(), k), bytes);
@@ -209,7 +210,7 @@ fn decode_loss_is_bitwise_reproducible() {
     let (t32, _) = rand_vec(&mut r, rows * 3);
     let (v32, _) = rand_vec(&mut r, 3 * k + 3);
     let mask32 = vec![1.0f32; rows];
-    let scale: Vec<f32> = l1_loss::tgraph_scales(&layout, tgraph::Repr::PairT, l1_loss::Reduction::Mean)
+    let scale: Vec<f32> = tgraph::tgraph_scales(&layout, tgraph::Repr::PairT, tgraph::Reduction::Mean)
         .iter()
         .map(|&v| v as f32)
         .collect();
@@ -246,7 +247,7 @@ fn decode_loss_backward_matches_finite_differences() {
             let (w, b) = (randv(&mut r, 3 * k), randv(&mut r, 3));
             let target = randv(&mut r, rows * 3);
             let mask: Vec<f64> = (0..rows).map(|q| (q % 3 != 1) as u8 as f64).collect();
-            let scale = l1_loss::tgraph_scales(&layout, repr, red);
+            let scale = tgraph::tgraph_scales(&layout, repr, red);
             let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
             let run = |h: &[f64], w: &[f64], b: &[f64]| {
                 decode_loss::cpu::decode_loss(&decode_loss::cpu::Inputs {

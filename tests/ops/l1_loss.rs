@@ -3,9 +3,9 @@
 //! gradient against finite differences.
 use super::common::*;
 use super::layouts;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::l1_loss;
 use tgraph::ops::pair_gather::PairIndex;
+use tgraph::BatchLayout;
 use tgraph::{Reduction, Repr, Tensor};
 
 #[test]
@@ -14,7 +14,7 @@ fn l1_loss_matches_cpu() {
     let mut r = rng(4);
     for layout in layouts() {
         for repr in [tgraph::Repr::PairT, tgraph::Repr::RelativeT] {
-            for red in [l1_loss::Reduction::Mean, l1_loss::Reduction::Sum] {
+            for red in [tgraph::Reduction::Mean, tgraph::Reduction::Sum] {
                 let ix = PairIndex::new(e, &layout, repr.into()).unwrap();
                 let rows = ix.rows;
                 let (p32, _) = rand_vec(&mut r, rows * 3);
@@ -24,7 +24,7 @@ fn l1_loss_matches_cpu() {
                 t32[0] = p32[0];
                 t32[2] = p32[2] + z;
                 let mask32: Vec<f32> = (0..rows).map(|k| if k % 4 == 3 { 0.0 } else { 1.0 }).collect();
-                let scale = l1_loss::tgraph_scales(&layout, repr, red);
+                let scale = tgraph::tgraph_scales(&layout, repr, red);
                 let scale32: Vec<f32> = scale.iter().map(|&v| v as f32).collect();
                 let st = Tensor::from_host(e, &scale32, scale.len(), 1).unwrap();
                 // The whole batch at once, and in two chunks of rows (as large batches run).
@@ -99,7 +99,7 @@ fn l1_loss_backward_matches_finite_differences() {
             let pred = randv(&mut r, rows * 3);
             let target = randv(&mut r, rows * 3);
             let mask: Vec<f64> = (0..rows).map(|k| (k % 3 != 1) as u8 as f64).collect();
-            let scale = l1_loss::tgraph_scales(&layout, repr, red);
+            let scale = tgraph::tgraph_scales(&layout, repr, red);
             let (_, g) = l1_loss::cpu::loss_and_grad(&pred, &target, &mask, &ro, &scale, 1.0);
             let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
             assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));

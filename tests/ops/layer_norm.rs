@@ -4,7 +4,7 @@
 use super::common::*;
 use super::{close, norm_param, op_fixture, EPS, PARITY_TOL};
 use tgraph::ops::layer_norm;
-use tgraph::tape::Tape;
+use tgraph::Tape;
 use tgraph::Tensor;
 
 #[test]

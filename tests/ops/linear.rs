@@ -730,7 +730,7 @@ fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
                     vec4.map(|v| if v { format!("{scalar_family}_vec4") } else { scalar_family.to_string() });
                 for split in [rows, rows / 3 + 1] {
                     let fast = layer.run(&e, split);
-                    let slow = tgraph::ops::with_scalar_loads(|| layer.run(&e, split));
+                    let slow = tgraph::internals::with_scalar_loads(|| layer.run(&e, split));
                     let what = format!("{what} chunk {split}");
                     layer.check(&what, &fast);
                     assert_eq!(tiled_families(&fast.labels), want, "{what}: {:?}", fast.labels);
@@ -884,11 +884,12 @@ fn the_variant_follows_the_limits_and_fits_them() {
     assert_eq!(PortableGemm::for_limits(1024, 4096), PortableGemm::Strided);
     let defaults = wgpu::Limits::default();
     for (fam, invocations) in [
-        (&linear::TILED_FAMILY, 256u32),
-        (&linear::TILED128_FAMILY, 128),
-        (&linear::TILED_VEC4_FAMILY, 256),
-        (&linear::TILED128_VEC4_FAMILY, 128),
+        ("linear_tiled", 256u32),
+        ("linear_tiled128", 128),
+        ("linear_tiled_vec4", 256),
+        ("linear_tiled128_vec4", 128),
     ] {
+        let fam = tgraph::internals::family(fam).unwrap();
         let module = naga::front::wgsl::parse_str(fam.source).unwrap();
         let layouter = {
             let mut l = naga::proc::Layouter::default();
@@ -903,7 +904,7 @@ fn the_variant_follows_the_limits_and_fits_them() {
             .sum();
         assert_eq!(bytes, linear::TILED_WORKGROUP_BYTES, "{}: workgroup memory", fam.name);
         assert!(bytes <= defaults.max_compute_workgroup_storage_size, "{}: {bytes} bytes", fam.name);
-        let storage = fam.layout.iter().filter(|b| **b != tgraph::gpu::Bind::Uniform).count() as u32;
+        let storage = fam.layout.iter().filter(|b| **b != tgraph::internals::Bind::Uniform).count() as u32;
         assert!(
             storage <= defaults.max_storage_buffers_per_shader_stage,
             "{}: {storage} storage bindings",

@@ -18,8 +18,8 @@ mod shaders;
 mod transformer_layer;
 
 use common::*;
-use tgraph::batch::BatchLayout;
-use tgraph::params::NormParam;
+use tgraph::BatchLayout;
+use tgraph::NormParam;
 use tgraph::{Norm, Param, TensorView};
 
 // Shared by more than one op's module.

@@ -4,6 +4,14 @@ use super::common::*;
 use tgraph::ops::linear;
 use tgraph::{BatchLayout, Linear, Tensor};
 
+/// Ragged batches (n = 2..8, and 8 then 2) the pair embedding is checked on.
+fn ragged_layouts() -> [BatchLayout; 2] {
+    [BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(), BatchLayout::new(&[0, 8, 10], 10).unwrap()]
+}
+
+/// Feature and hidden widths `(D, H)`, most of them not multiples of 4.
+const WIDTHS: [(usize, usize); 4] = [(5, 7), (3, 13), (8, 6), (4, 8)];
+
 /// The factorised first layer with its leaky ReLU in the gather-add's epilogue, against f64
 /// on ragged batches (n = 2..8) and widths that are not multiples of 4, both representations,
 /// and bitwise equal to the gather-add followed by the element-wise pass.
@@ -13,13 +21,9 @@ fn fused_pair_embed_activation_matches_f64_on_ragged_batches() {
     use tgraph::ops::pair_gather::{self, PairIndex, PairMode};
     let e = engine();
     let mut r = rng(31);
-    let layouts = [
-        BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(),
-        BatchLayout::new(&[0, 8, 10], 10).unwrap(),
-    ];
-    for layout in &layouts {
+    for layout in &ragged_layouts() {
         for mode in [PairMode::PairT, PairMode::RelativeT] {
-            for (d, h) in [(5, 7), (3, 13), (8, 6), (4, 8)] {
+            for (d, h) in WIDTHS {
                 for slope in [0.01f32, 0.0] {
                     let cams = layout.num_cameras();
                     let ix = PairIndex::new(e, layout, mode).unwrap();
@@ -73,13 +77,9 @@ fn pair_embed_backward_matches_the_naive_layer_in_f64() {
     use tgraph::ops::pair_gather::{cpu as pg, PairIndex, PairMode};
     let e = engine();
     let mut r = rng(36);
-    let layouts = [
-        BatchLayout::new(&[0, 2, 5, 9, 14, 20, 27, 35], 35).unwrap(),
-        BatchLayout::new(&[0, 8, 10], 10).unwrap(),
-    ];
-    for layout in &layouts {
+    for layout in &ragged_layouts() {
         for mode in [PairMode::PairT, PairMode::RelativeT] {
-            for (d, h) in [(5, 7), (3, 13), (8, 6), (4, 8)] {
+            for (d, h) in WIDTHS {
                 let cams = layout.num_cameras();
                 let ix = PairIndex::new(e, layout, mode).unwrap();
                 let rows = pg::row_cameras(layout, mode);

@@ -3,8 +3,8 @@
 //! equal to the scalar one; the scatter against finite differences of the gather.
 use super::common::*;
 use super::layouts;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::pair_gather::{self, cpu as pg, PairIndex, PairMode};
+use tgraph::BatchLayout;
 use tgraph::{Tensor, TensorView};
 
 #[test]
@@ -150,7 +150,7 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
             };
             let (vec4, labels) = run();
             assert!(labels.iter().all(|l| l.starts_with("pair_gather_vec4::")), "{labels:?}");
-            let (scalar, labels) = tgraph::ops::with_scalar_loads(run);
+            let (scalar, labels) = tgraph::internals::with_scalar_loads(run);
             assert!(labels.iter().all(|l| l.starts_with("pair_gather::")), "{labels:?}");
             let what = format!("{mode:?} {:?}", layout.offsets());
             for (k, (a, b)) in vec4.iter().zip(&scalar).enumerate() {

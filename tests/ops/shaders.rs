@@ -4,11 +4,11 @@
 use super::common::*;
 use super::decode_loss::DecodeAt;
 use super::{norm_param, EPS};
-use tgraph::batch::BatchLayout;
+use tgraph::internals::FAMILIES;
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
-use tgraph::ops::FAMILIES;
 use tgraph::ops::{activation, decode_loss, l1_loss, layer_norm, linear};
+use tgraph::BatchLayout;
 use tgraph::{Tensor, TensorView};
 
 #[test]
@@ -29,7 +29,7 @@ fn every_shader_validates_with_naga() {
             // Every entry point must compile into a pipeline on the test adapter.
             let name: &'static str = Box::leak(ep.name.clone().into_boxed_str());
             engine()
-                .compile(tgraph::gpu::Kernel::new(fam, name))
+                .compile(tgraph::internals::Kernel::new(fam, name))
                 .unwrap_or_else(|e| panic!("{}::{}: {e}", fam.name, ep.name));
         }
     }
@@ -41,7 +41,7 @@ fn every_shader_validates_with_naga() {
 #[test]
 fn params_structs_and_binding_layouts_match_the_wgsl() {
     use naga::{AddressSpace, StorageAccess, TypeInner};
-    use tgraph::gpu::Bind;
+    use tgraph::internals::Bind;
     // Every mismatch of every family, reported together.
     let mut wrong = Vec::new();
     let mut names = std::collections::HashSet::new();

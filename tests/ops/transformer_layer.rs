@@ -4,12 +4,12 @@
 use super::common::*;
 use super::{close, EPS};
 use std::sync::Arc;
-use tgraph::batch::BatchLayout;
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
-use tgraph::params::{norm_tensors, ParamSet};
-use tgraph::tape::Tape;
+use tgraph::BatchLayout;
+use tgraph::Tape;
 use tgraph::Tensor;
+use tgraph::{norm_tensors, ParamSet};
 
 /// One pre-norm transformer layer plus the final norm, recorded on the tape:
 /// `h = x + W_o·attn(W_qkv·LN1(x))`, `z = h + W_2·lrelu(W_1·LN2(h))`, `y = LN_f(z)`; the
@@ -23,7 +23,7 @@ fn transformer_layer_on_the_tape_matches_f64_model() {
     let (n, d, heads, hid) = (18, 20, 4, 9);
     let layout = BatchLayout::new(&offsets, n).unwrap();
     let mut tensors = norm_tensors(&[("ln1", d), ("ln2", d), ("ln_f", d)]);
-    tensors.extend(tgraph::params::linear_tensors(&[
+    tensors.extend(tgraph::linear_tensors(&[
         ("qkv", d, 3 * d),
         ("out", d, d),
         ("fc1", d, hid),

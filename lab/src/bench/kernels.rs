@@ -5,17 +5,17 @@ use super::probes::peak_gflops;
 use super::timing::{time_kernel, KernelTime, Timing};
 use super::{KernelResult, D, H1};
 use rand::{Rng, SeedableRng};
-use tgraph::batch::{BatchLayout, Repr};
-use tgraph::error::Result;
 use tgraph::gpu::{AdapterChoice, Commands, Engine, EngineOptions, LinearPath};
-use tgraph::head::HeadConfig;
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
 use tgraph::ops::linear;
 use tgraph::ops::pair_gather::{self, PairIndex};
 use tgraph::ops::{activation, l1_loss};
-use tgraph::params::{linear_tensors, norm_tensors, ParamSet};
-use tgraph::tensor::{Tensor, TensorView};
+use tgraph::HeadConfig;
+use tgraph::Result;
+use tgraph::{linear_tensors, norm_tensors, ParamSet};
+use tgraph::{BatchLayout, Repr};
+use tgraph::{Tensor, TensorView};
 
 fn rand_tensor(engine: &Engine, rows: usize, cols: usize, seed: u64) -> Result<Tensor> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -326,7 +326,7 @@ fn loss_rows(
     let r = ix.rows;
     let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
     let scale: Vec<f32> =
-        l1_loss::tgraph_scales(layout, repr, l1_loss::Reduction::Mean).iter().map(|&v| v as f32).collect();
+        tgraph::tgraph_scales(layout, repr, tgraph::Reduction::Mean).iter().map(|&v| v as f32).collect();
     let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
     let rows = l1_loss::LossRows {
         offs: ix.offsets_binding(),

@@ -6,10 +6,10 @@
 //! the experiment's, the cold start) in `steps`, the PyTorch baseline's subprocess in
 //! `pytorch`, how each is timed in `timing`, the chart in `chart`; here the options, the
 //! report's types and one adapter's run in order ([`bench_adapter`]).
-use tgraph::batch::{BatchLayout, Repr};
-use tgraph::error::Result;
 use tgraph::gpu::Engine;
-use tgraph::head::HeadConfig;
+use tgraph::HeadConfig;
+use tgraph::Result;
+use tgraph::{BatchLayout, Repr};
 
 mod chart;
 mod kernels;

@@ -2,8 +2,8 @@
 //! throughput and copy bandwidth, how the probes are sized, and the rows above them.
 use super::timing::time_kernel;
 use super::{KernelResult, StepResult};
-use tgraph::error::Result;
 use tgraph::gpu::{Binding, Engine};
+use tgraph::Result;
 
 /// FMA probe invocations per dispatch: 2 Mi (32 768 workgroups of 64, one grid row, so
 /// every invocation counted is one that runs), fewer only where the adapter's grid limit is

@@ -1,8 +1,8 @@
 //! The PyTorch baseline: the step server (`benches/pytorch_step.py --serve`) as a
 //! subprocess, where it runs, and its answers.
 use super::BenchError;
-use tgraph::batch::Repr;
-use tgraph::error::Result;
+use tgraph::Repr;
+use tgraph::Result;
 
 /// Where the PyTorch baseline runs (`benches/pytorch_step.py --device`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

@@ -6,10 +6,10 @@ use super::timing::{fastest, median};
 use super::{BenchError, ExperimentStepResult, PyTorchPeak, PyTorchStep, StepResult, D};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
-use tgraph::batch::{BatchLayout, Repr};
-use tgraph::error::Result;
 use tgraph::gpu::{AdapterChoice, Engine, EngineOptions};
-use tgraph::head::{Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::Result;
+use tgraph::{BatchLayout, Repr};
+use tgraph::{Features, HeadConfig, StepOptions, TGraphHead};
 
 /// Useful FLOPs of one training step: 2·M·N·K for each matmul of forward, dX and dW.
 pub fn step_flops(cfg: &HeadConfig, cameras: usize, rows: usize) -> f64 {
@@ -124,7 +124,7 @@ struct StepRun {
     inputs: StepInputs,
     /// The features, resident on the device (as PyTorch's are): uploaded once, read in
     /// place by every step.
-    features: std::sync::Arc<tgraph::gpu::pool::GpuBuffer>,
+    features: std::sync::Arc<tgraph::gpu::GpuBuffer>,
     samples: Vec<f64>,
     /// Per PyTorch precision: (wall, event) samples.
     torch_samples: Vec<Vec<Timed>>,
@@ -148,7 +148,7 @@ pub(super) fn bench_steps(
     mut pytorch: Option<&mut PyTorch>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<(Vec<StepResult>, TorchSummary), BenchError> {
-    use tgraph::head::FeatureGrad;
+    use tgraph::FeatureGrad;
     // The loss readback makes each step wait for the GPU, so the wall clock is the step.
     let opts = StepOptions { read_loss: true, feature_grad: FeatureGrad::Device, ..Default::default() };
     let mut runs = Vec::with_capacity(configs.len());

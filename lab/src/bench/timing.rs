@@ -1,8 +1,8 @@
 //! How a kernel or a step is timed: the fastest of the repetitions (the estimator of a cost
 //! that noise can only lengthen), by GPU timestamps where they agree with the wall clock.
 use std::time::Instant;
-use tgraph::error::Result;
 use tgraph::gpu::{Commands, Engine};
+use tgraph::Result;
 
 pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

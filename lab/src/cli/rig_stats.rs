@@ -3,13 +3,13 @@
 //! experiment's synthetic families, `orbit` and `facade`).
 use anyhow::Context;
 use std::path::{Path, PathBuf};
-use tgraph::batch::Repr;
 use tgraph::geometry::rig_stats::{
     rig_stats, RigStats, RigStatsOptions, MAX_MASKED_SHARE, MIN_IN_FRONT_SHARE, MIN_MEDIAN_AXIS_ANGLE_DEG,
 };
 use tgraph::geometry::rigs::{load_rig, load_rig_as, Rig, RigFormat};
 use tgraph::geometry::sample::{SampleOptions, DEFAULT_MIN_GAP};
 use tgraph::geometry::targets::TargetOptions;
+use tgraph::Repr;
 use tgraph_lab::experiment::spread::{family_spread, rig_spread, SPREAD_NS, SPREAD_SEQUENCES};
 use tgraph_lab::experiment::{Dataset, ExperimentConfig, RigChoice};
 

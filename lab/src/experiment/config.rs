@@ -8,8 +8,8 @@ use super::observe::ObserveConfig;
 use super::scene::{SceneConfig, MAX_VIEWS};
 use std::fmt;
 use std::str::FromStr;
-use tgraph::batch::Repr;
 use tgraph::ops::adamw::AdamWConfig;
+use tgraph::Repr;
 use tgraph::{Error, Result};
 
 /// A training variant: the baseline alone or with a T-Graph branch.

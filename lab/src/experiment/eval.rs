@@ -6,9 +6,9 @@ use super::data::{Batch, Dataset, Split};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
-use tgraph::batch::Repr;
 use tgraph::geometry::metrics::NMetrics;
-use tgraph::ops::l1_loss::tgraph_scales;
+use tgraph::tgraph_scales;
+use tgraph::Repr;
 use tgraph::Result;
 
 /// A fixed set of sequences: `count` per n of one part, in increasing n.

@@ -11,9 +11,9 @@ use super::config::ExperimentConfig;
 use super::data::Dataset;
 use super::trainer::training_batch;
 use std::collections::BTreeMap;
-use tgraph::batch::Repr;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
-use tgraph::ops::l1_loss::tgraph_scales;
+use tgraph::tgraph_scales;
+use tgraph::Repr;
 use tgraph::{BatchLayout, Reduction, Result};
 
 /// The weighted median of `(value, weight)` pairs: the smallest value whose cumulative

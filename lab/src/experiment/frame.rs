@@ -59,7 +59,7 @@ impl NormFrame {
 #[derive(Clone, Debug, PartialEq)]
 pub struct HostTargets {
     /// `R_ij = R_j R_iᵀ` row-major for every pair (i < j) of every sequence, in the
-    /// official pair order (`tgraph::batch::pairs`): `[pairs, 9]`.
+    /// official pair order (`tgraph::pairs`): `[pairs, 9]`.
     pub rotation: Vec<f32>,
     /// Every view's translation in its sequence's normalised frame: `[N, 3]`.
     pub translation: Vec<f32>,
@@ -78,7 +78,7 @@ impl HostTargets {
         let mut fallbacks = 0;
         for s in 0..layout.num_sequences() {
             let cams = &poses[layout.cameras(s)];
-            for (i, j) in tgraph::batch::pairs(cams.len()) {
+            for (i, j) in tgraph::pairs(cams.len()) {
                 let r = cams[j].r * cams[i].r.transpose();
                 for row in 0..3 {
                     rotation.extend(r.row(row).to_array().map(|v| v as f32));

@@ -28,15 +28,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
 use tgraph::geometry::pose::Pose;
-use tgraph::gpu::pool::GpuBuffer;
+use tgraph::gpu::GpuBuffer;
 use tgraph::gpu::{Binding, Commands, Engine};
-use tgraph::layout_cache::LayoutCache;
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::ops::attention::SeqIndex;
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
-use tgraph::params::{linear_tensors, norm_tensors, ParamSet};
-use tgraph::tape::{LossSpec, Tape, Var};
+use tgraph::LayoutCache;
+use tgraph::{linear_tensors, norm_tensors, ParamSet};
 use tgraph::{BatchLayout, Error, Result, Tensor};
+use tgraph::{LossSpec, Tape, Var};
 
 /// Sizes of the transformer host.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -401,7 +401,7 @@ impl TransformerHost {
             poses.push(Pose::new(glam::DMat3::IDENTITY, v3(&trans0, c.start)));
             for k in 1..c.len() {
                 // Pair (0, k) is the first pair of column k in the official order.
-                let r = &rot[9 * (pair_base + tgraph::batch::num_pairs(k))..][..9];
+                let r = &rot[9 * (pair_base + tgraph::num_pairs(k))..][..9];
                 let rm = project_to_so3([
                     [r[0] as f64, r[1] as f64, r[2] as f64],
                     [r[3] as f64, r[4] as f64, r[5] as f64],
@@ -410,7 +410,7 @@ impl TransformerHost {
                 poses.push(Pose::new(rm, v3(&trans, anchor_row)));
                 anchor_row += 1;
             }
-            pair_base += tgraph::batch::num_pairs(c.len());
+            pair_base += tgraph::num_pairs(c.len());
         }
         Ok(poses)
     }

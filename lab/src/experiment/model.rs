@@ -18,16 +18,16 @@ use nalgebra::Matrix3;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
-use tgraph::batch::BatchLayout;
 use tgraph::geometry::pose::{mat3_from_rows, Pose};
-use tgraph::gpu::pool::GpuBuffer;
+use tgraph::gpu::GpuBuffer;
 use tgraph::gpu::{Binding, Commands, Engine};
-use tgraph::layout_cache::LayoutCache;
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
-use tgraph::params::{linear_tensors, ParamSet};
-use tgraph::tape::{LossSpec, Tape, Var};
+use tgraph::BatchLayout;
+use tgraph::LayoutCache;
+use tgraph::{linear_tensors, ParamSet};
 use tgraph::{Error, Result, Tensor};
+use tgraph::{LossSpec, Tape, Var};
 
 /// Sizes of the baseline.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]

@@ -12,13 +12,13 @@ use super::fit::{fit_ratio, PerNConstant};
 use super::frame::NormFrame;
 use super::scene::MAX_VIEWS;
 use super::trainer::training_batch;
-use tgraph::batch::Repr;
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::gpu::Engine;
-use tgraph::head::{HeadConfig, TGraphHead};
-use tgraph::tape::Tape;
+use tgraph::Repr;
+use tgraph::Tape;
 use tgraph::{BatchLayout, Error, Result, Tensor};
+use tgraph::{HeadConfig, TGraphHead};
 
 /// Numbers of the oracle features before the zero padding: 9 + 3 + 1 + 7.
 pub const ORACLE_FEATURES: usize = 9 + 3 + 1 + (MAX_VIEWS - 1);

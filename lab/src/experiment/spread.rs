@@ -9,11 +9,11 @@
 use super::data::Dataset;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tgraph::batch::Repr;
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::rigs::Rig;
 use tgraph::geometry::sample::{sample_sequences, SampleOptions};
 use tgraph::geometry::targets::{build_targets, TargetOptions};
+use tgraph::Repr;
 use tgraph::{BatchLayout, Error, Result};
 
 /// The n the statistic is reported for.

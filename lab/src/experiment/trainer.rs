@@ -15,10 +15,10 @@ use tgraph::geometry::metrics::{aggregate_by_n, sequence_metrics, NMetrics, Thre
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::gpu::{Commands, Engine};
-use tgraph::head::{HeadConfig, TGraphHead};
 use tgraph::ops::adamw::AdamWConfig;
-use tgraph::tape::{Tape, Var};
 use tgraph::{Error, Result, Tensor};
+use tgraph::{HeadConfig, TGraphHead};
+use tgraph::{Tape, Var};
 
 /// One logged point of a loss curve (losses of the batch before that step's update).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
