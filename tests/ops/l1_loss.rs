@@ -1,8 +1,10 @@
 //! The T-Graph L1 loss (`l1_loss`): loss and gradient against f64 on ragged batches, both
 //! representations and reductions, masks and exact ties, whole and in row chunks; the
-//! gradient against finite differences.
+//! gradient against finite differences; the PyTorch fixtures (docs/spec.md §4 as a PyTorch
+//! expression, pair-t mean and relative-t sum).
 use super::common::*;
 use super::layouts;
+use super::{close, op_fixture, PARITY_TOL};
 use tgraph::ops::l1_loss;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::BatchLayout;
@@ -104,5 +106,49 @@ fn l1_loss_backward_matches_finite_differences() {
             let f = |p: &[f64]| l1_loss::cpu::loss_and_grad(p, &target, &mask, &ro, &scale, 1.0).0;
             assert_grad(&format!("{repr} {red}"), &g, &numeric_grad(&f, &pred));
         }
+    }
+}
+
+/// The loss of docs/spec.md §4 written as a PyTorch expression (`make_op_fixtures.py`): the
+/// loss and its gradient on ragged batches with masked rows and exact ties, pair-t (with its
+/// `+ e3`) mean and relative-t sum, the scales from `tgraph_scales`.
+#[test]
+fn l1_loss_matches_pytorch_fixtures() {
+    let e = engine();
+    for name in ["l1_loss_pair_t_mean", "l1_loss_relative_t_sum"] {
+        let f = op_fixture(name);
+        assert_eq!(f.meta("op").unwrap(), "l1_loss");
+        let repr: Repr = f.meta_parse("repr").unwrap();
+        let red: Reduction = f.meta_parse("reduction").unwrap();
+        let offsets: Vec<usize> = f.i64("offsets").unwrap().1.iter().map(|&v| v as usize).collect();
+        let layout = BatchLayout::new(&offsets, offsets[offsets.len() - 1]).unwrap();
+        let ix = PairIndex::new(e, &layout, repr.into()).unwrap();
+        let rows = ix.rows;
+        let scale: Vec<f32> = tgraph::tgraph_scales(&layout, repr, red).iter().map(|&v| v as f32).collect();
+        let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
+        let pt = Tensor::from_host(e, &f.f32_shaped("pred", &[rows, 3]).unwrap(), rows, 3).unwrap();
+        let tt = Tensor::from_host(e, &f.f32_shaped("target", &[rows, 3]).unwrap(), rows, 3).unwrap();
+        let mt = Tensor::from_host(e, &f.f32_shaped("mask", &[rows]).unwrap(), rows, 1).unwrap();
+        let grad = Tensor::empty(e, rows, 3).unwrap();
+        let partial = Tensor::empty(e, scale.len(), 1).unwrap();
+        let loss = Tensor::empty(e, 1, 1).unwrap();
+        let lr = l1_loss::LossRows {
+            offs: ix.offsets_binding(),
+            row_base: layout.num_sequences() + 1,
+            sequences: layout.num_sequences(),
+            rows,
+            row_start: 0,
+            scale: st.binding(),
+        };
+        let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
+        let li =
+            l1_loss::LossInputs { pred: pt.binding(), target: tt.binding(), mask: mt.binding(), z_offset: z };
+        let mut c = e.commands("test");
+        l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
+        l1_loss::backward(&mut c, &lr, &li, 1.0, &grad.binding(), &partial.binding()).unwrap();
+        c.submit().unwrap();
+        let want = |k: &str| f.f64(k).unwrap().1;
+        close(&format!("{name}: loss"), &loss.to_host(e).unwrap(), &want("loss"), PARITY_TOL);
+        close(&format!("{name}: grad.pred"), &grad.to_host(e).unwrap(), &want("grad.pred"), PARITY_TOL);
     }
 }
