@@ -10,6 +10,52 @@ use tgraph::ops::pair_gather::PairIndex;
 use tgraph::BatchLayout;
 use tgraph::{Reduction, Repr, Tensor};
 
+/// Rows `row_start..row_start + n` of a batch's predictions, targets (`[n, 3]`) and mask (`[n]`).
+struct Rows<'a> {
+    pred: &'a [f32],
+    target: &'a [f32],
+    mask: &'a [f32],
+    row_start: usize,
+    z_offset: f32,
+}
+
+/// One loss evaluation on the GPU over `rows` of `ix`'s batch with per-sequence scales
+/// `scale`: the loss and `grad_weight ·` its gradient w.r.t. the predictions.
+fn run_l1(
+    e: &tgraph::Engine,
+    ix: &PairIndex,
+    scale: &Tensor,
+    rows: &Rows,
+    grad_weight: f32,
+) -> (f32, Vec<f32>) {
+    let n = rows.mask.len();
+    let pt = Tensor::from_host(e, rows.pred, n, 3).unwrap();
+    let tt = Tensor::from_host(e, rows.target, n, 3).unwrap();
+    let mt = Tensor::from_host(e, rows.mask, n, 1).unwrap();
+    let grad = Tensor::empty(e, n, 3).unwrap();
+    let partial = Tensor::empty(e, scale.len(), 1).unwrap();
+    let loss = Tensor::empty(e, 1, 1).unwrap();
+    let lr = l1_loss::LossRows {
+        offs: ix.offsets_binding(),
+        row_base: ix.sequences + 1,
+        sequences: ix.sequences,
+        rows: n,
+        row_start: rows.row_start,
+        scale: scale.binding(),
+    };
+    let li = l1_loss::LossInputs {
+        pred: pt.binding(),
+        target: tt.binding(),
+        mask: mt.binding(),
+        z_offset: rows.z_offset,
+    };
+    let mut c = e.commands("test");
+    l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
+    l1_loss::backward(&mut c, &lr, &li, grad_weight, &grad.binding(), &partial.binding()).unwrap();
+    c.submit().unwrap();
+    (loss.to_host(e).unwrap()[0], grad.to_host(e).unwrap())
+}
+
 #[test]
 fn l1_loss_matches_cpu() {
     let e = engine();
@@ -37,33 +83,16 @@ fn l1_loss_matches_cpu() {
                         if n == 0 {
                             continue;
                         }
-                        let pt = Tensor::from_host(e, &p32[3 * a..3 * (a + n)], n, 3).unwrap();
-                        let tt = Tensor::from_host(e, &t32[3 * a..3 * (a + n)], n, 3).unwrap();
-                        let mt = Tensor::from_host(e, &mask32[a..a + n], n, 1).unwrap();
-                        let grad = Tensor::empty(e, n, 3).unwrap();
-                        let partial = Tensor::empty(e, scale.len(), 1).unwrap();
-                        let loss = Tensor::empty(e, 1, 1).unwrap();
-                        let lr = l1_loss::LossRows {
-                            offs: ix.offsets_binding(),
-                            row_base: layout.num_sequences() + 1,
-                            sequences: layout.num_sequences(),
-                            rows: n,
+                        let rows = Rows {
+                            pred: &p32[3 * a..3 * (a + n)],
+                            target: &t32[3 * a..3 * (a + n)],
+                            mask: &mask32[a..a + n],
                             row_start: a,
-                            scale: st.binding(),
-                        };
-                        let li = l1_loss::LossInputs {
-                            pred: pt.binding(),
-                            target: tt.binding(),
-                            mask: mt.binding(),
                             z_offset: z,
                         };
-                        let mut c = e.commands("test");
-                        l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-                        l1_loss::backward(&mut c, &lr, &li, 0.5, &grad.binding(), &partial.binding())
-                            .unwrap();
-                        c.submit().unwrap();
-                        loss_sum += loss.to_host(e).unwrap()[0];
-                        g.extend(grad.to_host(e).unwrap());
+                        let (loss, grad) = run_l1(e, &ix, &st, &rows, 0.5);
+                        loss_sum += loss;
+                        g.extend(grad);
                     }
                     results.push((loss_sum, g));
                 }
@@ -126,29 +155,21 @@ fn l1_loss_matches_pytorch_fixtures() {
         let rows = ix.rows;
         let scale: Vec<f32> = tgraph::tgraph_scales(&layout, repr, red).iter().map(|&v| v as f32).collect();
         let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
-        let pt = Tensor::from_host(e, &f.f32_shaped("pred", &[rows, 3]).unwrap(), rows, 3).unwrap();
-        let tt = Tensor::from_host(e, &f.f32_shaped("target", &[rows, 3]).unwrap(), rows, 3).unwrap();
-        let mt = Tensor::from_host(e, &f.f32_shaped("mask", &[rows]).unwrap(), rows, 1).unwrap();
-        let grad = Tensor::empty(e, rows, 3).unwrap();
-        let partial = Tensor::empty(e, scale.len(), 1).unwrap();
-        let loss = Tensor::empty(e, 1, 1).unwrap();
-        let lr = l1_loss::LossRows {
-            offs: ix.offsets_binding(),
-            row_base: layout.num_sequences() + 1,
-            sequences: layout.num_sequences(),
-            rows,
-            row_start: 0,
-            scale: st.binding(),
-        };
-        let z = if repr == Repr::PairT { 1.0 } else { 0.0 };
-        let li =
-            l1_loss::LossInputs { pred: pt.binding(), target: tt.binding(), mask: mt.binding(), z_offset: z };
-        let mut c = e.commands("test");
-        l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-        l1_loss::backward(&mut c, &lr, &li, 1.0, &grad.binding(), &partial.binding()).unwrap();
-        c.submit().unwrap();
+        let (pred, target, mask) = (
+            f.f32_shaped("pred", &[rows, 3]).unwrap(),
+            f.f32_shaped("target", &[rows, 3]).unwrap(),
+            f.f32_shaped("mask", &[rows]).unwrap(),
+        );
+        let z_offset = if repr == Repr::PairT { 1.0 } else { 0.0 };
+        let (loss, grad) = run_l1(
+            e,
+            &ix,
+            &st,
+            &Rows { pred: &pred, target: &target, mask: &mask, row_start: 0, z_offset },
+            1.0,
+        );
         let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: loss"), &loss.to_host(e).unwrap(), &want("loss"), PARITY_TOL);
-        close(&format!("{name}: grad.pred"), &grad.to_host(e).unwrap(), &want("grad.pred"), PARITY_TOL);
+        close(&format!("{name}: loss"), &[loss], &want("loss"), PARITY_TOL);
+        close(&format!("{name}: grad.pred"), &grad, &want("grad.pred"), PARITY_TOL);
     }
 }
