@@ -282,6 +282,24 @@ impl<'a> Product<'a> {
         }
         Ok(Product { m, n, k, a, b, c, bias, accumulate, epi })
     }
+
+    /// The buffer bound at the kernels' bias slot: the residual (which the residual epilogue
+    /// reads there), else the bias, else the gate (the derivative epilogue's), else `unused`,
+    /// bound only to fill the slot (read-only aliasing is allowed).
+    fn bias_slot(&self, unused: &'a TensorView) -> &'a Arc<GpuBuffer> {
+        match (self.bias, self.epi) {
+            (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buffer,
+            (Some(x), _) => &x.buffer,
+            (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buffer,
+            (None, _) => &unused.buffer,
+        }
+    }
+
+    /// The buffer bound at the aux slot: the second output or the added gradient, else C
+    /// again (unused).
+    fn aux_slot(&self) -> &'a Arc<GpuBuffer> {
+        self.epi.aux().map_or(&self.c.buffer, |v| &v.buffer)
+    }
 }
 
 fn whole(buf: &Arc<GpuBuffer>) -> Binding {
@@ -412,18 +430,12 @@ fn gemm_cpu(cmds: &mut Commands, op: CpuOp, p: &Product) -> Result<()> {
         bias_off: u32_of("offset", bias.map(|x| x.offset).unwrap_or(0))?,
         slope: epi.slope(),
     };
-    let bias_buf = match (bias, epi) {
-        (_, Epilogue::ResidualLeakyRelu { res, .. }) => res.buffer.clone(),
-        (Some(x), _) => x.buffer.clone(),
-        (None, Epilogue::LeakyReluGrad { gate, .. }) => gate.buffer.clone(),
-        (None, _) => b.buffer.clone(),
-    };
-    let aux_buf = epi.aux().map_or(&c.buffer, |v| &v.buffer);
+    let (bias_buf, aux_buf) = (p.bias_slot(b), p.aux_slot());
     // One workgroup (one SIMD vector) per 64 output columns, streaming every row.
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a_buf), whole(&b.buffer), whole(&bias_buf), whole(&c.buffer), whole(aux_buf)],
+        &[whole(&a_buf), whole(&b.buffer), whole(bias_buf), whole(&c.buffer), whole(aux_buf)],
         &reach_cpu(&params, op, rb),
         [n.div_ceil(64) as u32, 1, 1],
     )
@@ -580,15 +592,7 @@ pub fn gemm_with(
         k_split: 0,
         splits: 0,
     };
-    // Unused bias slot: bind A again (read-only aliasing is allowed); the gate or the
-    // residual takes it.
-    let bias_buf = match (bias, epi) {
-        (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buffer,
-        (Some(b), _) => &b.buffer,
-        (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buffer,
-        (None, _) => &a.buffer,
-    };
-    let aux_buf = epi.aux().map_or(&c.buffer, |v| &v.buffer);
+    let (bias_buf, aux_buf) = (p.bias_slot(a), p.aux_slot());
     // At most 4 output columns (the decode layer): one invocation per row keeps every SIMD
     // lane busy, where 4×4 tiles would leave all but one column tile idle.
     let choice = portable_choice(cmds.engine());
