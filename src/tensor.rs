@@ -73,8 +73,7 @@ impl Tensor {
     /// The whole tensor as a binding, rounded up to 16 bytes (kernels that work in vec4s
     /// read and write the padding of a partial last vec4) where the buffer has room.
     pub fn binding(&self) -> Binding {
-        let size = self.bytes().max(4).div_ceil(16) * 16;
-        Binding { buf: self.buf.clone(), offset: 0, size: size.min(self.buf.raw().size()) }
+        vec4_padded(&self.buf, self.bytes())
     }
     /// Exactly the tensor's bytes, e.g. to read it back.
     pub fn exact_binding(&self) -> Binding {
@@ -92,6 +91,14 @@ impl Tensor {
     pub fn to_host(&self, engine: &Engine) -> Result<Vec<f32>> {
         engine.read_f32(&self.buf, 0, self.len())
     }
+}
+
+/// The first `bytes` of `buffer` (at least 4) as a binding, rounded up to 16 bytes where the
+/// buffer has room: kernels that work in vec4s read and write the padding of a partial last
+/// vec4.
+fn vec4_padded(buffer: &Arc<GpuBuffer>, bytes: u64) -> Binding {
+    let size = bytes.max(4).div_ceil(16) * 16;
+    Binding { buf: buffer.clone(), offset: 0, size: size.min(buffer.raw().size()) }
 }
 
 /// A strided `[rows, cols]` matrix of f32s inside a buffer: element (i, j) lives at
@@ -186,8 +193,7 @@ impl TensorView {
                 ),
             });
         }
-        let size = ((self.len() * 4) as u64).max(4).div_ceil(16) * 16;
-        Ok(Binding { buf: self.buffer.clone(), offset: 0, size: size.min(self.buffer.raw().size()) })
+        Ok(vec4_padded(&self.buffer, (self.len() * 4) as u64))
     }
 }
 
