@@ -529,6 +529,15 @@ struct Outputs {
     labels: Vec<String>,
 }
 
+impl Outputs {
+    /// The forward, dX and dW + db of both runs are the same bits.
+    fn assert_same_bits(&self, other: &Outputs, what: &str) {
+        assert!(bits(&self.y) == bits(&other.y), "{what}: the forward differs");
+        assert!(bits(&self.dx) == bits(&other.dx), "{what}: dX differs");
+        assert!(bits(&self.grads) == bits(&other.grads), "{what}: dW or db differs");
+    }
+}
+
 impl Layer {
     fn new(r: &mut rand_chacha::ChaCha8Rng, rows: usize, inp: usize, out: usize) -> Layer {
         Layer {
@@ -742,9 +751,7 @@ fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
                         "{what}: with scalar loads forced: {:?}",
                         slow.labels
                     );
-                    assert!(bits(&fast.y) == bits(&slow.y), "{what}: vec4 forward ≠ scalar forward");
-                    assert!(bits(&fast.dx) == bits(&slow.dx), "{what}: vec4 dX ≠ scalar dX");
-                    assert!(bits(&fast.grads) == bits(&slow.grads), "{what}: vec4 dW or db ≠ scalar");
+                    fast.assert_same_bits(&slow, &format!("{what}: vec4 against scalar loads"));
                 }
             });
         }
@@ -771,9 +778,7 @@ fn split_k_is_bitwise_deterministic_run_to_run() {
                 );
                 for _ in 0..2 {
                     let b = layer.run(&e, rows);
-                    assert!(bits(&a.y) == bits(&b.y), "{what}: forward differs between runs");
-                    assert!(bits(&a.dx) == bits(&b.dx), "{what}: dX differs between runs");
-                    assert!(bits(&a.grads) == bits(&b.grads), "{what}: dW or db differs between runs");
+                    a.assert_same_bits(&b, &format!("{what}: between runs"));
                 }
             });
         }
