@@ -157,7 +157,7 @@ pub fn backward(
     run(cmds, BACKWARD_PARAMS, &prm, [&xb, &xb, &dyb, &sb, &grads], grid_1d(d, WG))?;
     if let Some((dx, accumulate)) = dx {
         dx.expect_shape("layer norm input gradient", rows, d)?;
-        let prm = params(x, &p.values, eps, accumulate)?;
+        let prm = NormParams { flags: accumulate as u32, ..prm };
         let vals = p.values.gain.whole_binding();
         run(
             cmds,
