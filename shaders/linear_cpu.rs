@@ -52,7 +52,9 @@ const C: usize = 8;
 const RR: usize = 2;
 
 /// The module header: parameter block, bindings and masked vec4 loaders.
-/// (naga 30 takes the subgroup builtins without an `enable subgroups;` directive.)
+/// No `enable subgroups;` directive: naga 30 rejects it and takes the subgroup builtins
+/// without it; `Family::webgpu_source` prepends it for WebGPU implementations (Dawn, browsers),
+/// which refuse the builtins without it.
 pub fn header() -> String {
     let mut s = String::new();
     s.push_str(

@@ -12,7 +12,9 @@ use crate::batch::Repr;
 use crate::error::{Error, Result};
 use crate::gpu::Engine;
 use crate::head::{layer_sizes, HeadConfig, TGraphHead, LAYER_NAMES};
-use crate::io::{write_atomic, TensorFile, TensorWriter, WriteStage};
+#[cfg(not(target_arch = "wasm32"))]
+use crate::io::{write_atomic, WriteStage};
+use crate::io::{TensorFile, TensorWriter};
 use crate::params::ParamSpec;
 use std::path::Path;
 
@@ -91,19 +93,30 @@ pub fn load_params(head: &mut TGraphHead, file: &TensorFile, prefix: &str) -> Re
 }
 
 impl TGraphHead {
-    /// Saves parameters, AdamW state and config atomically to `path`.
+    /// Saves parameters, AdamW state and config atomically to `path` (native only).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         self.save_with_hook(path.as_ref(), &mut |_| Ok(()))
     }
 
     /// [`TGraphHead::save`] with a hook between the write and the rename (fault injection).
     #[doc(hidden)]
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn save_with_hook(&self, path: &Path, hook: &mut dyn FnMut(WriteStage) -> Result<()>) -> Result<()> {
+        let bytes = crate::gpu::wait::block_on(self.checkpoint_bytes_async())?;
+        write_atomic(path, &bytes, hook)
+    }
+
+    /// The checkpoint [`TGraphHead::save`] writes, as safetensors bytes read from device
+    /// memory once the GPU is done (the form a browser page saves or sends; on native
+    /// targets `save` writes these bytes atomically). [`TensorFile::parse`] and
+    /// [`TGraphHead::from_file`] read them back.
+    pub async fn checkpoint_bytes_async(&self) -> Result<Vec<u8>> {
         let p = self.params();
-        let (step, _) = p.optimizer_state()?;
-        let (m, v) = p.moments()?;
+        let (step, _) = p.optimizer_state_async().await?;
+        let (m, v) = p.moments_async().await?;
         let mut w = TensorWriter::new();
-        for (name, shape, data) in p.values()? {
+        for (name, shape, data) in p.values_async().await? {
             w.f32(&name, &shape, &data);
         }
         for (name, shape, data) in m {
@@ -115,7 +128,7 @@ impl TGraphHead {
         let config = serde_json::to_string(self.config())
             .map_err(|e| Error::Checkpoint(format!("serialising the config: {e}")))?;
         w.meta("format", FORMAT).meta("step", step).meta("config", config);
-        write_atomic(path, &w.to_bytes()?, hook)
+        w.to_bytes()
     }
 
     /// Loads a tgraph checkpoint (config from its metadata) or an official state_dict saved

@@ -253,6 +253,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8], hook: &mut dyn FnMut(WriteStage) 
         let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
         f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
         f.sync_all().map_err(|e| Error::io(&tmp, e))?;
+        // Closed before the rename (on wasm32, which has no file system, File has no Drop).
+        #[cfg_attr(target_arch = "wasm32", allow(clippy::drop_non_drop))]
         drop(f);
         hook(WriteStage::BeforeRename)?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))?;

@@ -83,7 +83,7 @@ pub use ops::pair_gather::{PairIndex, PairMode};
 pub use params::{
     linear_tensors, norm_tensors, LinearParam, NamedTensor, NormParam, ParamSet, ParamSpec, TensorSource,
 };
-pub use tape::{CustomLoss, GradSlot, LossSpec, Tape, Var};
+pub use tape::{CustomLoss, GradSlot, LossSpec, Tape, Var, Watched};
 pub use tensor::{Linear, Norm, Param, Tensor, TensorView};
 
 /// What this crate's own integration tests and benches reach below the API: kernel families,

@@ -3,6 +3,8 @@
 //! shape and starts on a 64-element boundary; the zero padding stays zero under AdamW.
 use crate::error::{Error, Result};
 use crate::gpu::pool::GpuBuffer;
+#[cfg(not(target_arch = "wasm32"))]
+use crate::gpu::wait::block_on;
 use crate::gpu::{Binding, Commands, Engine};
 use crate::ops::adamw::{self, AdamWConfig};
 use crate::tensor::{Linear, Norm, Param, TensorView};
@@ -170,8 +172,13 @@ impl ParamSet {
     }
     /// `(steps applied, whether the last step was refused for non-finite gradients)`,
     /// read from the GPU (waits for submitted work).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn optimizer_state(&self) -> Result<(u64, bool)> {
-        let s: Vec<u32> = self.engine.read(&self.opt_state, 0, 2)?;
+        block_on(self.optimizer_state_async())
+    }
+    /// [`ParamSet::optimizer_state`] as a future.
+    pub async fn optimizer_state_async(&self) -> Result<(u64, bool)> {
+        let s: Vec<u32> = self.engine.read_async(&self.opt_state, 0, 2).await?;
         Ok((s[0] as u64, s[1] != 0))
     }
     /// The engine the buffers live on.
@@ -267,8 +274,8 @@ impl ParamSet {
         Ok(())
     }
 
-    fn read(&self, buf: &Arc<GpuBuffer>) -> Result<Vec<f32>> {
-        self.engine.read_f32(buf, 0, self.len)
+    async fn read(&self, buf: &Arc<GpuBuffer>) -> Result<Vec<f32>> {
+        self.engine.read_async(buf, 0, self.len).await
     }
 
     /// Every tensor's values as `(name, shape, data)`, from one flat buffer read.
@@ -279,21 +286,21 @@ impl ParamSet {
             .collect()
     }
 
-    /// Every tensor's values, read back (blocks).
-    pub fn values(&self) -> Result<Vec<NamedTensor>> {
-        Ok(self.named(&self.read(&self.values)?))
+    /// Every tensor's values, read back once the GPU is done with them.
+    pub async fn values_async(&self) -> Result<Vec<NamedTensor>> {
+        Ok(self.named(&self.read(&self.values).await?))
     }
-    /// Every tensor's gradient, read back (blocks).
-    pub fn grads(&self) -> Result<Vec<NamedTensor>> {
-        Ok(self.named(&self.read(&self.grads)?))
+    /// Every tensor's gradient, read back once the GPU is done with them.
+    pub async fn grads_async(&self) -> Result<Vec<NamedTensor>> {
+        Ok(self.named(&self.read(&self.grads).await?))
     }
     /// AdamW's `exp_avg` and `exp_avg_sq` per tensor.
-    pub fn moments(&self) -> Result<(Vec<NamedTensor>, Vec<NamedTensor>)> {
-        Ok((self.named(&self.read(&self.m)?), self.named(&self.read(&self.v)?)))
+    pub async fn moments_async(&self) -> Result<(Vec<NamedTensor>, Vec<NamedTensor>)> {
+        Ok((self.named(&self.read(&self.m).await?), self.named(&self.read(&self.v).await?)))
     }
     /// The flat parameter buffer (padding included), for bitwise comparisons.
-    pub fn flat_values(&self) -> Result<Vec<f32>> {
-        self.read(&self.values)
+    pub async fn flat_values_async(&self) -> Result<Vec<f32>> {
+        self.read(&self.values).await
     }
 
     /// The flat buffer image of per-name host tensors; every tensor must be present with its
@@ -343,5 +350,26 @@ impl ParamSet {
         self.engine.write(&self.opt_state, 0, &[step32, 0u32])?;
         self.submitted = step;
         Ok(())
+    }
+}
+
+// The blocking reads: native only, each a wrapper over its future.
+#[cfg(not(target_arch = "wasm32"))]
+impl ParamSet {
+    /// Every tensor's values, read back (blocks).
+    pub fn values(&self) -> Result<Vec<NamedTensor>> {
+        block_on(self.values_async())
+    }
+    /// Every tensor's gradient, read back (blocks).
+    pub fn grads(&self) -> Result<Vec<NamedTensor>> {
+        block_on(self.grads_async())
+    }
+    /// AdamW's `exp_avg` and `exp_avg_sq` per tensor.
+    pub fn moments(&self) -> Result<(Vec<NamedTensor>, Vec<NamedTensor>)> {
+        block_on(self.moments_async())
+    }
+    /// The flat parameter buffer (padding included), for bitwise comparisons.
+    pub fn flat_values(&self) -> Result<Vec<f32>> {
+        block_on(self.flat_values_async())
     }
 }

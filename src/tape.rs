@@ -105,9 +105,17 @@ pub trait CustomLoss {
     /// that has a slot (one per input, in recording order; `None` where none is needed), and
     /// adds into the gradients of the parameters it uses.
     fn backward(&self, cmds: &mut Commands, inputs: &[Option<GradSlot>]) -> Result<()>;
-    /// After submission: the first of its own intermediate values that is not finite, in
-    /// forward order (for [`Tape::find_non_finite`]).
-    fn find_non_finite(&self, engine: &Engine) -> Result<Option<Error>>;
+    /// Its own intermediate values in forward order, each with the anomaly to report if it
+    /// is not finite (read back after submission by [`Tape::find_non_finite_async`]).
+    fn intermediates(&self) -> Vec<Watched<'_>>;
+}
+
+/// A custom op's intermediate value and the error that names it when it is not finite.
+pub struct Watched<'a> {
+    /// The value, on the GPU.
+    pub value: &'a Tensor,
+    /// What [`Tape::find_non_finite_async`] returns if any of it is NaN or infinite.
+    pub anomaly: Error,
 }
 
 enum Op {
@@ -566,16 +574,24 @@ impl Tape {
     /// Reads every recorded value and gradient back (after submission) and names the first
     /// op whose output is not finite: the forward outputs in order (a custom op's own
     /// intermediates first), then the gradients in the order backward produced them. For
-    /// anomaly detection; it stalls the queue.
+    /// anomaly detection; it stalls the queue. Native only: [`Tape::find_non_finite_async`].
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn find_non_finite(&self) -> Result<Option<Error>> {
+        crate::gpu::wait::block_on(self.find_non_finite_async())
+    }
+
+    /// [`Tape::find_non_finite`] as a future.
+    pub async fn find_non_finite_async(&self) -> Result<Option<Error>> {
         for op in &self.ops {
             if let Op::Custom { op, .. } = op {
-                if let Some(e) = op.find_non_finite(&self.engine)? {
-                    return Ok(Some(e));
+                for w in op.intermediates() {
+                    if has_non_finite(&w.value.to_host_async(&self.engine).await?) {
+                        return Ok(Some(w.anomaly));
+                    }
                 }
             }
             let y = op.output();
-            if has_non_finite(&self.values[y.0].to_host(&self.engine)?) {
+            if has_non_finite(&self.values[y.0].to_host_async(&self.engine).await?) {
                 return Ok(Some(Error::Anomaly {
                     op: op.name().into(),
                     tensor: format!("value #{}", y.0),
@@ -586,7 +602,7 @@ impl Tape {
         for op in self.ops.iter().rev() {
             for v in op.inputs() {
                 if let Some(g) = &self.grads[v.0] {
-                    if has_non_finite(&g.to_host(&self.engine)?) {
+                    if has_non_finite(&g.to_host_async(&self.engine).await?) {
                         return Ok(Some(Error::Anomaly {
                             op: format!("{} (backward)", op.name()),
                             tensor: format!("gradient of value #{}", v.0),

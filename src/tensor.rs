@@ -87,9 +87,14 @@ impl Tensor {
     pub fn buffer(&self) -> &wgpu::Buffer {
         self.buf.raw()
     }
-    /// Reads the tensor back to the host (blocks).
+    /// Reads the tensor back to the host (blocks; native only).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn to_host(&self, engine: &Engine) -> Result<Vec<f32>> {
-        engine.read_f32(&self.buf, 0, self.len())
+        crate::gpu::wait::block_on(self.to_host_async(engine))
+    }
+    /// Reads the tensor back to the host once the GPU is done with it.
+    pub async fn to_host_async(&self, engine: &Engine) -> Result<Vec<f32>> {
+        engine.read_async(&self.buf, 0, self.len()).await
     }
 }
 

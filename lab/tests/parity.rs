@@ -33,29 +33,22 @@ fn replay_matches_pytorch_on_every_fixture() {
             && l.max_storage_buffer_binding_size <= d.max_storage_buffer_binding_size,
         "the parity engine's limits are not WebGPU's defaults: {l:?}"
     );
+    // The replay and its comparison are tgraph-conformance's (the browser page runs the same).
+    let names: Vec<String> = fixtures()
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().replace(".in.safetensors", ""))
+        .collect();
+    assert_eq!(names, tgraph_conformance::PARITY_FIXTURES, "the committed fixtures are the checked ones");
     for path in fixtures() {
-        let name = path.file_name().unwrap().to_string_lossy().to_string();
-        let input = ReplayInput::read(&path).unwrap();
-        let want = TensorFile::read(expected_path(&path)).unwrap();
+        let name = path.file_name().unwrap().to_string_lossy().replace(".in.safetensors", "");
+        let input = std::fs::read(&path).unwrap();
+        let want = std::fs::read(expected_path(&path)).unwrap();
         for factorized in [true, false] {
-            let (out, _) = input.run(e, factorized, |_| {}).unwrap();
-            let what = format!("{name} (factorized {factorized})");
-            let (_, loss) = want.f64("loss").unwrap();
-            assert_eq!(out.loss.len(), loss.len(), "{what}: steps");
-            for (k, (a, b)) in out.loss.iter().zip(&loss).enumerate() {
-                let rel = (*a as f64 - b).abs() / b.abs().max(1e-30);
-                assert!(rel <= 1e-5, "{what}: loss at step {k}: {a} vs {b} (rel {rel:.2e})");
-            }
-            let (_, gf) = want.f64("grad.features").unwrap();
-            assert_close(&format!("{what}: grad.features"), &out.grad_features, &gf, 1e-4);
-            for (pname, _, g) in &out.grads {
-                let (_, w) = want.f64(&format!("grad.{pname}")).unwrap();
-                assert_close(&format!("{what}: grad.{pname}"), g, &w, 1e-4);
-            }
-            for (pname, _, p) in &out.final_params {
-                let (_, w) = want.f64(&format!("final.{pname}")).unwrap();
-                assert_close(&format!("{what}: final.{pname}"), p, &w, 1e-5);
-            }
+            let devs =
+                pollster::block_on(tgraph_conformance::parity_fixture(e, &name, &input, &want, factorized))
+                    .unwrap_or_else(|err| panic!("{name} (factorized {factorized}): {err}"));
+            let failed: Vec<String> = devs.iter().filter(|d| !d.ok()).map(|d| d.to_string()).collect();
+            assert!(failed.is_empty(), "{} tensors beyond tolerance:\n{}", failed.len(), failed.join("\n"));
         }
     }
 }

@@ -5,8 +5,11 @@
 use crate::error::{Error, Result};
 pub use crate::gpu::bind_groups::Binding;
 use crate::gpu::context::Engine;
-use crate::gpu::kernels::{Compiled, Kernel};
+use crate::gpu::kernels::{Bind, Compiled, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
+#[cfg(not(target_arch = "wasm32"))]
+use crate::gpu::wait::block_on;
+use crate::gpu::wait::oneshot;
 use std::sync::Arc;
 
 enum Pending {
@@ -74,13 +77,26 @@ impl Engine {
     }
 
     /// Copies `count` f32s from element `offset` of `buf` back to the host (one submission,
-    /// then a blocking map).
+    /// then a blocking map; native only: [`Engine::read_async`] everywhere).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn read_f32(&self, buf: &Arc<GpuBuffer>, offset: usize, count: usize) -> Result<Vec<f32>> {
         self.read::<f32>(buf, offset, count)
     }
 
     /// Like [`Engine::read_f32`] for any plain element type.
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn read<T: bytemuck::Pod>(
+        &self,
+        buf: &Arc<GpuBuffer>,
+        offset: usize,
+        count: usize,
+    ) -> Result<Vec<T>> {
+        block_on(self.read_async(buf, offset, count))
+    }
+
+    /// Copies `count` elements from element `offset` of `buf` back to the host: one
+    /// submission, then a map that resolves when the GPU is done.
+    pub async fn read_async<T: bytemuck::Pod>(
         &self,
         buf: &Arc<GpuBuffer>,
         offset: usize,
@@ -94,7 +110,7 @@ impl Engine {
             size: (count * size) as u64,
         })?;
         let done = c.submit()?;
-        Ok(bytemuck::pod_collect_to_vec(&done.read_bytes(id.0)?))
+        Ok(bytemuck::pod_collect_to_vec(&done.read_bytes(id.0).await?))
     }
 }
 
@@ -186,15 +202,43 @@ impl Commands {
             self.params.resize(off + padded, 0);
             Some((off as u64, padded as u64))
         };
+        let bindings = self.without_aliasing(fam, bindings, reach);
         self.ops.push(Pending::Dispatch {
             pipeline,
             family: fam.name,
             label: kernel.label(),
             params,
-            bindings: bindings.to_vec(),
+            bindings,
             groups,
         });
         Ok(())
+    }
+
+    /// `bindings` with every slot the dispatch does not touch (reach 0) that shares its buffer
+    /// with another slot, one of them writable, bound to the engine's placeholder instead:
+    /// WebGPU refuses a buffer at a writable slot and at another slot of the same dispatch
+    /// with overlapping ranges, whether or not the kernel uses both (Dawn: "Writable storage
+    /// buffer binding aliasing"). Ops fill unused slots with a buffer they already bind, which
+    /// wgpu's native backends accept; this keeps them valid WebGPU.
+    fn without_aliasing(&self, fam: &Family, bindings: &[Binding], reach: &[u64]) -> Vec<Binding> {
+        let writable = |k: usize| fam.layout.get(k + 1) == Some(&Bind::ReadWrite);
+        let aliased = |k: usize| {
+            bindings
+                .iter()
+                .enumerate()
+                .any(|(j, o)| j != k && o.buf.raw() == bindings[k].buf.raw() && (writable(j) || writable(k)))
+        };
+        bindings
+            .iter()
+            .enumerate()
+            .map(|(k, b)| {
+                if reach[k] == 0 && aliased(k) {
+                    Binding::whole(&self.engine.unused_slot())
+                } else {
+                    b.clone()
+                }
+            })
+            .collect()
     }
 
     /// Records a buffer-to-buffer copy (sizes in bytes, multiples of 4).
@@ -377,32 +421,47 @@ impl Commands {
     }
 }
 
+// The blocking forms: native only, each a wrapper over its future.
+#[cfg(not(target_arch = "wasm32"))]
 impl Submitted {
     /// Waits for the submission and returns a registered readback as f32s.
     pub fn read_f32(&self, id: ReadbackId) -> Result<Vec<f32>> {
-        let bytes = self.read_bytes(id.0)?;
-        Ok(bytemuck::pod_collect_to_vec(&bytes))
-    }
-
-    fn read_bytes(&self, k: usize) -> Result<Vec<u8>> {
-        let staging = self
-            .staging
-            .get(k)
-            .ok_or_else(|| Error::Readback(format!("no readback #{k} in this submission")))?;
-        map_read(&self.engine, staging, self.sizes[k])
-    }
-
-    /// Blocks until the GPU has finished this submission.
-    pub fn wait(&self) -> Result<()> {
-        self.engine.wait()
+        block_on(self.read_f32_async(id))
     }
 
     /// GPU time of each dispatch (profiled submissions on adapters with timestamps).
     pub fn timings(&self) -> Result<Option<Vec<DispatchTime>>> {
+        block_on(self.timings_async())
+    }
+}
+
+impl Submitted {
+    /// A registered readback as f32s, once the GPU has finished the submission.
+    pub async fn read_f32_async(&self, id: ReadbackId) -> Result<Vec<f32>> {
+        let bytes = self.read_bytes(id.0).await?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    async fn read_bytes(&self, k: usize) -> Result<Vec<u8>> {
+        let staging = self
+            .staging
+            .get(k)
+            .ok_or_else(|| Error::Readback(format!("no readback #{k} in this submission")))?;
+        map_read(&self.engine, staging, self.sizes[k]).await
+    }
+
+    /// Blocks until the GPU has finished this submission (natively; in a browser awaiting a
+    /// readback is what waits).
+    pub fn wait(&self) -> Result<()> {
+        self.engine.wait()
+    }
+
+    /// [`Submitted::timings`] as a future.
+    pub async fn timings_async(&self) -> Result<Option<Vec<DispatchTime>>> {
         let Some((staging, labels)) = &self.timings else {
             return Ok(None);
         };
-        let bytes = map_read(&self.engine, staging, (16 * labels.len()) as u64)?;
+        let bytes = map_read(&self.engine, staging, (16 * labels.len()) as u64).await?;
         let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&bytes);
         let period = self.engine.queue().get_timestamp_period() as f64;
         Ok(Some(
@@ -418,19 +477,21 @@ impl Submitted {
     }
 }
 
-fn map_read(engine: &Engine, staging: &GpuBuffer, size: u64) -> Result<Vec<u8>> {
+/// Maps `staging` and copies its first `size` bytes out. The one place the engine waits for
+/// the GPU: `Engine::wait` polls the device natively (the callback has run when it returns)
+/// and is a no-op in a browser, where the callback runs once the page's code yields.
+async fn map_read(engine: &Engine, staging: &GpuBuffer, size: u64) -> Result<Vec<u8>> {
     let size = size.max(4);
     let slice = staging.raw().slice(0..size);
-    let (tx, rx) = std::sync::mpsc::channel();
+    let (tx, rx) = oneshot();
     engine.scoped("map readback", || {
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        })
+        slice.map_async(wgpu::MapMode::Read, move |r| tx.send(r));
     })?;
     engine.wait()?;
-    rx.recv()
-        .map_err(|_| Error::Readback("map callback never ran".into()))?
+    rx.await
+        .ok_or_else(|| Error::Readback("map callback never ran".into()))?
         .map_err(|e| Error::Readback(e.to_string()))?;
+    engine.check_alive()?;
     let out = {
         let view = slice.get_mapped_range().map_err(|e| Error::Readback(e.to_string()))?;
         view.to_vec()

@@ -4,6 +4,8 @@ use crate::error::{Error, Result};
 use crate::gpu::bind_groups::BindGroupCache;
 use crate::gpu::kernels::{layout_entries, Compiled, CompiledModule, Kernel, KernelCache, KernelNeeds};
 use crate::gpu::pool::{BufferPool, GpuBuffer, ParamArena};
+#[cfg(not(target_arch = "wasm32"))]
+use crate::gpu::wait::block_on;
 use std::sync::{Arc, Mutex};
 
 /// How to get a Vulkan adapter on a machine without a GPU; shown whenever none is found.
@@ -95,15 +97,26 @@ fn instance() -> wgpu::Instance {
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
 }
 
-fn all_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
+async fn all_adapters(instance: &wgpu::Instance) -> Vec<wgpu::Adapter> {
     let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
-    pollster::block_on(instance.enumerate_adapters(backends))
+    instance.enumerate_adapters(backends).await
 }
 
-/// Every adapter wgpu can see (after WGPU_BACKEND filtering).
-pub fn list_adapters() -> Vec<AdapterReport> {
+/// Every adapter wgpu can see (after WGPU_BACKEND filtering). In a browser: the one adapter
+/// `navigator.gpu` offers.
+pub async fn list_adapters_async() -> Vec<AdapterReport> {
     let inst = instance();
-    all_adapters(&inst).iter().map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features())).collect()
+    all_adapters(&inst)
+        .await
+        .iter()
+        .map(|a| AdapterReport::new(&a.get_info(), &a.limits(), a.features()))
+        .collect()
+}
+
+/// [`list_adapters_async`], waiting for it (native only).
+#[cfg(not(target_arch = "wasm32"))]
+pub fn list_adapters() -> Vec<AdapterReport> {
+    block_on(list_adapters_async())
 }
 
 /// The adapter an engine opens for `choice`, with the instance that enumerated it (keep it
@@ -111,9 +124,15 @@ pub fn list_adapters() -> Vec<AdapterReport> {
 /// `name (backend)` label (case-insensitive; `FromEnv` reads `WGPU_ADAPTER_NAME`), else the
 /// best one (discrete, integrated, virtual, then CPU; Vulkan first). For a host that opens
 /// the device itself and shares it (`Engine::from_device`), e.g. tgraph-burn.
+#[cfg(not(target_arch = "wasm32"))]
 pub fn select_adapter(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter)> {
+    block_on(select_adapter_async(choice))
+}
+
+/// [`select_adapter`] as a future (the form that also runs in a browser).
+pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter)> {
     let inst = instance();
-    let mut adapters = all_adapters(&inst);
+    let mut adapters = all_adapters(&inst).await;
     if adapters.is_empty() {
         return Err(Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() });
     }
@@ -210,6 +229,17 @@ pub enum LinearPath {
     CpuSubgroup,
     /// The same design without subgroup operations (e.g. llvmpipe through OpenGL).
     CpuNoSubgroup,
+}
+
+impl LinearPath {
+    /// The path as `TGRAPH_LINEAR` names it (what [`str::parse`] reads back).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LinearPath::Portable => "portable",
+            LinearPath::CpuSubgroup => "cpu",
+            LinearPath::CpuNoSubgroup => "cpu-nosg",
+        }
+    }
 }
 
 impl std::str::FromStr for LinearPath {
@@ -332,13 +362,16 @@ impl EngineOptions {
     }
 }
 
+/// Whether the adapter runs subgroups of exactly 8 invocations, which the CPU kernels'
+/// subgroup form is written for (one subgroup per workgroup of 8).
+fn eight_wide_subgroups(info: &wgpu::AdapterInfo, features: wgpu::Features) -> bool {
+    features.contains(wgpu::Features::SUBGROUP) && info.subgroup_min_size == 8 && info.subgroup_max_size == 8
+}
+
 impl LinearPath {
     /// The dense-layer path `kernels` asks for on this adapter.
     fn choose(kernels: Kernels, info: &wgpu::AdapterInfo, features: wgpu::Features) -> Self {
-        let cpu = if features.contains(wgpu::Features::SUBGROUP)
-            && info.subgroup_min_size == 8
-            && info.subgroup_max_size == 8
-        {
+        let cpu = if eight_wide_subgroups(info, features) {
             LinearPath::CpuSubgroup
         } else {
             LinearPath::CpuNoSubgroup
@@ -356,6 +389,9 @@ pub(crate) struct Inner {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub report: AdapterReport,
+    /// The adapter's backend: `BrowserWebGpu` gets the WGSL a WebGPU implementation takes
+    /// (`Family::webgpu_source`), every other backend naga's.
+    pub backend: wgpu::Backend,
     pub features: wgpu::Features,
     pub limits: wgpu::Limits,
     pub max_binding: u64,
@@ -363,6 +399,9 @@ pub(crate) struct Inner {
     pub tier: KernelTier,
     pub fused: bool,
     pub kernels: KernelCache,
+    /// A 16-byte storage buffer for binding slots a dispatch leaves unused where their
+    /// buffer would alias another slot's (`Commands::without_aliasing`).
+    pub unused: Arc<GpuBuffer>,
     pub bind_groups: BindGroupCache,
     pub pool: BufferPool,
     pub params_arena: ParamArena,
@@ -397,6 +436,8 @@ struct Opened {
     lost: Arc<Mutex<Option<String>>>,
 }
 
+// The blocking constructors: native only, each a wrapper over its future.
+#[cfg(not(target_arch = "wasm32"))]
 impl Engine {
     /// Opens the adapter named by `WGPU_ADAPTER_NAME` (substring match) or the best one.
     pub fn new() -> Result<Engine> {
@@ -413,11 +454,19 @@ impl Engine {
 
     /// An engine on the adapter and with the kernel choices `opts` names.
     pub fn with_options(opts: EngineOptions) -> Result<Engine> {
-        let (_instance, adapter) = select_adapter(&opts.adapter)?;
-        Self::open(&adapter, &opts)
+        block_on(Self::with_options_async(opts))
+    }
+}
+
+impl Engine {
+    /// [`Engine::with_options`] as a future: the form that also runs in a browser, where the
+    /// adapter and the device arrive only after the page's code has yielded.
+    pub async fn with_options_async(opts: EngineOptions) -> Result<Engine> {
+        let (_instance, adapter) = select_adapter_async(&opts.adapter).await?;
+        Self::open(&adapter, &opts).await
     }
 
-    fn open(adapter: &wgpu::Adapter, opts: &EngineOptions) -> Result<Engine> {
+    async fn open(adapter: &wgpu::Adapter, opts: &EngineOptions) -> Result<Engine> {
         let info = adapter.get_info();
         let wanted = wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
@@ -433,7 +482,9 @@ impl Engine {
             required_limits: limits.clone(),
             ..Default::default()
         };
-        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+        let (device, queue) = adapter
+            .request_device(&desc)
+            .await
             .map_err(|e| Error::RequestDevice { adapter: info.name.clone(), msg: e.to_string() })?;
         let uncaptured = Arc::new(Mutex::new(None));
         let sink = uncaptured.clone();
@@ -488,15 +539,24 @@ impl Engine {
             max_binding = max_binding.min(cap);
         }
         let mut linear = opts.linear.unwrap_or(LinearPath::choose(opts.kernels, &info, features));
-        if linear == LinearPath::CpuSubgroup && !features.contains(wgpu::Features::SUBGROUP) {
+        // The subgroup kernels broadcast from lanes 0..8: with narrower subgroups (SwiftShader's
+        // are 4 wide) they compute wrong results, so a forced `CpuSubgroup` falls back too.
+        if linear == LinearPath::CpuSubgroup && !eight_wide_subgroups(&info, features) {
             linear = LinearPath::CpuNoSubgroup;
         }
         let tier = opts.tier.unwrap_or(KernelTier::Auto);
+        let unused = Arc::new(GpuBuffer::external(device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("tgraph unused slot"),
+            size: 16,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        })));
         Ok(Engine {
             inner: Arc::new(Inner {
                 device,
                 queue,
                 report,
+                backend: info.backend,
                 features,
                 limits,
                 max_binding,
@@ -504,6 +564,7 @@ impl Engine {
                 tier,
                 fused: opts.fused.unwrap_or(true),
                 kernels: KernelCache::default(),
+                unused,
                 bind_groups: BindGroupCache::default(),
                 pool: BufferPool::default(),
                 params_arena: Default::default(),
@@ -552,6 +613,11 @@ impl Engine {
     /// Whether GPU timestamp queries can time passes.
     pub fn has_timestamps(&self) -> bool {
         self.inner.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+    /// The placeholder a dispatch binds at a storage slot it leaves unused (see
+    /// `Commands::without_aliasing`).
+    pub(crate) fn unused_slot(&self) -> Arc<GpuBuffer> {
+        self.inner.unused.clone()
     }
     /// Number of GPU buffers created so far (a warmed-up step adds none).
     pub fn buffers_created(&self) -> u64 {
@@ -603,8 +669,47 @@ impl Engine {
         let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let val = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let out = f();
-        let val_err = pollster::block_on(val.pop());
-        let oom_err = pollster::block_on(oom.pop());
+        #[cfg(target_arch = "wasm32")]
+        return self.defer_scoped(op, out, val, oom);
+        #[cfg(not(target_arch = "wasm32"))]
+        return self.finish_scoped(op, out, block_on(val.pop()), block_on(oom.pop()));
+    }
+
+    /// In a browser the scopes' errors arrive only after the page's code yields: they are
+    /// recorded like uncaptured errors and fail the next call (at the latest the next
+    /// readback, which awaits the GPU).
+    #[cfg(target_arch = "wasm32")]
+    fn defer_scoped<T>(
+        &self,
+        op: &str,
+        out: T,
+        val: wgpu::ErrorScopeGuard,
+        oom: wgpu::ErrorScopeGuard,
+    ) -> Result<T> {
+        let sink = self.inner.uncaptured.clone();
+        let op = op.to_string();
+        // Popped now, in stack order; only their answers are awaited later.
+        let (val_err, oom_err) = (val.pop(), oom.pop());
+        wasm_bindgen_futures::spawn_local(async move {
+            let (val_err, oom_err) = (val_err.await, oom_err.await);
+            if let Some(e) = oom_err.or(val_err) {
+                if let Ok(mut slot) = sink.lock() {
+                    slot.get_or_insert_with(|| format!("{op}: {e}"));
+                }
+            }
+        });
+        Ok(out)
+    }
+
+    /// Natively the popped scopes are ready at once.
+    #[cfg(not(target_arch = "wasm32"))]
+    fn finish_scoped<T>(
+        &self,
+        op: &str,
+        out: T,
+        val_err: Option<wgpu::Error>,
+        oom_err: Option<wgpu::Error>,
+    ) -> Result<T> {
         if let Some(e) = oom_err {
             return Err(Error::OutOfMemory { op: op.to_string(), msg: e.to_string() });
         }
@@ -615,7 +720,8 @@ impl Engine {
         Ok(out)
     }
 
-    /// Blocks until all submitted work is done.
+    /// Blocks until all submitted work is done (natively; in a browser it returns at once,
+    /// and awaiting a readback is what waits).
     pub fn wait(&self) -> Result<()> {
         self.inner
             .device
@@ -691,6 +797,10 @@ impl Engine {
         }
         let cache = &self.inner.kernels;
         if cache.pipelines.lock().map(|m| m.contains_key(&best)).unwrap_or(false) {
+            return Ok(best);
+        }
+        // A browser compiles pipelines off the page's thread by itself, and wasm has no threads.
+        if cfg!(target_arch = "wasm32") {
             return Ok(best);
         }
         let start = cache.background.lock().map(|mut b| b.insert(best)).unwrap_or(false);
@@ -778,9 +888,13 @@ impl Engine {
                 Some(m) => m.clone(),
                 None => {
                     let m = self.scoped(&label, || {
+                        let source = match self.inner.backend {
+                            wgpu::Backend::BrowserWebGpu => fam.webgpu_source(),
+                            _ => fam.source.into(),
+                        };
                         let desc = wgpu::ShaderModuleDescriptor {
                             label: Some(fam.name),
-                            source: wgpu::ShaderSource::Wgsl(fam.source.into()),
+                            source: wgpu::ShaderSource::Wgsl(source),
                         };
                         // SAFETY: only the bounds checks are off. Every dispatch goes through
                         // `Commands::dispatch`, which refuses one whose reach (the bytes its

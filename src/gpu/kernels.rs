@@ -113,7 +113,52 @@ impl KernelNeeds {
     }
 }
 
+/// The device features whose WGSL needs an `enable` directive, and the extension each enables
+/// (the WGSL specification's enable-extensions; the render-only ones are here for
+/// completeness).
+const ENABLE_EXTENSIONS: &[(wgpu::Features, &str)] = &[
+    (wgpu::Features::SHADER_F16, "f16"),
+    (wgpu::Features::SUBGROUP, "subgroups"),
+    (wgpu::Features::CLIP_DISTANCES, "clip_distances"),
+    (wgpu::Features::DUAL_SOURCE_BLENDING, "dual_source_blending"),
+    (wgpu::Features::PRIMITIVE_INDEX, "primitive_index"),
+];
+
+/// Whether `source` already declares `enable NAME;` (possibly among other extensions).
+fn enables(source: &str, name: &str) -> bool {
+    source.lines().map(str::trim_start).filter_map(|l| l.strip_prefix("enable ")).any(|rest| {
+        let list = rest.split(';').next().unwrap_or("");
+        list.split(',').any(|e| e.trim() == name)
+    })
+}
+
 impl Family {
+    /// The WGSL to hand to a WebGPU implementation (Dawn, a browser): [`Family::source`] with
+    /// the `enable` directive the WGSL specification asks for in front of it for each of
+    /// [`Family::requires`]'s features that has one (`enable subgroups;` for
+    /// `Features::SUBGROUP`, `enable f16;` for `Features::SHADER_F16`), unless the source
+    /// declares it already. Each directive is one line, so a line `n` of the source is line
+    /// `n + k` here for `k` directives.
+    ///
+    /// Two sources because the compilers disagree: naga 30, which wgpu's native backends feed
+    /// [`Family::source`] to, rejects `enable subgroups;` (an enable extension it lists but
+    /// does not implement, gfx-rs/wgpu#5555) and takes the subgroup builtins without it, while
+    /// WebGPU implementations refuse those builtins without it (Tint: "cannot call built-in
+    /// function 'subgroupBroadcast' without extension 'subgroups'"). A family without such a
+    /// feature gets its source back unchanged (borrowed).
+    pub fn webgpu_source(&self) -> std::borrow::Cow<'static, str> {
+        let directives: String = ENABLE_EXTENSIONS
+            .iter()
+            .filter(|(feature, name)| self.requires.contains(*feature) && !enables(self.source, name))
+            .map(|(_, name)| format!("enable {name};\n"))
+            .collect();
+        if directives.is_empty() {
+            std::borrow::Cow::Borrowed(self.source)
+        } else {
+            std::borrow::Cow::Owned(directives + self.source)
+        }
+    }
+
     /// Storage buffers its layout binds (every binding but the uniform at 0).
     pub fn storage_buffers(&self) -> u32 {
         self.layout.iter().filter(|b| **b != Bind::Uniform).count() as u32
@@ -239,4 +284,39 @@ pub fn layout_entries(layout: &[Bind]) -> Vec<wgpu::BindGroupLayoutEntry> {
             count: None,
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn family(source: &'static str, requires: wgpu::Features) -> Family {
+        Family {
+            name: "t",
+            source,
+            layout: &[Bind::Uniform],
+            params: ParamsLayout { rust_type: "P", size: 16, fields: &[] },
+            requires,
+        }
+    }
+
+    #[test]
+    fn webgpu_source_prepends_the_enable_directives_the_features_need() {
+        let src = "// k\n@compute @workgroup_size(1) fn main() {}\n";
+        let plain = family(src, wgpu::Features::empty()).webgpu_source();
+        assert!(matches!(plain, std::borrow::Cow::Borrowed(s) if s == src));
+        // A feature without a directive adds none.
+        let ts = family(src, wgpu::Features::TIMESTAMP_QUERY).webgpu_source();
+        assert_eq!(ts, src);
+        let sg = family(src, wgpu::Features::SUBGROUP).webgpu_source();
+        assert_eq!(sg, format!("enable subgroups;\n{src}"));
+        let both = family(src, wgpu::Features::SUBGROUP | wgpu::Features::SHADER_F16).webgpu_source();
+        assert_eq!(both, format!("enable f16;\nenable subgroups;\n{src}"));
+        // A directive the source has already is not repeated.
+        let has = "enable f16;\n@compute @workgroup_size(1) fn main() {}\n";
+        let f16 = family(has, wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP).webgpu_source();
+        assert_eq!(f16, format!("enable subgroups;\n{has}"));
+        assert!(enables("enable f16, subgroups;", "subgroups"));
+        assert!(!enables("// enable subgroups;", "subgroups"));
+    }
 }

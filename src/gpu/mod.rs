@@ -6,16 +6,22 @@ pub(crate) mod commands;
 pub(crate) mod context;
 pub(crate) mod kernels;
 pub(crate) mod pool;
+#[cfg(not(target_arch = "wasm32"))]
 mod shared;
+pub(crate) mod wait;
 
 pub use bind_groups::Binding;
 pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
+#[cfg(not(target_arch = "wasm32"))]
+pub use context::{list_adapters, select_adapter};
 pub use context::{
-    list_adapters, quiet_device_select_without_display, select_adapter, AdapterChoice, AdapterReport, Engine,
-    EngineOptions, KernelTier, Kernels, LimitsRequest, LinearPath, ENGINE_VARS, LAVAPIPE_HINT,
+    list_adapters_async, quiet_device_select_without_display, select_adapter_async, AdapterChoice,
+    AdapterReport, Engine, EngineOptions, KernelTier, Kernels, LimitsRequest, LinearPath, ENGINE_VARS,
+    LAVAPIPE_HINT,
 };
 pub(crate) use kernels::ParamsLayout;
 pub use pool::GpuBuffer;
+#[cfg(not(target_arch = "wasm32"))]
 pub use shared::{shared_engine, shared_engine_with};
 
 /// Workgroups for a 1-D kernel of `len` invocations in groups of `wg`, folded into 2-D

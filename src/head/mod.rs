@@ -9,6 +9,8 @@
 //! ```
 use crate::batch::{BatchLayout, Repr};
 use crate::error::{Error, Phase, Result};
+#[cfg(not(target_arch = "wasm32"))]
+use crate::gpu::wait::block_on;
 use crate::gpu::{Commands, Engine};
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
@@ -112,6 +114,16 @@ impl HeadConfig {
     /// Parameter count (6 394 883 at the official sizes).
     pub fn num_params(&self) -> usize {
         self.layers().iter().map(|(_, i, o)| i * o + o).sum()
+    }
+
+    /// Useful FLOPs of one training step over `cameras` cameras and `rows` pair rows:
+    /// 2·M·N·K for each matmul of forward, dX and dW (the bench's and the page's step rows).
+    pub fn step_flops(&self, cameras: usize, rows: usize) -> f64 {
+        let (d, h1, h2) = (self.feature_dim as f64, self.hidden1 as f64, self.hidden2 as f64);
+        let (c, r) = (cameras as f64, rows as f64);
+        let rest = 6.0 * r * (h1 * h1 + h1 * h2 + 2.0 * h2 * h2 + 3.0 * h2);
+        let first = if self.factorized { 12.0 * c * d * h1 } else { 6.0 * r * 2.0 * d * h1 };
+        first + rest
     }
 }
 
@@ -618,10 +630,25 @@ impl TGraphHead {
     /// `targets` is `[R, 3]` and `mask` `[R]` in the row order of docs/spec.md §2 (see
     /// [`crate::geometry::targets`] to build them from poses). Bad input is an error and
     /// changes nothing.
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn step(
         &mut self,
         layout: &BatchLayout,
         features: Features,
+        targets: &[f32],
+        mask: &[f32],
+        opts: &StepOptions,
+    ) -> Result<StepOutput> {
+        block_on(self.step_async(layout, features, targets, mask, opts))
+    }
+
+    /// [`TGraphHead::step`] as a future: the same step, resolving once its readbacks (the
+    /// loss, dL/dfeatures on the host, the finite check) are back. Without readbacks it
+    /// resolves as soon as the step is submitted.
+    pub async fn step_async(
+        &mut self,
+        layout: &BatchLayout,
+        features: Features<'_>,
         targets: &[f32],
         mask: &[f32],
         opts: &StepOptions,
@@ -631,7 +658,7 @@ impl TGraphHead {
         let steps_before = self.params.steps_submitted();
         let mut cmds = self.engine.commands("tgraph step");
         let f = f.record(&mut cmds);
-        let result = (|| {
+        let result = async {
             let want_df = opts.feature_grad != FeatureGrad::None;
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
@@ -648,19 +675,19 @@ impl TGraphHead {
             self.last_loss = Some(loss_t);
             let mut out = StepOutput::default();
             if let Some(id) = loss_rb {
-                out.loss = done.read_f32(id)?.first().copied();
+                out.loss = done.read_f32_async(id).await?.first().copied();
             }
             if let Some(id) = grad_rb {
-                out.grad_features = Some(done.read_f32(id)?);
+                out.grad_features = Some(done.read_f32_async(id).await?);
             }
             if opts.feature_grad == FeatureGrad::Device {
                 out.grad_tensor = grad;
             }
             if opts.check_finite {
-                let (_, refused) = self.params.optimizer_state()?;
+                let (_, refused) = self.params.optimizer_state_async().await?;
                 if refused {
                     for tape in &tapes {
-                        if let Some(e) = tape.find_non_finite()? {
+                        if let Some(e) = tape.find_non_finite_async().await? {
                             return Err(e);
                         }
                     }
@@ -672,7 +699,8 @@ impl TGraphHead {
                 }
             }
             Ok(out)
-        })();
+        }
+        .await;
         if result.is_err() && self.params.steps_submitted() != steps_before {
             // The submission failed or the step was refused on the GPU: either way nothing
             // was applied, so the next step is still step `steps_before + 1`.
@@ -688,15 +716,27 @@ impl TGraphHead {
     }
 
     /// The loss of the most recent step, read back now (waits for the GPU).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn last_loss(&self) -> Result<Option<f32>> {
+        block_on(self.last_loss_async())
+    }
+
+    /// [`TGraphHead::last_loss`] as a future.
+    pub async fn last_loss_async(&self) -> Result<Option<f32>> {
         match &self.last_loss {
-            Some(t) => Ok(t.to_host(&self.engine)?.first().copied()),
+            Some(t) => Ok(t.to_host_async(&self.engine).await?.first().copied()),
             None => Ok(None),
         }
     }
 
     /// Pairwise translations `[R, 3]` for a batch (pair-t rows include the + e3 of docs/spec.md §3).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn predict(&mut self, layout: &BatchLayout, features: Features) -> Result<Vec<f32>> {
+        block_on(self.predict_async(layout, features))
+    }
+
+    /// [`TGraphHead::predict`] as a future.
+    pub async fn predict_async(&mut self, layout: &BatchLayout, features: Features<'_>) -> Result<Vec<f32>> {
         let mut f = self.check_features(layout, features)?;
         let entry = self.layout_entry(layout)?;
         let mut out = Vec::with_capacity(3 * self.num_rows(layout));
@@ -707,7 +747,7 @@ impl TGraphHead {
             let fv = tape.input(f.record(&mut cmds), false);
             let (y, with_e3) = self.record_prediction(&mut tape, &mut cmds, fv, &ix)?;
             let id = cmds.readback(&y.exact_binding())?;
-            let mut rows = cmds.submit()?.read_f32(id)?;
+            let mut rows = cmds.submit()?.read_f32_async(id).await?;
             if !with_e3 {
                 let z = self.z_offset();
                 for row in rows.chunks_mut(3) {
@@ -721,10 +761,22 @@ impl TGraphHead {
 
     /// Forward, loss and backward only (no update), for gradient checks: returns the loss,
     /// dL/dfeatures and the parameter gradients.
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn gradients(
         &mut self,
         layout: &BatchLayout,
         features: Features,
+        targets: &[f32],
+        mask: &[f32],
+    ) -> Result<(f32, Vec<f32>, Vec<NamedTensor>)> {
+        block_on(self.gradients_async(layout, features, targets, mask))
+    }
+
+    /// [`TGraphHead::gradients`] as a future.
+    pub async fn gradients_async(
+        &mut self,
+        layout: &BatchLayout,
+        features: Features<'_>,
         targets: &[f32],
         mask: &[f32],
     ) -> Result<(f32, Vec<f32>, Vec<NamedTensor>)> {
@@ -737,9 +789,9 @@ impl TGraphHead {
         let loss_rb = cmds.readback(&loss.exact_binding())?;
         let grad_rb = cmds.readback(&df.exact_binding())?;
         let done = cmds.submit()?;
-        let loss = done.read_f32(loss_rb)?[0];
-        let df = done.read_f32(grad_rb)?;
-        Ok((loss, df, self.params.grads()?))
+        let loss = done.read_f32_async(loss_rb).await?[0];
+        let df = done.read_f32_async(grad_rb).await?;
+        Ok((loss, df, self.params.grads_async().await?))
     }
 }
 

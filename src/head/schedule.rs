@@ -19,7 +19,7 @@ use crate::ops::pair_embed;
 use crate::ops::pair_gather::{self, PairIndex};
 use crate::ops::{activation, l1_loss};
 use crate::params::{LinearParam, ParamSet};
-use crate::tape::{has_non_finite, CustomLoss, GradSlot, LossSpec, Tape, Var};
+use crate::tape::{CustomLoss, GradSlot, LossSpec, Tape, Var, Watched};
 use crate::tensor::Tensor;
 use std::sync::Arc;
 
@@ -307,7 +307,7 @@ impl CustomLoss for HeadLoss {
         self.head.head_backward(cmds, &self.acts, &self.decode, &self.spec, df)
     }
 
-    fn find_non_finite(&self, engine: &Engine) -> Result<Option<Error>> {
+    fn intermediates(&self) -> Vec<Watched<'_>> {
         let a = &self.acts;
         let first = if self.head.factorized { "pair_embed + leaky_relu" } else { "linear + leaky_relu" };
         let values = [
@@ -319,17 +319,19 @@ impl CustomLoss for HeadLoss {
             (Some(&a.a3), "linear + leaky_relu", LAYER_NAMES[3]),
             (Some(&a.y), "linear + add + leaky_relu", LAYER_NAMES[4]),
         ];
-        for (t, op, layer) in values {
-            let Some(t) = t else { continue };
-            if has_non_finite(&t.to_host(engine)?) {
-                return Ok(Some(Error::Anomaly {
-                    op: format!("{op} (fused head)"),
-                    tensor: format!("output of {layer}"),
-                    phase: Phase::Forward,
-                }));
-            }
-        }
-        Ok(None)
+        values
+            .into_iter()
+            .filter_map(|(t, op, layer)| {
+                Some(Watched {
+                    value: t?,
+                    anomaly: Error::Anomaly {
+                        op: format!("{op} (fused head)"),
+                        tensor: format!("output of {layer}"),
+                        phase: Phase::Forward,
+                    },
+                })
+            })
+            .collect()
     }
 }
 

@@ -1,8 +1,8 @@
 //! The element-wise kernels (`activation`): leaky ReLU, its backward and the add against f64;
 //! `accumulate` copying or adding; the leaky ReLU's backward against finite differences; the
 //! leaky ReLU's PyTorch fixtures (`F.leaky_relu`, slopes 0.01 and 0, exact zeros in x).
+use super::check_op_fixture;
 use super::common::*;
-use super::{close, op_fixture, PARITY_TOL};
 use tgraph::ops::activation;
 use tgraph::Tensor;
 
@@ -98,23 +98,7 @@ fn element_wise_ops_refuse_operands_of_other_lengths() {
 /// `L = Σ u ⊙ y`, with every fifth x exactly zero (PyTorch's x = 0 takes the slope branch).
 #[test]
 fn leaky_relu_matches_pytorch_fixtures() {
-    let e = engine();
     for name in ["leaky_relu_s001", "leaky_relu_s0"] {
-        let f = op_fixture(name);
-        assert_eq!(f.meta("op").unwrap(), "leaky_relu");
-        let slope: f32 = f.meta_parse("slope").unwrap();
-        let (shape, x) = f.f32("x").unwrap();
-        let (rows, cols) = (shape[0], shape[1]);
-        assert!(x.iter().filter(|&&v| v == 0.0).count() >= rows * cols / 5, "{name}: no zeros in x");
-        let xt = Tensor::from_host(e, &x, rows, cols).unwrap();
-        let ut = Tensor::from_host(e, &f.f32_shaped("u", &[rows, cols]).unwrap(), rows, cols).unwrap();
-        let [y, dx] = [(); 2].map(|_| Tensor::empty(e, rows, cols).unwrap());
-        let mut c = e.commands("test");
-        activation::leaky_relu(&mut c, slope, &xt.view(), &y.view()).unwrap();
-        activation::leaky_relu_backward(&mut c, slope, &xt.view(), &ut.view(), &dx.view(), false).unwrap();
-        c.submit().unwrap();
-        let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: y"), &y.to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        close(&format!("{name}: grad.x"), &dx.to_host(e).unwrap(), &want("grad.x"), PARITY_TOL);
+        check_op_fixture(name);
     }
 }

@@ -1,8 +1,8 @@
 //! The optimiser (`adamw`): the step against its f32 mirror and the f64 formula, and a step
 //! with non-finite gradients refused (no change, not counted, flagged); the PyTorch fixture
 //! (`torch.optim.AdamW`, 5 steps, non-default betas, ε and weight decay).
+use super::check_op_fixture;
 use super::common::*;
-use super::{close, op_fixture, PARITY_TOL};
 use tgraph::ops::adamw;
 use tgraph::Tensor;
 
@@ -97,38 +97,5 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
 /// every step.
 #[test]
 fn adamw_matches_the_pytorch_fixture() {
-    let e = engine();
-    let name = "adamw_5steps";
-    let f = op_fixture(name);
-    assert_eq!(f.meta("op").unwrap(), "adamw");
-    let cfg = adamw::AdamWConfig {
-        lr: f.meta_parse("lr").unwrap(),
-        beta1: f.meta_parse("beta1").unwrap(),
-        beta2: f.meta_parse("beta2").unwrap(),
-        eps: f.meta_parse("eps").unwrap(),
-        weight_decay: f.meta_parse("weight_decay").unwrap(),
-    };
-    assert_ne!(cfg, adamw::AdamWConfig { lr: cfg.lr, ..Default::default() }, "{name}: default settings");
-    let (shape, th0) = f.f32("theta0").unwrap();
-    let len = shape[0];
-    let (gshape, grads) = f.f32("grad").unwrap();
-    let steps = gshape[0];
-    assert_eq!(gshape[1], len, "{name}: grad shape");
-    let theta = Tensor::from_host(e, &th0, len, 1).unwrap();
-    let m = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
-    let v = Tensor::from_host(e, &vec![0.0; len], len, 1).unwrap();
-    let opt = adamw_buffers(e, &cfg);
-    let want = |k: &str| f.f64(k).unwrap().1;
-    let (wt, wm, wv) = (want("theta"), want("exp_avg"), want("exp_avg_sq"));
-    for t in 0..steps {
-        let gt = Tensor::from_host(e, &grads[t * len..(t + 1) * len], len, 1).unwrap();
-        run_adamw(e, &cfg, [&theta, &m, &v, &gt], &gt, &opt);
-        let row = t * len..(t + 1) * len;
-        let what = |k: &str| format!("{name}: {k} after step {}", t + 1);
-        close(&what("theta"), &theta.to_host(e).unwrap(), &wt[row.clone()], PARITY_TOL);
-        close(&what("exp_avg"), &m.to_host(e).unwrap(), &wm[row.clone()], PARITY_TOL);
-        close(&what("exp_avg_sq"), &v.to_host(e).unwrap(), &wv[row], PARITY_TOL);
-    }
-    let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
-    assert_eq!(state, vec![steps as u32, 0]);
+    check_op_fixture("adamw_5steps");
 }

@@ -2,11 +2,9 @@
 //! mixed, n = 33 and 64, head dims 1, 3, 5), bad shapes refused; the backward against finite
 //! differences; the PyTorch fixtures (`scaled_dot_product_attention` with a block mask).
 use super::common::*;
-use super::{close, op_fixture, PARITY_TOL};
-use std::sync::Arc;
+use super::{check_op_fixture, close};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::BatchLayout;
-use tgraph::Tape;
 use tgraph::Tensor;
 
 /// Batches of the attention tests: n = 2..8 mixed, a single pair, n = 33, n = 64 beside 3.
@@ -118,29 +116,7 @@ fn attention_backward_matches_finite_differences() {
 
 #[test]
 fn attention_matches_pytorch_fixtures() {
-    let e = engine();
     for name in ["attention_mixed", "attention_long"] {
-        let f = op_fixture(name);
-        assert_eq!(f.meta("op").unwrap(), "attention");
-        let heads: usize = f.meta_parse("heads").unwrap();
-        let (shape, qkv) = f.f32("qkv").unwrap();
-        let n = shape[0];
-        let layout = BatchLayout::from_i64(&f.i64("offsets").unwrap().1, n).unwrap();
-        let ix = Arc::new(SeqIndex::new(e, &layout).unwrap());
-        let mut c = e.commands("test");
-        let mut tape = Tape::new(e);
-        let qv = tape.input(Tensor::from_host(e, &qkv, n, shape[1]).unwrap(), true);
-        let y = tape.attention(&mut c, qv, &ix, heads).unwrap();
-        tape.set_grad(y, Tensor::from_host(e, &f.f32("u").unwrap().1, n, shape[1] / 3).unwrap()).unwrap();
-        tape.backward(&mut c).unwrap();
-        c.submit().unwrap();
-        let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        close(
-            &format!("{name}: grad.qkv"),
-            &tape.grad(qv).unwrap().to_host(e).unwrap(),
-            &want("grad.qkv"),
-            PARITY_TOL,
-        );
+        check_op_fixture(name);
     }
 }

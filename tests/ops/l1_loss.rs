@@ -2,9 +2,9 @@
 //! representations and reductions, masks and exact ties, whole and in row chunks; the
 //! gradient against finite differences; the PyTorch fixtures (docs/spec.md §4 as a PyTorch
 //! expression, pair-t mean and relative-t sum).
+use super::check_op_fixture;
 use super::common::*;
 use super::layouts;
-use super::{close, op_fixture, PARITY_TOL};
 use tgraph::ops::l1_loss;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::BatchLayout;
@@ -143,33 +143,7 @@ fn l1_loss_backward_matches_finite_differences() {
 /// `+ e3`) mean and relative-t sum, the scales from `tgraph_scales`.
 #[test]
 fn l1_loss_matches_pytorch_fixtures() {
-    let e = engine();
     for name in ["l1_loss_pair_t_mean", "l1_loss_relative_t_sum"] {
-        let f = op_fixture(name);
-        assert_eq!(f.meta("op").unwrap(), "l1_loss");
-        let repr: Repr = f.meta_parse("repr").unwrap();
-        let red: Reduction = f.meta_parse("reduction").unwrap();
-        let offsets: Vec<usize> = f.i64("offsets").unwrap().1.iter().map(|&v| v as usize).collect();
-        let layout = BatchLayout::new(&offsets, offsets[offsets.len() - 1]).unwrap();
-        let ix = PairIndex::new(e, &layout, repr.into()).unwrap();
-        let rows = ix.rows;
-        let scale: Vec<f32> = tgraph::tgraph_scales(&layout, repr, red).iter().map(|&v| v as f32).collect();
-        let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
-        let (pred, target, mask) = (
-            f.f32_shaped("pred", &[rows, 3]).unwrap(),
-            f.f32_shaped("target", &[rows, 3]).unwrap(),
-            f.f32_shaped("mask", &[rows]).unwrap(),
-        );
-        let z_offset = if repr == Repr::PairT { 1.0 } else { 0.0 };
-        let (loss, grad) = run_l1(
-            e,
-            &ix,
-            &st,
-            &Rows { pred: &pred, target: &target, mask: &mask, row_start: 0, z_offset },
-            1.0,
-        );
-        let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: loss"), &[loss], &want("loss"), PARITY_TOL);
-        close(&format!("{name}: grad.pred"), &grad, &want("grad.pred"), PARITY_TOL);
+        check_op_fixture(name);
     }
 }

@@ -2,9 +2,8 @@
 //! and overwriting; the backward against finite differences; the PyTorch fixtures
 //! (`nn.LayerNorm`, tests/fixtures/make_op_fixtures.py).
 use super::common::*;
-use super::{close, norm_param, op_fixture, EPS, PARITY_TOL};
+use super::{check_op_fixture, close, norm_param, EPS};
 use tgraph::ops::layer_norm;
-use tgraph::Tape;
 use tgraph::Tensor;
 
 #[test]
@@ -64,35 +63,8 @@ fn layer_norm_backward_matches_finite_differences() {
 
 #[test]
 fn layer_norm_matches_pytorch_fixtures() {
-    let e = engine();
     for name in ["layer_norm_d20", "layer_norm_d7_eps"] {
-        let f = op_fixture(name);
-        assert_eq!(f.meta("op").unwrap(), "layer_norm");
-        let eps: f32 = f.meta_parse("eps").unwrap();
-        let (shape, x) = f.f32("x").unwrap();
-        let (rows, d) = (shape[0], shape[1]);
-        let p = norm_param(&f.f32("weight").unwrap().1, &f.f32("bias").unwrap().1, &vec![0.0; 2 * d]);
-        let xt = Tensor::from_host(e, &x, rows, d).unwrap();
-        let mut c = e.commands("test");
-        let mut tape = Tape::new(e);
-        let xv = tape.input(xt, true);
-        let y = tape.layer_norm(&mut c, xv, &p, eps).unwrap();
-        tape.set_grad(y, Tensor::from_host(e, &f.f32("u").unwrap().1, rows, d).unwrap()).unwrap();
-        tape.backward(&mut c).unwrap();
-        c.submit().unwrap();
-        let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: y"), &tape.value(y).to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        close(
-            &format!("{name}: grad.x"),
-            &tape.grad(xv).unwrap().to_host(e).unwrap(),
-            &want("grad.x"),
-            PARITY_TOL,
-        );
-        let (g, b) = (&p.grads.gain, &p.grads.bias);
-        let g = e.read_f32(&g.buffer, g.offset, d).unwrap();
-        let b = e.read_f32(&b.buffer, b.offset, d).unwrap();
-        close(&format!("{name}: grad.weight"), &g, &want("grad.weight"), PARITY_TOL);
-        close(&format!("{name}: grad.bias"), &b, &want("grad.bias"), PARITY_TOL);
+        check_op_fixture(name);
     }
 }
 

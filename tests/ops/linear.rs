@@ -7,8 +7,8 @@
 //! strided fallback — whole and in row chunks, vec4 loads against scalar ones bit for bit, and
 //! the variant each adapter's limits pick; the PyTorch fixtures (`nn.Linear`, plain and with the
 //! leaky ReLU epilogue).
+use super::check_op_fixture;
 use super::common::*;
-use super::{close, op_fixture, PARITY_TOL};
 use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
 use tgraph::Tensor;
@@ -932,56 +932,7 @@ fn the_variant_follows_the_limits_and_fits_them() {
 /// output, then dX and dW + db of the plain layer.
 #[test]
 fn linear_matches_pytorch_fixtures() {
-    let e = engine();
     for name in ["linear_r17_i13_o7", "linear_r33_i40_o24_lrelu"] {
-        let f = op_fixture(name);
-        assert_eq!(f.meta("op").unwrap(), "linear");
-        let slope: f32 = f.meta_parse("slope").unwrap();
-        let act = match f.meta("epilogue").unwrap() {
-            "none" => false,
-            "leaky_relu" => true,
-            other => panic!("{name}: unknown epilogue {other}"),
-        };
-        let (shape, x) = f.f32("x").unwrap();
-        let (rows, inp) = (shape[0], shape[1]);
-        let (wshape, w) = f.f32("weight").unwrap();
-        let out = wshape[0];
-        assert_eq!(wshape[1], inp, "{name}: weight shape");
-        let layer = padded_params(e, &w, &f.f32_shaped("bias", &[out]).unwrap(), out, inp);
-        let pad = 4;
-        let grads = e.upload(&vec![0.0f32; pad + out * inp + out]).unwrap();
-        let grad = Linear::row_major(&grads, pad, [out, inp], Some(pad + out * inp));
-        let xt = Tensor::from_host(e, &x, rows, inp).unwrap();
-        let ut = Tensor::from_host(e, &f.f32_shaped("u", &[rows, out]).unwrap(), rows, out).unwrap();
-        let [y, pre, dpre] = [(); 3].map(|_| Tensor::empty(e, rows, out).unwrap());
-        let dx = Tensor::empty(e, rows, inp).unwrap();
-        let mut c = e.commands("test");
-        let epi = if act { linear::Epilogue::LeakyRelu(slope) } else { linear::Epilogue::None };
-        linear::forward(&mut c, &xt.view(), &layer, &y.view(), &epi).unwrap();
-        let dy = if act {
-            linear::forward(&mut c, &xt.view(), &layer, &pre.view(), &linear::Epilogue::None).unwrap();
-            tgraph::ops::activation::leaky_relu_backward(
-                &mut c,
-                slope,
-                &pre.view(),
-                &ut.view(),
-                &dpre.view(),
-                false,
-            )
-            .unwrap();
-            dpre.view()
-        } else {
-            ut.view()
-        };
-        linear::backward_input(&mut c, &dy, &layer, &dx.view(), false).unwrap();
-        linear::backward_weight(&mut c, &dy, &xt.view(), &grad).unwrap();
-        c.submit().unwrap();
-        let want = |k: &str| f.f64(k).unwrap().1;
-        close(&format!("{name}: y"), &y.to_host(e).unwrap(), &want("y"), PARITY_TOL);
-        close(&format!("{name}: grad.x"), &dx.to_host(e).unwrap(), &want("grad.x"), PARITY_TOL);
-        let g = e.read_f32(&grads, 0, pad + out * inp + out).unwrap();
-        assert!(g[..pad].iter().all(|&v| v == 0.0), "{name}: padding before W was touched");
-        close(&format!("{name}: grad.weight"), &g[pad..pad + out * inp], &want("grad.weight"), PARITY_TOL);
-        close(&format!("{name}: grad.bias"), &g[pad + out * inp..], &want("grad.bias"), PARITY_TOL);
+        check_op_fixture(name);
     }
 }

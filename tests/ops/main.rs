@@ -56,16 +56,27 @@ fn norm_param(gamma: &[f32], beta: &[f32], grad0: &[f32]) -> NormParam {
     Param { values: on(e.upload(&flat).unwrap()), grads: on(e.upload(&g).unwrap()) }
 }
 
-fn op_fixture(name: &str) -> tgraph::io::TensorFile {
+/// Runs the PyTorch op fixture `tests/fixtures/NAME.op.safetensors` through
+/// `tgraph-conformance` (the checks the browser page runs too: the same ops, to its `OP_TOL`)
+/// on the test engine, and fails naming every tensor beyond tolerance and its kernels.
+#[track_caller]
+fn check_op_fixture(name: &str) {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
         .join(format!("{name}.op.safetensors"));
-    tgraph::io::TensorFile::read(&p).unwrap_or_else(|e| panic!("{name}: {e}"))
+    let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let devs = pollster::block_on(tgraph_conformance::op_fixture(engine(), name, &bytes))
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+    assert!(!devs.is_empty(), "{name}: nothing compared");
+    let failed: Vec<String> = devs.iter().filter(|d| !d.ok()).map(|d| d.to_string()).collect();
+    assert!(
+        failed.is_empty(),
+        "{} of {} tensors beyond tolerance:\n{}",
+        failed.len(),
+        devs.len(),
+        failed.join("\n")
+    );
 }
-
-/// Float32 on both sides: outputs and gradients to 1e-5 of each tensor's largest magnitude
-/// (the script checks its float32 run against float64 to 1e-6).
-const PARITY_TOL: f64 = 1e-5;
 
 /// The comparison every kernel test relies on cannot be passed by a NaN output (a NaN never
 /// wins a max-fold, so without the check it would read as a zero error).

@@ -43,7 +43,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         c.hidden2,
         input.layout.num_sequences(),
         engine.adapter().label(),
-        linear_path_name(engine.linear_path())
+        engine.linear_path().as_str()
     );
     let bar = progress(input.steps as u64, "replay");
     let (out, head) = input.run(&engine, !args.naive, |k| bar.set_position(k as u64))?;
@@ -65,60 +65,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Max |a − b| over max |b| of a tensor.
-fn rel_to_max(a: &[f32], b: &[f64]) -> f64 {
-    let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-30);
-    a.iter().zip(b).fold(0.0f64, |m, (x, y)| m.max((*x as f64 - y).abs())) / scale
-}
-
-/// One replayed tensor's largest relative deviation from the expected one, and its tolerance.
-struct Deviation {
-    name: String,
-    err: f64,
-    tol: f64,
-}
-
+/// Prints each tensor's largest relative deviation from PyTorch's expected output and its
+/// tolerance (the comparison the parity tests make); an error if any is beyond it.
 fn compare(out: &ReplayOutput, want: &TensorFile) -> anyhow::Result<()> {
-    let mut worst: Vec<Deviation> = Vec::new();
-    let (_, loss) = want.f64("loss")?;
-    anyhow::ensure!(
-        loss.len() == out.loss.len(),
-        "expected {} losses, replayed {}",
-        loss.len(),
-        out.loss.len()
-    );
-    let lrel = out
-        .loss
-        .iter()
-        .zip(&loss)
-        .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs() / b.abs().max(1e-30)));
-    worst.push(Deviation { name: "loss".into(), err: lrel, tol: 1e-5 });
-    let err = rel_to_max(&out.grad_features, &want.f64("grad.features")?.1);
-    worst.push(Deviation { name: "grad.features".into(), err, tol: 1e-4 });
-    for (n, _, g) in &out.grads {
-        let err = rel_to_max(g, &want.f64(&format!("grad.{n}"))?.1);
-        worst.push(Deviation { name: format!("grad.{n}"), err, tol: 1e-4 });
-    }
-    for (n, _, p) in &out.final_params {
-        let err = rel_to_max(p, &want.f64(&format!("final.{n}"))?.1);
-        worst.push(Deviation { name: format!("final.{n}"), err, tol: 1e-5 });
-    }
+    let worst = out.deviations(&want.path.display().to_string(), want)?;
     let mut failed = 0;
-    for Deviation { name, err, tol } in &worst {
-        let ok = err <= tol;
+    for d in &worst {
+        let ok = d.ok();
         failed += !ok as usize;
-        println!("  {:<28} {:>10.3e}  (tolerance {:.0e}) {}", name, err, tol, if ok { "ok" } else { "FAIL" });
+        println!(
+            "  {:<28} {:>10.3e}  (tolerance {:.0e}) {}",
+            d.tensor,
+            d.err,
+            d.tol,
+            if ok { "ok" } else { "FAIL" }
+        );
     }
     anyhow::ensure!(failed == 0, "{failed} tensors differ from the expected output beyond tolerance");
     println!("all {} tensors within tolerance", worst.len());
     Ok(())
-}
-
-/// The dense-layer path as `TGRAPH_LINEAR` names it.
-fn linear_path_name(p: tgraph::gpu::LinearPath) -> &'static str {
-    match p {
-        tgraph::gpu::LinearPath::Portable => "portable",
-        tgraph::gpu::LinearPath::CpuSubgroup => "cpu",
-        tgraph::gpu::LinearPath::CpuNoSubgroup => "cpu-nosg",
-    }
 }
