@@ -182,3 +182,59 @@ fn fma_probe_forms_match_the_f64_chains() {
         }
     }
 }
+
+/// Every run's metadata: the build (commit, wgpu from Cargo.lock), the date, the adapter and
+/// the dense-layer path the engine runs; in the JSON as `meta`, `torch` null without PyTorch.
+#[test]
+fn run_metadata_names_the_build_the_date_the_adapter_and_the_kernel_path() {
+    use tgraph_lab::bench::{iso8601_utc, AdapterResult, BenchReport, RunMeta};
+    assert_eq!(iso8601_utc(0), "1970-01-01T00:00:00Z");
+    assert_eq!(iso8601_utc(951_782_400), "2000-02-29T00:00:00Z");
+    assert_eq!(iso8601_utc(1_735_689_599), "2024-12-31T23:59:59Z");
+    assert_eq!(iso8601_utc(4_107_542_400), "2100-03-01T00:00:00Z");
+
+    let e = engine();
+    let meta = RunMeta::of(e, None);
+    let lock = std::fs::read_to_string(repo("Cargo.lock")).unwrap();
+    let wgpu = lock.split("[[package]]").find(|p| p.contains("\nname = \"wgpu\"\n")).unwrap();
+    let version = wgpu.lines().find_map(|l| l.strip_prefix("version = ")).unwrap().trim_matches('"');
+    assert_eq!(meta.implementation, format!("wgpu {version}"));
+    let head = std::process::Command::new("git").args(["rev-parse", "--short", "HEAD"]).output();
+    let head = head.ok().filter(|o| o.status.success()).map(|o| text(&o.stdout).trim().to_string());
+    // Built from this checkout: a commit of it (HEAD, or an earlier one where commits landed
+    // since the build), else `unknown`.
+    match head {
+        Some(_) => {
+            assert!(meta.commit.len() >= 7 && meta.commit.chars().all(|c| c.is_ascii_hexdigit()), "{meta:?}")
+        }
+        None => assert_eq!(meta.commit, "unknown"),
+    }
+    let d = meta.date.as_bytes();
+    assert!(
+        d.len() == 20 && d[4] == b'-' && d[10] == b'T' && d[19] == b'Z' && meta.date > "2025".into(),
+        "{meta:?}"
+    );
+    let a = e.adapter();
+    assert_eq!((meta.adapter.as_str(), meta.backend.as_str()), (a.name.as_str(), a.backend.as_str()));
+    assert_eq!(meta.driver, format!("{} {}", a.driver, a.driver_info).trim());
+    assert_eq!(meta.kernel_path, tgraph_lab::bench::linear_path_name(e.linear_path()));
+
+    // As `tgraph bench --json` writes its report: `meta` first in each adapter's entry.
+    let saved: BenchReport =
+        serde_json::from_str(&std::fs::read_to_string(repo("docs/bench-quick-mesa25.json")).unwrap())
+            .unwrap();
+    let result = AdapterResult { meta: Some(meta.clone()), ..saved.adapters[0].clone() };
+    let json = serde_json::to_string_pretty(&BenchReport { adapters: vec![result] }).unwrap();
+    let value: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let at = |key: &str| json.find(&format!("\"{key}\": ")).unwrap_or_else(|| panic!("no {key} in {json}"));
+    let keys =
+        ["meta", "commit", "date", "implementation", "driver", "adapter", "backend", "kernel_path", "torch"];
+    let order: Vec<usize> = keys.iter().map(|k| at(k)).collect();
+    assert!(order.windows(2).all(|w| w[0] < w[1]) && order[8] < at("name"), "{json}");
+    assert!(value["adapters"][0]["meta"]["torch"].is_null());
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run.json");
+    std::fs::write(&path, &json).unwrap();
+    let back = tgraph_lab::bench::read_report(&path).unwrap();
+    assert_eq!(back.adapters[0].meta.as_ref(), Some(&meta));
+}

@@ -146,11 +146,7 @@ impl<'a> Ctx<'a> {
 
 /// How `TGRAPH_LINEAR` names a dense-layer path.
 pub fn linear_path_name(path: LinearPath) -> &'static str {
-    match path {
-        LinearPath::Portable => "portable",
-        LinearPath::CpuSubgroup => "cpu",
-        LinearPath::CpuNoSubgroup => "cpu-nosg",
-    }
+    path.as_str()
 }
 
 /// Engines on `engine`'s adapter for the dense-layer paths it does not run itself but the

@@ -4,28 +4,33 @@
 //!
 //! The peak probes are in `probes`, the kernel rows in `kernels`, the step rows (the head's,
 //! the experiment's, the cold start) in `steps`, the PyTorch baseline's subprocess in
-//! `pytorch`, how each is timed in `timing`, the chart in `chart`; here the options, the
-//! report's types and one adapter's run in order ([`bench_adapter`]).
+//! `pytorch`, how each is timed in `timing`, the chart in `chart`, the run's metadata in
+//! `meta`, reading saved reports and setting them side by side in `compare`; here the
+//! options, the report's types and one adapter's run in order ([`bench_adapter`]).
 use tgraph::gpu::Engine;
 use tgraph::HeadConfig;
 use tgraph::Result;
 use tgraph::{BatchLayout, Repr};
 
 mod chart;
+mod compare;
 mod kernels;
+mod meta;
 mod probes;
 mod pytorch;
 mod steps;
 mod timing;
 
-pub use chart::chart;
+pub use chart::{chart, compare_chart};
+pub use compare::{read_report, Cell, Column, Comparison, Row, RowKind};
 pub use kernels::{dense_layer_rows, linear_path_name, other_linear_engines, LayerShape};
+pub use meta::{build_commit, implementation, iso8601_utc, utc_now, RunMeta};
 pub use probes::{
     copy_probe_size, fma_invocations, fma_probe_invocations, peak_gbps, peak_gflops, peak_gflops_form,
     probe_failures, CopyProbeSize, CPU_FMA_INVOCATIONS,
 };
-pub use pytorch::{check_pytorch_device, find_pytorch, PyTorch, Timed, TorchDevice};
-pub use steps::{experiment_steps, step_flops};
+pub use pytorch::{check_pytorch_device, find_pytorch, torch_version, PyTorch, Timed, TorchDevice};
+pub use steps::experiment_steps;
 pub use timing::Timing;
 
 use kernels::{adamw_kernel, decode_loss_kernel, factorised_embed, memory_kernels, transformer_kernels, Ctx};
@@ -47,6 +52,7 @@ pub struct BenchOptions {
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct KernelResult {
     pub name: String,
+    #[serde(default)]
     pub shape: String,
     pub ms: f64,
     pub gflops: Option<f64>,
@@ -112,7 +118,9 @@ pub struct StepResult {
     /// Useful FLOP/s over the measured FMA peak.
     pub efficiency: f64,
     /// GPU buffers created and queue submissions per warmed-up step.
+    #[serde(default)]
     pub buffers_per_step: f64,
+    #[serde(default)]
     pub submissions_per_step: f64,
     /// Bind groups created per warmed-up step (files from before it was recorded read 0).
     #[serde(default)]
@@ -121,11 +129,17 @@ pub struct StepResult {
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct AdapterResult {
+    /// Which build ran, when, on what (files from before it was recorded have none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub meta: Option<RunMeta>,
     pub name: String,
     pub backend: String,
+    #[serde(default)]
     pub device_type: String,
+    #[serde(default)]
     pub driver: String,
     /// "gpu-timestamps" or "wall": how kernel times were taken.
+    #[serde(default)]
     pub timing: String,
     /// The best of the FMA peak probes: one before the kernels, one per round of steps.
     pub peak_gflops: f64,
@@ -164,8 +178,11 @@ pub struct AdapterResult {
     pub probe_failures: Vec<String>,
     /// Engine creation, head creation and the first official pair-t step (B = 22, n = 8),
     /// pipeline compilation included.
+    #[serde(default)]
     pub cold_start_ms: f64,
+    #[serde(default)]
     pub kernels: Vec<KernelResult>,
+    #[serde(default)]
     pub steps: Vec<StepResult>,
     /// The experiment's own training step per variant (see [`experiment_steps`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -235,6 +252,8 @@ pub fn bench_adapter(
     progress: &mut dyn FnMut(&str),
 ) -> Result<AdapterResult, BenchError> {
     let reps = if opts.quick { 3 } else { 7 };
+    let torch = opts.pytorch.as_deref().and_then(torch_version);
+    let meta = RunMeta::of(engine, torch);
     progress("peak FMA");
     let peak_gflops = peak_gflops(engine, reps)?;
     progress("peak copy");
@@ -331,6 +350,7 @@ pub fn bench_adapter(
     let cold_start_ms = cold_start(engine)?;
     let a = engine.adapter();
     Ok(AdapterResult {
+        meta: Some(meta),
         name: a.name.clone(),
         backend: a.backend.clone(),
         device_type: a.device_type.clone(),

@@ -194,3 +194,15 @@ pub fn find_pytorch() -> std::result::Result<std::path::PathBuf, String> {
     let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
     Err(format!("no Python with torch found (tried {}; set TGRAPH_PYTHON)", tried.join(", ")))
 }
+
+/// `torch.__version__` of `python`, for the run's metadata; `None` where it does not answer.
+pub fn torch_version(python: &std::path::Path) -> Option<String> {
+    let out = std::process::Command::new(python)
+        .args(["-c", "import torch; print(torch.__version__)"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let version = text.lines().last().unwrap_or("").trim();
+    (out.status.success() && !version.is_empty()).then(|| version.to_string())
+}

@@ -11,15 +11,6 @@ use tgraph::Result;
 use tgraph::{BatchLayout, Repr};
 use tgraph::{Features, HeadConfig, StepOptions, TGraphHead};
 
-/// Useful FLOPs of one training step: 2·M·N·K for each matmul of forward, dX and dW.
-pub fn step_flops(cfg: &HeadConfig, cameras: usize, rows: usize) -> f64 {
-    let (d, h1, h2) = (cfg.feature_dim as f64, cfg.hidden1 as f64, cfg.hidden2 as f64);
-    let (c, r) = (cameras as f64, rows as f64);
-    let rest = 6.0 * r * (h1 * h1 + h1 * h2 + 2.0 * h2 * h2 + 3.0 * h2);
-    let first = if cfg.factorized { 12.0 * c * d * h1 } else { 6.0 * r * 2.0 * d * h1 };
-    first + rest
-}
-
 /// The experiment's training step (`Trainer::step`: the transformer host at its default sizes
 /// and, for `pair-t` and `relative-t`, the T-Graph head, forward, backward and AdamW in one
 /// submission) per variant at B = 16, n = 8, timed round-robin like the head's steps, each
@@ -254,7 +245,7 @@ pub(super) fn bench_steps(
         let fp32 = r.torch_samples.first().filter(|s| !s.is_empty());
         let walls: Option<Vec<f64>> = fp32.map(|s| s.iter().map(|t| t.wall).collect());
         let ms = fastest(&r.samples);
-        let flops = step_flops(r.head.config(), r.layout.num_cameras(), r.layout.num_rows(repr));
+        let flops = r.head.config().step_flops(r.layout.num_cameras(), r.layout.num_rows(repr));
         steps.push(StepResult {
             repr: repr.as_str().into(),
             b,

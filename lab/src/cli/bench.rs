@@ -2,6 +2,7 @@
 //! cpu|cuda|mps]]`: peak, kernels and steps on every adapter, as absolute figures and as a
 //! percentage of the adapter's measured peak; with `--pytorch` the same steps in PyTorch
 //! (on the CPU, or on a GPU with `--pytorch-device`), interleaved, and the ratio.
+//! `tgraph bench --compare A.json B.json …`: saved runs side by side, a table and a chart.
 use super::gpu::KernelOpts;
 use anyhow::Context;
 use std::path::PathBuf;
@@ -35,12 +36,24 @@ pub struct Args {
     /// Redraw the chart (and print the tables) from an earlier --json file instead of running.
     #[arg(long)]
     pub from_json: Option<PathBuf>,
+    /// Set two or more --json files side by side instead of running: one table of every
+    /// kernel and step (ms and % of each adapter's own peak) and one chart (--chart, default
+    /// bench-compare.png).
+    #[arg(long, num_args = 0.., value_name = "JSON", conflicts_with_all = ["from_json", "json", "quick", "pytorch"])]
+    pub compare: Option<Vec<PathBuf>>,
     #[command(flatten)]
     pub kernels: KernelOpts,
 }
 
 fn print(a: &AdapterResult) {
     println!("\n{} ({}, {}), timing: {}", a.name, a.backend, a.device_type, a.timing);
+    if let Some(m) = &a.meta {
+        let torch = m.torch.as_deref().map(|t| format!(", torch {t}")).unwrap_or_default();
+        println!(
+            "  run: {} on {}, commit {}, dense layers {}, driver {}{torch}",
+            m.implementation, m.date, m.commit, m.kernel_path, m.driver
+        );
+    }
     println!(
         "  peak: {:.1} GFLOP/s FMA (best of the probes; median {:.1}), {:.1} GB/s copy; cold start {:.2} s",
         a.peak_gflops,
@@ -211,10 +224,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(path) = &args.chart {
         tgraph_lab::plot::PlotFormat::of(path)?; // before a run of minutes, not after
     }
+    if let Some(files) = &args.compare {
+        return compare(files, args.chart.as_deref());
+    }
     if let Some(path) = &args.from_json {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let report: BenchReport =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let report = tgraph_lab::bench::read_report(path)?;
         for a in &report.adapters {
             print(a);
             report_probe_failures(a);
@@ -284,6 +298,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("\nwrote {}", path.display());
     }
     write_chart(&args, &report)
+}
+
+/// `--compare`: the files' runs side by side, printed, and charted.
+fn compare(files: &[PathBuf], chart: Option<&std::path::Path>) -> anyhow::Result<()> {
+    anyhow::ensure!(files.len() >= 2, "--compare needs at least 2 bench JSON files, got {}", files.len());
+    let mut reports = Vec::new();
+    for path in files {
+        reports.push((path.display().to_string(), tgraph_lab::bench::read_report(path)?));
+    }
+    let cmp = tgraph_lab::bench::Comparison::new(&reports);
+    print!("{}", cmp.table());
+    let path = chart.unwrap_or(std::path::Path::new("bench-compare.png"));
+    tgraph_lab::bench::compare_chart(&cmp)
+        .save(path)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("wrote {}", path.display());
+    Ok(())
 }
 
 fn write_chart(args: &Args, report: &BenchReport) -> anyhow::Result<()> {
