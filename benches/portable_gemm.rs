@@ -6,7 +6,7 @@
 //! are against the FMA probe (shaders/peak.rs) of the same run.
 //! `cargo bench --bench portable_gemm [-- ROUNDS]`.
 use std::time::Instant;
-use tgraph::gpu::{Binding, Commands, EngineOptions, LinearPath};
+use tgraph::gpu::{Binding, Commands, EngineOptions, KernelOverrides, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
 use tgraph::Linear;
 use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
@@ -137,18 +137,18 @@ fn main() {
         for round in 0..=rounds {
             for (v, variant) in VARIANTS.iter().enumerate() {
                 let (e, p) = match variant {
-                    Variant::CpuTuned => (&cpu, &products[i].1),
-                    Variant::Portable(_) => (&portable, &products[half + i].1),
+                    Variant::CpuTuned => (cpu.clone(), &products[i].1),
+                    Variant::Portable(g) => (
+                        portable.with_overrides(KernelOverrides {
+                            portable_gemm: Some(*g),
+                            ..Default::default()
+                        }),
+                        &products[half + i].1,
+                    ),
                 };
-                let run = || {
-                    let single = wall_ms(e, 1, &*p.record);
-                    let copies = ((50.0 / single.max(1e-3)).ceil() as usize).clamp(1, 20);
-                    wall_ms(e, copies, &*p.record)
-                };
-                let ms = match variant {
-                    Variant::CpuTuned => run(),
-                    Variant::Portable(g) => linear::with_portable_gemm(*g, None, run),
-                };
+                let single = wall_ms(&e, 1, &*p.record);
+                let copies = ((50.0 / single.max(1e-3)).ceil() as usize).clamp(1, 20);
+                let ms = wall_ms(&e, copies, &*p.record);
                 // Round 0 warms up (pipelines, the pool, the CPU path's background tier).
                 if round > 0 {
                     best[v] = best[v].min(ms);

@@ -16,7 +16,7 @@
 //! use glam::DVec3;
 //!
 //! # fn main() -> tgraph::Result<()> {
-//! let engine = Engine::new()?; // WGPU_ADAPTER_NAME / WGPU_BACKEND, else the best adapter
+//! let engine = Engine::new()?; // the best adapter (WGPU_BACKEND narrows the backends)
 //! let mut head = TGraphHead::new(&engine, HeadConfig::new(16, 32, 16, Repr::PairT))?;
 //!
 //! // One sequence of 3 cameras around the origin, and its targets (row order of docs/spec.md §2).
@@ -73,8 +73,8 @@ pub use batch::{num_pairs, pairs, BatchLayout, Repr};
 pub use error::{Error, Phase, Result};
 pub use gpu::{Engine, EngineOptions};
 pub use head::{
-    check_finite_slice, layer_sizes, tgraph_scales, FeatureGrad, Features, HeadConfig, Reduction,
-    StepOptions, StepOutput, TGraphHead, LAYER_NAMES,
+    check_finite_slice, layer_sizes, tgraph_scales, FeatureGrad, Features, HeadConfig, HeadOptions,
+    Reduction, StepOptions, StepOutput, TGraphHead, HEAD_VARS, LAYER_NAMES,
 };
 pub use layout_cache::LayoutCache;
 pub use ops::adamw::AdamWConfig;
@@ -91,5 +91,5 @@ pub use tensor::{Linear, Norm, Param, Tensor, TensorView};
 #[doc(hidden)]
 pub mod internals {
     pub use crate::gpu::kernels::{Bind, Family, Kernel, KernelNeeds, ParamsLayout};
-    pub use crate::ops::{family, with_scalar_loads, FAMILIES};
+    pub use crate::ops::{family, FAMILIES};
 }

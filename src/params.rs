@@ -110,11 +110,11 @@ impl ParamSet {
             engine: engine.clone(),
             specs,
             len,
-            values: engine.upload(&zeros)?,
-            grads: engine.upload(&zeros)?,
-            m: engine.upload(&zeros)?,
-            v: engine.upload(&zeros)?,
-            opt_state: engine.upload(&[0u32, 0u32])?,
+            values: engine.upload_kept(&zeros)?,
+            grads: engine.upload_kept(&zeros)?,
+            m: engine.upload_kept(&zeros)?,
+            v: engine.upload_kept(&zeros)?,
+            opt_state: engine.upload_kept(&[0u32, 0u32])?,
             table: None,
             submitted: 0,
         })
@@ -250,7 +250,7 @@ impl ParamSet {
         if rebuild {
             // Grows geometrically, so the upload happens a handful of times in a long run.
             let cap = (2 * need).max(64);
-            let t = self.engine.upload(&adamw::table(cfg, cap as u64))?;
+            let t = self.engine.upload_kept(&adamw::table(cfg, cap as u64))?;
             self.table = Some((t, cap, *cfg));
         }
         let (table, cap, _) = self.table.as_ref().ok_or_else(|| Error::Readback("no AdamW table".into()))?;

@@ -7,6 +7,14 @@ use crate::gpu::pool::GpuBuffer;
 use crate::gpu::Engine;
 use std::sync::Arc;
 
+/// Refuses host data that is not `rows × cols` values.
+fn check_len(data: &[f32], rows: usize, cols: usize) -> Result<()> {
+    if data.len() != rows * cols {
+        return Err(Error::shape("tensor data", format!("{rows}×{cols} = {}", rows * cols), data.len()));
+    }
+    Ok(())
+}
+
 /// A `rows × cols` row-major f32 matrix in a GPU buffer (pooled, or a host's).
 #[derive(Clone, Debug)]
 pub struct Tensor {
@@ -24,8 +32,9 @@ impl Tensor {
         Ok(Tensor { buf: engine.storage(bytes)?, rows, cols })
     }
 
-    /// The buffer holding the values (for ops that view it with their own strides).
-    pub fn buf(&self) -> &Arc<GpuBuffer> {
+    /// The buffer holding the values (for ops that view it with their own strides); its wgpu
+    /// buffer is [`Tensor::raw_buffer`]. The same two accessors as [`TensorView`]'s.
+    pub fn buffer(&self) -> &Arc<GpuBuffer> {
         &self.buf
     }
 
@@ -36,12 +45,17 @@ impl Tensor {
 
     /// Uploads a host matrix, checking its length.
     pub fn from_host(engine: &Engine, data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
-        if data.len() != rows * cols {
-            return Err(Error::shape("tensor data", format!("{rows}×{cols} = {}", rows * cols), data.len()));
-        }
+        check_len(data, rows, cols)?;
         let t = Tensor::empty(engine, rows, cols)?;
         engine.write(&t.buf, 0, data)?;
         Ok(t)
+    }
+
+    /// Uploads a host matrix into a buffer outside the pool ([`Engine::storage_kept`]), for
+    /// values that live across steps.
+    pub fn from_host_kept(engine: &Engine, data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
+        check_len(data, rows, cols)?;
+        Ok(Tensor { buf: engine.upload_kept(data)?, rows, cols })
     }
 
     /// Views a host-owned buffer (STORAGE usage) as a tensor without copying it.
@@ -83,8 +97,9 @@ impl Tensor {
     pub fn view(&self) -> TensorView {
         TensorView::row_major(&self.buf, 0, self.rows, self.cols)
     }
-    /// The underlying wgpu buffer (e.g. for a host to consume a gradient without a copy).
-    pub fn buffer(&self) -> &wgpu::Buffer {
+    /// The wgpu buffer under [`Tensor::buffer`] (e.g. for a host to consume a gradient without
+    /// a copy).
+    pub fn raw_buffer(&self) -> &wgpu::Buffer {
         self.buf.raw()
     }
     /// Reads the tensor back to the host (blocks; native only).
@@ -138,6 +153,14 @@ impl TensorView {
             shape: [self.shape[1], self.shape[0]],
             strides: [self.strides[1], self.strides[0]],
         }
+    }
+    /// The buffer the view reads (its `buffer` field), as [`Tensor::buffer`].
+    pub fn buffer(&self) -> &Arc<GpuBuffer> {
+        &self.buffer
+    }
+    /// The wgpu buffer under [`TensorView::buffer`], as [`Tensor::raw_buffer`].
+    pub fn raw_buffer(&self) -> &wgpu::Buffer {
+        self.buffer.raw()
     }
     /// Rows (`shape[0]`).
     pub fn rows(&self) -> usize {

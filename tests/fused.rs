@@ -4,7 +4,7 @@
 //! separate ops. (Each fused kernel against f64 and its separate passes: tests/ops/.)
 mod common;
 use common::*;
-use tgraph::gpu::{KernelTier, LinearPath};
+use tgraph::gpu::{KernelOverrides, KernelTier, LinearPath};
 use tgraph::ops::linear;
 use tgraph::Tape;
 use tgraph::{BatchLayout, Features, HeadConfig, Repr, StepOptions, TGraphHead, Tensor};
@@ -52,9 +52,8 @@ fn fused_and_unfused_steps_agree_bitwise_on_every_portable_variant() {
         (PortableGemm::Tiled128, Some(3)),
         (PortableGemm::Strided, None),
     ] {
-        linear::with_portable_gemm(kernel, splits, || {
-            fused_and_unfused_steps_agree(&e, &format!("{kernel:?} splits {splits:?}"))
-        });
+        let overrides = KernelOverrides { portable_gemm: Some(kernel), splits, ..Default::default() };
+        fused_and_unfused_steps_agree(&e.with_overrides(overrides), &format!("{kernel:?} splits {splits:?}"));
     }
 }
 

@@ -44,7 +44,7 @@ fn device_buffer_features_match_host_features_bitwise() {
         let buf = e.device().create_buffer(&wgpu::BufferDescriptor {
             label: Some("host features"),
             size: (b.features.len() * 4) as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            usage: wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         e.queue().write_buffer(&buf, 0, bytemuck::cast_slice(&b.features));
@@ -132,6 +132,57 @@ fn bad_device_feature_offsets_are_clear_errors_that_change_nothing() {
     let ok = Features::Device { buffer: &buf, offset: 256 + 64 };
     head.predict(&b.layout, ok).unwrap();
     assert_eq!(bits(&head.params().flat_values().unwrap()), before, "a rejected step changed the head");
+}
+
+/// A batch of `b` sequences of `n` cameras each (the head of [`config`]).
+fn uniform_batch(repr: Repr, b: usize, n: usize, seed: u64) -> Batch {
+    let layout = BatchLayout::uniform(b, n).unwrap();
+    let mut r = rng(seed);
+    let (features, _) = rand_vec(&mut r, b * n * 6);
+    let rows = layout.num_rows(repr);
+    let (targets, _) = rand_vec(&mut r, rows * 3);
+    Batch { layout, features, targets, mask: vec![1.0; rows] }
+}
+
+#[test]
+fn a_loop_whose_n_changes_every_step_creates_nothing_once_each_n_has_run() {
+    // A T-Graph training loop draws n per batch: once each shape has run one step, later steps
+    // of any shape, in any order, find their buffers and bind groups again (src/gpu/pool.rs).
+    // Host and device features, fused and unfused, dL/dF on the device (dropped by the caller
+    // before the next step) and read back.
+    for (fused, device, grad) in [
+        (true, false, FeatureGrad::Device),
+        (false, true, FeatureGrad::Host),
+        (true, true, FeatureGrad::None),
+    ] {
+        let e = quiet_engine().unwrap(); // own engine: other tests must not disturb the counters
+        let mut head = TGraphHead::new(&e, config(Repr::PairT)).unwrap();
+        head.set_fused(fused);
+        let batches: Vec<Batch> = (2..=8).map(|n| uniform_batch(Repr::PairT, 3, n, n as u64)).collect();
+        let buffers: Vec<wgpu::Buffer> = batches
+            .iter()
+            .map(|b| {
+                host_buffer(&e, &b.features, 0, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC)
+            })
+            .collect();
+        let opts = StepOptions { read_loss: true, feature_grad: grad, ..Default::default() };
+        let mut run = |order: &mut dyn Iterator<Item = usize>| {
+            for k in order {
+                let b = &batches[k];
+                let f = if device { Features::device(&buffers[k]) } else { Features::Host(&b.features) };
+                head.step(&b.layout, f, &b.targets, &b.mask, &opts).unwrap();
+            }
+        };
+        run(&mut (0..batches.len()));
+        let (buffers_before, groups_before) = (e.buffers_created(), e.bind_groups_created());
+        // In order, in reverse, and in a scrambled order.
+        run(&mut (0..batches.len()));
+        run(&mut (0..batches.len()).rev());
+        run(&mut [3, 0, 6, 2, 5, 1, 4, 4, 0].into_iter());
+        let what = format!("fused {fused}, device features {device}, dL/dF {grad:?}");
+        assert_eq!(e.buffers_created(), buffers_before, "{what}: later steps created GPU buffers");
+        assert_eq!(e.bind_groups_created(), groups_before, "{what}: later steps created bind groups");
+    }
 }
 
 #[test]

@@ -154,37 +154,47 @@ fn a_step_on_downlevel_limits_fails_with_the_limit_and_changes_nothing() {
 }
 
 #[test]
-fn variables_map_to_engine_options_and_bad_values_name_the_variable() {
-    use tgraph::gpu::{KernelTier, Kernels, LinearPath};
+fn variables_map_to_engine_and_head_options_and_bad_values_name_the_variable() {
+    use tgraph::gpu::{AdapterChoice, KernelTier, Kernels, LinearPath};
+    use tgraph::HeadOptions;
     let vars = |pairs: &'static [(&'static str, &'static str)]| {
         move |k: &str| pairs.iter().find(|(n, _)| *n == k).map(|(_, v)| v.to_string())
     };
-    let o = EngineOptions::default()
-        .with_vars(vars(&[
-            ("TGRAPH_KERNELS", "portable"),
-            ("TGRAPH_LINEAR", "cpu-nosg"),
-            ("TGRAPH_KERNEL_TIER", "quick"),
-            ("TGRAPH_FUSED", "0"),
-        ]))
-        .unwrap();
+    let all = vars(&[
+        ("TGRAPH_KERNELS", "portable"),
+        ("TGRAPH_LINEAR", "cpu-nosg"),
+        ("TGRAPH_KERNEL_TIER", "quick"),
+        ("TGRAPH_FUSED", "0"),
+        ("WGPU_ADAPTER_NAME", "llvm"),
+    ]);
+    let o = EngineOptions::default().with_vars(all).unwrap();
     assert_eq!(o.kernels, Kernels::Portable);
     assert_eq!(o.linear, Some(LinearPath::CpuNoSubgroup));
     assert_eq!(o.tier, Some(KernelTier::Quick));
-    assert_eq!(o.fused, Some(false));
+    // The adapter variable is read only where a caller asks for it.
+    assert_eq!(o.adapter, AdapterChoice::Best);
+    assert_eq!(AdapterChoice::from_vars(all), AdapterChoice::Named("llvm".into()));
+    assert_eq!(AdapterChoice::from_vars(vars(&[("WGPU_ADAPTER_NAME", " ")])), AdapterChoice::Best);
+    assert_eq!(AdapterChoice::default(), AdapterChoice::Best);
+    let h = HeadOptions::default().with_vars(all).unwrap();
+    assert_eq!(h, HeadOptions { fused: false, fused_decode: true });
     let o = EngineOptions::default().with_vars(vars(&[("TGRAPH_KERNELS", "")])).unwrap();
-    assert_eq!((o.kernels, o.linear, o.tier, o.fused), (Kernels::Auto, None, None, None));
-    for (var, bad) in [
-        ("TGRAPH_KERNELS", "gpu"),
-        ("TGRAPH_LINEAR", "fast"),
-        ("TGRAPH_KERNEL_TIER", "slow"),
-        ("TGRAPH_FUSED", "yes"),
-    ] {
+    assert_eq!((o.kernels, o.linear, o.tier), (Kernels::Auto, None, None));
+    assert_eq!(
+        HeadOptions::default().with_vars(vars(&[("TGRAPH_FUSED", "")])).unwrap(),
+        HeadOptions::default()
+    );
+    for (var, bad) in [("TGRAPH_KERNELS", "gpu"), ("TGRAPH_LINEAR", "fast"), ("TGRAPH_KERNEL_TIER", "slow")] {
         let err = EngineOptions::default()
             .with_vars(|k| (k == var).then(|| bad.to_string()))
             .expect_err(&format!("{var}={bad} was accepted"));
         let msg = err.to_string();
         assert!(msg.contains(var) && msg.contains(bad), "{msg}");
     }
+    let err = HeadOptions::default()
+        .with_vars(|k| (k == "TGRAPH_FUSED").then(|| "yes".to_string()))
+        .expect_err("TGRAPH_FUSED=yes was accepted");
+    assert!(err.to_string().contains("TGRAPH_FUSED") && err.to_string().contains("yes"), "{err}");
 }
 
 #[test]

@@ -15,9 +15,9 @@ fn a_head_runs_on(e: &tgraph::Engine) -> tgraph::Result<()> {
 
 #[test]
 fn one_engine_per_choice_and_a_lost_device_is_replaced() {
-    let a = shared_engine(AdapterChoice::FromEnv)
+    let a = shared_engine(AdapterChoice::from_env())
         .unwrap_or_else(|e| panic!("no usable GPU adapter for the tests: {e}"));
-    let b = shared_engine(AdapterChoice::FromEnv).unwrap();
+    let b = shared_engine(AdapterChoice::from_env()).unwrap();
     assert!(a.same_device(&b), "the same choice must share one engine");
     assert!(!a.is_lost());
     a_head_runs_on(&a).unwrap();
@@ -28,9 +28,9 @@ fn one_engine_per_choice_and_a_lost_device_is_replaced() {
     let err = a_head_runs_on(&a).unwrap_err();
     assert!(matches!(err, Error::DeviceLost { .. } | Error::Validation { .. } | Error::Readback(_)), "{err}");
 
-    let c = shared_engine(AdapterChoice::FromEnv).unwrap();
+    let c = shared_engine(AdapterChoice::from_env()).unwrap();
     assert!(!c.same_device(&a), "a lost engine was handed out again");
     assert!(!c.is_lost());
     a_head_runs_on(&c).unwrap();
-    assert!(c.same_device(&shared_engine(AdapterChoice::FromEnv).unwrap()));
+    assert!(c.same_device(&shared_engine(AdapterChoice::from_env()).unwrap()));
 }

@@ -79,12 +79,12 @@ pub struct SharedDevice {
 
 impl SharedDevice {
     /// tgraph's side opens the device: the adapter tgraph's engine would open
-    /// ([`tgraph::gpu::select_adapter`]: `WGPU_ADAPTER_NAME`, a substring of its name or
+    /// ([`tgraph::gpu::AdapterChoice::from_env`]: `WGPU_ADAPTER_NAME`, a substring of its name or
     /// `name (backend)` label, else the best one), with the adapter's features and limits — what Burn's wgpu runtime
     /// asks for when it opens a device itself. Burn then registers the device
     /// (`init_device`), and tgraph wraps it (`Engine::from_device`).
     pub fn open() -> Result<SharedDevice> {
-        let (instance, adapter) = tgraph::gpu::select_adapter(&tgraph::gpu::AdapterChoice::FromEnv)?;
+        let (instance, adapter) = tgraph::gpu::select_adapter(&tgraph::gpu::AdapterChoice::from_env())?;
         let info = adapter.get_info();
         let desc = wgpu::DeviceDescriptor {
             label: Some("tgraph-burn"),
@@ -367,10 +367,10 @@ fn try_run_step(
     let mut enc =
         device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("tgraph-burn results") });
     let dst = loss_dst.resource();
-    enc.copy_buffer_to_buffer(loss_src.buffer(), 0, &dst.buffer, dst.offset, 4);
+    enc.copy_buffer_to_buffer(loss_src.raw_buffer(), 0, &dst.buffer, dst.offset, 4);
     if let (Some(dst), Some(src)) = (&grad_dst, &out.grad_tensor) {
         let dst = dst.resource();
-        enc.copy_buffer_to_buffer(src.buffer(), 0, &dst.buffer, dst.offset, (n * d * 4) as u64);
+        enc.copy_buffer_to_buffer(src.raw_buffer(), 0, &dst.buffer, dst.offset, (n * d * 4) as u64);
     }
     engine.queue().submit([enc.finish()]);
     if let Some(e) = pollster::block_on(scope.pop()) {

@@ -211,7 +211,7 @@ async fn adamw_steps(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Devia
         r.tensor(what("exp_avg_sq"), &v.to_host_async(e).await?, &wv[row], &kernels, OP_TOL)?;
     }
     // Every step applied and counted, none refused as non-finite.
-    let s = e.read_async::<u32>(state.buf(), 0, 2).await?;
+    let s = e.read_async::<u32>(state.buffer(), 0, 2).await?;
     r.push("steps applied", (s[0] as f64 - steps as f64).abs(), &kernels, 0.0);
     r.push("steps refused (non-finite flag)", s[1] as f64, &kernels, 0.0);
     Ok(r.finish())

@@ -11,7 +11,7 @@ use tgraph::io::{TensorFile, TensorWriter};
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::NamedTensor;
 use tgraph::Reduction;
-use tgraph::{check_finite_slice, Features, HeadConfig, StepOptions, TGraphHead};
+use tgraph::{check_finite_slice, Features, HeadConfig, HeadOptions, StepOptions, TGraphHead};
 use tgraph::{BatchLayout, Repr, Tape, Tensor};
 use tgraph::{Error, Result};
 
@@ -98,16 +98,18 @@ impl ReplayInput {
         Ok(ReplayInput { config, layout, steps, features, targets, mask, file })
     }
 
-    /// Runs the replay: gradients at step 0, then `steps` training steps (`progress` is
-    /// called with the number of steps done after each). Returns what it computed and the
+    /// Runs the replay on a head with the first layer `factorized` or not, recording its
+    /// steps as `options` says: gradients at step 0, then `steps` training steps (`progress`
+    /// is called with the number of steps done after each). Returns what it computed and the
     /// trained head.
     pub async fn run_async(
         &self,
         engine: &Engine,
         factorized: bool,
+        options: HeadOptions,
         mut progress: impl FnMut(usize),
     ) -> Result<(ReplayOutput, TGraphHead)> {
-        let mut head = self.head(engine, factorized)?;
+        let mut head = self.head(engine, factorized, options)?;
         load_params(&mut head, &self.file, "")?;
         let feats = Features::Host(&self.features);
         let (_, grad_features, grads) =
@@ -130,21 +132,22 @@ impl ReplayInput {
         &self,
         engine: &Engine,
         factorized: bool,
+        options: HeadOptions,
         progress: impl FnMut(usize),
     ) -> Result<(ReplayOutput, TGraphHead)> {
-        pollster::block_on(self.run_async(engine, factorized, progress))
+        pollster::block_on(self.run_async(engine, factorized, options, progress))
     }
 
-    fn head(&self, engine: &Engine, factorized: bool) -> Result<TGraphHead> {
+    fn head(&self, engine: &Engine, factorized: bool, options: HeadOptions) -> Result<TGraphHead> {
         let mut cfg = self.config.clone();
         cfg.factorized = factorized;
-        TGraphHead::new(engine, cfg)
+        TGraphHead::with_options(engine, cfg, options)
     }
 
     /// The kernels one training step of this input dispatches, as the head records it
     /// (recorded on a fresh head and never submitted).
-    fn step_kernels(&self, engine: &Engine, factorized: bool) -> Result<StepKernels> {
-        let mut head = self.head(engine, factorized)?;
+    fn step_kernels(&self, engine: &Engine, factorized: bool, options: HeadOptions) -> Result<StepKernels> {
+        let mut head = self.head(engine, factorized, options)?;
         let (n, d) = (self.layout.num_cameras(), self.config.feature_dim);
         let mut c = engine.commands("replay: kernel names");
         let mut tape = Tape::new(engine);
@@ -260,8 +263,9 @@ pub async fn parity_fixture(
     let path = format!("{name}.in.safetensors");
     let input = ReplayInput::from_file(TensorFile::parse(input, Path::new(&path))?)?;
     let want = TensorFile::parse(expected, Path::new(&format!("{name}.expected.safetensors")))?;
-    let (out, _) = input.run_async(engine, factorized, |_| {}).await?;
-    let kernels = input.step_kernels(engine, factorized)?;
+    let options = HeadOptions::default();
+    let (out, _) = input.run_async(engine, factorized, options, |_| {}).await?;
+    let kernels = input.step_kernels(engine, factorized, options)?;
     let fixture = format!("{name} ({})", if factorized { "factorised" } else { "naive" });
     out.compare(&fixture, &want, Some(&kernels))
 }

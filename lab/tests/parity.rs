@@ -2,6 +2,7 @@
 mod common;
 use common::*;
 use tgraph::io::TensorFile;
+use tgraph::HeadOptions;
 use tgraph_lab::replay::ReplayInput;
 
 fn fixtures() -> Vec<std::path::PathBuf> {
@@ -58,9 +59,9 @@ fn factorised_and_naive_agree_and_runs_are_bitwise_reproducible() {
     let e = engine();
     let path = fixtures().into_iter().find(|p| p.to_string_lossy().contains("pair_t_sum_ragged")).unwrap();
     let input = ReplayInput::read(&path).unwrap();
-    let (a, _) = input.run(e, true, |_| {}).unwrap();
-    let (b, _) = input.run(e, true, |_| {}).unwrap();
-    let (c, _) = input.run(e, false, |_| {}).unwrap();
+    let (a, _) = input.run(e, true, HeadOptions::default(), |_| {}).unwrap();
+    let (b, _) = input.run(e, true, HeadOptions::default(), |_| {}).unwrap();
+    let (c, _) = input.run(e, false, HeadOptions::default(), |_| {}).unwrap();
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(&a.loss), bits(&b.loss), "two identical runs differ");
     assert_eq!(bits(&a.grad_features), bits(&b.grad_features));

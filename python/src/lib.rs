@@ -196,8 +196,8 @@ fn adapters_json(py: Python<'_>) -> PyResult<String> {
 
 fn adapter_choice(adapter: Option<&Bound<'_, PyAny>>) -> PyResult<AdapterChoice> {
     match adapter {
-        None => Ok(AdapterChoice::FromEnv),
-        Some(a) if a.is_none() => Ok(AdapterChoice::FromEnv),
+        None => Ok(AdapterChoice::from_env()),
+        Some(a) if a.is_none() => Ok(AdapterChoice::from_env()),
         Some(a) => {
             if let Ok(k) = a.extract::<usize>() {
                 Ok(AdapterChoice::Index(k))
@@ -259,12 +259,13 @@ impl Head {
         let choice = adapter_choice(adapter)?;
         let head = py
             .detach(|| {
-                // TGRAPH_KERNELS, TGRAPH_LINEAR, TGRAPH_KERNEL_TIER and TGRAPH_FUSED, read
-                // when the head is made (one shared engine per choice of them).
-                let opts = EngineOptions { adapter: choice, ..Default::default() }
-                    .with_vars(|k| std::env::var(k).ok())?;
+                // TGRAPH_KERNELS, TGRAPH_LINEAR and TGRAPH_KERNEL_TIER (one shared engine per
+                // choice of them) and the head's TGRAPH_FUSED, read when the head is made.
+                let env = |k: &str| std::env::var(k).ok();
+                let opts = EngineOptions { adapter: choice, ..Default::default() }.with_vars(env)?;
                 let engine = shared_engine_with(opts)?;
-                tgraph::TGraphHead::new(&engine, cfg)
+                let options = tgraph::HeadOptions::default().with_vars(env)?;
+                tgraph::TGraphHead::with_options(&engine, cfg, options)
             })
             .map_err(err)?;
         let adapter = head.engine().adapter().label();

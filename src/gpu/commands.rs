@@ -292,8 +292,10 @@ impl Commands {
             let need = self.params.len() as u64;
             let fits = arena_slot.as_ref().map(|a| a.size() >= need).unwrap_or(false);
             if !fits {
-                // Grow geometrically so a few warm-up steps settle the size for good.
-                let size = need.next_power_of_two().max(4096);
+                // Sized for any step of a training loop from the start (1024 dispatches), and
+                // grown geometrically past that: every cached bind group names this buffer, so
+                // a replaced arena would make every step configuration miss once more.
+                let size = need.next_power_of_two().max(256 * 1024);
                 *arena_slot =
                     Some(engine.buffer(size, wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST)?);
             }

@@ -121,8 +121,10 @@ pub fn list_adapters() -> Vec<AdapterReport> {
 
 /// The adapter an engine opens for `choice`, with the instance that enumerated it (keep it
 /// alive as long as the adapter): by index, by a substring of its name or of its
-/// `name (backend)` label (case-insensitive; `FromEnv` reads `WGPU_ADAPTER_NAME`), else the
-/// best one (discrete, integrated, virtual, then CPU; Vulkan first). For a host that opens
+/// `name (backend)` label (case-insensitive), or the best one (discrete, integrated,
+/// virtual, then CPU; Vulkan first). Only wgpu's own variables are read here (`WGPU_BACKEND`
+/// narrows the backends, as in every wgpu program); [`AdapterChoice::from_env`] is where a
+/// caller that wants `WGPU_ADAPTER_NAME` reads it. For a host that opens
 /// the device itself and shares it (`Engine::from_device`), e.g. tgraph-burn.
 #[cfg(not(target_arch = "wasm32"))]
 pub fn select_adapter(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter)> {
@@ -143,8 +145,7 @@ pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Insta
         .collect();
     let wanted = match choice {
         AdapterChoice::Named(n) => Some(n.clone()),
-        AdapterChoice::FromEnv => std::env::var("WGPU_ADAPTER_NAME").ok(),
-        AdapterChoice::Index(_) => None,
+        AdapterChoice::Best | AdapterChoice::Index(_) => None,
     };
     let pos = if let AdapterChoice::Index(k) = choice {
         (*k < adapters.len())
@@ -184,15 +185,32 @@ fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
 }
 
 /// Which adapter to open.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub enum AdapterChoice {
-    /// `WGPU_ADAPTER_NAME` if set, else the best adapter (discrete > integrated > CPU, Vulkan first).
+    /// The best adapter: discrete > integrated > virtual > CPU, Vulkan first.
     #[default]
-    FromEnv,
+    Best,
     /// The first adapter whose name or `name (backend)` label contains this (case-insensitive).
     Named(String),
     /// The n-th adapter of [`list_adapters`].
     Index(usize),
+}
+
+impl AdapterChoice {
+    /// The adapter `WGPU_ADAPTER_NAME` names (as [`AdapterChoice::Named`]) if it is set and not
+    /// empty, else the best one: for binaries and tests, which read their environment; the
+    /// library itself reads it nowhere else.
+    pub fn from_env() -> Self {
+        Self::from_vars(|k| std::env::var(k).ok())
+    }
+
+    /// [`AdapterChoice::from_env`] over any source of variables.
+    pub fn from_vars(var: impl Fn(&str) -> Option<String>) -> Self {
+        match var("WGPU_ADAPTER_NAME").filter(|v| !v.trim().is_empty()) {
+            Some(name) => AdapterChoice::Named(name),
+            None => AdapterChoice::Best,
+        }
+    }
 }
 
 /// Which kernels an engine runs: the one switch users see (`--kernels`, `TGRAPH_KERNELS`).
@@ -218,6 +236,35 @@ impl std::str::FromStr for Kernels {
             other => Err(Error::InvalidInput(format!("kernels {other:?}: expected portable, cpu or auto"))),
         }
     }
+}
+
+/// The portable path's dense-layer kernels (chosen from the limits, `ops::linear`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PortableGemm {
+    /// Workgroup-tiled: 64 × 64 tiles of C, K-steps of 16, 16 × 16 invocations of 4 × 4
+    /// outputs (shaders/linear_tiled.wgsl).
+    Tiled256,
+    /// The same tiles with 16 × 8 invocations of 8 × 4 outputs.
+    Tiled128,
+    /// The strided kernel without workgroup memory: 32 × 32 tiles, 8 × 8 invocations of 4 × 4.
+    Strided,
+}
+
+/// Choices of an engine handle between kernels that give the same results, for tests and
+/// benchmarks that compare them. They travel with the handle ([`Engine::with_overrides`]):
+/// every command recorded through it, and every head, tape or op holding it, uses them, and
+/// nothing else does. The default overrides nothing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub struct KernelOverrides {
+    /// The portable path's dense-layer kernel (`None`: from the limits). On the CPU-tuned
+    /// paths it replaces the strided fallback for the shapes their kernels do not take.
+    pub portable_gemm: Option<PortableGemm>,
+    /// Split-K slices the portable path's products are forced into (1: never split; `None`:
+    /// the split-K rule).
+    pub splits: Option<usize>,
+    /// The ops with a scalar and a vec4 module (the pair kernels, the fused decode + loss,
+    /// the tiled products) always take the scalar one (both give the same bits).
+    pub scalar_loads: bool,
 }
 
 /// Which dense-layer kernels an engine runs.
@@ -320,20 +367,21 @@ pub struct EngineOptions {
     pub tier: Option<KernelTier>,
     /// The device limits to request (default WebGPU's).
     pub limits: LimitsRequest,
-    /// Whether heads opened on this engine start with fused element-wise passes
-    /// (`TGraphHead::set_fused`; default on).
-    pub fused: Option<bool>,
+    /// Kernel choices for tests and benchmarks ([`Engine::with_overrides`] sets them on a
+    /// handle of an engine already open).
+    pub overrides: KernelOverrides,
 }
 
 /// The environment variables [`EngineOptions::with_vars`] maps, in the order it reads them.
-pub const ENGINE_VARS: [&str; 4] = ["TGRAPH_KERNELS", "TGRAPH_LINEAR", "TGRAPH_KERNEL_TIER", "TGRAPH_FUSED"];
+pub const ENGINE_VARS: [&str; 3] = ["TGRAPH_KERNELS", "TGRAPH_LINEAR", "TGRAPH_KERNEL_TIER"];
 
 impl EngineOptions {
     /// These options with the settings named by variables (the CLI, the Python package and
     /// the tests pass `|k| std::env::var(k).ok()`; the library itself reads no environment):
     /// `TGRAPH_KERNELS=portable|cpu|auto`, `TGRAPH_LINEAR=portable|cpu|cpu-nosg`,
-    /// `TGRAPH_KERNEL_TIER=quick|best|auto`, `TGRAPH_FUSED=0|1`. An unset or empty variable
-    /// leaves its option as it is; any other value is an error naming the variable.
+    /// `TGRAPH_KERNEL_TIER=quick|best|auto`. An unset or empty variable leaves its option as
+    /// it is; any other value is an error naming the variable. (`TGRAPH_FUSED` is the head's:
+    /// `HeadOptions::with_vars`.)
     pub fn with_vars(mut self, var: impl Fn(&str) -> Option<String>) -> Result<Self> {
         let get = |name: &str| var(name).filter(|v| !v.trim().is_empty());
         let named = |name: &str, e: Error| match e {
@@ -348,15 +396,6 @@ impl EngineOptions {
         }
         if let Some(v) = get("TGRAPH_KERNEL_TIER") {
             self.tier = Some(v.parse().map_err(|e| named("TGRAPH_KERNEL_TIER", e))?);
-        }
-        if let Some(v) = get("TGRAPH_FUSED") {
-            self.fused = Some(match v.trim() {
-                "0" => false,
-                "1" => true,
-                other => {
-                    return Err(Error::InvalidInput(format!("TGRAPH_FUSED: {other:?}: expected 0 or 1")))
-                }
-            });
         }
         Ok(self)
     }
@@ -397,7 +436,6 @@ pub(crate) struct Inner {
     pub max_binding: u64,
     pub linear: LinearPath,
     pub tier: KernelTier,
-    pub fused: bool,
     pub kernels: KernelCache,
     /// A 16-byte storage buffer for binding slots a dispatch leaves unused where their
     /// buffer would alias another slot's (`Commands::without_aliasing`).
@@ -416,6 +454,7 @@ pub(crate) struct Inner {
 #[derive(Clone)]
 pub struct Engine {
     pub(crate) inner: Arc<Inner>,
+    overrides: KernelOverrides,
 }
 
 impl std::fmt::Debug for Engine {
@@ -439,7 +478,7 @@ struct Opened {
 // The blocking constructors: native only, each a wrapper over its future.
 #[cfg(not(target_arch = "wasm32"))]
 impl Engine {
-    /// Opens the adapter named by `WGPU_ADAPTER_NAME` (substring match) or the best one.
+    /// Opens the best adapter ([`AdapterChoice::Best`]) with the default options.
     pub fn new() -> Result<Engine> {
         Self::with_options(EngineOptions::default())
     }
@@ -545,13 +584,11 @@ impl Engine {
             linear = LinearPath::CpuNoSubgroup;
         }
         let tier = opts.tier.unwrap_or(KernelTier::Auto);
-        let unused = Arc::new(GpuBuffer::external(device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("tgraph unused slot"),
-            size: 16,
-            usage: wgpu::BufferUsages::STORAGE,
-            mapped_at_creation: false,
-        })));
+        let pool = BufferPool::default();
+        // Kept, not pooled: taking it changes no buffer a step gets (src/gpu/pool.rs).
+        let unused = pool.kept(&device, 16, wgpu::BufferUsages::STORAGE, limits.max_buffer_size)?;
         Ok(Engine {
+            overrides: opts.overrides,
             inner: Arc::new(Inner {
                 device,
                 queue,
@@ -562,16 +599,25 @@ impl Engine {
                 max_binding,
                 linear,
                 tier,
-                fused: opts.fused.unwrap_or(true),
                 kernels: KernelCache::default(),
                 unused,
                 bind_groups: BindGroupCache::default(),
-                pool: BufferPool::default(),
+                pool,
                 params_arena: Default::default(),
                 lost,
                 uncaptured,
             }),
         })
+    }
+
+    /// A handle on the same device, pipelines, buffer pool and caches whose commands use
+    /// `overrides` (and the handle's heads, tapes and ops with it); `self` keeps its own.
+    pub fn with_overrides(&self, overrides: KernelOverrides) -> Engine {
+        Engine { inner: self.inner.clone(), overrides }
+    }
+    /// The kernel choices this handle overrides.
+    pub fn overrides(&self) -> KernelOverrides {
+        self.overrides
     }
 
     /// The wgpu device.
@@ -606,10 +652,6 @@ impl Engine {
     pub fn kernel_tier(&self) -> KernelTier {
         self.inner.tier
     }
-    /// Whether heads opened on this engine start fused (`EngineOptions::fused`).
-    pub fn fused_default(&self) -> bool {
-        self.inner.fused
-    }
     /// Whether GPU timestamp queries can time passes.
     pub fn has_timestamps(&self) -> bool {
         self.inner.features.contains(wgpu::Features::TIMESTAMP_QUERY)
@@ -626,6 +668,10 @@ impl Engine {
     /// Number of bind groups created so far (a warmed-up step adds none: they are cached).
     pub fn bind_groups_created(&self) -> u64 {
         self.inner.bind_groups.created()
+    }
+    /// Bind groups the engine's cache holds now (at most 4 096; none over a host's buffer).
+    pub fn bind_groups_cached(&self) -> usize {
+        self.inner.bind_groups.cached()
     }
     /// Number of queue submissions made so far.
     pub fn submissions(&self) -> u64 {
@@ -754,6 +800,27 @@ impl Engine {
     pub fn upload<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Arc<GpuBuffer>> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let buf = self.storage(bytes.len() as u64)?;
+        self.write(&buf, 0, data)?;
+        Ok(buf)
+    }
+
+    /// A storage buffer of `bytes` bytes of its own, outside the pool: for state that lives
+    /// across steps (parameters, optimizer state, layout indices). Taking one changes no
+    /// pooled buffer a step gets, so the bind groups cached for the steps still hit
+    /// (src/gpu/pool.rs); dropping it releases it.
+    pub fn storage_kept(&self, bytes: u64) -> Result<Arc<GpuBuffer>> {
+        if bytes > self.max_binding() {
+            return Err(Error::TooLarge { what: "storage buffer".into(), bytes, limit: self.max_binding() });
+        }
+        let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let max = self.limits().max_buffer_size;
+        self.scoped("create buffer", || self.inner.pool.kept(self.device(), bytes, usage, max))?
+    }
+
+    /// Uploads `data` into a [`Engine::storage_kept`] buffer.
+    pub fn upload_kept<T: bytemuck::Pod>(&self, data: &[T]) -> Result<Arc<GpuBuffer>> {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        let buf = self.storage_kept(bytes.len() as u64)?;
         self.write(&buf, 0, data)?;
         Ok(buf)
     }

@@ -16,8 +16,8 @@ pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{list_adapters, select_adapter};
 pub use context::{
     list_adapters_async, quiet_device_select_without_display, select_adapter_async, AdapterChoice,
-    AdapterReport, Engine, EngineOptions, KernelTier, Kernels, LimitsRequest, LinearPath, ENGINE_VARS,
-    LAVAPIPE_HINT,
+    AdapterReport, Engine, EngineOptions, KernelOverrides, KernelTier, Kernels, LimitsRequest, LinearPath,
+    PortableGemm, ENGINE_VARS, LAVAPIPE_HINT,
 };
 pub(crate) use kernels::ParamsLayout;
 pub use pool::GpuBuffer;

@@ -10,15 +10,10 @@ use std::sync::Mutex;
 
 static ENGINES: Mutex<Vec<(String, Engine)>> = Mutex::new(Vec::new());
 
-/// The key of a choice: `FromEnv` includes the variables it reads, so changing them between
-/// calls opens another engine.
+/// The key of a choice.
 fn key(choice: &AdapterChoice) -> String {
     match choice {
-        AdapterChoice::FromEnv => format!(
-            "env:{}:{}",
-            std::env::var("WGPU_ADAPTER_NAME").unwrap_or_default(),
-            std::env::var("WGPU_BACKEND").unwrap_or_default()
-        ),
+        AdapterChoice::Best => "best".to_string(),
         AdapterChoice::Named(n) => format!("name:{n}"),
         AdapterChoice::Index(k) => format!("index:{k}"),
     }
@@ -33,7 +28,7 @@ pub fn shared_engine(choice: AdapterChoice) -> Result<Engine> {
 /// [`shared_engine`] with every option: one engine per adapter choice and options (other
 /// kernels or limits open another engine).
 pub fn shared_engine_with(opts: EngineOptions) -> Result<Engine> {
-    let rest = EngineOptions { adapter: AdapterChoice::FromEnv, ..opts.clone() };
+    let rest = EngineOptions { adapter: AdapterChoice::Best, ..opts.clone() };
     let key = format!("{} {rest:?}", key(&opts.adapter));
     let mut cache = ENGINES.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     cache.retain(|(_, e)| !e.is_lost());

@@ -146,11 +146,12 @@ pub enum Features<'a> {
     /// `[N, D]` row-major f32 on the host.
     Host(&'a [f32]),
     /// `[N, D]` f32 at byte `offset` of a buffer on the engine's device (a host model's
-    /// tensor, possibly a sub-allocation of a larger buffer). At offset 0 the kernels read
-    /// the buffer in place (it needs `BufferUsages::STORAGE`). Any other offset must be a
-    /// multiple of 4 and the buffer needs `BufferUsages::COPY_SRC`: the call first copies
-    /// the `N × D` features into a buffer of its own, in the same submission (per-camera
-    /// data only; the pair rows, which dominate a step, are never copied).
+    /// tensor, possibly a sub-allocation of a larger buffer). The offset must be a multiple
+    /// of 4 and the buffer needs `BufferUsages::COPY_SRC`: the call first copies the `N × D`
+    /// features into a pooled buffer of its own, in the same submission, on the GPU
+    /// (per-camera data only; the pair rows, which dominate a step, are never copied). So
+    /// tgraph binds, and keeps, none of the host's buffers: its cached bind groups still hit
+    /// when the host hands a new buffer every step, and hold nothing of the host's.
     Device {
         /// The buffer.
         buffer: &'a wgpu::Buffer,
@@ -181,6 +182,47 @@ impl FeatureInput {
             cmds.copy(src, self.tensor.exact_binding());
         }
         self.tensor.clone()
+    }
+}
+
+/// How a head records its steps: not part of the model (a checkpoint does not carry it, and
+/// every choice trains the same head: bitwise, but for the fused decode + loss's summation
+/// order). The head's own option, set when it is made or later.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HeadOptions {
+    /// The element-wise passes fused into the kernels around them (see
+    /// [`TGraphHead::set_fused`]); default on.
+    pub fused: bool,
+    /// With `fused`, the decode layer and the loss in one op (see
+    /// [`TGraphHead::set_fused_decode`]); default on.
+    pub fused_decode: bool,
+}
+
+impl Default for HeadOptions {
+    fn default() -> Self {
+        HeadOptions { fused: true, fused_decode: true }
+    }
+}
+
+/// The environment variables [`HeadOptions::with_vars`] maps.
+pub const HEAD_VARS: [&str; 1] = ["TGRAPH_FUSED"];
+
+impl HeadOptions {
+    /// These options with the settings named by variables (the CLI, the Python package and the
+    /// tests pass `|k| std::env::var(k).ok()`; the library itself reads no environment):
+    /// `TGRAPH_FUSED=0|1`. Unset or empty leaves the option as it is; any other value is an
+    /// error naming the variable.
+    pub fn with_vars(mut self, var: impl Fn(&str) -> Option<String>) -> Result<Self> {
+        if let Some(v) = var("TGRAPH_FUSED").filter(|v| !v.trim().is_empty()) {
+            self.fused = match v.trim() {
+                "0" => false,
+                "1" => true,
+                other => {
+                    return Err(Error::InvalidInput(format!("TGRAPH_FUSED: {other:?}: expected 0 or 1")))
+                }
+            };
+        }
+        Ok(self)
     }
 }
 
@@ -232,11 +274,14 @@ pub struct TGraphHead {
     config: HeadConfig,
     params: ParamSet,
     layouts: LayoutCache<LayoutEntry>,
-    last_loss: Option<Tensor>,
-    /// Leaky ReLUs fused into the dense layers' epilogues (see [`TGraphHead::set_fused`]).
-    fused: bool,
-    /// With `fused`, decode and loss in one op (see [`TGraphHead::set_fused_decode`]).
-    fused_decode: bool,
+    /// The most recent step's loss `[1]`, copied there by the step: a buffer of the head's
+    /// own, outside the pool, so no pooled buffer is held from one step to the next (which
+    /// would change the buffers, and so the bind groups, the next step gets).
+    loss_out: Tensor,
+    /// Whether a step has written `loss_out`.
+    stepped: bool,
+    /// How steps are recorded (fusion).
+    options: HeadOptions,
 }
 
 impl std::fmt::Debug for TGraphHead {
@@ -246,8 +291,14 @@ impl std::fmt::Debug for TGraphHead {
 }
 
 impl TGraphHead {
-    /// A freshly initialised head (PyTorch `nn.Linear` init, seeded by `config.seed`).
+    /// A freshly initialised head (PyTorch `nn.Linear` init, seeded by `config.seed`),
+    /// recording fused steps ([`HeadOptions::default`]).
     pub fn new(engine: &Engine, config: HeadConfig) -> Result<TGraphHead> {
+        Self::with_options(engine, config, HeadOptions::default())
+    }
+
+    /// [`TGraphHead::new`] recording its steps as `options` says.
+    pub fn with_options(engine: &Engine, config: HeadConfig, options: HeadOptions) -> Result<TGraphHead> {
         config.validate()?;
         let mut params = ParamSet::zeros(engine, &linear_tensors(&config.layers()))?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
@@ -257,9 +308,9 @@ impl TGraphHead {
             config,
             params,
             layouts: LayoutCache::default(),
-            last_loss: None,
-            fused: engine.fused_default(),
-            fused_decode: true,
+            loss_out: Tensor::from_host_kept(engine, &[0.0], 1, 1)?,
+            stepped: false,
+            options,
         })
     }
 
@@ -292,21 +343,29 @@ impl TGraphHead {
     /// fused decode + loss sums in another order (equal to rounding; [`TGraphHead::set_fused_decode`]
     /// turns it alone off). Fused, the step runs the explicit schedule of src/head/schedule.rs
     /// (one tape op); unfused, the plain tape ops (a negative slope, whose derivative cannot be
-    /// read from the activation's sign, records those too). The default is the engine's
-    /// (`EngineOptions::fused`: on unless `TGRAPH_FUSED=0` where the CLI, the Python package
-    /// or the tests open the engine).
+    /// read from the activation's sign, records those too). On by default
+    /// ([`HeadOptions`]; `TGRAPH_FUSED=0` turns it off where the CLI, the Python package or
+    /// the tests make heads, through [`HeadOptions::with_vars`]).
     pub fn set_fused(&mut self, on: bool) {
-        self.fused = on;
+        self.options.fused = on;
     }
     /// Whether steps record the fused schedule (else the plain tape ops).
     pub fn fused(&self) -> bool {
-        self.fused
+        self.options.fused
     }
     /// With [`TGraphHead::set_fused`] on, whether the decode layer and the loss run as one op
     /// (the default) or as the separate passes. The other fusions repeat the unfused step's
     /// float operations exactly; this one sums in another order, so it agrees to rounding.
     pub fn set_fused_decode(&mut self, on: bool) {
-        self.fused_decode = on;
+        self.options.fused_decode = on;
+    }
+    /// How the head records its steps.
+    pub fn options(&self) -> HeadOptions {
+        self.options
+    }
+    /// Records later steps as `options` says.
+    pub fn set_options(&mut self, options: HeadOptions) {
+        self.options = options;
     }
     /// Changes the AdamW hyper-parameters (e.g. a learning-rate schedule).
     pub fn set_adamw(&mut self, cfg: AdamWConfig) {
@@ -324,7 +383,7 @@ impl TGraphHead {
             let ix = Arc::new(PairIndex::new(engine, layout, cfg.repr.into())?);
             let scale: Vec<f32> =
                 tgraph_scales(layout, cfg.repr, cfg.reduction).iter().map(|&v| v as f32).collect();
-            let scale = Tensor::from_host(engine, &scale, scale.len(), 1)?;
+            let scale = Tensor::from_host_kept(engine, &scale, scale.len(), 1)?;
             Ok(LayoutEntry { ix, scale })
         })
     }
@@ -349,9 +408,6 @@ impl TGraphHead {
                 }
                 check_finite_slice("features", x)?;
                 Ok(FeatureInput { tensor: Tensor::from_host(&self.engine, x, n, d)?, copy_from: None })
-            }
-            Features::Device { buffer, offset: 0 } => {
-                Ok(FeatureInput { tensor: Tensor::from_buffer(buffer, n, d)?, copy_from: None })
             }
             Features::Device { buffer, offset } => {
                 let bytes = (n * d * 4) as u64;
@@ -436,7 +492,7 @@ impl TGraphHead {
     /// are read from the activations' signs, so they need slope ≥ 0); None: the plain ops.
     fn schedule(&self, ix: &Arc<PairIndex>) -> Result<Option<FusedHead>> {
         let slope = self.config.negative_slope as f32;
-        if !self.fused || slope.is_nan() || slope < 0.0 {
+        if !self.options.fused || slope.is_nan() || slope < 0.0 {
             return Ok(None);
         }
         Ok(Some(FusedHead {
@@ -485,7 +541,7 @@ impl TGraphHead {
     ) -> Result<(Tensor, bool)> {
         if let Some(head) = self.schedule(ix)? {
             let acts = head.head_forward(cmds, tape.value(f))?;
-            return head.predict(cmds, &acts, self.z_offset(), self.fused_decode);
+            return head.predict(cmds, &acts, self.z_offset(), self.options.fused_decode);
         }
         let y = self.record_plain(tape, cmds, f, ix)?;
         Ok((tape.value(y).clone(), false))
@@ -530,7 +586,7 @@ impl TGraphHead {
         spec: LossSpec,
     ) -> Result<Var> {
         match self.schedule(ix)? {
-            Some(head) => schedule::record_loss(tape, cmds, head, f, spec, self.fused_decode),
+            Some(head) => schedule::record_loss(tape, cmds, head, f, spec, self.options.fused_decode),
             None => {
                 let pred = self.record_plain(tape, cmds, f, ix)?;
                 tape.l1_loss(cmds, pred, spec)
@@ -662,6 +718,7 @@ impl TGraphHead {
             let want_df = opts.feature_grad != FeatureGrad::None;
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
+            cmds.copy(loss_t.exact_binding(), self.loss_out.exact_binding());
             let loss_rb = if opts.read_loss || opts.check_finite {
                 Some(cmds.readback(&loss_t.exact_binding())?)
             } else {
@@ -672,7 +729,7 @@ impl TGraphHead {
                 _ => None,
             };
             let done = cmds.submit()?;
-            self.last_loss = Some(loss_t);
+            self.stepped = true;
             let mut out = StepOutput::default();
             if let Some(id) = loss_rb {
                 out.loss = done.read_f32_async(id).await?.first().copied();
@@ -709,10 +766,11 @@ impl TGraphHead {
         result
     }
 
-    /// The loss tensor `[1]` of the most recent step, on the GPU (valid until the next step):
-    /// for a host that copies it into its own buffer instead of reading it back.
+    /// The loss tensor `[1]` of the most recent step, on the GPU (the same buffer every step,
+    /// overwritten by the next one): for a host that copies it into its own buffer instead of
+    /// reading it back.
     pub fn last_loss_tensor(&self) -> Option<&Tensor> {
-        self.last_loss.as_ref()
+        self.stepped.then_some(&self.loss_out)
     }
 
     /// The loss of the most recent step, read back now (waits for the GPU).
@@ -723,7 +781,7 @@ impl TGraphHead {
 
     /// [`TGraphHead::last_loss`] as a future.
     pub async fn last_loss_async(&self) -> Result<Option<f32>> {
-        match &self.last_loss {
+        match self.last_loss_tensor() {
             Some(t) => Ok(t.to_host_async(&self.engine).await?.first().copied()),
             None => Ok(None),
         }

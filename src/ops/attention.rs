@@ -80,7 +80,7 @@ impl SeqIndex {
             pairs: acc,
             p_base,
             s_base,
-            offs: engine.upload(&offs)?,
+            offs: engine.upload_kept(&offs)?,
         })
     }
 

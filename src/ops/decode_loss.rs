@@ -207,8 +207,8 @@ pub fn forward(
 ) -> Result<()> {
     let p = params(rows, wt, x.z_offset, grad_weight)?;
     let values = &wt.layer.weight.buffer;
-    // The vec4 module where the shapes allow ([`super::with_scalar_loads`] forces the other).
-    let vec4 = super::vec4_loads(vec4_fits(wt, values.size()));
+    // The vec4 module where the shapes allow (`KernelOverrides::scalar_loads` forces the other).
+    let vec4 = super::vec4_loads(cmds, vec4_fits(wt, values.size()));
     let family = if vec4 { &VEC4_FAMILY } else { &FAMILY };
     let b = [
         rows.offs.clone(),

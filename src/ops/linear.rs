@@ -611,7 +611,7 @@ pub fn gemm_with(
             wide_binding(&b.buffer, max_binding),
         );
         let (family, ab) = match wide {
-            (true, Some(wa), Some(wb)) if super::vec4_loads(true) => (vec4, [wa, wb]),
+            (true, Some(wa), Some(wb)) if super::vec4_loads(cmds, true) => (vec4, [wa, wb]),
             _ => (scalar, [whole(&a.buffer), whole(&b.buffer)]),
         };
         let [a_bind, b_bind] = ab;
@@ -689,17 +689,7 @@ fn split_sum(
     )
 }
 
-/// The portable path's dense-layer kernels.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum PortableGemm {
-    /// Workgroup-tiled: 64 × 64 tiles of C, K-steps of 16, 16 × 16 invocations of 4 × 4
-    /// outputs (shaders/linear_tiled.wgsl).
-    Tiled256,
-    /// The same tiles with 16 × 8 invocations of 8 × 4 outputs.
-    Tiled128,
-    /// The strided kernel without workgroup memory: 32 × 32 tiles, 8 × 8 invocations of 4 × 4.
-    Strided,
-}
+pub use crate::gpu::PortableGemm;
 
 /// Bytes of workgroup memory the tiled kernels use: two 16-step tiles of 64 values, each
 /// row padded by a vec4.
@@ -734,8 +724,7 @@ impl PortableGemm {
     }
 }
 
-/// The kernels and split-K slices the portable path uses for products recorded on this
-/// thread: the engine's choice unless [`with_portable_gemm`] overrides it.
+/// The kernels and split-K slices the portable path uses.
 #[derive(Clone, Copy, Debug)]
 struct PortableChoice {
     kernel: PortableGemm,
@@ -743,33 +732,17 @@ struct PortableChoice {
     splits: Option<usize>,
 }
 
-thread_local! {
-    static PORTABLE: std::cell::Cell<Option<PortableChoice>> = const { std::cell::Cell::new(None) };
-}
-
-/// Runs `f` with the portable path's products recorded on this thread on `kernel`, split
-/// into `splits` K-slices where given (1: never split; `None`: the split-K rule) — for tests
-/// and benchmarks comparing the variants. The engine's choice is restored however `f` ends.
-/// Engines on the CPU-tuned path keep that path where it applies (and use `kernel` where
-/// it does not).
-pub fn with_portable_gemm<T>(kernel: PortableGemm, splits: Option<usize>, f: impl FnOnce() -> T) -> T {
-    struct Restore(Option<PortableChoice>);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            PORTABLE.with(|s| s.set(self.0));
-        }
-    }
-    let _restore = Restore(PORTABLE.with(|s| s.replace(Some(PortableChoice { kernel, splits }))));
-    f()
-}
-
-/// The engine's choice: from its limits on the portable path (a 16-wide workgroup of
-/// `max_compute_workgroup_size_y` rows bounds the invocations too); on the CPU-tuned paths,
-/// whose fallback for the shapes their kernels do not take is the strided kernel, as it was.
+/// The recording engine's choice: its `KernelOverrides` where they name a kernel (tests and
+/// benchmarks comparing the variants; engines on the CPU-tuned path keep that path where it
+/// applies and use that kernel where it does not); else from its limits on the portable path
+/// (a 16-wide workgroup of `max_compute_workgroup_size_y` rows bounds the invocations too);
+/// on the CPU-tuned paths, whose fallback for the shapes their kernels do not take is the
+/// strided kernel, that one.
 fn portable_choice(engine: &crate::gpu::Engine) -> PortableChoice {
-    PORTABLE.with(|s| s.get()).unwrap_or_else(|| {
+    let o = engine.overrides();
+    let kernel = o.portable_gemm.unwrap_or_else(|| {
         let l = engine.limits();
-        let kernel = if engine.linear_path() == LinearPath::Portable {
+        if engine.linear_path() == LinearPath::Portable {
             PortableGemm::for_limits(
                 l.max_compute_invocations_per_workgroup
                     .min(l.max_compute_workgroup_size_y.saturating_mul(16)),
@@ -777,9 +750,9 @@ fn portable_choice(engine: &crate::gpu::Engine) -> PortableChoice {
             )
         } else {
             PortableGemm::Strided
-        };
-        PortableChoice { kernel, splits: None }
-    })
+        }
+    });
+    PortableChoice { kernel, splits: o.splits }
 }
 
 /// The tiled kernels' entry point for these views' layout, if one fits: A k- or

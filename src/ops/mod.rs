@@ -58,29 +58,11 @@ pub(crate) mod shapes {
     include!(concat!(env!("OUT_DIR"), "/kernel_shapes.rs"));
 }
 
-thread_local! {
-    static SCALAR_LOADS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// The ops with a scalar and a vec4 module (the pair kernels, the fused decode + loss) take
-/// the vec4 one where the shapes allow; `f` runs with the scalar one for every such op it
-/// records on this thread (both give the same bits: for tests that compare the modules).
-/// The choice is restored however `f` ends.
-#[doc(hidden)] // reached through `internals`
-pub fn with_scalar_loads<T>(f: impl FnOnce() -> T) -> T {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            SCALAR_LOADS.with(|s| s.set(self.0));
-        }
-    }
-    let _restore = Restore(SCALAR_LOADS.with(|s| s.replace(true)));
-    f()
-}
-
-/// Whether an op whose shapes `fit` its vec4 module runs that module.
-pub(crate) fn vec4_loads(fit: bool) -> bool {
-    fit && !SCALAR_LOADS.with(|s| s.get())
+/// Whether an op whose shapes `fit` its vec4 module runs that module: unless the recording
+/// engine's `KernelOverrides::scalar_loads` asks for the scalar one (both give the same bits;
+/// for tests that compare the modules).
+pub(crate) fn vec4_loads(cmds: &crate::gpu::Commands, fit: bool) -> bool {
+    fit && !cmds.engine().overrides().scalar_loads
 }
 
 /// Converts a size to the u32 the kernels index with.

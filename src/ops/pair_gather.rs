@@ -60,11 +60,12 @@ const PARAMS: crate::gpu::ParamsLayout = params_layout!(PairParams {
 
 /// Entry point `entry` of the vec4 module where every width and element offset in `quads`
 /// is a multiple of 4 and every binding in `bindings` a whole number of vec4s, else of the
-/// scalar one (same results, bit for bit; [`super::with_scalar_loads`] forces it).
-fn kernel(entry: &'static str, quads: &[usize], bindings: &[&Binding]) -> Kernel {
+/// scalar one (same results, bit for bit; `KernelOverrides::scalar_loads` on the recording
+/// engine forces it).
+fn kernel(cmds: &Commands, entry: &'static str, quads: &[usize], bindings: &[&Binding]) -> Kernel {
     let fits = quads.iter().all(|q| q.is_multiple_of(4))
         && bindings.iter().all(|b| b.size.is_multiple_of(16) && b.offset.is_multiple_of(16));
-    Kernel::new(if super::vec4_loads(fits) { &VEC4_FAMILY } else { &FAMILY }, entry)
+    Kernel::new(if super::vec4_loads(cmds, fits) { &VEC4_FAMILY } else { &FAMILY }, entry)
 }
 
 /// Which rows a batch expands to.
@@ -164,7 +165,7 @@ impl PairIndex {
             row_start: 0,
             row_offsets,
             bases: [ab_base, ent_off_base, ent_base],
-            offs: engine.upload(&offs)?,
+            offs: engine.upload_kept(&offs)?,
         })
     }
 
@@ -308,7 +309,7 @@ pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &
     let p = params(ix, d, 2 * d, d, 0)?;
     let groups = grid(2 * d, ix.rows);
     cmds.dispatch(
-        kernel("gather", &[d], &[f, out]),
+        kernel(cmds, "gather", &[d], &[f, out]),
         &p,
         &[ix.offsets_binding(), f.clone(), f.clone(), out.clone()],
         &reach(&p, Entry::Gather, groups, ix.entries()),
@@ -327,7 +328,7 @@ pub fn gather_backward(
     let p = params(ix, d, d, 2 * d, 0)?;
     let groups = grid(d, ix.cameras);
     cmds.dispatch(
-        kernel("scatter", &[d], &[dx, df]),
+        kernel(cmds, "scatter", &[d], &[dx, df]),
         &p,
         &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
         &reach(&p, Entry::Scatter, groups, ix.entries()),
@@ -372,7 +373,7 @@ pub fn gather_add_act(
     }
     let groups = grid(h, ix.rows);
     cmds.dispatch(
-        kernel("gather_add", &[h, bias_off], &[ab, bias, out]),
+        kernel(cmds, "gather_add", &[h, bias_off], &[ab, bias, out]),
         &p,
         &[ix.offsets_binding(), ab.clone(), bias.clone(), out.clone()],
         &reach(&p, Entry::GatherAdd, groups, ix.entries()),
@@ -393,7 +394,7 @@ pub fn gather_add_backward(
     // The quads of each half separately, so that none straddles them.
     let groups = grid(4 * 2 * h.div_ceil(4), ix.cameras);
     cmds.dispatch(
-        kernel("scatter_split", &[h], &[de, dab]),
+        kernel(cmds, "scatter_split", &[h], &[de, dab]),
         &p,
         &[ix.offsets_binding(), de.clone(), de.clone(), dab.clone()],
         &reach(&p, Entry::ScatterSplit, groups, ix.entries()),

@@ -34,7 +34,9 @@ pub fn quiet_display_probe() {
 /// so that `TGRAPH_KERNELS=portable cargo test` runs the suite on the portable kernels. A bad
 /// value fails the test that opens the engine.
 pub fn engine_options() -> tgraph::gpu::EngineOptions {
-    match tgraph::gpu::EngineOptions::default().with_vars(|k| std::env::var(k).ok()) {
+    let env = |k: &str| std::env::var(k).ok();
+    let adapter = tgraph::gpu::AdapterChoice::from_vars(env);
+    match (tgraph::gpu::EngineOptions { adapter, ..Default::default() }).with_vars(env) {
         Ok(o) => o,
         Err(e) => panic!("{e}"),
     }

@@ -53,7 +53,7 @@ fn adamw_matches_the_f32_mirror_and_the_formula() {
     assert_close("adamw vs f32 mirror", &got, &to_f64(&cth), 1e-6);
     assert_close("adamw vs f64 formula", &got, &dth, 1e-5);
     assert_close("exp_avg_sq", &v.to_host(e).unwrap(), &dv, 1e-5);
-    let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
+    let state: Vec<u32> = e.read(opt.0.buffer(), 0, 2).unwrap();
     assert_eq!(state, vec![5, 0]);
 }
 
@@ -79,7 +79,7 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
         run_adamw(e, &cfg, [&theta, &m, &v, &gbt], &gbt, &opt);
         let after = (theta.to_host(e).unwrap(), m.to_host(e).unwrap(), v.to_host(e).unwrap());
         assert_eq!(before, after, "a step with a {bad} gradient changed the state");
-        let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
+        let state: Vec<u32> = e.read(opt.0.buffer(), 0, 2).unwrap();
         assert_eq!(state, vec![1, 1], "refused step must not count, and must be flagged");
     }
     // The next good step is step 2, with step-2 bias corrections.
@@ -88,7 +88,7 @@ fn adamw_refuses_a_step_with_non_finite_gradients() {
     adamw::cpu::step_f32(&cfg, 1, &mut cth, &g32, &mut cm, &mut cv);
     adamw::cpu::step_f32(&cfg, 2, &mut cth, &g32, &mut cm, &mut cv);
     assert_close("theta after refused steps", &theta.to_host(e).unwrap(), &to_f64(&cth), 1e-6);
-    let state: Vec<u32> = e.read(opt.0.buf(), 0, 2).unwrap();
+    let state: Vec<u32> = e.read(opt.0.buffer(), 0, 2).unwrap();
     assert_eq!(state, vec![2, 0]);
 }
 

@@ -3,6 +3,7 @@
 //! bitwise equal to the scalar one; run to run bitwise; the reference against finite
 //! differences.
 use super::common::*;
+use tgraph::gpu::KernelOverrides;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::ops::{decode_loss, l1_loss};
 use tgraph::BatchLayout;
@@ -54,12 +55,12 @@ impl DecodeAt {
 /// `at` inside `values` and its gradients accumulated into a zeroed copy. Also returns the
 /// kernel family the forward ran on (the scalar or the vec4 module).
 fn run_decode_loss(
+    e: &tgraph::Engine,
     c: &DecodeCase,
     chunks: &[(usize, usize)],
     values: &[f32],
     at: DecodeAt,
 ) -> (f32, Vec<f32>, Vec<f32>, String) {
-    let e = engine();
     let k = c.k;
     let vals = e.upload(values).unwrap();
     let grads = e.upload(&vec![0.0f32; values.len()]).unwrap();
@@ -160,15 +161,15 @@ fn decode_loss_matches_cpu() {
                     ] {
                         let what =
                             format!("{repr} {red} k = {k} {:?} {} chunk(s)", layout.offsets(), chunks.len());
-                        let (loss, dh, g, scalar) = tgraph::internals::with_scalar_loads(|| {
-                            run_decode_loss(&case, &chunks, values, wt)
-                        });
+                        let scalar_loads = KernelOverrides { scalar_loads: true, ..e.overrides() };
+                        let (loss, dh, g, scalar) =
+                            run_decode_loss(&e.with_overrides(scalar_loads), &case, &chunks, values, wt);
                         assert_eq!(scalar, "decode_loss", "{what}");
                         let bytes = 4 * values.len() as u64;
                         let fits = decode_loss::vec4_fits(&wt.weight(&e.upload(values).unwrap(), k), bytes);
                         assert_eq!(fits, k % 4 == 0, "{what}");
                         if k % 4 == 0 {
-                            let (vl, vdh, vg, vec4) = run_decode_loss(&case, &chunks, values, wt);
+                            let (vl, vdh, vg, vec4) = run_decode_loss(e, &case, &chunks, values, wt);
                             assert_eq!(vec4, "decode_loss_vec4", "{what}");
                             let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                             let same = vl.to_bits() == loss.to_bits() && b(&vdh) == b(&dh) && b(&vg) == b(&g);
@@ -225,8 +226,8 @@ fn decode_loss_is_bitwise_reproducible() {
             g.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
         )
     };
-    let a = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
-    let b = bits(run_decode_loss(&case, &[(0, rows)], &v32, wt));
+    let a = bits(run_decode_loss(e, &case, &[(0, rows)], &v32, wt));
+    let b = bits(run_decode_loss(e, &case, &[(0, rows)], &v32, wt));
     assert!(a == b, "two runs of decode + loss differ");
 }
 

@@ -83,7 +83,7 @@ fn layer_norm_refuses_views_that_are_not_dense() {
         assert!(matches!(err, tgraph::Error::Layout { .. }), "{err}");
     }
     assert_eq!(c.num_dispatches(), 0);
-    let xv = tgraph::TensorView::row_major(x.buf(), 0, 3, 4);
+    let xv = tgraph::TensorView::row_major(x.buffer(), 0, 3, 4);
     layer_norm::forward(&mut c, &p.values, EPS, &xv, &stats.view(), &y.view()).unwrap();
     assert_eq!(c.num_dispatches(), 2);
 }

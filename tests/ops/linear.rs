@@ -9,7 +9,7 @@
 //! leaky ReLU epilogue).
 use super::check_op_fixture;
 use super::common::*;
-use tgraph::gpu::{EngineOptions, KernelTier, LinearPath};
+use tgraph::gpu::{EngineOptions, KernelOverrides, KernelTier, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
 use tgraph::Tensor;
 use tgraph::{Linear, TensorView};
@@ -587,8 +587,8 @@ impl Layer {
             }
             let xv = TensorView::row_major(&xb, r0 * inp, n, inp);
             let dyv = TensorView::row_major(&dyb, r0 * out, n, out);
-            let yv = TensorView::row_major(y.buf(), r0 * 2 * out, n, 2 * out).columns(out, out);
-            let dxv = TensorView::row_major(dx.buf(), r0 * 2 * inp, n, 2 * inp).columns(inp, inp);
+            let yv = TensorView::row_major(y.buffer(), r0 * 2 * out, n, 2 * out).columns(out, out);
+            let dxv = TensorView::row_major(dx.buffer(), r0 * 2 * inp, n, 2 * inp).columns(inp, inp);
             linear::forward(&mut c, &xv, &layer, &yv, &linear::Epilogue::None).unwrap();
             linear::backward_input(&mut c, &dyv, &layer, &dxv, true).unwrap();
             linear::backward_weight(&mut c, &dyv, &xv, &grad).unwrap();
@@ -656,7 +656,12 @@ fn every_portable_variant_matches_f64_whole_and_in_row_chunks() {
     for &(rows, inp, out) in shapes {
         let layer = Layer::new(&mut r, rows, inp, out);
         for &(kernel, splits) in VARIANTS {
-            linear::with_portable_gemm(kernel, splits, || {
+            {
+                let e = e.with_overrides(KernelOverrides {
+                    portable_gemm: Some(kernel),
+                    splits,
+                    ..Default::default()
+                });
                 let what = format!("{kernel:?} splits {splits:?} rows {rows} in {inp} out {out}");
                 let whole = layer.run(&e, rows);
                 layer.check(&format!("{what} whole"), &whole);
@@ -696,7 +701,7 @@ fn every_portable_variant_matches_f64_whole_and_in_row_chunks() {
                     };
                     assert_eq!(split, want, "{what}: the forward split {split}: {l:?}");
                 }
-            });
+            }
         }
     }
 }
@@ -733,7 +738,12 @@ fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
     for &(rows, inp, out, vec4) in shapes {
         let layer = Layer::new(&mut r, rows, inp, out);
         for &(kernel, splits) in VARIANTS.iter().filter(|v| v.0 != PortableGemm::Strided) {
-            linear::with_portable_gemm(kernel, splits, || {
+            {
+                let e = e.with_overrides(KernelOverrides {
+                    portable_gemm: Some(kernel),
+                    splits,
+                    ..Default::default()
+                });
                 let what = format!("{kernel:?} splits {splits:?} rows {rows} in {inp} out {out}");
                 let scalar_family =
                     if kernel == PortableGemm::Tiled256 { "linear_tiled" } else { "linear_tiled128" };
@@ -741,7 +751,10 @@ fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
                     vec4.map(|v| if v { format!("{scalar_family}_vec4") } else { scalar_family.to_string() });
                 for split in [rows, rows / 3 + 1] {
                     let fast = layer.run(&e, split);
-                    let slow = tgraph::internals::with_scalar_loads(|| layer.run(&e, split));
+                    let slow = layer.run(
+                        &e.with_overrides(KernelOverrides { scalar_loads: true, ..e.overrides() }),
+                        split,
+                    );
                     let what = format!("{what} chunk {split}");
                     layer.check(&what, &fast);
                     assert_eq!(tiled_families(&fast.labels), want, "{what}: {:?}", fast.labels);
@@ -753,7 +766,7 @@ fn vec4_loads_equal_scalar_loads_bitwise_on_every_layout() {
                     );
                     fast.assert_same_bits(&slow, &format!("{what}: vec4 against scalar loads"));
                 }
-            });
+            }
         }
     }
 }
@@ -767,7 +780,12 @@ fn split_k_is_bitwise_deterministic_run_to_run() {
     for &(rows, inp, out) in &[(40, 1100, 70), (9, 2096, 130), (33, 517, 5)] {
         let layer = Layer::new(&mut r, rows, inp, out);
         for kernel in [PortableGemm::Tiled256, PortableGemm::Tiled128] {
-            linear::with_portable_gemm(kernel, None, || {
+            {
+                let e = e.with_overrides(KernelOverrides {
+                    portable_gemm: Some(kernel),
+                    splits: None,
+                    ..Default::default()
+                });
                 let what = format!("{kernel:?} rows {rows} in {inp} out {out}");
                 let a = layer.run(&e, rows);
                 layer.check(&what, &a);
@@ -780,7 +798,7 @@ fn split_k_is_bitwise_deterministic_run_to_run() {
                     let b = layer.run(&e, rows);
                     a.assert_same_bits(&b, &format!("{what}: between runs"));
                 }
-            });
+            }
         }
     }
 }
@@ -837,7 +855,12 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
     let layer = Linear::row_major(&e.upload(&flat).unwrap(), 0, [out, inp], Some(out * inp));
     let slope = 0.01;
     for &(kernel, splits) in VARIANTS {
-        linear::with_portable_gemm(kernel, splits, || {
+        {
+            let e = e.with_overrides(KernelOverrides {
+                portable_gemm: Some(kernel),
+                splits,
+                ..Default::default()
+            });
             let xt = Tensor::from_host(&e, &x32, rows, inp).unwrap();
             let dyt = Tensor::from_host(&e, &dy32, rows, out).unwrap();
             let gt = Tensor::from_host(&e, &g32, rows, inp).unwrap();
@@ -868,7 +891,7 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
             assert!(bits(&host(&dz)) == bits(&host(&dxa)), "{what}: fused derivative ≠ dX + derivative");
             let sum: Vec<f32> = host(&dxa).iter().zip(&res32).map(|(d, r)| d + r).collect();
             assert!(bits(&host(&dh)) == bits(&sum), "{what}: fused derivative + residual ≠ the separate add");
-        });
+        }
     }
 }
 

@@ -3,6 +3,7 @@
 //! equal to the scalar one; the scatter against finite differences of the gather.
 use super::common::*;
 use super::layouts;
+use tgraph::gpu::KernelOverrides;
 use tgraph::ops::pair_gather::{self, cpu as pg, PairIndex, PairMode};
 use tgraph::BatchLayout;
 use tgraph::{Tensor, TensorView};
@@ -85,7 +86,7 @@ fn pair_gather_and_scatter_match_cpu() {
                 let emb = Tensor::empty(e, rows.len(), h).unwrap();
                 let dab = Tensor::empty(e, cams, 2 * h).unwrap();
                 let mut c = e.commands("test");
-                let bv = TensorView::vector(biast.buf(), 2, h);
+                let bv = TensorView::vector(biast.buffer(), 2, h);
                 pair_gather::gather_add(&mut c, &ix, &abt.binding(), &bv, &emb.binding()).unwrap();
                 pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
                 c.submit().unwrap();
@@ -133,13 +134,13 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
             let (ft, dxt, abt) = (t(&f32s, cams, d), t(&dx32, n, 2 * d), t(&ab32, cams, 2 * h));
             let (biast, det) = (t(&bias32, bias_off + h, 1), t(&de32, n, h));
             let half = n / 2 + 1;
-            let run = || {
+            let run = |e: &tgraph::Engine| {
                 let outs = [(n, 2 * d), (cams, d), (n, h), (n, h), (cams, 2 * h), (half, h)]
                     .map(|(rr, cc)| Tensor::empty(e, rr, cc).unwrap());
                 let mut c = e.commands("test");
                 pair_gather::gather(&mut c, &ix, &ft.binding(), d, &outs[0].binding()).unwrap();
                 pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &outs[1].binding()).unwrap();
-                let (ab, b) = (abt.binding(), TensorView::vector(biast.buf(), bias_off, h));
+                let (ab, b) = (abt.binding(), TensorView::vector(biast.buffer(), bias_off, h));
                 pair_gather::gather_add(&mut c, &ix, &ab, &b, &outs[2].binding()).unwrap();
                 pair_gather::gather_add_act(&mut c, &ix, &ab, &b, &outs[3].binding(), Some(0.01)).unwrap();
                 pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &outs[4].binding()).unwrap();
@@ -148,9 +149,10 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
                 c.submit().unwrap();
                 (outs.map(|o| o.to_host(e).unwrap()), labels)
             };
-            let (vec4, labels) = run();
+            let (vec4, labels) = run(e);
             assert!(labels.iter().all(|l| l.starts_with("pair_gather_vec4::")), "{labels:?}");
-            let (scalar, labels) = tgraph::internals::with_scalar_loads(run);
+            let (scalar, labels) =
+                run(&e.with_overrides(KernelOverrides { scalar_loads: true, ..e.overrides() }));
             assert!(labels.iter().all(|l| l.starts_with("pair_gather::")), "{labels:?}");
             let what = format!("{mode:?} {:?}", layout.offsets());
             for (k, (a, b)) in vec4.iter().zip(&scalar).enumerate() {

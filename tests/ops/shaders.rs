@@ -171,7 +171,7 @@ fn short_bindings_are_refused() {
     let stats = Tensor::empty(e, 8, 2).unwrap();
     let short_y = Tensor::empty(e, 7, d).unwrap();
     // An output in a larger buffer is fine; one of fewer rows is not.
-    let wide = TensorView::row_major(qkv.buf(), 0, 8, d);
+    let wide = TensorView::row_major(qkv.buffer(), 0, 8, d);
     layer_norm::forward(&mut c, &p.values, EPS, &y.view(), &stats.view(), &wide).unwrap();
     assert!(layer_norm::forward(&mut c, &p.values, EPS, &y.view(), &stats.view(), &short_y.view()).is_err());
 }

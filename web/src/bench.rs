@@ -156,7 +156,7 @@ async fn layer_rows(
     let lp = params.linear("l")?;
     let flops = 2.0 * (m * inp * out) as f64;
     let (xv, dyv) = (x.view(), dy.view());
-    let done = y.buf().clone();
+    let done = y.buffer().clone();
     let passes: [(&str, Record); 3] = [
         ("forward", &|c| linear::forward(c, &xv, &lp.values, &y.view(), &linear::Epilogue::None)),
         ("dX", &|c| linear::backward_input(c, &dyv, &lp.values, &dx.view(), false)),
@@ -225,32 +225,32 @@ async fn memory_rows(engine: &Engine, reps: usize, peak_gbps: f64, rows: &mut Ve
     let len = r * h1;
     let row = |name: &str, shape: String, bytes: usize| (name.to_string(), shape, bytes as f64);
     let specs: [(RowName, &Buffer, Record); 7] = [
-        (row("pair_gather pair-t", format!("{r}x{}", 2 * d), 2 * r * 2 * d * 4), rows2d.buf(), &|cm| {
+        (row("pair_gather pair-t", format!("{r}x{}", 2 * d), 2 * r * 2 * d * 4), rows2d.buffer(), &|cm| {
             pair_gather::gather(cm, &ix, &f.binding(), d, &rows2d.binding())
         }),
-        (row("pair_scatter pair-t", format!("{c}x{d}"), 2 * r * 2 * d * 4), df.buf(), &|cm| {
+        (row("pair_scatter pair-t", format!("{c}x{d}"), 2 * r * 2 * d * 4), df.buffer(), &|cm| {
             pair_gather::gather_backward(cm, &ix, &rows2d.binding(), d, &df.binding())
         }),
-        (row("pair_gather_add pair-t", format!("{r}x{h1}"), 3 * r * h1 * 4), emb.buf(), &|cm| {
+        (row("pair_gather_add pair-t", format!("{r}x{h1}"), 3 * r * h1 * 4), emb.buffer(), &|cm| {
             pair_gather::gather_add(
                 cm,
                 &ix,
                 &ab.binding(),
-                &TensorView::vector(bias.buf(), 0, h1),
+                &TensorView::vector(bias.buffer(), 0, h1),
                 &emb.binding(),
             )
         }),
-        (row("pair_scatter_split pair-t", format!("{c}x{}", 2 * h1), 2 * r * h1 * 4), dab.buf(), &|cm| {
+        (row("pair_scatter_split pair-t", format!("{c}x{}", 2 * h1), 2 * r * h1 * 4), dab.buffer(), &|cm| {
             pair_gather::gather_add_backward(cm, &ix, &emb.binding(), h1, &dab.binding())
         }),
-        (row("leaky_relu pair-t", format!("{r}x{h1}"), 2 * len * 4), y.buf(), &|cm| {
+        (row("leaky_relu pair-t", format!("{r}x{h1}"), 2 * len * 4), y.buffer(), &|cm| {
             activation::leaky_relu(cm, 0.01, &emb.view(), &y.view())
         }),
-        (row("leaky_relu backward pair-t", format!("{r}x{h1}"), 3 * len * 4), y.buf(), &|cm| {
+        (row("leaky_relu backward pair-t", format!("{r}x{h1}"), 3 * len * 4), y.buffer(), &|cm| {
             activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &y.view(), false)
         }),
         // Reads θ, g, m, v (and g again for the finite check); writes θ, m, v.
-        (row("adamw (all parameters)", format!("{}", cfg.num_params()), 8 * n * 4), y.buf(), &|cm| {
+        (row("adamw (all parameters)", format!("{}", cfg.num_params()), 8 * n * 4), y.buffer(), &|cm| {
             cell.borrow_mut().adamw_step(cm, &cfg.adamw)
         }),
     ];

@@ -270,7 +270,7 @@ pub(super) fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) ->
             cm,
             &ix,
             &ab.binding(),
-            &TensorView::vector(bias.buf(), 0, H1),
+            &TensorView::vector(bias.buffer(), 0, H1),
             &emb.binding(),
         )
     })?;

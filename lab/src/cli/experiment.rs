@@ -127,6 +127,7 @@ fn default_jobs() -> usize {
 
 fn config(args: &Args) -> anyhow::Result<ExperimentConfig> {
     let mut c = ExperimentConfig::quick();
+    c.head_options = tgraph::HeadOptions::default().with_vars(|k| std::env::var(k).ok())?;
     if args.full {
         c.train = TrainConfig::full();
     }

@@ -40,7 +40,7 @@ impl GpuOpts {
     pub fn engine(&self) -> anyhow::Result<Engine> {
         let adapter = match &self.adapter {
             Some(n) => AdapterChoice::Named(n.clone()),
-            None => AdapterChoice::FromEnv,
+            None => AdapterChoice::from_env(),
         };
         Ok(Engine::with_options(self.kernels.options(adapter)?)?)
     }

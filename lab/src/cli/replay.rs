@@ -46,7 +46,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         engine.linear_path().as_str()
     );
     let bar = progress(input.steps as u64, "replay");
-    let (out, head) = input.run(&engine, !args.naive, |k| bar.set_position(k as u64))?;
+    let options = tgraph::HeadOptions::default().with_vars(|k| std::env::var(k).ok())?;
+    let (out, head) = input.run(&engine, !args.naive, options, |k| bar.set_position(k as u64))?;
     bar.finish_and_clear();
     out.write(&args.output).with_context(|| format!("writing {}", args.output.display()))?;
     if let Some(ck) = &args.checkpoint {

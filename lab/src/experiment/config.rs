@@ -257,6 +257,11 @@ pub struct ExperimentConfig {
     pub transformer: TransformerConfig,
     /// MLP-host sizes (`input_dim` follows `scene.landmarks`).
     pub mlp: ModelConfig,
+    /// How the T-Graph heads record their steps (fusion): not part of the experiment, which
+    /// comes out the same either way (docs/performance.md), so not in its JSON. The CLI sets
+    /// it from `TGRAPH_FUSED`.
+    #[serde(skip)]
+    pub head_options: tgraph::HeadOptions,
 }
 
 impl ExperimentConfig {
@@ -273,6 +278,7 @@ impl ExperimentConfig {
             tgraph_features: FeatureTap::Post,
             transformer: TransformerConfig::new(d_in),
             mlp: ModelConfig::new(d_in),
+            head_options: tgraph::HeadOptions::default(),
         }
     }
 

@@ -241,12 +241,12 @@ impl TransformerHost {
             // Mean reduction over every element of a loss in the batch.
             Ok(Entry {
                 seq: Arc::new(SeqIndex::new(&engine, layout)?),
-                rot_offs: engine.upload(&rot_offs)?,
-                rot_scale: Tensor::from_host(&engine, &vec![1.0 / (9.0 * pairs.rows as f32); b], b, 1)?,
-                trans_scale: Tensor::from_host(&engine, &vec![1.0 / (3.0 * n as f32); b], b, 1)?,
-                ones_rot: Tensor::from_host(&engine, &vec![1.0; 3 * pairs.rows], 3 * pairs.rows, 1)?,
-                ones_anchor: Tensor::from_host(&engine, &vec![1.0; anchor.rows], anchor.rows, 1)?,
-                first: Tensor::from_host(&engine, &first, n, 1)?,
+                rot_offs: engine.upload_kept(&rot_offs)?,
+                rot_scale: Tensor::from_host_kept(&engine, &vec![1.0 / (9.0 * pairs.rows as f32); b], b, 1)?,
+                trans_scale: Tensor::from_host_kept(&engine, &vec![1.0 / (3.0 * n as f32); b], b, 1)?,
+                ones_rot: Tensor::from_host_kept(&engine, &vec![1.0; 3 * pairs.rows], 3 * pairs.rows, 1)?,
+                ones_anchor: Tensor::from_host_kept(&engine, &vec![1.0; anchor.rows], anchor.rows, 1)?,
+                first: Tensor::from_host_kept(&engine, &first, n, 1)?,
                 pairs,
                 anchor,
             })

@@ -224,11 +224,11 @@ impl Baseline {
             let rot_scale = vec![1.0 / (9.0 * rows); b];
             let trans_scale = vec![1.0 / (3.0 * rows); b];
             Ok(LayoutEntry {
-                rot_offs: engine.upload(&rot_offs)?,
-                rot_scale: Tensor::from_host(&engine, &rot_scale, b, 1)?,
-                trans_scale: Tensor::from_host(&engine, &trans_scale, b, 1)?,
-                ones_rot: Tensor::from_host(&engine, &vec![1.0; 3 * ix.rows], 3 * ix.rows, 1)?,
-                ones_trans: Tensor::from_host(&engine, &vec![1.0; ix.rows], ix.rows, 1)?,
+                rot_offs: engine.upload_kept(&rot_offs)?,
+                rot_scale: Tensor::from_host_kept(&engine, &rot_scale, b, 1)?,
+                trans_scale: Tensor::from_host_kept(&engine, &trans_scale, b, 1)?,
+                ones_rot: Tensor::from_host_kept(&engine, &vec![1.0; 3 * ix.rows], 3 * ix.rows, 1)?,
+                ones_trans: Tensor::from_host_kept(&engine, &vec![1.0; ix.rows], ix.rows, 1)?,
                 ix,
             })
         })

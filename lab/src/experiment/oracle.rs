@@ -75,7 +75,7 @@ pub fn oracle_ratio(
     hc.adamw = t.adamw(0);
     hc.seed = super::trainer::batch_seed(seed, u64::MAX - 1);
     let reduction = hc.reduction;
-    let mut head = TGraphHead::new(engine, hc)?;
+    let mut head = TGraphHead::with_options(engine, hc, cfg.head_options)?;
     let constant = PerNConstant::of_seed(data, cfg, seed, repr, reduction)?;
     let mut points = Vec::new();
     for step in 0..t.steps {

@@ -225,7 +225,7 @@ impl Trainer {
                 hc.loss_weight = lambda;
                 hc.adamw = t.adamw(0);
                 hc.seed = batch_seed(seed, u64::MAX - 1);
-                Some(TGraphHead::new(engine, hc)?)
+                Some(TGraphHead::with_options(engine, hc, cfg.head_options)?)
             }
         };
         Ok(Trainer {
