@@ -41,5 +41,5 @@ node web/tests/page.mjs "$out/page.png"
 echo "check-web.sh: page $((SECONDS - start)) s"
 
 # 5. The page's JSON reads as bench JSON: `tgraph bench --compare` beside a CLI run.
-cargo run -q --bin tgraph -- bench --compare docs/bench-quick-mesa25.json "$out/page.json" \
+cargo run -q --bin tgraph -- bench --compare results/bench-quick-mesa25.json "$out/page.json" \
   --chart "$out/compare.png"

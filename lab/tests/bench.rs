@@ -221,7 +221,7 @@ fn run_metadata_names_the_build_the_date_the_adapter_and_the_kernel_path() {
 
     // As `tgraph bench --json` writes its report: `meta` first in each adapter's entry.
     let saved: BenchReport =
-        serde_json::from_str(&std::fs::read_to_string(repo("docs/bench-quick-mesa25.json")).unwrap())
+        serde_json::from_str(&std::fs::read_to_string(repo("results/bench-quick-mesa25.json")).unwrap())
             .unwrap();
     let result = AdapterResult { meta: Some(meta.clone()), ..saved.adapters[0].clone() };
     let json = serde_json::to_string_pretty(&BenchReport { adapters: vec![result] }).unwrap();

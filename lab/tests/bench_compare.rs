@@ -5,8 +5,8 @@ use common::*;
 use std::path::{Path, PathBuf};
 use tgraph_lab::bench::{read_report, BenchReport, Comparison, RowKind};
 
-const RUN1: &str = "docs/bench-quick-run1.json";
-const MESA25: &str = "docs/bench-quick-mesa25.json";
+const RUN1: &str = "results/bench-quick-run1.json";
+const MESA25: &str = "results/bench-quick-mesa25.json";
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -145,7 +145,7 @@ fn a_file_that_is_not_bench_json_is_one_line_naming_it_and_what_is_missing() {
     let dir = tempfile::tempdir().unwrap();
     let run1 = repo(RUN1);
     let cases: Vec<(PathBuf, String)> = vec![
-        (repo("docs/pytorch-step.json"), "not bench JSON: no \"adapters\" list".into()),
+        (repo("results/pytorch-step.json"), "not bench JSON: no \"adapters\" list".into()),
         (
             write(dir.path(), "empty.json", &serde_json::json!({"adapters": []})),
             "the \"adapters\" list is empty".into(),
@@ -196,11 +196,11 @@ fn a_file_that_is_not_bench_json_is_one_line_naming_it_and_what_is_missing() {
 fn from_json_redraws_the_committed_chart_of_a_file_without_meta() {
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("bench.png");
-    let o = tgraph(&["bench", "--from-json", s(&repo("docs/bench.json")), "--chart", s(&png)]);
+    let o = tgraph(&["bench", "--from-json", s(&repo("results/bench.json")), "--chart", s(&png)]);
     stdout(&o);
     assert!(
         std::fs::read(&png).unwrap() == std::fs::read(repo("docs/bench.png")).unwrap(),
         "bench.png differs"
     );
-    assert!(read_report(&repo("docs/bench.json")).unwrap().adapters.iter().all(|a| a.meta.is_none()));
+    assert!(read_report(&repo("results/bench.json")).unwrap().adapters.iter().all(|a| a.meta.is_none()));
 }
