@@ -36,3 +36,35 @@ fn ci_runs_the_quick_start_test_command() {
             && read("scripts/install-lavapipe.sh").contains("mesa-vulkan-drivers")
     );
 }
+
+/// Every relative link of the README and of the pages in docs/ and results/ names a file that
+/// exists (anchors are not checked): moving a page or a result breaks no link unseen.
+#[test]
+fn every_relative_link_in_the_docs_resolves() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut pages = vec![root.join("README.md"), root.join("results/README.md")];
+    for dir in ["docs"] {
+        for e in std::fs::read_dir(root.join(dir)).unwrap().flatten() {
+            if e.path().extension().is_some_and(|x| x == "md") {
+                pages.push(e.path());
+            }
+        }
+    }
+    let mut broken = Vec::new();
+    for page in &pages {
+        let text = std::fs::read_to_string(page).unwrap();
+        for (i, _) in text.match_indices("](") {
+            let rest = &text[i + 2..];
+            let Some(end) = rest.find(')') else { continue };
+            let target = rest[..end].split('#').next().unwrap_or("").trim();
+            if target.is_empty() || target.contains("://") || target.starts_with("mailto:") {
+                continue;
+            }
+            if !page.parent().unwrap().join(target).exists() {
+                broken.push(format!("{}: {target}", page.strip_prefix(root).unwrap().display()));
+            }
+        }
+    }
+    assert!(pages.len() > 10, "found only {} pages", pages.len());
+    assert!(broken.is_empty(), "links to missing files:\n{}", broken.join("\n"));
+}
