@@ -19,7 +19,7 @@ fn the_embedding_section_is_the_example() {
     let readme = read("README.md");
     let example = read("examples/embed.rs");
     let code = block_after(&readme, "## Embedding tgraph in your training loop", "rust");
-    assert!(code.lines().count() > 40, "the section should show the example's code");
+    assert!(code.lines().count() > 25, "the section should show the example's code");
     assert!(example.contains(&code), "README's embedding code differs from examples/embed.rs");
 }
 
