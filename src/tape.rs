@@ -64,7 +64,7 @@ impl LossSpec {
 
     /// The loss kernels' view of this spec for prediction `pred`.
     pub(crate) fn bind(&self, pred: &Tensor) -> (LossRows, LossInputs) {
-        let rows = self.rows(pred.rows);
+        let rows = self.rows(pred.rows());
         let inputs = LossInputs {
             pred: pred.binding(),
             target: self.target.binding(),
@@ -76,11 +76,11 @@ impl LossSpec {
 
     /// Fails unless targets and mask have the rows of a `[rows, 3]` prediction.
     pub(crate) fn check_rows(&self, rows: usize) -> Result<()> {
-        if (self.target.rows, self.target.cols) != (rows, 3) || self.mask.len() != rows {
+        if (self.target.rows(), self.target.cols()) != (rows, 3) || self.mask.len() != rows {
             return Err(Error::shape(
                 "loss targets / mask rows",
                 rows,
-                format!("{} / {}", self.target.rows, self.mask.len()),
+                format!("{} / {}", self.target.rows(), self.mask.len()),
             ));
         }
         Ok(())
@@ -188,8 +188,12 @@ pub struct Tape {
 }
 
 fn same_shape(what: &str, a: &Tensor, b: &Tensor) -> Result<()> {
-    if (a.rows, a.cols) != (b.rows, b.cols) {
-        return Err(Error::shape(what, format!("{}×{}", a.rows, a.cols), format!("{}×{}", b.rows, b.cols)));
+    if (a.rows(), a.cols()) != (b.rows(), b.cols()) {
+        return Err(Error::shape(
+            what,
+            format!("{}×{}", a.rows(), a.cols()),
+            format!("{}×{}", b.rows(), b.cols()),
+        ));
     }
     Ok(())
 }
@@ -252,7 +256,7 @@ impl Tape {
             return Ok((g.clone(), true));
         }
         let t = &self.values[v.0];
-        let g = Tensor::empty(&self.engine, t.rows, t.cols)?;
+        let g = Tensor::empty(&self.engine, t.rows(), t.cols())?;
         self.grads[v.0] = Some(g.clone());
         Ok((g, false))
     }
@@ -278,7 +282,7 @@ impl Tape {
         if !exists {
             return write(cmds, &g);
         }
-        let tmp = Tensor::empty(&self.engine, g.rows, g.cols)?;
+        let tmp = Tensor::empty(&self.engine, g.rows(), g.cols())?;
         write(cmds, &tmp)?;
         activation::accumulate(cmds, &tmp.view(), &g.view(), true)
     }
@@ -298,10 +302,10 @@ impl Tape {
     pub fn linear(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam) -> Result<Var> {
         let xt = self.values[x.0].clone();
         let inp = p.values.in_features();
-        if xt.cols != inp {
-            return Err(Error::shape("linear input columns", inp, xt.cols));
+        if xt.cols() != inp {
+            return Err(Error::shape("linear input columns", inp, xt.cols()));
         }
-        let y = self.new_value(xt.rows, p.values.out_features(), true)?;
+        let y = self.new_value(xt.rows(), p.values.out_features(), true)?;
         linear::forward(cmds, &xt.view(), &p.values, &self.values[y.0].view(), &Epilogue::None)?;
         self.ops.push(Op::Linear { x, y, p: p.clone() });
         Ok(y)
@@ -320,7 +324,7 @@ impl Tape {
     /// `y = x > 0 ? x : slope·x`.
     pub fn leaky_relu(&mut self, cmds: &mut Commands, x: Var, slope: f32) -> Result<Var> {
         let xt = self.values[x.0].clone();
-        let y = self.new_value(xt.rows, xt.cols, self.needs_grad[x.0])?;
+        let y = self.new_value(xt.rows(), xt.cols(), self.needs_grad[x.0])?;
         activation::leaky_relu(cmds, slope, &xt.view(), &self.values[y.0].view())?;
         self.ops.push(Op::LeakyRelu { x, y, slope });
         Ok(y)
@@ -339,7 +343,7 @@ impl Tape {
     pub fn add(&mut self, cmds: &mut Commands, a: Var, b: Var) -> Result<Var> {
         let (at, bt) = (self.values[a.0].clone(), self.values[b.0].clone());
         same_shape("add", &at, &bt)?;
-        let y = self.new_value(at.rows, at.cols, self.needs_grad[a.0] || self.needs_grad[b.0])?;
+        let y = self.new_value(at.rows(), at.cols(), self.needs_grad[a.0] || self.needs_grad[b.0])?;
         activation::add(cmds, &at.view(), &bt.view(), &self.values[y.0].view())?;
         self.ops.push(Op::Add { a, b, y });
         Ok(y)
@@ -349,8 +353,8 @@ impl Tape {
     pub fn pair_gather(&mut self, cmds: &mut Commands, f: Var, ix: &Arc<PairIndex>) -> Result<Var> {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
-        let y = self.new_value(ix.rows, 2 * ft.cols, self.needs_grad[f.0])?;
-        pair_gather::gather(cmds, ix, &ft.binding(), ft.cols, &self.values[y.0].binding())?;
+        let y = self.new_value(ix.rows, 2 * ft.cols(), self.needs_grad[f.0])?;
+        pair_gather::gather(cmds, ix, &ft.binding(), ft.cols(), &self.values[y.0].binding())?;
         self.ops.push(Op::PairGather { f, y, ix: ix.clone() });
         Ok(y)
     }
@@ -364,7 +368,7 @@ impl Tape {
         dy: &Tensor,
     ) -> Result<()> {
         if self.needs_grad[f.0] {
-            let d = self.values[f.0].cols;
+            let d = self.values[f.0].cols();
             self.deposit(cmds, f, |c, g| {
                 pair_gather::gather_backward(c, ix, &dy.binding(), d, &g.binding())
             })?;
@@ -407,11 +411,11 @@ impl Tape {
     pub fn layer_norm(&mut self, cmds: &mut Commands, x: Var, p: &NormParam, eps: f32) -> Result<Var> {
         let xt = self.values[x.0].clone();
         let d = p.values.width();
-        if xt.cols != d {
-            return Err(Error::shape("layer norm input columns", d, xt.cols));
+        if xt.cols() != d {
+            return Err(Error::shape("layer norm input columns", d, xt.cols()));
         }
-        let stats = Tensor::empty(&self.engine, xt.rows, 2)?;
-        let y = self.new_value(xt.rows, xt.cols, true)?;
+        let stats = Tensor::empty(&self.engine, xt.rows(), 2)?;
+        let y = self.new_value(xt.rows(), xt.cols(), true)?;
         layer_norm::forward(cmds, &p.values, eps, &xt.view(), &stats.view(), &self.values[y.0].view())?;
         self.ops.push(Op::LayerNorm { x, y, p: p.clone(), eps, stats });
         Ok(y)
@@ -441,15 +445,15 @@ impl Tape {
         heads: usize,
     ) -> Result<Var> {
         let qt = self.values[qkv.0].clone();
-        if qt.rows != ix.rows {
-            return Err(Error::shape("attention input rows (cameras)", ix.rows, qt.rows));
+        if qt.rows() != ix.rows {
+            return Err(Error::shape("attention input rows (cameras)", ix.rows, qt.rows()));
         }
-        if !qt.cols.is_multiple_of(3) {
-            return Err(Error::shape("attention input columns (q | k | v)", "a multiple of 3", qt.cols));
+        if !qt.cols().is_multiple_of(3) {
+            return Err(Error::shape("attention input columns (q | k | v)", "a multiple of 3", qt.cols()));
         }
-        let d = qt.cols / 3;
+        let d = qt.cols() / 3;
         let probs = Tensor::empty(&self.engine, ix.probs_len(heads).max(1), 1)?;
-        let y = self.new_value(qt.rows, d, self.needs_grad[qkv.0])?;
+        let y = self.new_value(qt.rows(), d, self.needs_grad[qkv.0])?;
         attention::forward(cmds, ix, heads, &qt.view(), &probs.view(), &self.values[y.0].view())?;
         self.ops.push(Op::Attention { qkv, y, ix: ix.clone(), heads, probs });
         Ok(y)
@@ -464,7 +468,7 @@ impl Tape {
     ) -> Result<()> {
         if let Some((dq, acc)) = self.slot_if_needed(qkv)? {
             let qt = self.values[qkv.0].clone();
-            let ds = Tensor::empty(&self.engine, probs.rows, 1)?;
+            let ds = Tensor::empty(&self.engine, probs.rows(), 1)?;
             let g = AttentionGrads { dy: &dy.view(), ds: &ds.view(), dqkv: &dq.view(), accumulate: acc };
             attention::backward(cmds, ix, heads, &qt.view(), &probs.view(), &g)?;
         }
@@ -478,7 +482,7 @@ impl Tape {
         if rows * cols != xt.len() {
             return Err(Error::shape("reshape", xt.len(), format!("{rows}×{cols}")));
         }
-        let y = self.push(Tensor { buf: xt.buf.clone(), rows, cols }, self.needs_grad[x.0]);
+        let y = self.push(Tensor::from_pooled(xt.buffer().clone(), rows, cols), self.needs_grad[x.0]);
         self.ops.push(Op::Reshape { x, y });
         Ok(y)
     }
@@ -486,10 +490,10 @@ impl Tape {
     /// The masked, scaled L1 loss of docs/spec.md §4; returns the loss as a `1 × 1` value.
     pub fn l1_loss(&mut self, cmds: &mut Commands, pred: Var, spec: LossSpec) -> Result<Var> {
         let pt = self.values[pred.0].clone();
-        if pt.cols != 3 {
-            return Err(Error::shape("loss prediction columns", 3, pt.cols));
+        if pt.cols() != 3 {
+            return Err(Error::shape("loss prediction columns", 3, pt.cols()));
         }
-        spec.check_rows(pt.rows)?;
+        spec.check_rows(pt.rows())?;
         let loss = self.new_value(1, 1, false)?;
         let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
         let (rows, inputs) = spec.bind(&pt);
@@ -622,8 +626,8 @@ pub(crate) fn has_non_finite(v: &[f32]) -> bool {
 }
 
 fn check_cameras(f: &Tensor, ix: &PairIndex) -> Result<()> {
-    if f.rows != ix.cameras {
-        return Err(Error::shape("feature rows (cameras)", ix.cameras, f.rows));
+    if f.rows() != ix.cameras {
+        return Err(Error::shape("feature rows (cameras)", ix.cameras, f.rows()));
     }
     Ok(())
 }

@@ -18,11 +18,9 @@ fn check_len(data: &[f32], rows: usize, cols: usize) -> Result<()> {
 /// A `rows × cols` row-major f32 matrix in a GPU buffer (pooled, or a host's).
 #[derive(Clone, Debug)]
 pub struct Tensor {
-    pub(crate) buf: Arc<GpuBuffer>,
-    /// Rows.
-    pub rows: usize,
-    /// Columns.
-    pub cols: usize,
+    buf: Arc<GpuBuffer>,
+    rows: usize,
+    cols: usize,
 }
 
 impl Tensor {
@@ -32,6 +30,14 @@ impl Tensor {
         Ok(Tensor { buf: engine.storage(bytes)?, rows, cols })
     }
 
+    /// Rows, as [`TensorView::rows`].
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    /// Columns, as [`TensorView::cols`].
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
     /// The buffer holding the values (for ops that view it with their own strides); its wgpu
     /// buffer is [`Tensor::raw_buffer`]. The same two accessors as [`TensorView`]'s.
     pub fn buffer(&self) -> &Arc<GpuBuffer> {

@@ -198,7 +198,7 @@ async fn adamw_steps(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Devia
         let ab = adamw::AdamWBuffers {
             state: &state.binding(),
             table: &table.binding(),
-            table_len: table.rows / 2,
+            table_len: table.rows() / 2,
         };
         let (th, g, mb, vb) = (theta.binding(), gt.binding(), m.binding(), v.binding());
         let ts = adamw::AdamWTensors { theta: &th, grad: &g, m: &mb, v: &vb };

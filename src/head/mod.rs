@@ -609,7 +609,7 @@ impl TGraphHead {
         mask: &[f32],
     ) -> Result<Var> {
         let entry = self.layout_entry(layout)?;
-        let (rows, cols) = (tape.value(f).rows, tape.value(f).cols);
+        let (rows, cols) = (tape.value(f).rows(), tape.value(f).cols());
         if rows != layout.num_cameras() || cols != self.config.feature_dim {
             return Err(Error::shape(
                 "features",

@@ -79,7 +79,7 @@ impl FusedHead {
 
     /// `y = x Wᵀ + b` with `epi` applied, into a fresh `[rows of x, out]` tensor.
     fn dense(&self, cmds: &mut Commands, x: &Tensor, p: &LinearParam, epi: &Epilogue) -> Result<Tensor> {
-        let y = self.empty(x.rows, p.values.out_features())?;
+        let y = self.empty(x.rows(), p.values.out_features())?;
         linear::forward(cmds, &x.view(), &p.values, &y.view(), epi)?;
         Ok(y)
     }
@@ -99,7 +99,7 @@ impl FusedHead {
         x: &Tensor,
         res: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let dz = self.empty(x.rows, x.cols)?;
+        let dz = self.empty(x.rows(), x.cols())?;
         let res = res.map(Tensor::view);
         let act = ActGrad { slope: self.slope, gate: &x.view(), res: res.as_ref() };
         linear::backward_input_act(cmds, &dy.view(), &p.values, &dz.view(), &act)?;
@@ -110,8 +110,8 @@ impl FusedHead {
     pub fn head_forward(&self, cmds: &mut Commands, f: &Tensor) -> Result<Activations> {
         let [l0, l1, l2, l3, l4, _] = &self.layers;
         let (slope, ix) = (self.slope, &self.ix);
-        if f.rows != ix.cameras {
-            return Err(Error::shape("feature rows (cameras)", ix.cameras, f.rows));
+        if f.rows() != ix.cameras {
+            return Err(Error::shape("feature rows (cameras)", ix.cameras, f.rows()));
         }
         let act = Epilogue::LeakyRelu(slope);
         let (pairs, e) = if self.factorized {
@@ -121,8 +121,8 @@ impl FusedHead {
             (None, e)
         } else {
             // pairs [R, 2D] = [f_a ; f_b]
-            let pairs = self.empty(ix.rows, 2 * f.cols)?;
-            pair_gather::gather(cmds, ix, &f.binding(), f.cols, &pairs.binding())?;
+            let pairs = self.empty(ix.rows, 2 * f.cols())?;
+            pair_gather::gather(cmds, ix, &f.binding(), f.cols(), &pairs.binding())?;
             // e [R, H1] = lrelu(pairs [R, 2D] · W0ᵀ [2D, H1] + b0)
             let e = self.dense(cmds, &pairs, l0, &act)?;
             (Some(pairs), e)
@@ -131,7 +131,7 @@ impl FusedHead {
         let a1 = self.dense(cmds, &e, l1, &act)?;
         // h [R, H2] = a1 [R, H1] · W2ᵀ [H1, H2] + b2, and a2 [R, H2] = lrelu(h), one kernel
         let h2 = l2.values.out_features();
-        let (h, a2) = (self.empty(a1.rows, h2)?, self.empty(a1.rows, h2)?);
+        let (h, a2) = (self.empty(a1.rows(), h2)?, self.empty(a1.rows(), h2)?);
         linear::forward(
             cmds,
             &a1.view(),
@@ -163,7 +163,7 @@ impl FusedHead {
         let y = &a.y;
         if fused_decode {
             // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5 + z·e3
-            let pred = self.empty(y.rows, 3)?;
+            let pred = self.empty(y.rows(), 3)?;
             decode_loss::predict(cmds, &y.view(), &self.decode_weight(), z_offset, &pred.binding())?;
             return Ok((pred, true));
         }
@@ -180,21 +180,21 @@ impl FusedHead {
         fused_decode: bool,
     ) -> Result<(Tensor, Decode)> {
         let y = &a.y;
-        spec.check_rows(y.rows)?;
+        spec.check_rows(y.rows())?;
         if fused_decode {
             // loss [1], dy [R, H2], part = decode_l1(y [R, H2], W5 [3, H2], b5, targets [R, 3])
-            let dy = self.empty(y.rows, y.cols)?;
-            let part = self.empty(decode_loss::partials_len(y.rows, y.cols), 1)?;
+            let dy = self.empty(y.rows(), y.cols())?;
+            let part = self.empty(decode_loss::partials_len(y.rows(), y.cols()), 1)?;
             let inputs = DecodeInputs {
                 h: y.binding(),
                 target: spec.target.binding(),
                 mask: spec.mask.binding(),
                 z_offset: spec.z_offset,
             };
-            let (wt, lr) = (self.decode_weight(), spec.rows(y.rows));
+            let (wt, lr) = (self.decode_weight(), spec.rows(y.rows()));
             decode_loss::forward(cmds, &lr, &inputs, &wt, spec.weight, &dy.binding(), &part.binding())?;
             // The loss is element 0 of the partials (the value shares their buffer).
-            let loss = Tensor { buf: part.buf.clone(), rows: 1, cols: 1 };
+            let loss = Tensor::from_pooled(part.buffer().clone(), 1, 1);
             return Ok((loss, Decode::Fused { dy, part }));
         }
         // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5
@@ -220,12 +220,12 @@ impl FusedHead {
         let dz4 = match decode {
             Decode::Fused { dy, part } => {
                 // dW5, db5 [3, H2 + 1] += Σ part (the kernel's per-workgroup partial sums)
-                decode_loss::backward(cmds, dy.rows, &part.view(), &l5.grads)?;
+                decode_loss::backward(cmds, dy.rows(), &part.view(), &l5.grads)?;
                 dy.clone()
             }
             Decode::Separate { pred } => {
                 // dpred [R, 3] = λ · dL1/dpred
-                let (partial, dpred) = (self.empty(spec.sequences, 1)?, self.empty(pred.rows, 3)?);
+                let (partial, dpred) = (self.empty(spec.sequences, 1)?, self.empty(pred.rows(), 3)?);
                 let (lr, inputs) = spec.bind(pred);
                 l1_loss::backward(cmds, &lr, &inputs, spec.weight, &dpred.binding(), &partial.binding())?;
                 // dW5 [3, H2] += dpredᵀ · y, db5 += Σ dpred
@@ -269,7 +269,7 @@ impl FusedHead {
                 self.dense_dw(cmds, &de, pairs, l0)?;
                 let Some(df) = df else { return Ok(()) };
                 // dpairs [R, 2D] = de · W0
-                let dpairs = self.empty(pairs.rows, pairs.cols)?;
+                let dpairs = self.empty(pairs.rows(), pairs.cols())?;
                 linear::backward_input(cmds, &de.view(), &l0.values, &dpairs.view(), false)?;
                 // dF [N, D] (+)= the scatter-add of dpairs onto the cameras
                 if !df.accumulate {
@@ -277,12 +277,12 @@ impl FusedHead {
                         cmds,
                         &self.ix,
                         &dpairs.binding(),
-                        f.cols,
+                        f.cols(),
                         &df.grad.binding(),
                     );
                 }
-                let tmp = self.empty(f.rows, f.cols)?;
-                pair_gather::gather_backward(cmds, &self.ix, &dpairs.binding(), f.cols, &tmp.binding())?;
+                let tmp = self.empty(f.rows(), f.cols())?;
+                pair_gather::gather_backward(cmds, &self.ix, &dpairs.binding(), f.cols(), &tmp.binding())?;
                 activation::accumulate(cmds, &tmp.view(), &df.grad.view(), true)
             }
         }

@@ -244,11 +244,11 @@ impl Baseline {
     ) -> Result<Forward> {
         let entry = self.layout_entry(layout)?;
         let xt = tape.value(x);
-        if xt.rows != layout.num_cameras() || xt.cols != self.cfg.input_dim {
+        if xt.rows() != layout.num_cameras() || xt.cols() != self.cfg.input_dim {
             return Err(Error::shape(
                 "observations",
                 format!("[{}, {}]", layout.num_cameras(), self.cfg.input_dim),
-                format!("[{}, {}]", xt.rows, xt.cols),
+                format!("[{}, {}]", xt.rows(), xt.cols()),
             ));
         }
         let slope = self.cfg.negative_slope as f32;
