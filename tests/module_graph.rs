@@ -186,30 +186,52 @@ fn family_deps(graph: &BTreeMap<Module, BTreeSet<Module>>, top: &str) -> BTreeSe
         .collect()
 }
 
-#[test]
-fn no_module_imports_one_that_depends_on_it() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let graph = module_graph(&src);
-    // The reader must see the edges everyone knows are there, or it reads nothing.
-    let gpu_ops = graph.get(&vec!["ops".to_string(), "linear".to_string()]).expect("ops::linear is read");
-    assert!(
-        gpu_ops.iter().any(|d| d.first().is_some_and(|f| f == "gpu")),
-        "ops::linear must be seen to depend on gpu: {gpu_ops:?}"
-    );
-    if let Some(cycle) = find_cycle(&graph) {
+/// Fails on an import circle between the files of `graph`, or between its top-level modules.
+fn assert_no_circle(what: &str, graph: &BTreeMap<Module, BTreeSet<Module>>) {
+    if let Some(cycle) = find_cycle(graph) {
         let names: Vec<String> = cycle.iter().map(name).collect();
-        panic!("import circle: {}", names.join(" → "));
+        panic!("{what}: import circle: {}", names.join(" → "));
     }
     // The same between the crate's top-level modules (a folder counts as one).
     let tops: BTreeSet<String> = graph.keys().filter_map(|m| m.first().cloned()).collect();
     let top_graph: BTreeMap<Module, BTreeSet<Module>> = tops
         .iter()
-        .map(|t| (vec![t.clone()], family_deps(&graph, t).into_iter().map(|d| vec![d]).collect()))
+        .map(|t| (vec![t.clone()], family_deps(graph, t).into_iter().map(|d| vec![d]).collect()))
         .collect();
     if let Some(cycle) = find_cycle(&top_graph) {
         let names: Vec<String> = cycle.iter().map(name).collect();
-        panic!("import circle between top-level modules: {}", names.join(" → "));
+        panic!("{what}: import circle between top-level modules: {}", names.join(" → "));
     }
+}
+
+/// `a` depends on `b` in `graph` (the reader sees the edges everyone knows are there, or it
+/// reads nothing).
+fn assert_edge(graph: &BTreeMap<Module, BTreeSet<Module>>, a: &[&str], b: &str) {
+    let a: Module = a.iter().map(|s| s.to_string()).collect();
+    let deps = graph.get(&a).unwrap_or_else(|| panic!("{} is read", name(&a)));
+    assert!(
+        deps.iter().any(|d| d.first().is_some_and(|f| f == b)),
+        "{} must be seen to depend on {b}: {deps:?}",
+        name(&a)
+    );
+}
+
+#[test]
+fn no_module_imports_one_that_depends_on_it() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let graph = module_graph(&src);
+    assert_edge(&graph, &["ops", "linear"], "gpu");
+    assert_no_circle("src", &graph);
+}
+
+/// The same of the lab (`lab/src`: the library, and the command line's `main.rs` and `cli/`
+/// beside it, which only the binary names).
+#[test]
+fn no_lab_module_imports_one_that_depends_on_it() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("lab/src");
+    let graph = module_graph(&src);
+    assert_edge(&graph, &["experiment", "trainer"], "experiment");
+    assert_no_circle("lab/src", &graph);
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! Saved bench reports, read leniently, and set side by side (`tgraph bench --compare`): one
 //! row per kernel or step that any of them has, per adapter its time and its share of that
-//! adapter's own peak, as each run recorded it.
+//! adapter's own peak, as each run recorded it; and its chart, those shares side by side.
 use super::{AdapterResult, BenchReport, ExperimentStepResult, KernelResult, StepResult};
 use anyhow::{anyhow, Context};
 use serde_json::Value;
@@ -306,7 +306,7 @@ fn rows_of(a: &AdapterResult) -> Vec<(Row, Cell)> {
     for k in &a.kernels {
         let kind = if k.gflops.is_some() { RowKind::Compute } else { RowKind::Memory };
         let cell = Cell { ms: k.ms, pct: Some(k.pct_of_peak), probe_failure: k.probe_failure };
-        out.push((row(k.name.clone(), kind, super::chart::kernel_slot(&k.name, kind)), cell));
+        out.push((row(k.name.clone(), kind, kernel_slot(&k.name, kind)), cell));
     }
     for s in &a.steps {
         let name = format!(
@@ -319,7 +319,7 @@ fn rows_of(a: &AdapterResult) -> Vec<(Row, Cell)> {
         );
         // Over the FMA peak is a probe failure, as the bench's own report counts it.
         let cell = Cell { ms: s.ms, pct: Some(100.0 * s.efficiency), probe_failure: s.efficiency > 1.0 };
-        out.push((row(name, RowKind::Step, super::chart::step_slot(s)), cell));
+        out.push((row(name, RowKind::Step, step_slot(s)), cell));
     }
     for s in &a.experiment_steps {
         let name = format!("experiment {} ({}) B={} n={}", s.variant, s.host, s.b, s.n);
@@ -330,4 +330,95 @@ fn rows_of(a: &AdapterResult) -> Vec<(Row, Cell)> {
     let mut seen = std::collections::HashSet::new();
     out.retain(|(r, _)| seen.insert(r.name.clone()));
     out
+}
+
+/// Bars per panel of the comparison chart, at most (more are split over panels): a layer's
+/// three products on three paths; fewer of the longer labels.
+const COMPARE_BARS: usize = 9;
+const COMPARE_MEMORY_BARS: usize = 8;
+const COMPARE_STEP_BARS: usize = 4;
+
+/// A compare row's panel and bar label: a compute kernel goes to its layer's panel as
+/// `fwd`, `dX` or `dW` with its path (`dX cpu`, `fwd port`); a memory-bound kernel's label is
+/// the bench chart's, `rel` added for relative-t.
+pub(super) fn kernel_slot(name: &str, kind: RowKind) -> (String, String) {
+    let words: Vec<&str> = name.split(' ').collect();
+    let path: Vec<&str> = words
+        .iter()
+        .filter_map(|w| w.strip_prefix('[').and_then(|w| w.strip_suffix(']')))
+        .map(|p| match p {
+            "portable" => "port",
+            "cpu-nosg" => "nosg",
+            other => other,
+        })
+        .collect();
+    let plain: Vec<&str> =
+        words.iter().copied().filter(|w| !(w.starts_with('[') && w.ends_with(']'))).collect();
+    if kind == RowKind::Compute {
+        let (layer, op) = match plain.split_last() {
+            Some((op, layer)) if !layer.is_empty() => (layer.join(" "), *op),
+            _ => (plain.join(" "), ""),
+        };
+        let op = if op == "forward" { "fwd" } else { op };
+        let label: Vec<&str> = std::iter::once(op).chain(path).filter(|w| !w.is_empty()).collect();
+        return (layer, label.join(" "));
+    }
+    let relative = plain.contains(&"relative-t");
+    let bare: Vec<&str> = plain.into_iter().filter(|w| *w != "pair-t" && *w != "relative-t").collect();
+    let bare = bare.join(" ");
+    let short = match super::chart::memory_label(&bare) {
+        "decode.1 + l1_loss fused" => "dec+L1",
+        other => other,
+    };
+    (String::new(), if relative { format!("{short} rel") } else { short.to_string() })
+}
+
+/// A step's bar label: representation, B×n, first layer, `unf` for the unfused epilogue.
+pub(super) fn step_slot(s: &StepResult) -> (String, String) {
+    let repr = if s.repr == "relative-t" { "rel" } else { "pair" };
+    let first = if s.factorized { "fact" } else { "naive" };
+    let unfused = if s.fused { "" } else { " unf" };
+    (String::new(), format!("{repr} {}×{} {first}{unfused}", s.b, s.n))
+}
+
+/// The chart of `tgraph bench --compare`: every row's share of its adapter's own peak, one
+/// colour per run; the compute kernels one panel per layer, then the memory-bound kernels and
+/// the steps (the experiment's steps have no share and are left out).
+pub fn compare_chart(cmp: &Comparison) -> crate::plot::Figure {
+    use crate::plot::{BarChart, Chart, Figure};
+    // (title, y label, bars per panel, rows), in the table's order.
+    let mut panels: Vec<(String, &str, usize, Vec<usize>)> = Vec::new();
+    for (i, r) in cmp.rows.iter().enumerate() {
+        let (title, y, bars) = match r.kind {
+            RowKind::Compute => (format!("{}: matmuls", r.panel), "% of FMA peak", COMPARE_BARS),
+            RowKind::Memory => ("memory-bound kernels".into(), "% of copy bandwidth", COMPARE_MEMORY_BARS),
+            RowKind::Step => ("training steps".into(), "% of FMA peak", COMPARE_STEP_BARS),
+            RowKind::ExperimentStep => continue,
+        };
+        match panels.iter_mut().find(|p| p.0 == title) {
+            Some(p) => p.3.push(i),
+            None => panels.push((title, y, bars, vec![i])),
+        }
+    }
+    let mut charts = Vec::new();
+    for (title, y, bars, rows) in panels {
+        let parts = rows.len().div_ceil(bars);
+        for (part, chunk) in rows.chunks(bars).enumerate() {
+            let title = if parts > 1 { format!("{title} ({}/{parts})", part + 1) } else { title.clone() };
+            let groups = chunk.iter().map(|&i| cmp.rows[i].label.clone()).collect();
+            let mut c = BarChart::new(title, "", y, groups);
+            for (k, col) in cmp.columns.iter().enumerate() {
+                let values = chunk
+                    .iter()
+                    .map(|&i| cmp.rows[i].cells[k].and_then(|c| c.pct).unwrap_or(f64::NAN))
+                    .collect();
+                c = c.series(col.label(), values, None);
+            }
+            charts.push(Chart::Bar(c));
+        }
+    }
+    Figure::new(charts)
+        .columns(2)
+        .panel_size(640, 380)
+        .title("tgraph bench --compare: each row as a share of its own adapter's measured peak")
 }

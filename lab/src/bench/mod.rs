@@ -21,8 +21,8 @@ mod pytorch;
 mod steps;
 mod timing;
 
-pub use chart::{chart, compare_chart};
-pub use compare::{read_report, Cell, Column, Comparison, Row, RowKind};
+pub use chart::chart;
+pub use compare::{compare_chart, read_report, Cell, Column, Comparison, Row, RowKind};
 pub use kernels::{dense_layer_rows, linear_path_name, other_linear_engines, LayerShape};
 pub use meta::{build_commit, implementation, iso8601_utc, utc_now, RunMeta};
 pub use probes::{

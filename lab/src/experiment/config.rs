@@ -238,6 +238,10 @@ impl TrainConfig {
     }
 }
 
+/// Numbers of the oracle features (`oracle::oracle_features`) before the zero padding:
+/// 9 + 3 + 1 + 7.
+pub const ORACLE_FEATURES: usize = 9 + 3 + 1 + (MAX_VIEWS - 1);
+
 /// Everything that defines one rig's experiment.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct ExperimentConfig {
@@ -323,10 +327,10 @@ impl ExperimentConfig {
                 "--tgraph-features pre needs --host transformer (the mlp host has no transformer)".into(),
             ));
         }
-        if self.tgraph_features == FeatureTap::Oracle && self.feature_dim() < super::oracle::ORACLE_FEATURES {
+        if self.tgraph_features == FeatureTap::Oracle && self.feature_dim() < ORACLE_FEATURES {
             return Err(Error::InvalidInput(format!(
                 "--tgraph-features oracle needs a feature width of at least {} (got {})",
-                super::oracle::ORACLE_FEATURES,
+                ORACLE_FEATURES,
                 self.feature_dim()
             )));
         }

@@ -7,9 +7,9 @@
 //! and representation before training; every variant of a seed sees the same batches, so
 //! the bar is the same for all. A head's fit ratio is its T-Graph loss over the last fifth
 //! of the logged steps divided by this constant's loss on the same batches.
+use super::batches::training_batch;
 use super::config::ExperimentConfig;
 use super::data::Dataset;
-use super::trainer::training_batch;
 use std::collections::BTreeMap;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::tgraph_scales;

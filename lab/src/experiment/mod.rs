@@ -8,6 +8,7 @@
 //! `trainer`, `eval`; one seed's run: `seed_run`; every run on every rig: `scheduler`; the
 //! λ = 0 check: `lambda_zero`), the pre-registered verdict (`verdict`), and the tables, JSON
 //! and plots (`report`).
+pub mod batches;
 pub mod config;
 pub mod data;
 pub mod eval;

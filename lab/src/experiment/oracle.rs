@@ -6,12 +6,12 @@
 //! (3), the sequence's T-Graph target normaliser in that frame (1: the largest norm of the
 //! representation's valid rows, `Targets::scale`) and a one-hot of n (7, n = 2..8), then
 //! zeros up to the feature width. They enter the tape as inputs without gradient (detached).
+use super::batches::{batch_seed, training_batch};
 use super::config::ExperimentConfig;
 use super::data::{Batch, Dataset};
 use super::fit::{fit_ratio, PerNConstant};
 use super::frame::NormFrame;
 use super::scene::MAX_VIEWS;
-use super::trainer::training_batch;
 use tgraph::geometry::pose::Pose;
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::gpu::Engine;
@@ -20,8 +20,9 @@ use tgraph::Tape;
 use tgraph::{BatchLayout, Error, Result, Tensor};
 use tgraph::{HeadConfig, TGraphHead};
 
-/// Numbers of the oracle features before the zero padding: 9 + 3 + 1 + 7.
-pub const ORACLE_FEATURES: usize = 9 + 3 + 1 + (MAX_VIEWS - 1);
+/// Numbers of the oracle features before the zero padding (defined beside the config check
+/// that needs it, so that config does not depend on the oracle).
+pub use super::config::ORACLE_FEATURES;
 
 /// The oracle features of a batch, `[N, width]` row-major, for the targets of `repr`.
 pub fn oracle_features(batch: &Batch, repr: Repr, width: usize) -> Result<Vec<f32>> {
@@ -73,7 +74,7 @@ pub fn oracle_ratio(
     let mut hc = HeadConfig::new(d, t.tgraph_hidden.0, t.tgraph_hidden.1, repr);
     hc.loss_weight = 1.0;
     hc.adamw = t.adamw(0);
-    hc.seed = super::trainer::batch_seed(seed, u64::MAX - 1);
+    hc.seed = batch_seed(seed, u64::MAX - 1);
     let reduction = hc.reduction;
     let mut head = TGraphHead::with_options(engine, hc, cfg.head_options)?;
     let constant = PerNConstant::of_seed(data, cfg, seed, repr, reduction)?;

@@ -3,13 +3,12 @@
 //!
 //! One training step — host, T-Graph head, forward, backward and every AdamW step — is one
 //! GPU submission; losses are read back only every `log_every` steps.
+pub use super::batches::{batch_seed, training_batch};
 use super::config::{ExperimentConfig, FeatureTap, HostKind, TrainConfig, Variant};
 use super::data::{Batch, Dataset};
 use super::eval::{score, EvalSet, EvalSets};
 use super::host::TransformerHost;
 use super::model::{Baseline, OriLoss, PoseTargets};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 use tgraph::geometry::metrics::{aggregate_by_n, sequence_metrics, NMetrics, Thresholds};
 use tgraph::geometry::pose::Pose;
@@ -76,23 +75,6 @@ pub enum Progress {
         /// Jobs of the run.
         total: usize,
     },
-}
-
-/// Seed of step `step`'s batch for model seed `seed` (SplitMix64 of both, so neighbouring
-/// seeds and steps give unrelated streams).
-pub fn batch_seed(seed: u64, step: u64) -> u64 {
-    let mut z = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ step.wrapping_add(0x632b_e59b_d9b4_e019);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
-/// The training batch of step `step` for model seed `seed` (the same for every variant).
-pub fn training_batch(data: &Dataset, cfg: &ExperimentConfig, seed: u64, step: usize) -> Result<Batch> {
-    let t = &cfg.train;
-    let mut rng = ChaCha8Rng::seed_from_u64(batch_seed(seed, step as u64));
-    let n = rng.random_range(t.n_min..=t.n_max);
-    data.train.batch(n, t.batch_size, cfg.scene.random_world, &mut rng)
 }
 
 /// The host being trained.
