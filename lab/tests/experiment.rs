@@ -704,8 +704,9 @@ fn the_oracle_features_are_detached_from_the_host() {
     let d = data(&cfg, RigChoice::Orbit);
     let sets = EvalSets::new(&d, &cfg).unwrap();
     let mut quiet = |_: Progress| {};
-    let (a, ta) = run_one(engine(), &d, &cfg, &sets, Variant::None, 0.0, 0, &mut quiet).unwrap();
-    let (b, tb) = run_one(engine(), &d, &cfg, &sets, Variant::PairT, 1.0, 0, &mut quiet).unwrap();
+    let constants = tgraph_lab::experiment::fit::ConstantCache::default();
+    let (a, ta) = run_one(engine(), &d, &cfg, &sets, Variant::None, 0.0, 0, &constants, &mut quiet).unwrap();
+    let (b, tb) = run_one(engine(), &d, &cfg, &sets, Variant::PairT, 1.0, 0, &constants, &mut quiet).unwrap();
     let (pa, pb) = (ta.host.flat_values().unwrap(), tb.host.flat_values().unwrap());
     assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "the host saw the head's gradient");
     assert_eq!(bits(&a.metrics), bits(&b.metrics));
@@ -1112,4 +1113,26 @@ fn the_learning_rate_warms_up_then_drops() {
     assert!((lr(800) - 0.1 * t.lr).abs() < 1e-15);
     let none = tgraph_lab::experiment::TrainConfig { warmup_steps: 0, ..t.clone() };
     assert_eq!(none.lr_at(0), t.lr);
+}
+
+/// The per-n constant is computed once per seed and representation and shared: the cache
+/// hands every job of the same key the same constant, equal to computing it afresh.
+#[test]
+fn the_per_n_constant_is_computed_once_per_seed_and_representation() {
+    use tgraph::{Reduction, Repr};
+    use tgraph_lab::experiment::fit::{ConstantCache, PerNConstant};
+    let cfg = tiny();
+    let d = data(&cfg, RigChoice::Facade);
+    let cache = ConstantCache::default();
+    let a = cache.get(&d, &cfg, 1, Repr::PairT, Reduction::Mean).unwrap();
+    let b = cache.get(&d, &cfg, 1, Repr::PairT, Reduction::Mean).unwrap();
+    assert!(std::sync::Arc::ptr_eq(&a, &b), "the second job computed the constant again");
+    assert_eq!(cache.computed(), 1);
+    let fresh = PerNConstant::of_seed(&d, &cfg, 1, Repr::PairT, Reduction::Mean).unwrap();
+    assert_eq!(a.by_n, fresh.by_n);
+    let r = cache.get(&d, &cfg, 1, Repr::RelativeT, Reduction::Mean).unwrap();
+    let s = cache.get(&d, &cfg, 2, Repr::PairT, Reduction::Mean).unwrap();
+    assert_eq!(cache.computed(), 3, "another representation or seed is another constant");
+    assert_ne!(r.by_n, a.by_n);
+    assert_ne!(s.by_n, a.by_n);
 }

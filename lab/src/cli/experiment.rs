@@ -407,7 +407,14 @@ fn run_oracle_cli(args: &Args, cfg: &ExperimentConfig) -> anyhow::Result<()> {
         let mut per = serde_json::Map::new();
         for v in &variants {
             let repr = v.repr().ok_or_else(|| anyhow::anyhow!("{v} has no T-Graph head"))?;
-            let r = tgraph_lab::experiment::oracle::oracle_ratio(&engine, &data, cfg, repr, 0)?;
+            let r = tgraph_lab::experiment::oracle::oracle_ratio(
+                &engine,
+                &data,
+                cfg,
+                repr,
+                0,
+                &Default::default(),
+            )?;
             println!(
                 "{rig} {v}: oracle ratio {r:.3} (head alone on the oracle features, seed 0, {} steps; {})",
                 cfg.train.steps,

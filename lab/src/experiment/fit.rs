@@ -10,7 +10,8 @@
 use super::batches::training_batch;
 use super::config::ExperimentConfig;
 use super::data::Dataset;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
 use tgraph::geometry::targets::{build_targets, TargetOptions};
 use tgraph::tgraph_scales;
 use tgraph::Repr;
@@ -83,6 +84,49 @@ impl ConstantBuilder {
             .map(|(n, per_k)| (*n, [0, 1, 2].map(|k| weighted_median(&mut per_k[k]))))
             .collect();
         PerNConstant { repr, by_n }
+    }
+}
+
+/// The per-n constants of one rig's seeds under one configuration, each computed once — by
+/// the first job that needs it — and shared by every other job of that seed and
+/// representation (every λ, the oracle's), as protocol amendment 1 says. Jobs on other
+/// workers that need the same constant wait for it rather than compute it again.
+#[derive(Default)]
+pub struct ConstantCache {
+    slots: Mutex<HashMap<(u64, Repr, Reduction), Arc<ConstantSlot>>>,
+}
+
+/// One constant of a [`ConstantCache`], empty until its first job computes it.
+type ConstantSlot = Mutex<Option<Arc<PerNConstant>>>;
+
+impl ConstantCache {
+    /// The constant of seed `seed`'s training batches of `data` under `cfg`
+    /// ([`PerNConstant::of_seed`]); a cache is for one data set and configuration.
+    pub fn get(
+        &self,
+        data: &Dataset,
+        cfg: &ExperimentConfig,
+        seed: u64,
+        repr: Repr,
+        reduction: Reduction,
+    ) -> Result<Arc<PerNConstant>> {
+        let slot = {
+            let mut slots = self.slots.lock().unwrap_or_else(|p| p.into_inner());
+            slots.entry((seed, repr, reduction)).or_default().clone()
+        };
+        let mut slot = slot.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(c) = slot.as_ref() {
+            return Ok(c.clone());
+        }
+        let c = Arc::new(PerNConstant::of_seed(data, cfg, seed, repr, reduction)?);
+        *slot = Some(c.clone());
+        Ok(c)
+    }
+
+    /// Constants computed so far.
+    pub fn computed(&self) -> usize {
+        let slots = self.slots.lock().unwrap_or_else(|p| p.into_inner());
+        slots.values().filter(|s| s.lock().map(|c| c.is_some()).unwrap_or(false)).count()
     }
 }
 

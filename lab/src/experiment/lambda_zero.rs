@@ -22,10 +22,11 @@ pub fn lambda_zero_check(
     short.train.steps = LAMBDA_ZERO_STEPS.min(cfg.train.steps);
     short.train.evals = 1;
     let mut quiet = |_: Progress| {};
-    let (a, ta) = run_one(engine, data, &short, sets, Variant::None, 0.0, 0, &mut quiet)?;
+    let constants = super::fit::ConstantCache::default();
+    let (a, ta) = run_one(engine, data, &short, sets, Variant::None, 0.0, 0, &constants, &mut quiet)?;
     let pa = ta.host.flat_values()?;
     for v in [Variant::PairT, Variant::RelativeT] {
-        let (b, tb) = run_one(engine, data, &short, sets, v, 0.0, 0, &mut quiet)?;
+        let (b, tb) = run_one(engine, data, &short, sets, v, 0.0, 0, &constants, &mut quiet)?;
         let pb = tb.host.flat_values()?;
         let same_params = pa.len() == pb.len()
             && pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits() || (*x == 0.0 && *y == 0.0));

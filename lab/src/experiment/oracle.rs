@@ -9,7 +9,7 @@
 use super::batches::{batch_seed, training_batch};
 use super::config::ExperimentConfig;
 use super::data::{Batch, Dataset};
-use super::fit::{fit_ratio, PerNConstant};
+use super::fit::{fit_ratio, ConstantCache};
 use super::frame::NormFrame;
 use super::scene::MAX_VIEWS;
 use tgraph::geometry::pose::Pose;
@@ -68,6 +68,7 @@ pub fn oracle_ratio(
     cfg: &ExperimentConfig,
     repr: Repr,
     seed: u64,
+    constants: &ConstantCache,
 ) -> Result<f64> {
     let t = &cfg.train;
     let d = cfg.feature_dim();
@@ -77,7 +78,7 @@ pub fn oracle_ratio(
     hc.seed = batch_seed(seed, u64::MAX - 1);
     let reduction = hc.reduction;
     let mut head = TGraphHead::with_options(engine, hc, cfg.head_options)?;
-    let constant = PerNConstant::of_seed(data, cfg, seed, repr, reduction)?;
+    let constant = constants.get(data, cfg, seed, repr, reduction)?;
     let mut points = Vec::new();
     for step in 0..t.steps {
         let batch = training_batch(data, cfg, seed, step)?;

@@ -4,6 +4,7 @@
 use super::config::{ExperimentConfig, Variant};
 use super::data::Dataset;
 use super::eval::EvalSets;
+use super::fit::ConstantCache;
 use super::lambda_zero::lambda_zero_check;
 use super::seed_run::{run_one, SeedRun};
 use super::trainer::{Progress, Trainer};
@@ -127,6 +128,8 @@ pub fn run_rigs(
         .iter()
         .map(|ds| ds.iter().map(|d| EvalSets::new(d, cfg)).collect::<Result<Vec<_>>>())
         .collect::<Result<_>>()?;
+    // Each seed's per-n constant, once per representation for all its jobs (one cache a rig).
+    let constants: Vec<ConstantCache> = datasets.iter().map(|_| ConstantCache::default()).collect();
     let lambdas = &cfg.train.lambdas;
     let mut jobs = Vec::new();
     let mut order: Vec<Variant> = variants.to_vec();
@@ -173,6 +176,7 @@ pub fn run_rigs(
                     variant,
                     l.unwrap_or(0.0),
                     seed,
+                    &constants[rig],
                     &mut on_step,
                 )?;
                 JobOut::Train(run)
@@ -189,7 +193,14 @@ pub fn run_rigs(
                 let label = format!("{} {variant} oracle", datasets[rig].choice().slug());
                 progress(worker, Progress::Start { label, steps: 0 });
                 let repr = variant.repr().ok_or_else(|| Error::InvalidInput("oracle of none".into()))?;
-                JobOut::Oracle(super::oracle::oracle_ratio(engine, &per_seed[rig][0], cfg, repr, 0)?)
+                JobOut::Oracle(super::oracle::oracle_ratio(
+                    engine,
+                    &per_seed[rig][0],
+                    cfg,
+                    repr,
+                    0,
+                    &constants[rig],
+                )?)
             }
         };
         let d = done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1;

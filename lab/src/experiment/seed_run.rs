@@ -44,7 +44,8 @@ impl SeedRun {
     }
 }
 
-/// Trains one variant with one seed and picks its early-stopped step.
+/// Trains one variant with one seed and picks its early-stopped step (the per-n constant
+/// from `constants`, a cache for `data` and `cfg`).
 #[allow(clippy::too_many_arguments)]
 pub fn run_one(
     engine: &Engine,
@@ -54,13 +55,14 @@ pub fn run_one(
     variant: Variant,
     lambda: f64,
     seed: u64,
+    constants: &super::fit::ConstantCache,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(SeedRun, Trainer)> {
     let mut trainer = Trainer::new(engine, cfg, variant, lambda, seed)?;
     if let Some(head) = &trainer.head {
         let c = head.config();
         // The same for every variant of the seed with this representation (same batches).
-        trainer.constant = Some(super::fit::PerNConstant::of_seed(data, cfg, seed, c.repr, c.reduction)?);
+        trainer.constant = Some(constants.get(data, cfg, seed, c.repr, c.reduction)?);
     }
     let t0 = Instant::now();
     let TrainingLog { losses, evals } = trainer.train(data, cfg, sets, seed, progress)?;

@@ -184,7 +184,7 @@ pub struct Trainer {
     cfg: TrainConfig,
     /// The fit bar: the best per-n constant of this seed's training batches (T-Graph
     /// variants; set by [`run_one`](super::seed_run::run_one)).
-    pub constant: Option<super::fit::PerNConstant>,
+    pub constant: Option<std::sync::Arc<super::fit::PerNConstant>>,
 }
 
 impl Trainer {
