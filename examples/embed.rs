@@ -116,9 +116,9 @@ fn device_host(engine: &Engine) -> tgraph::Result<()> {
 fn main() -> tgraph::Result<()> {
     let engine = Engine::new()?;
     println!("adapter: {}", engine.adapter().label());
-    if std::env::args().any(|a| a == "--device") {
-        device_host(&engine)
-    } else {
-        cpu_host(&engine)
-    }
+    let trained =
+        if std::env::args().any(|a| a == "--device") { device_host(&engine) } else { cpu_host(&engine) };
+    // Kernels still compiling in the background must finish before the process exits.
+    tgraph::gpu::finish_background_compiles();
+    trained
 }

@@ -47,6 +47,8 @@ fn main() {
         Command::Metrics(a) => cli::metrics::run(a),
         Command::Experiment(a) => cli::experiment::run(a),
     };
+    // A kernel still compiling in the background when the process exits can crash the driver.
+    tgraph::gpu::finish_background_compiles();
     if let Err(e) = result {
         // One clear line, the cause chain joined; no backtrace.
         eprintln!("error: {e:#}");

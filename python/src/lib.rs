@@ -415,6 +415,13 @@ impl Head {
     }
 }
 
+/// Waits for the kernels the engines compile in the background (registered with `atexit`
+/// by the package: a compile still running inside the driver at exit can crash the process).
+#[pyfunction]
+fn finish_background_compiles(py: Python<'_>) {
+    py.detach(tgraph::gpu::finish_background_compiles);
+}
+
 #[pymodule]
 fn _tgraph(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TGraphError", m.py().get_type::<TGraphError>())?;
@@ -424,5 +431,6 @@ fn _tgraph(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(metrics_json, m)?)?;
     m.add_function(wrap_pyfunction!(load_rig, m)?)?;
     m.add_function(wrap_pyfunction!(adapters_json, m)?)?;
+    m.add_function(wrap_pyfunction!(finish_background_compiles, m)?)?;
     Ok(())
 }

@@ -19,6 +19,7 @@ adapter, a lost device, out of memory, non-finite values produced by a step) as
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 from typing import Any, Dict, List, Sequence, Tuple
@@ -44,6 +45,10 @@ if not any(v in os.environ for v in _DEVICE_SELECT_INPUTS):
 
 from . import _tgraph  # noqa: E402
 from ._tgraph import TGraphDeviceError, TGraphError  # noqa: E402
+
+# A kernel still compiling in the background when the interpreter exits can crash it inside
+# the driver (lavapipe does, now and then, under load): wait for them at exit.
+atexit.register(_tgraph.finish_background_compiles)
 
 __all__ = [
     "TGraphDeviceError",

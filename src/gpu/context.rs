@@ -879,7 +879,7 @@ impl Engine {
             });
             match spawned {
                 Ok(h) => {
-                    if let Ok(mut c) = cache.compilers.lock() {
+                    if let Ok(mut c) = COMPILERS.lock() {
                         c.push(h);
                     }
                 }
@@ -890,13 +890,9 @@ impl Engine {
     }
 
     /// Waits until every background compilation started so far has finished (benchmarks
-    /// call this so they time the best kernels).
+    /// call this so they time the best kernels); see [`finish_background_compiles`].
     pub fn finish_background_compiles(&self) {
-        let handles: Vec<_> =
-            self.inner.kernels.compilers.lock().map(|mut c| c.drain(..).collect()).unwrap_or_default();
-        for h in handles {
-            let _ = h.join();
-        }
+        finish_background_compiles();
     }
 
     /// What `k` asks of the device's limits (naga's reflection of its module, made once per
@@ -1009,5 +1005,20 @@ impl Engine {
             m.insert(k, compiled.clone());
         }
         Ok(compiled)
+    }
+}
+
+/// The threads compiling kernels in the background, of every engine of the process.
+static COMPILERS: Mutex<Vec<std::thread::JoinHandle<()>>> = Mutex::new(Vec::new());
+
+/// Waits until every background compilation any engine of this process has started has
+/// finished. A program calls it before it exits: a thread still compiling inside the driver
+/// when the process tears down can crash it (Mesa's lavapipe, whose LLVM then runs its exit
+/// destructors under the compiler, does so with a segmentation fault now and then under load).
+/// The `tgraph` binary and the Python package (at interpreter exit) do.
+pub fn finish_background_compiles() {
+    let handles: Vec<_> = COMPILERS.lock().map(|mut c| c.drain(..).collect()).unwrap_or_default();
+    for h in handles {
+        let _ = h.join();
     }
 }

@@ -259,9 +259,9 @@ pub(crate) struct KernelCache {
     pub pipelines: Mutex<HashMap<Kernel, Arc<Compiled>>>,
     /// Each family's entry points' needs, reflected once.
     pub needs: Mutex<HashMap<&'static str, Arc<EntryNeeds>>>,
-    /// Kernels whose background compilation has started, and the threads doing it.
+    /// Kernels whose background compilation has started (the threads doing it are in
+    /// `context::COMPILERS`, for the whole process).
     pub background: Mutex<HashSet<Kernel>>,
-    pub compilers: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
 /// The bind-group layout entries of a family's bindings.

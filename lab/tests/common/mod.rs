@@ -31,7 +31,7 @@ pub fn text(bytes: &[u8]) -> String {
 
 /// stdout of a command that must succeed.
 pub fn stdout(o: &std::process::Output) -> String {
-    assert!(o.status.success(), "tgraph failed: {}", text(&o.stderr));
+    assert!(o.status.success(), "tgraph failed ({}): {}", o.status, text(&o.stderr));
     text(&o.stdout)
 }
 
