@@ -1,6 +1,6 @@
 //! Generates the kernels that must be unrolled to be fast — the CPU-tuned dense layers
 //! (shaders/linear_cpu.rs says why) and the peak probe (shaders/peak.rs) — into $OUT_DIR,
-//! where the op families (src/ops/linear.rs, src/ops/peak.rs) include them; and what Rust and
+//! where the op families (src/ops/linear/families.rs, src/ops/peak.rs) include them; and what Rust and
 //! WGSL share (shaders/prelude.rs): the dense layers' flag bits as Rust constants and the
 //! WGSL prelude the op families prepend to their modules.
 #[path = "shaders/linear_cpu.rs"]

@@ -22,7 +22,7 @@
 //!   reduction steps, B = X (rows).
 //!
 //! Parameters (binding 0): m, k, n, flags (the bits of the WGSL prelude, shaders/prelude.rs,
-//! which src/ops/linear.rs prepends to the module: ACCUMULATE into C; BIAS, the forward only, without
+//! which src/ops/linear/families.rs prepends to the module: ACCUMULATE into C; BIAS, the forward only, without
 //! it a plain product; ACT, leaky ReLU of the result: the forward only; GATE, the result
 //! times lrelu'(gate), the gate read through the bias binding at C's index: dX only, never
 //! with ACCUMULATE; RESIDUAL, the residual read through the bias binding at C's index, added

@@ -1,6 +1,6 @@
 //! What the engine's Rust code and its WGSL kernels share, written once: the dense-layer
 //! kernels' `flags` bits and the leaky ReLU. build.rs writes the bits as Rust constants
-//! (`$OUT_DIR/gemm_flags.rs`, included by src/ops/linear.rs) and, with the leaky ReLU, as the
+//! (`$OUT_DIR/gemm_flags.rs`, included by src/ops/linear/families.rs) and, with the leaky ReLU, as the
 //! WGSL prelude (`$OUT_DIR/prelude.wgsl`) that the op families prepend to their modules; the
 //! generated dense layers (shaders/linear_cpu.rs) use the prelude's names. A unit test
 //! (src/ops/prelude.rs) parses the prelude with naga and compares each constant with Rust's.
