@@ -896,7 +896,7 @@ fn names_parse() {
     assert_eq!("orbit".parse::<RigChoice>().unwrap(), RigChoice::Orbit);
     assert!(matches!("x/y.txt".parse::<RigChoice>().unwrap(), RigChoice::File(_)));
     assert_eq!(
-        report::with_suffix("out/a.json".as_ref(), "orbit"),
+        tgraph_lab::experiment::figures::with_suffix("out/a.json".as_ref(), "orbit"),
         std::path::PathBuf::from("out/a-orbit.json")
     );
     let _ = (BatchLayout::uniform(1, 2).unwrap(), run_one);

@@ -12,6 +12,7 @@ pub mod batches;
 pub mod config;
 pub mod data;
 pub mod eval;
+pub mod figures;
 pub mod fit;
 pub mod frame;
 pub mod host;
