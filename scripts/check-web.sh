@@ -23,11 +23,12 @@ if [ ! -x /usr/bin/chromium ]; then
 fi
 npm ci --prefix web --no-audit --no-fund --loglevel=error
 
-# 1. The engine alone, as an embedder's web build compiles it (the page's build reuses it).
+# 1. The page's module and its glue (build-web.sh installs the wasm32 target and
+#    wasm-bindgen-cli on a fresh machine); 2. the engine alone, as an embedder's web build
+#    compiles it (reusing the page's build of it).
 start=$SECONDS
-CARGO_TARGET_DIR="$target/wasm" cargo build -q -p tgraph --target wasm32-unknown-unknown --release
-# 2. The page's module and its glue.
 scripts/build-web.sh
+CARGO_TARGET_DIR="$target/wasm" cargo build -q -p tgraph --target wasm32-unknown-unknown --release
 echo "check-web.sh: wasm builds $((SECONDS - start)) s"
 
 # 3. The fixtures on Chromium's WebGPU, both kernel paths.
