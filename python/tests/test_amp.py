@@ -178,13 +178,17 @@ def test_float16_overflow_under_a_grad_scaler_skips_the_step():
     assert scaler.get_scale() == 2.0**39
 
 
-def test_readme_example_trains_under_bf16_autocast(tmp_path):
-    """README's "From PyTorch" example (the quick start under bf16 autocast with a GradScaler)
-    runs as written and trains the backbone through the head."""
-    with open(os.path.join(REPO, "README.md"), encoding="utf-8") as f:
-        readme = f.read()
-    section = readme[readme.index("## From PyTorch"):]
-    code = re.search(r"```python\n(.*?)```", section, flags=re.S).group(1)
+def test_docs_amp_example_trains_under_bf16_autocast(tmp_path):
+    """docs/python.md's whole AMP loop (the quick start under bf16 autocast with a GradScaler,
+    in the section the README's PyTorch snippet links to) runs as written and trains the
+    backbone through the head."""
+    with open(os.path.join(REPO, "docs", "python.md"), encoding="utf-8") as f:
+        doc = f.read()
+    section = doc[doc.index("### Mixed precision (AMP)"):]
+    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
+    runnable = [b for b in blocks if 'GradScaler("cpu")' in b]
+    assert len(runnable) == 1, f"one runnable AMP loop in docs/python.md, found {len(runnable)}"
+    code = runnable[0]
     assert "torch.autocast" in code and "GradScaler" in code
     p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                        timeout=600)
