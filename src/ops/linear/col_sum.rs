@@ -2,9 +2,9 @@
 //! the portable path over many rows, chunks of rows summed in parallel and then in order.
 use super::families::{GemmParams, ACCUMULATE, COL_PARTIAL, COL_SUM};
 use super::portable::{split_sum, COL_CHUNK, COL_SERIAL};
-use super::product::{cs, rs, whole};
 use super::reach::{reach_col_partial, reach_col_sum};
-use crate::error::{Error, Result};
+use super::{cs, layout_error, rs, whole};
+use crate::error::Result;
 use crate::gpu::{Commands, LinearPath};
 use crate::ops::u32_of;
 use crate::tensor::TensorView;
@@ -14,7 +14,6 @@ use bytemuck::Zeroable;
 /// `dst` `[1, cols]`.
 pub fn col_sum(cmds: &mut Commands, src: &TensorView, dst: &TensorView, accumulate: bool) -> Result<()> {
     let (rows, cols) = (src.rows(), src.cols());
-    let layout_error = |msg: String| Error::Layout { op: "linear".into(), msg };
     if cs(src) != 1 && cols > 1 {
         return Err(layout_error(format!(
             "a column sum reads row-major rows, got strides {:?}",
@@ -23,7 +22,7 @@ pub fn col_sum(cmds: &mut Commands, src: &TensorView, dst: &TensorView, accumula
     }
     dst.expect_shape("column sum output", 1, cols)?;
     if cs(dst) != 1 && cols > 1 {
-        return Err(layout_error("a column sum writes a contiguous row".into()));
+        return Err(layout_error("a column sum writes a contiguous row"));
     }
     let params = GemmParams {
         m: u32_of("rows", rows)?,

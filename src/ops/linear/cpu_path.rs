@@ -3,8 +3,9 @@
 //! 64 output columns, streaming every row; A's reduction runs in blocks of `rb` steps.
 use super::epilogue::Applies;
 use super::families::{CpuOp, CpuParams, GemmParams, CPU_FAMILY, CPU_NOSG_FAMILY, PACK_BLOCKS};
-use super::product::{cs, rs, whole, Product};
+use super::product::Product;
 use super::reach::{reach_cpu, reach_pack};
+use super::{cs, rs, whole};
 use crate::error::Result;
 use crate::gpu::kernels::Kernel;
 use crate::gpu::pool::GpuBuffer;

@@ -4,7 +4,8 @@
 //! combined with. The kernels apply the steps in the order of shaders/linear_common.wgsl's
 //! `epilogue` (residual add, activation, derivative, added gradient; the dual store last).
 use super::families::{ACT, ADD_AUX, DUAL, GATE, RESIDUAL};
-use crate::error::{Error, Result};
+use super::{cs, layout_error, rs};
+use crate::error::Result;
 use crate::tensor::TensorView;
 use std::sync::Arc;
 
@@ -75,13 +76,9 @@ pub(super) enum Applies {
     InputGrad,
 }
 
-fn layout_error(msg: &str) -> Error {
-    Error::Layout { op: "linear".into(), msg: msg.into() }
-}
-
 /// `x` has C's offset and row stride and is row-major: read or written at C's indices.
 pub(super) fn laid_out_like(x: &TensorView, c: &TensorView) -> bool {
-    x.offset == c.offset && x.strides[0] == c.strides[0] && x.strides[1] == 1
+    x.offset == c.offset && rs(x) == rs(c) && cs(x) == 1
 }
 
 impl Epilogue<'_> {

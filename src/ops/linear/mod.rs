@@ -34,11 +34,31 @@ pub use portable::{PortableGemm, TILED_WORKGROUP_BYTES};
 #[path = "reference.rs"]
 pub mod cpu;
 
-use crate::error::Result;
-use crate::gpu::Commands;
+use crate::error::{Error, Result};
+use crate::gpu::pool::GpuBuffer;
+use crate::gpu::{Binding, Commands};
 use crate::tensor::{Linear, TensorView};
 use plan::Plan;
 use product::Product;
+use std::sync::Arc;
+
+/// The dense layer's layout errors (every file of the folder raises them).
+fn layout_error(msg: impl Into<String>) -> Error {
+    Error::Layout { op: "linear".into(), msg: msg.into() }
+}
+
+/// A view's row and column strides.
+fn rs(v: &TensorView) -> usize {
+    v.strides[0]
+}
+fn cs(v: &TensorView) -> usize {
+    v.strides[1]
+}
+
+/// A binding of a whole buffer.
+fn whole(buf: &Arc<GpuBuffer>) -> Binding {
+    Binding::whole(buf)
+}
 
 /// `C[m, n] (+)= Σ_k A[m, k] B[k, n] (+ bias[n])` for A `[m, k]`, B `[k, n]`, a row-major
 /// C `[m, n]` and a bias `[1, n]` (shapes checked). Runs the engine's dense-layer path: the

@@ -6,8 +6,9 @@ use super::families::{
     GemmParams, GEMM, SKINNY, SPLIT_SUM, TILE, TILED, TILED128_FAMILY, TILED128_VEC4_FAMILY, TILED_BK,
     TILED_FAMILY, TILED_VEC4_FAMILY,
 };
-use super::product::{cs, rs, whole, Product};
+use super::product::Product;
 use super::reach::{reach_gemm, reach_skinny, reach_split_sum, reach_tiled};
+use super::{cs, rs, whole};
 use crate::error::Result;
 use crate::gpu::kernels::Kernel;
 use crate::gpu::pool::GpuBuffer;

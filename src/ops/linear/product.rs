@@ -4,9 +4,9 @@
 //! the bias and aux slots.
 use super::epilogue::Epilogue;
 use super::families::{GemmParams, ACCUMULATE, BIAS};
+use super::{cs, layout_error, rs};
 use crate::error::{Error, Result};
 use crate::gpu::pool::GpuBuffer;
-use crate::gpu::Binding;
 use crate::ops::u32_of;
 use crate::tensor::TensorView;
 use std::sync::Arc;
@@ -23,22 +23,6 @@ pub(super) struct Product<'a> {
     pub bias: Option<&'a TensorView>,
     pub accumulate: bool,
     pub epi: &'a Epilogue<'a>,
-}
-
-fn layout_error(msg: impl Into<String>) -> Error {
-    Error::Layout { op: "linear".into(), msg: msg.into() }
-}
-
-/// A view's (row, column) strides.
-pub(super) fn rs(v: &TensorView) -> usize {
-    v.strides[0]
-}
-pub(super) fn cs(v: &TensorView) -> usize {
-    v.strides[1]
-}
-
-pub(super) fn whole(buf: &Arc<GpuBuffer>) -> Binding {
-    Binding::whole(buf)
 }
 
 impl<'a> Product<'a> {
