@@ -4,7 +4,8 @@
 use super::chart::{BarChart, Chart, Color, Figure, LineChart, PlotFormat, PALETTE, TITLE_H};
 use super::ticks::{log_ticks, nice_ticks, tick_label, y_tick_labels};
 use plotters::backend::{BitMapBackend, DrawingBackend, SVGBackend};
-use plotters::chart::ChartBuilder;
+use plotters::chart::{ChartBuilder, ChartContext};
+use plotters::coord::cartesian::Cartesian2d;
 use plotters::coord::ranged1d::{DefaultFormatting, KeyPointHint, Ranged};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
@@ -251,6 +252,34 @@ fn chart_frame<'a, 'b, DB: DrawingBackend>(
     b
 }
 
+/// How a tick's value is written on its axis.
+type TickLabel<'a> = &'a dyn Fn(&f64) -> String;
+
+/// A panel's axes, grid and tick labels in the figures' one style: axis names `desc`, tick
+/// labels from `label_of` (x, y), vertical grid lines only with `x_grid` (a bar chart's groups
+/// have none).
+fn draw_mesh<DB: DrawingBackend>(
+    c: &mut ChartContext<'_, DB, Cartesian2d<Axis, Axis>>,
+    (x_desc, y_desc): (&str, &str),
+    (x_label_of, y_label_of): (TickLabel, TickLabel),
+    x_grid: bool,
+) -> Draw<DB> {
+    let mut mesh = c.configure_mesh();
+    if !x_grid {
+        mesh.disable_x_mesh();
+    }
+    mesh.x_desc(x_desc)
+        .y_desc(y_desc)
+        .x_label_formatter(x_label_of)
+        .y_label_formatter(y_label_of)
+        .label_style(font(TICK_PX).color(&Color::AXIS.rgb()))
+        .axis_desc_style(font(LABEL_PX))
+        .bold_line_style(Color::GRID.rgb())
+        .light_line_style(Color::WHITE.rgb())
+        .axis_style(Color::AXIS.rgb())
+        .draw()
+}
+
 fn draw_line_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &LineChart) -> Draw<DB> {
     let labels: Vec<String> = chart.series.iter().map(|s| s.label.clone()).collect();
     let colors: Vec<Color> =
@@ -303,17 +332,8 @@ fn draw_line_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &Li
             .map(|k| y_labels[k].clone())
             .unwrap_or_else(|| tick_label(*v, 1.0))
     };
-    c.configure_mesh()
-        .x_desc(chart.x_label.as_str())
-        .y_desc(chart.y_label.as_str())
-        .x_label_formatter(&|v| tick_label(*v, x_step))
-        .y_label_formatter(&y_label_of)
-        .label_style(font(TICK_PX).color(&Color::AXIS.rgb()))
-        .axis_desc_style(font(LABEL_PX))
-        .bold_line_style(Color::GRID.rgb())
-        .light_line_style(Color::WHITE.rgb())
-        .axis_style(Color::AXIS.rgb())
-        .draw()?;
+    let x_label_of = |v: &f64| tick_label(*v, x_step);
+    draw_mesh(&mut c, (&chart.x_label, &chart.y_label), (&x_label_of, &y_label_of), true)?;
     let cap = 0.012 * (x_hi - x_lo + 2.0 * x_pad);
     for (k, s) in chart.series.iter().enumerate() {
         let col = colors[k].rgb();
@@ -378,18 +398,7 @@ fn draw_bar_chart<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, chart: &Bar
     let group_of = |v: &f64| chart.groups.get(v.round().max(0.0) as usize).cloned().unwrap_or_default();
     let y_label_of =
         |v: &f64| ticks.iter().position(|t| t == v).map(|k| y_labels[k].clone()).unwrap_or_default();
-    c.configure_mesh()
-        .disable_x_mesh()
-        .x_desc(chart.x_label.as_str())
-        .y_desc(chart.y_label.as_str())
-        .x_label_formatter(&group_of)
-        .y_label_formatter(&y_label_of)
-        .label_style(font(TICK_PX).color(&Color::AXIS.rgb()))
-        .axis_desc_style(font(LABEL_PX))
-        .bold_line_style(Color::GRID.rgb())
-        .light_line_style(Color::WHITE.rgb())
-        .axis_style(Color::AXIS.rgb())
-        .draw()?;
+    draw_mesh(&mut c, (&chart.x_label, &chart.y_label), (&group_of, &y_label_of), false)?;
     let ns = chart.series.len().max(1) as f64;
     let bw = 0.75 / ns;
     let base = 0f64.max(lo);
