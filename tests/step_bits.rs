@@ -133,7 +133,12 @@ fn block_key() -> String {
 
 /// The fixture's lines: `key \t case \t loss \t df \t params \t labels (space-separated)`.
 fn read_fixture() -> Vec<(String, String, Record)> {
-    let text = std::fs::read_to_string(FIXTURE).unwrap_or_default();
+    // Only a first recording may start without the file.
+    let text = match std::fs::read_to_string(FIXTURE) {
+        Ok(t) => t,
+        Err(_) if std::env::var_os("TGRAPH_BLESS").is_some() => String::new(),
+        Err(e) => panic!("{FIXTURE}: {e}"),
+    };
     text.lines()
         .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
         .map(|l| {
