@@ -7,7 +7,7 @@ use tgraph::gpu::Commands;
 use tgraph::ops::linear;
 use tgraph::ops::pair_gather::{self, PairIndex};
 use tgraph::{linear_tensors, ParamSet};
-use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
+use tgraph::{BatchLayout, Engine, GradOut, HeadConfig, Repr, Tensor};
 
 fn run(engine: &Engine, record: &dyn Fn(&mut Commands)) {
     let mut c = engine.commands("bench");
@@ -41,7 +41,9 @@ fn kernels(cr: &mut Criterion) {
             })
         });
         g.bench_function(format!("{name} dX"), |b| {
-            b.iter(|| run(&e, &|c| linear::backward_input(c, &dyv, &l.values, &dx.view(), false).unwrap()))
+            b.iter(|| {
+                run(&e, &|c| linear::backward_input(c, &dyv, &l.values, &GradOut::write(dx.view())).unwrap())
+            })
         });
         g.bench_function(format!("{name} dW"), |b| {
             b.iter(|| run(&e, &|c| linear::backward_weight(c, &dyv, &xv, &l.grads).unwrap()))
@@ -54,17 +56,11 @@ fn kernels(cr: &mut Criterion) {
     let dab = Tensor::empty(&e, 176, 2048).unwrap();
     g.bench_function("pair_gather_add", |b| {
         b.iter(|| {
-            run(&e, &|c| {
-                pair_gather::gather_add(c, &ix, &ab.binding(), &bias.view(), &emb.binding()).unwrap()
-            })
+            run(&e, &|c| pair_gather::gather_add(c, &ix, &ab.view(), &bias.view(), &emb.view()).unwrap())
         })
     });
     g.bench_function("pair_scatter_split", |b| {
-        b.iter(|| {
-            run(&e, &|c| {
-                pair_gather::gather_add_backward(c, &ix, &emb.binding(), 1024, &dab.binding()).unwrap()
-            })
-        })
+        b.iter(|| run(&e, &|c| pair_gather::gather_add_backward(c, &ix, &emb.view(), &dab.view()).unwrap()))
     });
     let cfg = HeadConfig::official(Repr::PairT);
     let mut params = ParamSet::zeros(&e, &linear_tensors(&cfg.layers())).unwrap();

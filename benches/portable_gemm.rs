@@ -6,10 +6,10 @@
 //! are against the FMA probe (shaders/peak.rs) of the same run.
 //! `cargo bench --bench portable_gemm [-- ROUNDS]`.
 use std::time::Instant;
-use tgraph::gpu::{Binding, Commands, EngineOptions, KernelOverrides, LinearPath};
+use tgraph::gpu::{Commands, EngineOptions, KernelOverrides, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
 use tgraph::Linear;
-use tgraph::{BatchLayout, Engine, HeadConfig, Repr, Tensor};
+use tgraph::{BatchLayout, Engine, GradOut, HeadConfig, Repr, Tensor, TensorView};
 
 fn wall_ms(e: &Engine, copies: usize, record: &dyn Fn(&mut Commands)) -> f64 {
     let mut c = e.commands("bench");
@@ -25,7 +25,7 @@ fn peak_gflops(e: &Engine) -> f64 {
     let len = 256 * 64;
     let src = e.upload(&vec![0.5f32; 4 * len]).unwrap();
     let dst = e.storage((16 * len) as u64).unwrap();
-    let (src, dst) = (Binding::whole(&src), Binding::whole(&dst));
+    let (src, dst) = (TensorView::vector(&src, 0, 4 * len), TensorView::vector(&dst, 0, 4 * len));
     let mut iters = 8u32;
     loop {
         let probe = tgraph::ops::peak::FmaProbe { len, iters, x: 0.999, y: 0.001 };
@@ -96,7 +96,9 @@ fn layer_products(e: &Engine, rows: usize, name: &str, inp: usize, out: usize) -
         Product {
             label: format!("{name} dX"),
             flops,
-            record: Box::new(move |c| linear::backward_input(c, &dyv, &p2, &dxv, false).unwrap()),
+            record: Box::new(move |c| {
+                linear::backward_input(c, &dyv, &p2, &GradOut::write(dxv.clone())).unwrap()
+            }),
         },
         Product {
             label: format!("{name} dW + db"),

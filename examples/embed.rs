@@ -100,7 +100,7 @@ fn device_host(engine: &Engine) -> tgraph::Result<()> {
         tape.backward(&mut cmds)?;
         head.update(&mut cmds)?;
         encoder.adamw_step(&mut cmds, &enc_opt)?;
-        let id = if step % 10 == 0 { Some(cmds.readback(&tape.value(loss).exact_binding())?) } else { None };
+        let id = if step % 10 == 0 { Some(tape.value(loss).readback(&mut cmds)?) } else { None };
         let done = cmds.submit()?; // forward, backward and both updates: one submission
         if let Some(id) = id {
             println!(

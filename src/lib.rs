@@ -61,6 +61,7 @@ pub mod checkpoint;
 mod error;
 pub mod geometry;
 pub mod gpu;
+mod grad_out;
 mod head;
 pub mod io;
 mod layout_cache;
@@ -72,6 +73,7 @@ mod tensor;
 pub use batch::{num_pairs, pairs, BatchLayout, Repr};
 pub use error::{Error, Phase, Result};
 pub use gpu::{Engine, EngineOptions};
+pub use grad_out::{GradMode, GradOut};
 pub use head::{
     check_finite_slice, layer_sizes, tgraph_scales, FeatureGrad, Features, HeadConfig, HeadOptions,
     Reduction, StepOptions, StepOutput, TGraphHead, HEAD_VARS, LAYER_NAMES,
@@ -79,11 +81,12 @@ pub use head::{
 pub use layout_cache::LayoutCache;
 pub use ops::adamw::AdamWConfig;
 pub use ops::attention::SeqIndex;
+pub use ops::l1_loss::LossRows;
 pub use ops::pair_gather::{PairIndex, PairMode};
 pub use params::{
     linear_tensors, norm_tensors, LinearParam, NamedTensor, NormParam, ParamSet, ParamSpec, TensorSource,
 };
-pub use tape::{CustomLoss, GradSlot, LossSpec, Tape, Var, Watched};
+pub use tape::{CustomLoss, LossSpec, Tape, Var, Watched};
 pub use tensor::{Linear, Norm, Param, Tensor, TensorView};
 
 /// What this crate's own integration tests and benches reach below the API: kernel families,

@@ -254,21 +254,17 @@ impl ParamSet {
             self.table = Some((t, cap, *cfg));
         }
         let (table, cap, _) = self.table.as_ref().ok_or_else(|| Error::Readback("no AdamW table".into()))?;
+        let whole = |buf: &Arc<GpuBuffer>| TensorView::vector(buf, 0, self.len);
         adamw::step(
             cmds,
             cfg,
-            self.len,
             &adamw::AdamWTensors {
-                theta: &Binding::whole(&self.values),
-                grad: &Binding::whole(&self.grads),
-                m: &Binding::whole(&self.m),
-                v: &Binding::whole(&self.v),
+                theta: &whole(&self.values),
+                grad: &whole(&self.grads),
+                m: &whole(&self.m),
+                v: &whole(&self.v),
             },
-            &adamw::AdamWBuffers {
-                state: &Binding::whole(&self.opt_state),
-                table: &Binding::whole(table),
-                table_len: *cap,
-            },
+            &adamw::AdamWBuffers { state: &self.opt_state, table, table_len: *cap },
         )?;
         self.submitted += 1;
         Ok(())

@@ -8,7 +8,8 @@
 //! recorded as one op, [`Tape::custom_loss`], whose backward is that schedule: fusion never
 //! reaches the tape.
 use crate::error::{Error, Phase, Result};
-use crate::gpu::{Binding, Commands, Engine};
+use crate::gpu::{Commands, Engine};
+use crate::grad_out::GradOut;
 use crate::ops::activation;
 use crate::ops::attention::{self, AttentionGrads, SeqIndex};
 use crate::ops::l1_loss::{self, LossInputs, LossRows};
@@ -24,76 +25,92 @@ use std::sync::Arc;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Var(usize);
 
-/// What a loss op needs besides its prediction: targets, mask, per-sequence scales and the
-/// offsets buffer holding its row offsets.
+/// What a loss op needs besides its prediction: the targets `[rows, 3]`, the mask `[rows, 1]`
+/// and the per-sequence scales `[B, 1]` of the rows a [`LossRows`] names, the offset added to
+/// every prediction's z, and the loss's weight in the total.
 #[derive(Clone)]
 pub struct LossSpec {
-    /// The targets, `[rows, 3]`.
-    pub target: Tensor,
-    /// The mask, `[rows]`.
-    pub mask: Tensor,
-    /// The per-sequence scales, `[B]`.
-    pub scale: Tensor,
-    /// The u32 buffer holding the row offsets.
-    pub offs: Binding,
-    /// Where the row offsets start in it.
-    pub row_base: usize,
-    /// Sequences of the batch (B).
-    pub sequences: usize,
-    /// Global row of the prediction's first row (non-zero for a chunk of a large batch).
-    pub row_start: usize,
-    /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
-    pub z_offset: f32,
-    /// Multiplies the gradient (λ of `L_full = L_ori + λ·L_T-Graph`); the reported loss is
-    /// not weighted.
-    pub weight: f32,
+    target: Tensor,
+    mask: Tensor,
+    scale: Tensor,
+    rows: LossRows,
+    z_offset: f32,
+    weight: f32,
 }
 
 impl LossSpec {
-    /// Where the loss kernels find the sequences of `rows` prediction rows.
-    pub(crate) fn rows(&self, rows: usize) -> LossRows {
-        LossRows {
-            offs: self.offs.clone(),
-            row_base: self.row_base,
-            sequences: self.sequences,
-            rows,
-            row_start: self.row_start,
-            scale: self.scale.binding(),
+    /// The loss over `rows`, with z offset 0 and weight 1; the tensors must hold those rows
+    /// (targets `[rows, 3]`, a mask of `rows` values, one scale per sequence).
+    pub fn new(rows: &LossRows, target: Tensor, mask: Tensor, scale: Tensor) -> Result<LossSpec> {
+        let n = rows.rows();
+        if (target.rows(), target.cols()) != (n, 3) || mask.len() != n {
+            return Err(Error::shape(
+                "loss targets / mask rows",
+                n,
+                format!("{}×{} / {}", target.rows(), target.cols(), mask.len()),
+            ));
+        }
+        if scale.len() != rows.sequences() {
+            return Err(Error::shape("loss scales (one per sequence)", rows.sequences(), scale.len()));
+        }
+        Ok(LossSpec { target, mask, scale, rows: rows.clone(), z_offset: 0.0, weight: 1.0 })
+    }
+
+    /// Adds `z` to the z component of every prediction (1 for pair-t: the + e3 of
+    /// docs/spec.md §3).
+    pub fn with_z_offset(self, z: f32) -> LossSpec {
+        LossSpec { z_offset: z, ..self }
+    }
+
+    /// Multiplies the gradient by `weight` (λ of `L_full = L_ori + λ·L_T-Graph`); the
+    /// reported loss is not weighted.
+    pub fn with_weight(self, weight: f32) -> LossSpec {
+        LossSpec { weight, ..self }
+    }
+
+    /// The rows the loss covers.
+    pub fn rows(&self) -> &LossRows {
+        &self.rows
+    }
+    /// The targets, `[rows, 3]`.
+    pub fn target(&self) -> &Tensor {
+        &self.target
+    }
+    /// The mask, `[rows, 1]`.
+    pub fn mask(&self) -> &Tensor {
+        &self.mask
+    }
+    /// The per-sequence scales, `[B, 1]`.
+    pub fn scale(&self) -> &Tensor {
+        &self.scale
+    }
+    /// The offset added to every prediction's z.
+    pub fn z_offset(&self) -> f32 {
+        self.z_offset
+    }
+    /// The gradient's weight.
+    pub fn weight(&self) -> f32 {
+        self.weight
+    }
+
+    /// The loss kernels' view of this spec for the prediction `pred` `[rows, 3]`.
+    pub(crate) fn inputs(&self, pred: &Tensor) -> LossInputs {
+        LossInputs {
+            pred: pred.view(),
+            target: self.target.view(),
+            mask: self.mask.view(),
+            scale: self.scale.view(),
+            z_offset: self.z_offset,
         }
     }
 
-    /// The loss kernels' view of this spec for prediction `pred`.
-    pub(crate) fn bind(&self, pred: &Tensor) -> (LossRows, LossInputs) {
-        let rows = self.rows(pred.rows());
-        let inputs = LossInputs {
-            pred: pred.binding(),
-            target: self.target.binding(),
-            mask: self.mask.binding(),
-            z_offset: self.z_offset,
-        };
-        (rows, inputs)
-    }
-
-    /// Fails unless targets and mask have the rows of a `[rows, 3]` prediction.
+    /// Fails unless the spec covers the rows of a `[rows, 3]` prediction.
     pub(crate) fn check_rows(&self, rows: usize) -> Result<()> {
-        if (self.target.rows(), self.target.cols()) != (rows, 3) || self.mask.len() != rows {
-            return Err(Error::shape(
-                "loss targets / mask rows",
-                rows,
-                format!("{} / {}", self.target.rows(), self.mask.len()),
-            ));
+        if self.rows.rows() != rows {
+            return Err(Error::shape("loss targets / mask rows", rows, self.rows.rows()));
         }
         Ok(())
     }
-}
-
-/// Where a backward puts an input's gradient: written into `grad`, or added to what it holds
-/// where `accumulate`.
-pub struct GradSlot {
-    /// The gradient's tensor.
-    pub grad: Tensor,
-    /// Whether the backward adds to it rather than writes it.
-    pub accumulate: bool,
 }
 
 /// A loss computed by a schedule of its own kernels (the fused T-Graph head), recorded with
@@ -104,7 +121,7 @@ pub trait CustomLoss {
     /// Records the backward: writes or adds (as each slot says) the gradient of every input
     /// that has a slot (one per input, in recording order; `None` where none is needed), and
     /// adds into the gradients of the parameters it uses.
-    fn backward(&self, cmds: &mut Commands, inputs: &[Option<GradSlot>]) -> Result<()>;
+    fn backward(&self, cmds: &mut Commands, inputs: &[Option<GradOut>]) -> Result<()>;
     /// Its own intermediate values in forward order, each with the anomaly to report if it
     /// is not finite (read back after submission by [`Tape::find_non_finite_async`]).
     fn intermediates(&self) -> Vec<Watched<'_>>;
@@ -250,47 +267,31 @@ impl Tape {
         Ok(self.push(t, needs_grad))
     }
 
-    /// A gradient buffer for `v`, and whether a gradient is already there to add to.
-    fn grad_slot(&mut self, v: Var) -> Result<(Tensor, bool)> {
+    /// Where `v`'s gradient goes: a new buffer to write, or the one an earlier op wrote to
+    /// add into.
+    fn grad_out(&mut self, v: Var) -> Result<GradOut> {
         if let Some(g) = &self.grads[v.0] {
-            return Ok((g.clone(), true));
+            return Ok(GradOut::accumulate(g.view()));
         }
         let t = &self.values[v.0];
         let g = Tensor::empty(&self.engine, t.rows(), t.cols())?;
         self.grads[v.0] = Some(g.clone());
-        Ok((g, false))
+        Ok(GradOut::write(g.view()))
     }
 
-    /// `v`'s gradient slot where it needs one.
-    fn slot_if_needed(&mut self, v: Var) -> Result<Option<(Tensor, bool)>> {
+    /// `v`'s gradient output where it needs one.
+    fn grad_out_if_needed(&mut self, v: Var) -> Result<Option<GradOut>> {
         if self.needs_grad[v.0] {
-            self.grad_slot(v).map(Some)
+            self.grad_out(v).map(Some)
         } else {
             Ok(None)
         }
     }
 
-    /// Writes `result` (a freshly computed gradient) into `v`'s gradient, adding if needed.
-    /// Used by kernels that can only overwrite.
-    fn deposit(
-        &mut self,
-        cmds: &mut Commands,
-        v: Var,
-        write: impl FnOnce(&mut Commands, &Tensor) -> Result<()>,
-    ) -> Result<()> {
-        let (g, exists) = self.grad_slot(v)?;
-        if !exists {
-            return write(cmds, &g);
-        }
-        let tmp = Tensor::empty(&self.engine, g.rows(), g.cols())?;
-        write(cmds, &tmp)?;
-        activation::accumulate(cmds, &tmp.view(), &g.view(), true)
-    }
-
     /// `dv (+)= dy` where `v` needs a gradient.
     fn pass_on(&mut self, cmds: &mut Commands, v: Var, dy: &Tensor) -> Result<()> {
-        if let Some((dv, acc)) = self.slot_if_needed(v)? {
-            activation::accumulate(cmds, &dy.view(), &dv.view(), acc)?;
+        if let Some(dv) = self.grad_out_if_needed(v)? {
+            activation::accumulate(cmds, &dy.view(), &dv)?;
         }
         Ok(())
     }
@@ -315,8 +316,8 @@ impl Tape {
     fn linear_backward(&mut self, cmds: &mut Commands, x: Var, p: &LinearParam, dy: &Tensor) -> Result<()> {
         let xt = self.values[x.0].clone();
         linear::backward_weight(cmds, &dy.view(), &xt.view(), &p.grads)?;
-        if let Some((dx, acc)) = self.slot_if_needed(x)? {
-            linear::backward_input(cmds, &dy.view(), &p.values, &dx.view(), acc)?;
+        if let Some(dx) = self.grad_out_if_needed(x)? {
+            linear::backward_input(cmds, &dy.view(), &p.values, &dx)?;
         }
         Ok(())
     }
@@ -333,8 +334,8 @@ impl Tape {
     /// dX (+)= dY ⊙ lrelu'(x).
     fn leaky_relu_backward(&mut self, cmds: &mut Commands, x: Var, slope: f32, dy: &Tensor) -> Result<()> {
         let xt = self.values[x.0].clone();
-        if let Some((dx, acc)) = self.slot_if_needed(x)? {
-            activation::leaky_relu_backward(cmds, slope, &xt.view(), &dy.view(), &dx.view(), acc)?;
+        if let Some(dx) = self.grad_out_if_needed(x)? {
+            activation::leaky_relu_backward(cmds, slope, &xt.view(), &dy.view(), &dx)?;
         }
         Ok(())
     }
@@ -354,7 +355,7 @@ impl Tape {
         let ft = self.values[f.0].clone();
         check_cameras(&ft, ix)?;
         let y = self.new_value(ix.rows, 2 * ft.cols(), self.needs_grad[f.0])?;
-        pair_gather::gather(cmds, ix, &ft.binding(), ft.cols(), &self.values[y.0].binding())?;
+        pair_gather::gather(cmds, ix, &ft.view(), &self.values[y.0].view())?;
         self.ops.push(Op::PairGather { f, y, ix: ix.clone() });
         Ok(y)
     }
@@ -367,11 +368,8 @@ impl Tape {
         ix: &PairIndex,
         dy: &Tensor,
     ) -> Result<()> {
-        if self.needs_grad[f.0] {
-            let d = self.values[f.0].cols();
-            self.deposit(cmds, f, |c, g| {
-                pair_gather::gather_backward(c, ix, &dy.binding(), d, &g.binding())
-            })?;
+        if let Some(df) = self.grad_out_if_needed(f)? {
+            pair_gather::gather_backward(cmds, ix, &dy.view(), &df)?;
         }
         Ok(())
     }
@@ -401,9 +399,8 @@ impl Tape {
         dy: &Tensor,
     ) -> Result<()> {
         let ft = self.values[f.0].clone();
-        let df = self.slot_if_needed(f)?.map(|(g, acc)| (g.view(), acc));
-        let df = df.as_ref().map(|(g, acc)| (g, *acc));
-        pair_embed::backward(cmds, ix, &ft.view(), &dy.view(), p, df)
+        let df = self.grad_out_if_needed(f)?;
+        pair_embed::backward(cmds, ix, &ft.view(), &dy.view(), p, df.as_ref())
     }
 
     /// LayerNorm over the columns of `x` (`[rows, d]`), as `torch.nn.LayerNorm(d, eps)`:
@@ -429,9 +426,8 @@ impl Tape {
         dy: &Tensor,
     ) -> Result<()> {
         let xt = self.values[x.0].clone();
-        let dx = self.slot_if_needed(x)?.map(|(g, acc)| (g.view(), acc));
-        let dx = dx.as_ref().map(|(v, acc)| (v, *acc));
-        layer_norm::backward(cmds, p, eps, &xt.view(), &stats.view(), &dy.view(), dx)
+        let dx = self.grad_out_if_needed(x)?;
+        layer_norm::backward(cmds, p, eps, &xt.view(), &stats.view(), &dy.view(), dx.as_ref())
     }
 
     /// Multi-head self-attention within each sequence of `ix`: `qkv` is `[N, 3d]` with column
@@ -466,10 +462,10 @@ impl Tape {
         (qkv, ix, heads, probs): (Var, &SeqIndex, usize, &Tensor),
         dy: &Tensor,
     ) -> Result<()> {
-        if let Some((dq, acc)) = self.slot_if_needed(qkv)? {
+        if let Some(dq) = self.grad_out_if_needed(qkv)? {
             let qt = self.values[qkv.0].clone();
             let ds = Tensor::empty(&self.engine, probs.rows(), 1)?;
-            let g = AttentionGrads { dy: &dy.view(), ds: &ds.view(), dqkv: &dq.view(), accumulate: acc };
+            let g = AttentionGrads { dy: &dy.view(), ds: &ds.view(), dqkv: &dq };
             attention::backward(cmds, ix, heads, &qt.view(), &probs.view(), &g)?;
         }
         Ok(())
@@ -495,9 +491,7 @@ impl Tape {
         }
         spec.check_rows(pt.rows())?;
         let loss = self.new_value(1, 1, false)?;
-        let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
-        let (rows, inputs) = spec.bind(&pt);
-        l1_loss::forward(cmds, &rows, &inputs, &partial.binding(), &self.values[loss.0].binding())?;
+        l1_loss::forward(cmds, spec.rows(), &spec.inputs(&pt), &self.values[loss.0].view())?;
         self.ops.push(Op::L1 { pred, loss, spec });
         Ok(loss)
     }
@@ -505,11 +499,8 @@ impl Tape {
     /// dPred (+)= λ · the loss's gradient.
     fn l1_loss_backward(&mut self, cmds: &mut Commands, pred: Var, spec: &LossSpec) -> Result<()> {
         let pt = self.values[pred.0].clone();
-        let partial = Tensor::empty(&self.engine, spec.sequences, 1)?;
-        let (rows, inputs) = spec.bind(&pt);
-        self.deposit(cmds, pred, |c, g| {
-            l1_loss::backward(c, &rows, &inputs, spec.weight, &g.binding(), &partial.binding())
-        })
+        let dpred = self.grad_out(pred)?;
+        l1_loss::backward(cmds, spec.rows(), &spec.inputs(&pt), spec.weight, &dpred)
     }
 
     /// Records a loss its caller already dispatched (`loss`, a `1 × 1` tensor) from `inputs`,
@@ -523,12 +514,11 @@ impl Tape {
 
     /// Hands the op a gradient slot for every input that needs one.
     fn custom_backward(&mut self, cmds: &mut Commands, inputs: &[Var], op: &dyn CustomLoss) -> Result<()> {
-        let mut slots = Vec::with_capacity(inputs.len());
+        let mut outs = Vec::with_capacity(inputs.len());
         for &v in inputs {
-            let slot = self.slot_if_needed(v)?;
-            slots.push(slot.map(|(grad, accumulate)| GradSlot { grad, accumulate }));
+            outs.push(self.grad_out_if_needed(v)?);
         }
-        op.backward(cmds, &slots)
+        op.backward(cmds, &outs)
     }
 
     // ---- backward ----------------------------------------------------------------------

@@ -4,7 +4,7 @@
 use crate::error::{Error, Result};
 use crate::gpu::commands::Binding;
 use crate::gpu::pool::GpuBuffer;
-use crate::gpu::Engine;
+use crate::gpu::{Commands, Engine, ReadbackId};
 use std::sync::Arc;
 
 /// Refuses host data that is not `rows × cols` values.
@@ -90,13 +90,8 @@ impl Tensor {
     pub fn bytes(&self) -> u64 {
         (self.len() * 4) as u64
     }
-    /// The whole tensor as a binding, rounded up to 16 bytes (kernels that work in vec4s
-    /// read and write the padding of a partial last vec4) where the buffer has room.
-    pub fn binding(&self) -> Binding {
-        vec4_padded(&self.buf, self.bytes())
-    }
     /// Exactly the tensor's bytes, e.g. to read it back.
-    pub fn exact_binding(&self) -> Binding {
+    pub(crate) fn exact_binding(&self) -> Binding {
         Binding { buf: self.buf.clone(), offset: 0, size: self.bytes().max(4) }
     }
     /// The whole tensor as a row-major `[rows, cols]` view.
@@ -107,6 +102,10 @@ impl Tensor {
     /// a copy).
     pub fn raw_buffer(&self) -> &wgpu::Buffer {
         self.buf.raw()
+    }
+    /// Registers reading the tensor back after `cmds` is submitted ([`crate::gpu::Submitted::read_f32`]).
+    pub fn readback(&self, cmds: &mut Commands) -> Result<ReadbackId> {
+        cmds.readback(&self.buf, 0, self.len())
     }
     /// Reads the tensor back to the host (blocks; native only).
     #[cfg(not(target_arch = "wasm32"))]
@@ -212,12 +211,12 @@ impl TensorView {
         self.offset == 0 && (rows <= 1 || self.strides[0] == cols) && (cols <= 1 || self.strides[1] == 1)
     }
     /// The whole buffer as a binding (kernels index it with the view's offset and strides).
-    pub fn whole_binding(&self) -> Binding {
+    pub(crate) fn whole_binding(&self) -> Binding {
         Binding::whole(&self.buffer)
     }
     /// A dense view's elements as a binding, rounded up to 16 bytes where the buffer has room
     /// (as [`Tensor::binding`]); a view that is not dense is an error naming `op`.
-    pub fn dense_binding(&self, op: &str) -> Result<Binding> {
+    pub(crate) fn dense_binding(&self, op: &str) -> Result<Binding> {
         if !self.is_dense() {
             return Err(Error::Layout {
                 op: op.into(),

@@ -50,7 +50,7 @@ fn gpu_pair_rows_are_the_pairs_the_targets_were_built_for() {
         assert_eq!((ix.rows, t.raw.len()), (rows, rows), "{repr}: row counts");
         let out = Tensor::empty(e, rows, 2 * d).unwrap();
         let mut c = e.commands("pair order");
-        pair_gather::gather(&mut c, &ix, &ft.binding(), d, &out.binding()).unwrap();
+        pair_gather::gather(&mut c, &ix, &ft.view(), &out.view()).unwrap();
         c.submit().unwrap();
         let x = out.to_host(e).unwrap();
         for (row, pair) in x.chunks_exact(2 * d).enumerate() {

@@ -8,7 +8,7 @@ use tgraph::io::TensorFile;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::ops::{activation, adamw, l1_loss, linear};
 use tgraph::{BatchLayout, Engine, Error, Linear, Norm, Param, Reduction, Repr, Result, SeqIndex, Tape};
-use tgraph::{Tensor, TensorView};
+use tgraph::{GradOut, Tensor, TensorView};
 
 /// Checks one op fixture (`bytes`: the contents of `tests/fixtures/NAME.op.safetensors`) on
 /// `engine`, by the op its `op` metadata names:
@@ -104,14 +104,20 @@ async fn dense(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Deviation>>
     let start = c.num_dispatches();
     let dy = if act {
         linear::forward(&mut c, &xt.view(), &layer, &pre.view(), &linear::Epilogue::None)?;
-        activation::leaky_relu_backward(&mut c, slope, &pre.view(), &ut.view(), &dpre.view(), false)?;
+        activation::leaky_relu_backward(
+            &mut c,
+            slope,
+            &pre.view(),
+            &ut.view(),
+            &GradOut::write(dpre.view()),
+        )?;
         dpre.view()
     } else {
         ut.view()
     };
     let k_dy = labels_since(&c, start);
     let start = c.num_dispatches();
-    linear::backward_input(&mut c, &dy, &layer, &dx.view(), false)?;
+    linear::backward_input(&mut c, &dy, &layer, &GradOut::write(dx.view()))?;
     let k_dx = [k_dy.clone(), labels_since(&c, start)].concat();
     let start = c.num_dispatches();
     linear::backward_weight(&mut c, &dy, &xt.view(), &grad)?;
@@ -146,7 +152,7 @@ async fn leaky_relu(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Deviat
     activation::leaky_relu(&mut c, slope, &xt.view(), &y.view())?;
     let k_y = labels_since(&c, 0);
     let start = c.num_dispatches();
-    activation::leaky_relu_backward(&mut c, slope, &xt.view(), &ut.view(), &dx.view(), false)?;
+    activation::leaky_relu_backward(&mut c, slope, &xt.view(), &ut.view(), &GradOut::write(dx.view()))?;
     let k_dx = labels_since(&c, start);
     c.submit()?;
     let mut r = Report::new(name);
@@ -195,14 +201,11 @@ async fn adamw_steps(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Devia
         let row = t * len..(t + 1) * len;
         let gt = Tensor::from_host(e, &grads[row.clone()], len, 1)?;
         let mut c = e.commands("op fixture: adamw");
-        let ab = adamw::AdamWBuffers {
-            state: &state.binding(),
-            table: &table.binding(),
-            table_len: table.rows() / 2,
-        };
-        let (th, g, mb, vb) = (theta.binding(), gt.binding(), m.binding(), v.binding());
+        let ab =
+            adamw::AdamWBuffers { state: state.buffer(), table: table.buffer(), table_len: table.rows() / 2 };
+        let (th, g, mb, vb) = (theta.view(), gt.view(), m.view(), v.view());
         let ts = adamw::AdamWTensors { theta: &th, grad: &g, m: &mb, v: &vb };
-        adamw::step(&mut c, &cfg, len, &ts, &ab)?;
+        adamw::step(&mut c, &cfg, &ts, &ab)?;
         kernels = labels_since(&c, 0);
         c.submit()?;
         let what = |k: &str| format!("{k} after step {}", t + 1);
@@ -232,27 +235,20 @@ async fn l1(e: &Engine, name: &str, f: &TensorFile) -> Result<Vec<Deviation>> {
     let tt = Tensor::from_host(e, &f.f32_shaped("target", &[rows, 3])?, rows, 3)?;
     let mt = Tensor::from_host(e, &f.f32_shaped("mask", &[rows])?, rows, 1)?;
     let grad = Tensor::empty(e, rows, 3)?;
-    let partial = Tensor::empty(e, scale.len(), 1)?;
     let loss = Tensor::empty(e, 1, 1)?;
-    let lr = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: ix.sequences + 1,
-        sequences: ix.sequences,
-        rows,
-        row_start: 0,
-        scale: st.binding(),
-    };
+    let lr = l1_loss::LossRows::of_pairs(&ix);
     let li = l1_loss::LossInputs {
-        pred: pt.binding(),
-        target: tt.binding(),
-        mask: mt.binding(),
+        pred: pt.view(),
+        target: tt.view(),
+        mask: mt.view(),
+        scale: st.view(),
         z_offset: repr.z_offset(),
     };
     let mut c = e.commands("op fixture: l1_loss");
-    l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding())?;
+    l1_loss::forward(&mut c, &lr, &li, &loss.view())?;
     let k_loss = labels_since(&c, 0);
     let start = c.num_dispatches();
-    l1_loss::backward(&mut c, &lr, &li, 1.0, &grad.binding(), &partial.binding())?;
+    l1_loss::backward(&mut c, &lr, &li, 1.0, &GradOut::write(grad.view()))?;
     let k_grad = labels_since(&c, start);
     c.submit()?;
     let mut r = Report::new(name);

@@ -158,7 +158,7 @@ fn fma_probe_forms_match_the_f64_chains() {
         let dst = tgraph::Tensor::empty(e, len, 4).unwrap();
         let mut c = e.commands("probe check");
         let probe = tgraph::ops::peak::FmaProbe { len, iters, x, y };
-        fma_form(&mut c, form, &probe, &src.binding(), &dst.binding()).unwrap();
+        fma_form(&mut c, form, &probe, &src.view(), &dst.view()).unwrap();
         c.submit().unwrap().wait().unwrap();
         let got = dst.to_host(e).unwrap();
         for i in [0usize, 1, 77, len - 1] {

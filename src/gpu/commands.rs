@@ -3,7 +3,7 @@
 //! Collecting first lets every dispatch's parameters live in one uniform buffer that is
 //! written with a single `write_buffer` right before the single `submit`.
 use crate::error::{Error, Result};
-pub use crate::gpu::bind_groups::Binding;
+pub(crate) use crate::gpu::bind_groups::Binding;
 use crate::gpu::context::Engine;
 use crate::gpu::kernels::{Bind, Compiled, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
@@ -104,7 +104,7 @@ impl Engine {
     ) -> Result<Vec<T>> {
         let size = std::mem::size_of::<T>();
         let mut c = self.commands("read back");
-        let id = c.readback(&Binding {
+        let id = c.readback_range(&Binding {
             buf: buf.clone(),
             offset: (offset * size) as u64,
             size: (count * size) as u64,
@@ -242,17 +242,27 @@ impl Commands {
     }
 
     /// Records a buffer-to-buffer copy (sizes in bytes, multiples of 4).
-    pub fn copy(&mut self, src: Binding, dst: Binding) {
+    pub(crate) fn copy(&mut self, src: Binding, dst: Binding) {
         self.ops.push(Pending::Copy { src, dst });
     }
 
     /// Records zeroing a range.
-    pub fn clear(&mut self, dst: Binding) {
+    pub(crate) fn clear(&mut self, dst: Binding) {
         self.ops.push(Pending::Clear { dst });
     }
 
+    /// Registers a copy of `count` f32s from element `offset` of `buf` into a host-visible
+    /// buffer, read after `submit` ([`Submitted::read_f32`]).
+    pub fn readback(&mut self, buf: &Arc<GpuBuffer>, offset: usize, count: usize) -> Result<ReadbackId> {
+        self.readback_range(&Binding {
+            buf: buf.clone(),
+            offset: (offset * 4) as u64,
+            size: (count * 4) as u64,
+        })
+    }
+
     /// Registers a copy of `src` into a host-visible buffer, read after `submit`.
-    pub fn readback(&mut self, src: &Binding) -> Result<ReadbackId> {
+    pub(crate) fn readback_range(&mut self, src: &Binding) -> Result<ReadbackId> {
         let staging = self
             .engine
             .buffer(src.size.max(4), wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST)?;

@@ -10,7 +10,7 @@ pub(crate) mod pool;
 mod shared;
 pub(crate) mod wait;
 
-pub use bind_groups::Binding;
+pub(crate) use bind_groups::Binding;
 pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
 pub use context::{
     finish_background_compiles, list_adapters_async, quiet_device_select_without_display,

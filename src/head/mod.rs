@@ -12,9 +12,11 @@ use crate::error::{Error, Phase, Result};
 #[cfg(not(target_arch = "wasm32"))]
 use crate::gpu::wait::block_on;
 use crate::gpu::{Commands, Engine};
+use crate::grad_out::GradOut;
 use crate::layout_cache::LayoutCache;
 use crate::ops::activation;
 use crate::ops::adamw::AdamWConfig;
+use crate::ops::l1_loss::LossRows;
 use crate::ops::pair_gather::{PairIndex, PairMode};
 use crate::params::{linear_tensors, NamedTensor, ParamSet};
 use crate::tape::{LossSpec, Tape, Var};
@@ -553,26 +555,15 @@ impl TGraphHead {
 
     /// The loss's view of the rows of `ix`: their targets and mask, uploaded, and where the
     /// loss kernels find their sequences.
-    fn loss_spec(
-        &self,
-        layout: &BatchLayout,
-        ix: &PairIndex,
-        scale: &Tensor,
-        targets: &[f32],
-        mask: &[f32],
-    ) -> Result<LossSpec> {
+    fn loss_spec(&self, ix: &PairIndex, scale: &Tensor, targets: &[f32], mask: &[f32]) -> Result<LossSpec> {
         let (a, n) = (ix.row_start, ix.rows);
-        Ok(LossSpec {
-            target: Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?,
-            mask: Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?,
-            scale: scale.clone(),
-            offs: ix.offsets_binding(),
-            row_base: layout.num_sequences() + 1,
-            sequences: layout.num_sequences(),
-            row_start: a,
-            z_offset: self.z_offset(),
-            weight: self.config.loss_weight as f32,
-        })
+        let spec = LossSpec::new(
+            &LossRows::of_pairs(ix),
+            Tensor::from_host(&self.engine, &targets[3 * a..3 * (a + n)], n, 3)?,
+            Tensor::from_host(&self.engine, &mask[a..a + n], n, 1)?,
+            scale.clone(),
+        )?;
+        Ok(spec.with_z_offset(self.z_offset()).with_weight(self.config.loss_weight as f32))
     }
 
     /// Records forward and loss for the rows of `ix` (`spec` holds those rows' targets): the
@@ -626,7 +617,7 @@ impl TGraphHead {
             });
         }
         self.params.zero_grads(cmds);
-        let spec = self.loss_spec(layout, &entry.ix, &entry.scale, targets, mask)?;
+        let spec = self.loss_spec(&entry.ix, &entry.scale, targets, mask)?;
         self.record_rows(tape, cmds, f, &entry.ix, spec)
     }
 
@@ -658,19 +649,21 @@ impl TGraphHead {
             let ix = if chunks.len() == 1 { entry.ix.clone() } else { Arc::new(entry.ix.chunk(start, len)) };
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.clone(), want_df);
-            let spec = self.loss_spec(layout, &ix, &entry.scale, targets, mask)?;
+            let spec = self.loss_spec(&ix, &entry.scale, targets, mask)?;
             let l = self.record_rows(&mut tape, cmds, fv, &ix, spec)?;
             tape.backward(cmds)?;
             // Chunks add up in order, so the result is deterministic.
             let lt = tape.value(l).clone();
             match &loss {
                 None => loss = Some(lt),
-                Some(total) => activation::accumulate(cmds, &lt.view(), &total.view(), true)?,
+                Some(total) => activation::accumulate(cmds, &lt.view(), &GradOut::accumulate(total.view()))?,
             }
             if let Some(g) = tape.grad(fv).cloned() {
                 match &df {
                     None => df = Some(g),
-                    Some(total) => activation::accumulate(cmds, &g.view(), &total.view(), true)?,
+                    Some(total) => {
+                        activation::accumulate(cmds, &g.view(), &GradOut::accumulate(total.view()))?
+                    }
                 }
             }
             tapes.push(tape);
@@ -719,13 +712,10 @@ impl TGraphHead {
             let (loss_t, grad, tapes) = self.record_batch(&mut cmds, f, want_df, layout, targets, mask)?;
             self.update(&mut cmds)?;
             cmds.copy(loss_t.exact_binding(), self.loss_out.exact_binding());
-            let loss_rb = if opts.read_loss || opts.check_finite {
-                Some(cmds.readback(&loss_t.exact_binding())?)
-            } else {
-                None
-            };
+            let loss_rb =
+                if opts.read_loss || opts.check_finite { Some(loss_t.readback(&mut cmds)?) } else { None };
             let grad_rb = match (&grad, opts.feature_grad) {
-                (Some(g), FeatureGrad::Host) => Some(cmds.readback(&g.exact_binding())?),
+                (Some(g), FeatureGrad::Host) => Some(g.readback(&mut cmds)?),
                 _ => None,
             };
             let done = cmds.submit()?;
@@ -804,7 +794,7 @@ impl TGraphHead {
             let mut tape = Tape::new(&self.engine);
             let fv = tape.input(f.record(&mut cmds), false);
             let (y, with_e3) = self.record_prediction(&mut tape, &mut cmds, fv, &ix)?;
-            let id = cmds.readback(&y.exact_binding())?;
+            let id = y.readback(&mut cmds)?;
             let mut rows = cmds.submit()?.read_f32_async(id).await?;
             if !with_e3 {
                 let z = self.z_offset();
@@ -844,8 +834,8 @@ impl TGraphHead {
         let f = f.record(&mut cmds);
         let (loss, df, _tapes) = self.record_batch(&mut cmds, f, true, layout, targets, mask)?;
         let df = df.ok_or_else(|| Error::Readback("no feature gradient".into()))?;
-        let loss_rb = cmds.readback(&loss.exact_binding())?;
-        let grad_rb = cmds.readback(&df.exact_binding())?;
+        let loss_rb = loss.readback(&mut cmds)?;
+        let grad_rb = df.readback(&mut cmds)?;
         let done = cmds.submit()?;
         let loss = done.read_f32_async(loss_rb).await?[0];
         let df = done.read_f32_async(grad_rb).await?;

@@ -13,13 +13,14 @@
 use super::LAYER_NAMES;
 use crate::error::{Error, Phase, Result};
 use crate::gpu::{Commands, Engine};
+use crate::grad_out::GradOut;
 use crate::ops::decode_loss::{self, DecodeInputs, DecodeWeight};
+use crate::ops::l1_loss;
 use crate::ops::linear::{self, ActGrad, Epilogue};
 use crate::ops::pair_embed;
 use crate::ops::pair_gather::{self, PairIndex};
-use crate::ops::{activation, l1_loss};
 use crate::params::{LinearParam, ParamSet};
-use crate::tape::{CustomLoss, GradSlot, LossSpec, Tape, Var, Watched};
+use crate::tape::{CustomLoss, LossSpec, Tape, Var, Watched};
 use crate::tensor::Tensor;
 use std::sync::Arc;
 
@@ -122,7 +123,7 @@ impl FusedHead {
         } else {
             // pairs [R, 2D] = [f_a ; f_b]
             let pairs = self.empty(ix.rows, 2 * f.cols())?;
-            pair_gather::gather(cmds, ix, &f.binding(), f.cols(), &pairs.binding())?;
+            pair_gather::gather(cmds, ix, &f.view(), &pairs.view())?;
             // e [R, H1] = lrelu(pairs [R, 2D] · W0ᵀ [2D, H1] + b0)
             let e = self.dense(cmds, &pairs, l0, &act)?;
             (Some(pairs), e)
@@ -164,7 +165,7 @@ impl FusedHead {
         if fused_decode {
             // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5 + z·e3
             let pred = self.empty(y.rows(), 3)?;
-            decode_loss::predict(cmds, &y.view(), &self.decode_weight(), z_offset, &pred.binding())?;
+            decode_loss::predict(cmds, &y.view(), &self.decode_weight(), z_offset, &pred.view())?;
             return Ok((pred, true));
         }
         // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5
@@ -186,13 +187,14 @@ impl FusedHead {
             let dy = self.empty(y.rows(), y.cols())?;
             let part = self.empty(decode_loss::partials_len(y.rows(), y.cols()), 1)?;
             let inputs = DecodeInputs {
-                h: y.binding(),
-                target: spec.target.binding(),
-                mask: spec.mask.binding(),
-                z_offset: spec.z_offset,
+                h: y.view(),
+                target: spec.target().view(),
+                mask: spec.mask().view(),
+                scale: spec.scale().view(),
+                z_offset: spec.z_offset(),
             };
-            let (wt, lr) = (self.decode_weight(), spec.rows(y.rows()));
-            decode_loss::forward(cmds, &lr, &inputs, &wt, spec.weight, &dy.binding(), &part.binding())?;
+            let wt = self.decode_weight();
+            decode_loss::forward(cmds, spec.rows(), &inputs, &wt, spec.weight(), &dy.view(), &part.view())?;
             // The loss is element 0 of the partials (the value shares their buffer).
             let loss = Tensor::from_pooled(part.buffer().clone(), 1, 1);
             return Ok((loss, Decode::Fused { dy, part }));
@@ -200,9 +202,8 @@ impl FusedHead {
         // pred [R, 3] = y [R, H2] · W5ᵀ [H2, 3] + b5
         let pred = self.dense(cmds, y, &self.layers[5], &Epilogue::None)?;
         // loss [1] = L1(pred [R, 3], targets [R, 3])
-        let (loss, partial) = (self.empty(1, 1)?, self.empty(spec.sequences, 1)?);
-        let (lr, inputs) = spec.bind(&pred);
-        l1_loss::forward(cmds, &lr, &inputs, &partial.binding(), &loss.binding())?;
+        let loss = self.empty(1, 1)?;
+        l1_loss::forward(cmds, spec.rows(), &spec.inputs(&pred), &loss.view())?;
         Ok((loss, Decode::Separate { pred }))
     }
 
@@ -214,7 +215,7 @@ impl FusedHead {
         a: &Activations,
         decode: &Decode,
         spec: &LossSpec,
-        df: Option<&GradSlot>,
+        df: Option<&GradOut>,
     ) -> Result<()> {
         let [l0, l1, l2, l3, l4, l5] = &self.layers;
         let dz4 = match decode {
@@ -225,9 +226,9 @@ impl FusedHead {
             }
             Decode::Separate { pred } => {
                 // dpred [R, 3] = λ · dL1/dpred
-                let (partial, dpred) = (self.empty(spec.sequences, 1)?, self.empty(pred.rows(), 3)?);
-                let (lr, inputs) = spec.bind(pred);
-                l1_loss::backward(cmds, &lr, &inputs, spec.weight, &dpred.binding(), &partial.binding())?;
+                let dpred = self.empty(pred.rows(), 3)?;
+                let out = GradOut::write(dpred.view());
+                l1_loss::backward(cmds, spec.rows(), &spec.inputs(pred), spec.weight(), &out)?;
                 // dW5 [3, H2] += dpredᵀ · y, db5 += Σ dpred
                 self.dense_dw(cmds, &dpred, &a.y, l5)?;
                 // dz4 [R, H2] = (dpred [R, 3] · W5 [3, H2]) ⊙ lrelu'(y)
@@ -254,15 +255,7 @@ impl FusedHead {
         match &a.pairs {
             None => {
                 // dW0 [H1, 2D], db0 += the per-camera sums of de; dF [N, D] (+)= dA W_a + dB W_b
-                let df = df.map(|s| (s.grad.view(), s.accumulate));
-                pair_embed::backward(
-                    cmds,
-                    &self.ix,
-                    &f.view(),
-                    &de.view(),
-                    l0,
-                    df.as_ref().map(|(v, a)| (v, *a)),
-                )
+                pair_embed::backward(cmds, &self.ix, &f.view(), &de.view(), l0, df)
             }
             Some(pairs) => {
                 // dW0 [H1, 2D] += deᵀ · pairs, db0 += Σ de
@@ -270,20 +263,9 @@ impl FusedHead {
                 let Some(df) = df else { return Ok(()) };
                 // dpairs [R, 2D] = de · W0
                 let dpairs = self.empty(pairs.rows(), pairs.cols())?;
-                linear::backward_input(cmds, &de.view(), &l0.values, &dpairs.view(), false)?;
+                linear::backward_input(cmds, &de.view(), &l0.values, &GradOut::write(dpairs.view()))?;
                 // dF [N, D] (+)= the scatter-add of dpairs onto the cameras
-                if !df.accumulate {
-                    return pair_gather::gather_backward(
-                        cmds,
-                        &self.ix,
-                        &dpairs.binding(),
-                        f.cols(),
-                        &df.grad.binding(),
-                    );
-                }
-                let tmp = self.empty(f.rows(), f.cols())?;
-                pair_gather::gather_backward(cmds, &self.ix, &dpairs.binding(), f.cols(), &tmp.binding())?;
-                activation::accumulate(cmds, &tmp.view(), &df.grad.view(), true)
+                pair_gather::gather_backward(cmds, &self.ix, &dpairs.view(), df)
             }
         }
     }
@@ -302,7 +284,7 @@ impl CustomLoss for HeadLoss {
         "t-graph head"
     }
 
-    fn backward(&self, cmds: &mut Commands, inputs: &[Option<GradSlot>]) -> Result<()> {
+    fn backward(&self, cmds: &mut Commands, inputs: &[Option<GradOut>]) -> Result<()> {
         let df = inputs.first().and_then(|s| s.as_ref());
         self.head.head_backward(cmds, &self.acts, &self.decode, &self.spec, df)
     }

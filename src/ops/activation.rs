@@ -8,7 +8,8 @@ use super::u32_of;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Commands};
-use crate::tensor::TensorView;
+use crate::grad_out::GradOut;
+use crate::tensor::{Tensor, TensorView};
 
 pub(crate) const FAMILY: Family = Family {
     name: "activation",
@@ -90,10 +91,9 @@ pub fn leaky_relu_backward(
     slope: f32,
     x: &TensorView,
     dy: &TensorView,
-    dx: &TensorView,
-    accumulate: bool,
+    dx: &GradOut,
 ) -> Result<()> {
-    run(cmds, LEAKY_RELU_BACKWARD, Elt { slope, acc: accumulate }, x, Some(dy), dx)
+    run(cmds, LEAKY_RELU_BACKWARD, Elt { slope, acc: dx.accumulates() }, x, Some(dy), &dx.view)
 }
 
 /// `out = a + b`.
@@ -101,9 +101,26 @@ pub fn add(cmds: &mut Commands, a: &TensorView, b: &TensorView, out: &TensorView
     run(cmds, ADD, Elt { slope: 0.0, acc: false }, a, Some(b), out)
 }
 
-/// `out (+)= src`: copies a gradient, or adds it into one that already exists.
-pub fn accumulate(cmds: &mut Commands, src: &TensorView, out: &TensorView, add_into: bool) -> Result<()> {
-    run(cmds, ACCUMULATE, Elt { slope: 0.0, acc: add_into }, src, None, out)
+/// `out (+)= src`: copies a gradient, or adds it into one that already exists, as `out`'s
+/// mode says.
+pub fn accumulate(cmds: &mut Commands, src: &TensorView, out: &GradOut) -> Result<()> {
+    run(cmds, ACCUMULATE, Elt { slope: 0.0, acc: out.accumulates() }, src, None, &out.view)
+}
+
+/// For a kernel that can only overwrite its output: `write` records it into `out` directly
+/// when `out` is to be written, else into a scratch tensor (from the recording engine's pool,
+/// alive until the submission) that is then added into `out`.
+pub fn deposit(
+    cmds: &mut Commands,
+    out: &GradOut,
+    write: impl FnOnce(&mut Commands, &TensorView) -> Result<()>,
+) -> Result<()> {
+    if !out.accumulates() {
+        return write(cmds, &out.view);
+    }
+    let tmp = Tensor::empty(cmds.engine(), out.view.rows(), out.view.cols())?;
+    write(cmds, &tmp.view())?;
+    accumulate(cmds, &tmp.view(), out)
 }
 
 #[doc(hidden)] // the tests' f64 oracle, not part of the API

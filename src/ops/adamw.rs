@@ -3,7 +3,10 @@
 use super::u32_of;
 use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
+use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
+use crate::tensor::TensorView;
+use std::sync::Arc;
 
 pub(crate) const FAMILY: Family = Family {
     name: "adamw",
@@ -92,36 +95,38 @@ pub fn table(c: &AdamWConfig, steps: u64) -> Vec<f32> {
 /// scalar table for steps `1..=table_len`.
 pub struct AdamWBuffers<'a> {
     /// `[steps applied, non-finite flag]`, u32.
-    pub state: &'a Binding,
-    /// The per-step scalars, for steps `1..=table_len`.
-    pub table: &'a Binding,
+    pub state: &'a Arc<GpuBuffer>,
+    /// The per-step scalars ([`table`]), for steps `1..=table_len`.
+    pub table: &'a Arc<GpuBuffer>,
     /// Steps the table covers.
     pub table_len: usize,
 }
 
-/// What one step reads and updates, laid out alike: the parameters `theta`, their gradients
-/// `grad`, and AdamW's moments `m` (`exp_avg`) and `v` (`exp_avg_sq`).
+/// What one step reads and updates, dense and of one length: the parameters `theta`, their
+/// gradients `grad`, and AdamW's moments `m` (`exp_avg`) and `v` (`exp_avg_sq`).
 pub struct AdamWTensors<'a> {
     /// The parameters.
-    pub theta: &'a Binding,
+    pub theta: &'a TensorView,
     /// Their gradients.
-    pub grad: &'a Binding,
+    pub grad: &'a TensorView,
     /// The first moment (`exp_avg`).
-    pub m: &'a Binding,
+    pub m: &'a TensorView,
     /// The second moment (`exp_avg_sq`).
-    pub v: &'a Binding,
+    pub v: &'a TensorView,
 }
 
-/// Records one guarded AdamW step over `len` parameters: reset the flag, flag non-finite
-/// gradients, step (skipped when flagged), count the step if it was applied.
-pub fn step(
-    cmds: &mut Commands,
-    cfg: &AdamWConfig,
-    len: usize,
-    t: &AdamWTensors,
-    opt: &AdamWBuffers,
-) -> Result<()> {
-    let AdamWTensors { theta, grad, m, v } = *t;
+/// Records one guarded AdamW step over every parameter of `t.theta` (a multiple of 4): reset
+/// the flag, flag non-finite gradients, step (skipped when flagged), count the step if it was
+/// applied.
+pub fn step(cmds: &mut Commands, cfg: &AdamWConfig, t: &AdamWTensors, opt: &AdamWBuffers) -> Result<()> {
+    let len = t.theta.len();
+    for (what, x) in [("AdamW gradients", t.grad), ("AdamW exp_avg", t.m), ("AdamW exp_avg_sq", t.v)] {
+        if x.len() != len {
+            return Err(crate::Error::shape(what, len, x.len()));
+        }
+    }
+    let [theta, grad, m, v] = [t.theta, t.grad, t.m, t.v].map(|x| x.dense_binding("adamw"));
+    let (theta, grad, m, v) = (theta?, grad?, m?, v?);
     if !len.is_multiple_of(4) {
         return Err(crate::Error::InvalidInput(format!(
             "AdamW runs on vec4s; {len} parameters is not a multiple of 4"
@@ -142,7 +147,7 @@ pub fn step(
         _p4: 0,
         _p5: 0,
     };
-    let b = [theta.clone(), grad.clone(), m.clone(), v.clone(), opt.state.clone(), opt.table.clone()];
+    let b = [theta, grad, m, v, Binding::whole(opt.state), Binding::whole(opt.table)];
     let one = [1, 1, 1];
     let groups = grid_1d(vecs, 256);
     cmds.dispatch(RESET_FLAG, &p, &b, &reach(&p, Entry::Flag, one), one)?;

@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{grid_1d, invocations, Binding, Commands, Engine};
+use crate::grad_out::GradOut;
 use crate::tensor::TensorView;
 use std::sync::Arc;
 
@@ -216,16 +217,14 @@ pub fn forward(
 }
 
 /// The gradients of one backward: `dy` `[N, d]` w.r.t. the output, the scratch `ds`
-/// (`heads·Σn²` elements), and `dqkv` `[N, 3d]`, written or (`accumulate`) added to.
+/// (`heads·Σn²` elements), and `dqkv` `[N, 3d]`, written or added to as its mode says.
 pub struct AttentionGrads<'a> {
     /// The gradient w.r.t. the output, `[N, d]`.
     pub dy: &'a TensorView,
     /// Scratch for the scores' gradient, `heads·Σn²` elements.
     pub ds: &'a TensorView,
     /// The gradient w.r.t. the packed q, k, v, `[N, 3d]`.
-    pub dqkv: &'a TensorView,
-    /// Whether `dqkv` is added to rather than written.
-    pub accumulate: bool,
+    pub dqkv: &'a GradOut,
 }
 
 /// Backward of [`forward`]: `dS = P ⊙ (dy vᵀ − rowsum(P ⊙ dy vᵀ))` into `g.ds`, then
@@ -239,12 +238,12 @@ pub fn backward(
     g: &AttentionGrads,
 ) -> Result<()> {
     let (d, [qkv, probs, dy]) = bind(ix, heads, qkv, probs, g.dy)?;
-    let (_, [dqkv, ds, _]) = bind(ix, heads, g.dqkv, g.ds, g.dy)?;
+    let (_, [dqkv, ds, _]) = bind(ix, heads, &g.dqkv.view, g.ds, g.dy)?;
     let p = params(ix, d, heads, false)?;
     let offs = Binding::whole(&ix.offs);
     let grid = grid(ix, heads);
     run(cmds, SCORES_BACKWARD, ix, &p, [&offs, &qkv, &probs, &dy, &qkv, &ds], grid)?;
-    let p = params(ix, d, heads, g.accumulate)?;
+    let p = params(ix, d, heads, g.dqkv.accumulates())?;
     run(cmds, QKV_BACKWARD, ix, &p, [&offs, &qkv, &probs, &dy, &ds, &dqkv], grid)
 }
 

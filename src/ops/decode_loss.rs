@@ -12,6 +12,7 @@ use super::{f32_reach, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{Binding, Commands};
+use crate::grad_out::GradOut;
 use crate::tensor::{Linear, TensorView};
 use std::sync::Arc;
 
@@ -116,15 +117,17 @@ pub struct DecodeWeight {
     pub input_activated: bool,
 }
 
-/// The per-row inputs of one evaluation: `h` `[rows, k]` (before the activation), `target`
-/// `[rows, 3]`, `mask` `[rows]`.
+/// The inputs of one evaluation, dense: `h` `[rows, k]` (before the activation), `target`
+/// `[rows, 3]`, `mask` `[rows, 1]`, and the per-sequence scales `[B, 1]`.
 pub struct DecodeInputs {
     /// The decode layer's input, `[rows, k]`.
-    pub h: Binding,
+    pub h: TensorView,
     /// The targets, `[rows, 3]`.
-    pub target: Binding,
-    /// The mask, `[rows]`.
-    pub mask: Binding,
+    pub target: TensorView,
+    /// The mask, `[rows, 1]`.
+    pub mask: TensorView,
+    /// The per-sequence scales, `[B, 1]`.
+    pub scale: TensorView,
     /// Added to the z component of every prediction (1 for pair-t: the + e3 of docs/spec.md §3).
     pub z_offset: f32,
 }
@@ -202,23 +205,38 @@ pub fn forward(
     x: &DecodeInputs,
     wt: &DecodeWeight,
     grad_weight: f32,
-    dh: &Binding,
-    part: &Binding,
+    dh: &TensorView,
+    part: &TensorView,
 ) -> Result<()> {
+    let k = wt.layer.in_features();
+    x.h.expect_shape("decode input", rows.rows, k)?;
+    dh.expect_shape("decode input gradient", rows.rows, k)?;
+    if part.len() < partials_len(rows.rows, k) {
+        return Err(Error::shape("decode partials", partials_len(rows.rows, k), part.len()));
+    }
+    let loss = super::l1_loss::LossInputs {
+        pred: x.h.clone(),
+        target: x.target.clone(),
+        mask: x.mask.clone(),
+        scale: x.scale.clone(),
+        z_offset: x.z_offset,
+    };
+    super::l1_loss::check_inputs(rows, &loss, k)?;
+    let inputs = super::l1_loss::input_bindings(rows, &loss)?;
     let p = params(rows, wt, x.z_offset, grad_weight)?;
     let values = &wt.layer.weight.buffer;
     // The vec4 module where the shapes allow (`KernelOverrides::scalar_loads` forces the other).
     let vec4 = super::vec4_loads(cmds, vec4_fits(wt, values.size()));
     let family = if vec4 { &VEC4_FAMILY } else { &FAMILY };
     let b = [
-        rows.offs.clone(),
-        rows.scale.clone(),
-        x.h.clone(),
+        inputs.offs,
+        inputs.scale,
+        inputs.pred,
         Binding::whole(values),
-        x.target.clone(),
-        x.mask.clone(),
-        dh.clone(),
-        part.clone(),
+        inputs.target,
+        inputs.mask,
+        dh.dense_binding("decode_loss")?,
+        part.dense_binding("decode_loss")?,
     ];
     cmds.dispatch(Kernel::new(family, "decode_loss"), &p, &b, &reach_main(&p, vec4), grid(rows.rows))?;
     cmds.dispatch(Kernel::new(family, "decode_loss_total"), &p, &b, &reach_total(&p), [1, 1, 1])
@@ -268,15 +286,17 @@ pub fn predict(
     h: &TensorView,
     wt: &DecodeWeight,
     z_offset: f32,
-    y: &Binding,
+    y: &TensorView,
 ) -> Result<()> {
     let (rows, k) = (h.rows(), h.cols());
     if wt.layer.in_features() != k {
         return Err(Error::shape("decode input columns", wt.layer.in_features(), k));
     }
+    y.expect_shape("decode prediction", rows, 3)?;
+    let y = &y.dense_binding("decode_loss")?;
     let values = &wt.layer.weight.buffer;
+    let none = LossRows { offs: h.buffer.clone(), row_base: 0, sequences: 0, rows, row_start: 0 };
     let h = &h.dense_binding("decode_loss")?;
-    let none = LossRows { offs: h.clone(), row_base: 0, sequences: 0, rows, row_start: 0, scale: h.clone() };
     let p = params(&none, wt, z_offset, 0.0)?;
     // The unused slots bind read-only inputs again and a scratch vec4 for the partials.
     let scratch = cmds.engine().storage(16)?;
@@ -305,13 +325,13 @@ pub fn backward(cmds: &mut Commands, rows: usize, part: &TensorView, grad: &Line
     if w.strides[0] == k && bias.offset == w.offset + 3 * k {
         // Weight and bias contiguous (as a parameter set lays them out): one sum.
         let both = w.strided(w.offset, [1, 3 * k + 3], [3 * k + 3, 1]);
-        return linear::col_sum(cmds, &blocks(0, 3 * k + 3), &both, true);
+        return linear::col_sum(cmds, &blocks(0, 3 * k + 3), &GradOut::accumulate(both));
     }
     for c in 0..3 {
         let row = w.strided(w.offset + c * w.strides[0], [1, k], [k, 1]);
-        linear::col_sum(cmds, &blocks(c * k, k), &row, true)?;
+        linear::col_sum(cmds, &blocks(c * k, k), &GradOut::accumulate(row))?;
     }
-    linear::col_sum(cmds, &blocks(3 * k, 3), bias, true)
+    linear::col_sum(cmds, &blocks(3 * k, 3), &GradOut::accumulate(bias.clone()))
 }
 
 #[doc(hidden)] // the tests' f64 oracle, not part of the API

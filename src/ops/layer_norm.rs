@@ -5,6 +5,7 @@ use super::{f32_reach, u32_of};
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::{grid_1d, invocations, Binding, Commands};
+use crate::grad_out::GradOut;
 use crate::tensor::{Norm, Param, TensorView};
 use std::sync::Arc;
 
@@ -129,7 +130,7 @@ pub fn forward(
 }
 
 /// Backward of [`forward`]: `dx (+)= rstd·(g − mean(g) − x̂·mean(g·x̂))` with `g = dy·γ`
-/// (only if `dx` is given as `(view, accumulate)`), and `dγ += Σ_rows dy·x̂`, `dβ += Σ_rows dy`
+/// (only if `dx` is given, written or added as its mode says), and `dγ += Σ_rows dy·x̂`, `dβ += Σ_rows dy`
 /// into `p.grads`.
 pub fn backward(
     cmds: &mut Commands,
@@ -138,7 +139,7 @@ pub fn backward(
     x: &TensorView,
     stats: &TensorView,
     dy: &TensorView,
-    dx: Option<(&TensorView, bool)>,
+    dx: Option<&GradOut>,
 ) -> Result<()> {
     let prm = params(x, &p.values, eps, false)?;
     let gprm = params(x, &p.grads, eps, false)?;
@@ -155,15 +156,15 @@ pub fn backward(
         (x.dense_binding("layer_norm")?, stats.dense_binding("layer_norm")?, dy.dense_binding("layer_norm")?);
     let grads = p.grads.gain.whole_binding();
     run(cmds, BACKWARD_PARAMS, &prm, [&xb, &xb, &dyb, &sb, &grads], grid_1d(d, WG))?;
-    if let Some((dx, accumulate)) = dx {
-        dx.expect_shape("layer norm input gradient", rows, d)?;
-        let prm = NormParams { flags: accumulate as u32, ..prm };
+    if let Some(dx) = dx {
+        dx.view.expect_shape("layer norm input gradient", rows, d)?;
+        let prm = NormParams { flags: dx.accumulates() as u32, ..prm };
         let vals = p.values.gain.whole_binding();
         run(
             cmds,
             BACKWARD_INPUT,
             &prm,
-            [&xb, &vals, &dyb, &sb, &dx.dense_binding("layer_norm")?],
+            [&xb, &vals, &dyb, &sb, &dx.view.dense_binding("layer_norm")?],
             grid_1d(rows, WG),
         )?;
     }

@@ -6,7 +6,8 @@
 use super::linear;
 use super::pair_gather::{self, PairIndex};
 use crate::error::{Error, Result};
-use crate::gpu::{Binding, Commands};
+use crate::gpu::Commands;
+use crate::grad_out::GradOut;
 use crate::tensor::{Linear, Param, TensorView};
 
 /// The two `[H, D]` halves `[W_a | W_b]` of a `[H, 2D]` weight.
@@ -25,18 +26,11 @@ fn check<'a>(ix: &PairIndex, f: &TensorView, layer: &'a Linear) -> Result<&'a Te
     if f.rows() != ix.cameras {
         return Err(Error::shape("pair_embed feature rows (cameras)", ix.cameras, f.rows()));
     }
-    dense(f)?;
+    f.dense_binding("pair_embed")?;
     layer
         .bias
         .as_ref()
         .ok_or_else(|| Error::Layout { op: "pair_embed".into(), msg: "the layer needs a bias".into() })
-}
-
-/// The whole buffer of a dense view (the scatter and gather kernels index it from 0); a
-/// view that is not dense is an `Error::Layout`.
-fn dense(v: &TensorView) -> Result<Binding> {
-    v.dense_binding("pair_embed")?;
-    Ok(v.whole_binding())
 }
 
 /// Forward: `f: [cams, d]` dense, `y: [ix.rows, H]` dense (`H` the layer's outputs).
@@ -71,11 +65,11 @@ pub fn forward_act(
     for (half, w) in halves(&layer.weight).iter().enumerate() {
         linear::gemm(cmds, f, &w.t(), &abv.columns(half * h, h), None, false)?;
     }
-    pair_gather::gather_add_act(cmds, ix, &Binding::whole(&ab), bias, &y.dense_binding("pair_embed")?, slope)
+    pair_gather::gather_add_act(cmds, ix, &abv, bias, y, slope)
 }
 
 /// Backward of [`forward`] for `dy: [ix.rows, H]`: `dW += [dAᵀ F | dBᵀ F]` and `db += Σ dy`
-/// into `layer.grads`, and `dF (+)= dA W_a + dB W_b` into `df` if given (`(view, accumulate)`),
+/// into `layer.grads`, and `dF (+)= dA W_a + dB W_b` into `df` if given (written or added as its mode says),
 /// where `dA`, `dB` are the per-camera sums of the rows' gradients.
 pub fn backward(
     cmds: &mut Commands,
@@ -83,7 +77,7 @@ pub fn backward(
     f: &TensorView,
     dy: &TensorView,
     layer: &Param<Linear>,
-    df: Option<(&TensorView, bool)>,
+    df: Option<&GradOut>,
 ) -> Result<()> {
     check(ix, f, &layer.values)?;
     let db = check(ix, f, &layer.grads)?;
@@ -91,16 +85,16 @@ pub fn backward(
     dy.expect_shape("pair_embed output gradient", ix.rows, h)?;
     let dab = cmds.engine().storage((cams * 2 * h * 4) as u64)?;
     let dabv = TensorView::row_major(&dab, 0, cams, 2 * h);
-    pair_gather::gather_add_backward(cmds, ix, &dense(dy)?, h, &Binding::whole(&dab))?;
-    linear::col_sum(cmds, dy, db, true)?;
+    pair_gather::gather_add_backward(cmds, ix, dy, &dabv)?;
+    linear::col_sum(cmds, dy, &GradOut::accumulate(db.clone()))?;
     for (half, dw) in halves(&layer.grads.weight).iter().enumerate() {
         // dW_a = dAᵀ F, dW_b = dBᵀ F, written in place into [dW_a | dW_b].
         linear::gemm(cmds, &dabv.columns(half * h, h).t(), f, dw, None, true)?;
     }
-    if let Some((df, acc)) = df {
+    if let Some(df) = df {
         // dF = dA W_a + dB W_b.
         for (half, w) in halves(&layer.values.weight).iter().enumerate() {
-            linear::gemm(cmds, &dabv.columns(half * h, h), w, df, None, acc || half == 1)?;
+            linear::gemm(cmds, &dabv.columns(half * h, h), w, &df.view, None, df.accumulates() || half == 1)?;
         }
     }
     Ok(())

@@ -3,12 +3,14 @@
 //! scatters (`shaders/pair_gather*.wgsl`): with one vec4 load per quad of columns where the
 //! widths and offsets are multiples of 4 (the head's layers), else scalar ones; both modules
 //! share the kernels' logic and agree bitwise.
+use super::activation;
 use super::{f32_reach, u32_of};
 use crate::batch::BatchLayout;
 use crate::error::{Error, Result};
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands, Engine};
+use crate::grad_out::GradOut;
 use crate::tensor::TensorView;
 use std::sync::Arc;
 
@@ -181,7 +183,7 @@ impl PairIndex {
     }
 
     /// The offsets buffer, for other kernels that need the row offsets.
-    pub fn offsets_binding(&self) -> Binding {
+    pub(crate) fn offsets_binding(&self) -> Binding {
         Binding::whole(&self.offs)
     }
 }
@@ -304,8 +306,17 @@ impl PairIndex {
     }
 }
 
-/// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [rows, 2d]`.
-pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &Binding) -> Result<()> {
+/// A dense view's binding, after checking it is `[rows, cols]`.
+fn dense(what: &str, v: &TensorView, rows: usize, cols: usize) -> Result<Binding> {
+    v.expect_shape(what, rows, cols)?;
+    v.dense_binding("pair_gather")
+}
+
+/// Naive pair rows: `out[r] = [f[a] ; f[b]]` for `f: [cams, d]`, `out: [ix.rows, 2d]`, dense.
+pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &TensorView, out: &TensorView) -> Result<()> {
+    let d = f.cols();
+    let f = &dense("pair gather features", f, ix.cameras, d)?;
+    let out = &dense("pair gather rows", out, ix.rows, 2 * d)?;
     let p = params(ix, d, 2 * d, d, 0)?;
     let groups = grid(2 * d, ix.rows);
     cmds.dispatch(
@@ -317,33 +328,36 @@ pub fn gather(cmds: &mut Commands, ix: &PairIndex, f: &Binding, d: usize, out: &
     )
 }
 
-/// Backward of [`gather`]: `df[c] = Σ_{a=c} dx[r, :d] + Σ_{b=c} dx[r, d:]`, written (not added).
-pub fn gather_backward(
-    cmds: &mut Commands,
-    ix: &PairIndex,
-    dx: &Binding,
-    d: usize,
-    df: &Binding,
-) -> Result<()> {
+/// Backward of [`gather`] for `dx: [ix.rows, 2d]`: `df[c] (+)= Σ_{a=c} dx[r, :d] + Σ_{b=c}
+/// dx[r, d:]` into `df` `[cams, d]` (the kernel writes; an accumulating `df` gets the sum
+/// through a scratch tensor).
+pub fn gather_backward(cmds: &mut Commands, ix: &PairIndex, dx: &TensorView, df: &GradOut) -> Result<()> {
+    let d = df.view.cols();
+    let dx = &dense("pair gather row gradient", dx, ix.rows, 2 * d)?;
+    df.view.expect_shape("pair gather feature gradient", ix.cameras, d)?;
     let p = params(ix, d, d, 2 * d, 0)?;
     let groups = grid(d, ix.cameras);
-    cmds.dispatch(
-        kernel(cmds, "scatter", &[d], &[dx, df]),
-        &p,
-        &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
-        &reach(&p, Entry::Scatter, groups, ix.entries()),
-        groups,
-    )
+    activation::deposit(cmds, df, |c, out| {
+        let df = &out.dense_binding("pair_gather")?;
+        c.dispatch(
+            kernel(c, "scatter", &[d], &[dx, df]),
+            &p,
+            &[ix.offsets_binding(), dx.clone(), dx.clone(), df.clone()],
+            &reach(&p, Entry::Scatter, groups, ix.entries()),
+            groups,
+        )
+    })
 }
 
-/// Factorised first layer: `out[r] = ab[a, :h] + ab[b, h:] + bias` for `ab: [cams, 2h]` and
-/// a contiguous `bias` `[1, h]` (its buffer bound whole, read from its offset).
+/// Factorised first layer: `out[r] = ab[a, :h] + ab[b, h:] + bias` for `ab: [cams, 2h]`,
+/// `out: [ix.rows, h]` (dense) and a contiguous `bias` `[1, h]` (its buffer bound whole, read
+/// from its offset).
 pub fn gather_add(
     cmds: &mut Commands,
     ix: &PairIndex,
-    ab: &Binding,
+    ab: &TensorView,
     bias: &TensorView,
-    out: &Binding,
+    out: &TensorView,
 ) -> Result<()> {
     gather_add_act(cmds, ix, ab, bias, out, None)
 }
@@ -353,9 +367,9 @@ pub fn gather_add(
 pub fn gather_add_act(
     cmds: &mut Commands,
     ix: &PairIndex,
-    ab: &Binding,
+    ab: &TensorView,
     bias: &TensorView,
-    out: &Binding,
+    out: &TensorView,
     slope: Option<f32>,
 ) -> Result<()> {
     let (h, bias_off) = (bias.cols(), bias.offset);
@@ -365,6 +379,8 @@ pub fn gather_add_act(
             msg: format!("the bias must be one contiguous row, got shape {:?}", bias.shape),
         });
     }
+    let ab = &dense("pair gather-add projections", ab, ix.cameras, 2 * h)?;
+    let out = &dense("pair gather-add rows", out, ix.rows, h)?;
     let bias = &bias.whole_binding();
     let mut p = params(ix, h, h, 2 * h, bias_off)?;
     if let Some(s) = slope {
@@ -381,15 +397,17 @@ pub fn gather_add_act(
     )
 }
 
-/// Backward of [`gather_add`] (without the bias): `dab[c, :h] = Σ_{a=c} de[r]`,
-/// `dab[c, h:] = Σ_{b=c} de[r]`, written (not added).
+/// Backward of [`gather_add`] (without the bias) for `de: [ix.rows, h]`: `dab[c, :h] =
+/// Σ_{a=c} de[r]`, `dab[c, h:] = Σ_{b=c} de[r]` into `dab` `[cams, 2h]`, written (not added).
 pub fn gather_add_backward(
     cmds: &mut Commands,
     ix: &PairIndex,
-    de: &Binding,
-    h: usize,
-    dab: &Binding,
+    de: &TensorView,
+    dab: &TensorView,
 ) -> Result<()> {
+    let h = de.cols();
+    let de = &dense("pair gather-add row gradient", de, ix.rows, h)?;
+    let dab = &dense("pair gather-add projection gradient", dab, ix.cameras, 2 * h)?;
     let p = params(ix, h, 2 * h, h, 0)?;
     // The quads of each half separately, so that none straddles them.
     let groups = grid(4 * 2 * h.div_ceil(4), ix.cameras);

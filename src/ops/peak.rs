@@ -3,7 +3,8 @@
 use super::{shapes, u32_of};
 use crate::error::Result;
 use crate::gpu::kernels::{params_layout, Bind::*, Family, Kernel};
-use crate::gpu::{grid_1d, invocations, Binding, Commands};
+use crate::gpu::{grid_1d, invocations, Commands};
+use crate::tensor::TensorView;
 
 pub(crate) const FAMILY: Family = Family {
     name: "peak",
@@ -77,7 +78,7 @@ pub struct FmaProbe {
 
 /// Runs `probe` with `fma(a, x, y)`; each invocation writes one vec4 of `dst`
 /// (`16·len` bytes) so nothing is folded away.
-pub fn fma(cmds: &mut Commands, probe: &FmaProbe, src: &Binding, dst: &Binding) -> Result<()> {
+pub fn fma(cmds: &mut Commands, probe: &FmaProbe, src: &TensorView, dst: &TensorView) -> Result<()> {
     fma_form(cmds, FmaForm::Fused, probe, src, dst)
 }
 
@@ -86,10 +87,14 @@ pub fn fma_form(
     cmds: &mut Commands,
     form: FmaForm,
     probe: &FmaProbe,
-    src: &Binding,
-    dst: &Binding,
+    src: &TensorView,
+    dst: &TensorView,
 ) -> Result<()> {
     let FmaProbe { len, iters, x, y } = *probe;
+    if dst.len() < 4 * len {
+        return Err(crate::Error::shape("FMA probe output elements", format!("≥ {}", 4 * len), dst.len()));
+    }
+    let (src, dst) = (src.whole_binding(), dst.dense_binding("peak")?);
     let kernel = match form {
         FmaForm::Fused => FMA,
         FmaForm::MulAdd => MAD,
@@ -99,14 +104,24 @@ pub fn fma_form(
     let groups = grid_1d(len, 64);
     // dst[i % len] for every invocation i; src is not read.
     let reach = [0, 16 * (p.len as u64).min(invocations(groups, 64))];
-    cmds.dispatch(kernel, &p, &[src.clone(), dst.clone()], &reach, groups)
+    cmds.dispatch(kernel, &p, &[src, dst], &reach, groups)
 }
 
-/// Copies `vec4s` vec4s (a multiple of 4) from `src` to `dst`, four per invocation.
-pub fn copy(cmds: &mut Commands, vec4s: usize, src: &Binding, dst: &Binding) -> Result<()> {
+/// Copies `src` into `dst` (dense, of one length, a multiple of 16 elements), four vec4s per
+/// invocation.
+pub fn copy(cmds: &mut Commands, src: &TensorView, dst: &TensorView) -> Result<()> {
+    if src.len() != dst.len() || !src.len().is_multiple_of(16) {
+        return Err(crate::Error::shape(
+            "copy probe elements (equal, a multiple of 16)",
+            src.len(),
+            dst.len(),
+        ));
+    }
+    let vec4s = src.len() / 4;
+    let (src, dst) = (src.dense_binding("peak")?, dst.dense_binding("peak")?);
     let p = PeakParams { len: u32_of("vec4s", vec4s)?, iters: 0, x: 0.0, y: 0.0 };
     let groups = grid_1d(vec4s / 4, 256);
     // vec4s 4i .. 4i + 3 of invocation i, when 4i + 3 < len.
     let n = 16 * (p.len as u64).min(4 * invocations(groups, 256));
-    cmds.dispatch(COPY, &p, &[src.clone(), dst.clone()], &[n, n], groups)
+    cmds.dispatch(COPY, &p, &[src, dst], &[n, n], groups)
 }

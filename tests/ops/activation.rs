@@ -4,6 +4,7 @@
 use super::check_op_fixture;
 use super::common::*;
 use tgraph::ops::activation;
+use tgraph::GradOut;
 use tgraph::Tensor;
 
 #[test]
@@ -23,7 +24,14 @@ fn leaky_relu_and_adds_match_cpu() {
         let slope = 0.01f32;
         let mut c = e.commands("test");
         activation::leaky_relu(&mut c, slope, &xt.view(), &y.view()).unwrap();
-        activation::leaky_relu_backward(&mut c, slope, &xt.view(), &dyt.view(), &dx.view(), true).unwrap();
+        activation::leaky_relu_backward(
+            &mut c,
+            slope,
+            &xt.view(),
+            &dyt.view(),
+            &GradOut::accumulate(dx.view()),
+        )
+        .unwrap();
         activation::add(&mut c, &xt.view(), &dyt.view(), &sum.view()).unwrap();
         c.submit().unwrap();
         let s = slope as f64;
@@ -50,8 +58,8 @@ fn accumulate_copies_or_adds_into_its_output() {
         let copy = Tensor::from_host(e, &old32, len, 1).unwrap();
         let sum = Tensor::from_host(e, &old32, len, 1).unwrap();
         let mut c = e.commands("test");
-        activation::accumulate(&mut c, &srct.view(), &copy.view(), false).unwrap();
-        activation::accumulate(&mut c, &srct.view(), &sum.view(), true).unwrap();
+        activation::accumulate(&mut c, &srct.view(), &GradOut::write(copy.view())).unwrap();
+        activation::accumulate(&mut c, &srct.view(), &GradOut::accumulate(sum.view())).unwrap();
         c.submit().unwrap();
         assert_close(&format!("accumulate copy, {len}"), &copy.to_host(e).unwrap(), &src, 0.0);
         let want: Vec<f64> = src.iter().zip(&old).map(|(a, b)| a + b).collect();
@@ -87,10 +95,11 @@ fn element_wise_ops_refuse_operands_of_other_lengths() {
     assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
     let err = activation::add(&mut c, &x.view(), &y.view(), &x.view()).unwrap_err();
     assert!(matches!(err, tgraph::Error::Shape { .. }), "{err}");
-    let err = activation::accumulate(&mut c, &y.view().columns(1, 7), &x.view(), true).unwrap_err();
+    let err =
+        activation::accumulate(&mut c, &y.view().columns(1, 7), &GradOut::accumulate(x.view())).unwrap_err();
     assert!(matches!(err, tgraph::Error::Layout { .. }), "{err}");
     assert_eq!(c.num_dispatches(), 0);
-    activation::accumulate(&mut c, &y.view().columns(0, 7).t(), &x.view(), true).unwrap();
+    activation::accumulate(&mut c, &y.view().columns(0, 7).t(), &GradOut::accumulate(x.view())).unwrap();
     assert_eq!(c.num_dispatches(), 1);
 }
 

@@ -21,10 +21,10 @@ fn run_adamw(
 ) {
     let mut c = e.commands("test");
     let ab =
-        adamw::AdamWBuffers { state: &opt.0.binding(), table: &opt.1.binding(), table_len: opt.1.rows() / 2 };
-    let (theta, grad, m, v) = (ts[0].binding(), g.binding(), ts[1].binding(), ts[2].binding());
+        adamw::AdamWBuffers { state: opt.0.buffer(), table: opt.1.buffer(), table_len: opt.1.rows() / 2 };
+    let (theta, grad, m, v) = (ts[0].view(), g.view(), ts[1].view(), ts[2].view());
     let t = adamw::AdamWTensors { theta: &theta, grad: &grad, m: &m, v: &v };
-    adamw::step(&mut c, cfg, ts[0].rows(), &t, &ab).unwrap();
+    adamw::step(&mut c, cfg, &t, &ab).unwrap();
     c.submit().unwrap();
     let _ = ts[3];
 }

@@ -5,6 +5,7 @@ use super::common::*;
 use super::{check_op_fixture, close};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::BatchLayout;
+use tgraph::GradOut;
 use tgraph::Tensor;
 
 /// Batches of the attention tests: n = 2..8 mixed, a single pair, n = 33, n = 64 beside 3.
@@ -48,8 +49,8 @@ fn attention_forward_and_backward_match_cpu() {
             let mut c = e.commands("test");
             let (qv, pv) = (qt.view(), probs.view());
             attention::forward(&mut c, &ix, heads, &qv, &pv, &y.view()).unwrap();
-            let (dyv, dsv, dqv) = (dyt.view(), ds.view(), dq.view());
-            let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv, accumulate: true };
+            let (dyv, dsv, dqv) = (dyt.view(), ds.view(), GradOut::accumulate(dq.view()));
+            let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv };
             attention::backward(&mut c, &ix, heads, &qv, &pv, &g).unwrap();
             c.submit().unwrap();
             let (wy, wp) = attention::cpu::forward(&qkv, &offsets, d, heads);
@@ -59,7 +60,8 @@ fn attention_forward_and_backward_match_cpu() {
             let wacc: Vec<f64> = wd.iter().zip(&g0).map(|(a, b)| a + b).collect();
             close(&format!("{what}: dqkv (accumulated)"), &dq.to_host(e).unwrap(), &wacc, 1e-5);
             let mut c = e.commands("test");
-            let g = attention::AttentionGrads { accumulate: false, ..g };
+            let dqw = GradOut::write(dq.view());
+            let g = attention::AttentionGrads { dqkv: &dqw, ..g };
             attention::backward(&mut c, &ix, heads, &qv, &pv, &g).unwrap();
             c.submit().unwrap();
             close(&format!("{what}: dqkv"), &dq.to_host(e).unwrap(), &wd, 1e-5);

@@ -11,7 +11,6 @@ use tgraph::{Linear, Reduction, Repr, Tensor, TensorView};
 
 /// One evaluation of the fused decode + loss on the GPU: (loss, dh, dW, db).
 struct DecodeCase<'a> {
-    layout: &'a BatchLayout,
     ix: &'a PairIndex,
     k: usize,
     h: &'a [f32],
@@ -72,22 +71,16 @@ fn run_decode_loss(
         let mt = Tensor::from_host(e, &c.mask[a..a + n], n, 1).unwrap();
         let dht = Tensor::empty(e, n, k).unwrap();
         let part = Tensor::empty(e, decode_loss::partials_len(n, k), 1).unwrap();
-        let lr = l1_loss::LossRows {
-            offs: c.ix.offsets_binding(),
-            row_base: c.layout.num_sequences() + 1,
-            sequences: c.layout.num_sequences(),
-            rows: n,
-            row_start: a,
-            scale: c.scale.binding(),
-        };
+        let lr = l1_loss::LossRows::of_pairs(&c.ix.chunk(a, n));
         let inputs = decode_loss::DecodeInputs {
-            h: ht.binding(),
-            target: tt.binding(),
-            mask: mt.binding(),
+            h: ht.view(),
+            target: tt.view(),
+            mask: mt.view(),
+            scale: c.scale.view(),
             z_offset: c.z,
         };
         let mut cm = e.commands("test");
-        let (dhb, pb) = (dht.binding(), part.binding());
+        let (dhb, pb) = (dht.view(), part.view());
         decode_loss::forward(&mut cm, &lr, &inputs, &wt, 0.5, &dhb, &pb).unwrap();
         family = cm.dispatch_labels()[0].split("::").next().unwrap().to_string();
         decode_loss::backward(&mut cm, n, &part.view(), &grad).unwrap();
@@ -140,8 +133,7 @@ fn decode_loss_matches_cpu() {
                         z_offset: z as f64,
                         grad_weight: 0.5,
                     });
-                    let case =
-                        DecodeCase { layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z };
+                    let case = DecodeCase { ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z };
                     // Dense: W then b, as a parameter set stores them. Strided: W rows `ld`
                     // apart at element `off`, b before it at `bo` (multiples of 4 where k is).
                     // (padded to a whole vec4, as the head's parameter buffer is.)
@@ -216,8 +208,7 @@ fn decode_loss_is_bitwise_reproducible() {
         .map(|&v| v as f32)
         .collect();
     let st = Tensor::from_host(e, &scale, scale.len(), 1).unwrap();
-    let case =
-        DecodeCase { layout: &layout, ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z: 1.0 };
+    let case = DecodeCase { ix: &ix, k, h: &h32, t: &t32, mask: &mask32, scale: &st, z: 1.0 };
     let wt = DecodeAt::dense(k, 0.01);
     let bits = |(l, dh, g, _): (f32, Vec<f32>, Vec<f32>, String)| {
         (

@@ -8,6 +8,7 @@ use super::layouts;
 use tgraph::ops::l1_loss;
 use tgraph::ops::pair_gather::PairIndex;
 use tgraph::BatchLayout;
+use tgraph::GradOut;
 use tgraph::{Reduction, Repr, Tensor};
 
 /// Rows `row_start..row_start + n` of a batch's predictions, targets (`[n, 3]`) and mask (`[n]`).
@@ -33,25 +34,18 @@ fn run_l1(
     let tt = Tensor::from_host(e, rows.target, n, 3).unwrap();
     let mt = Tensor::from_host(e, rows.mask, n, 1).unwrap();
     let grad = Tensor::empty(e, n, 3).unwrap();
-    let partial = Tensor::empty(e, scale.len(), 1).unwrap();
     let loss = Tensor::empty(e, 1, 1).unwrap();
-    let lr = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: ix.sequences + 1,
-        sequences: ix.sequences,
-        rows: n,
-        row_start: rows.row_start,
-        scale: scale.binding(),
-    };
+    let lr = l1_loss::LossRows::of_pairs(&ix.chunk(rows.row_start, n));
     let li = l1_loss::LossInputs {
-        pred: pt.binding(),
-        target: tt.binding(),
-        mask: mt.binding(),
+        pred: pt.view(),
+        target: tt.view(),
+        mask: mt.view(),
+        scale: scale.view(),
         z_offset: rows.z_offset,
     };
     let mut c = e.commands("test");
-    l1_loss::forward(&mut c, &lr, &li, &partial.binding(), &loss.binding()).unwrap();
-    l1_loss::backward(&mut c, &lr, &li, grad_weight, &grad.binding(), &partial.binding()).unwrap();
+    l1_loss::forward(&mut c, &lr, &li, &loss.view()).unwrap();
+    l1_loss::backward(&mut c, &lr, &li, grad_weight, &GradOut::write(grad.view())).unwrap();
     c.submit().unwrap();
     (loss.to_host(e).unwrap()[0], grad.to_host(e).unwrap())
 }

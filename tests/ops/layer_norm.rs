@@ -4,6 +4,7 @@
 use super::common::*;
 use super::{check_op_fixture, close, norm_param, EPS};
 use tgraph::ops::layer_norm;
+use tgraph::GradOut;
 use tgraph::Tensor;
 
 #[test]
@@ -29,7 +30,8 @@ fn layer_norm_forward_and_backward_match_cpu() {
         let mut c = e.commands("test");
         layer_norm::forward(&mut c, &p.values, EPS, &xt.view(), &stats.view(), &y.view()).unwrap();
         let (xv, sv, dyv, dxv) = (xt.view(), stats.view(), dyt.view(), dx.view());
-        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some((&dxv, true))).unwrap();
+        let (dx_add, dx_write) = (GradOut::accumulate(dxv.clone()), GradOut::write(dxv));
+        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some(&dx_add)).unwrap();
         c.submit().unwrap();
         let what = format!("{rows}×{d}");
         let want_y = layer_norm::cpu::forward(&x, &g, &b, d, EPS as f64);
@@ -42,7 +44,7 @@ fn layer_norm_forward_and_backward_match_cpu() {
         close(&format!("{what} dγ, dβ (accumulated)"), &grads, &want, 2e-5);
         // Overwriting instead of accumulating.
         let mut c = e.commands("test");
-        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some((&dxv, false))).unwrap();
+        layer_norm::backward(&mut c, &p, EPS, &xv, &sv, &dyv, Some(&dx_write)).unwrap();
         c.submit().unwrap();
         let (wdx, _, _) = layer_norm::cpu::backward(&x, &g, &dy, d, EPS as f64);
         close(&format!("{what} dx"), &dx.to_host(e).unwrap(), &wdx, 2e-5);

@@ -11,6 +11,7 @@ use super::check_op_fixture;
 use super::common::*;
 use tgraph::gpu::{EngineOptions, KernelOverrides, KernelTier, LinearPath};
 use tgraph::ops::linear::{self, PortableGemm};
+use tgraph::GradOut;
 use tgraph::Tensor;
 use tgraph::{Linear, TensorView};
 
@@ -36,7 +37,8 @@ fn record_layer(
     accumulate_dx: bool,
 ) {
     linear::forward(c, &v.x, &layer.values, &v.y, &linear::Epilogue::None).unwrap();
-    linear::backward_input(c, &v.dy, &layer.values, &v.dx, accumulate_dx).unwrap();
+    let dx = if accumulate_dx { GradOut::accumulate(v.dx.clone()) } else { GradOut::write(v.dx.clone()) };
+    linear::backward_input(c, &v.dy, &layer.values, &dx).unwrap();
     linear::backward_weight(c, &v.dy, &v.x, &layer.grads).unwrap();
 }
 
@@ -590,7 +592,7 @@ impl Layer {
             let yv = TensorView::row_major(y.buffer(), r0 * 2 * out, n, 2 * out).columns(out, out);
             let dxv = TensorView::row_major(dx.buffer(), r0 * 2 * inp, n, 2 * inp).columns(inp, inp);
             linear::forward(&mut c, &xv, &layer, &yv, &linear::Epilogue::None).unwrap();
-            linear::backward_input(&mut c, &dyv, &layer, &dxv, true).unwrap();
+            linear::backward_input(&mut c, &dyv, &layer, &GradOut::accumulate(dxv)).unwrap();
             linear::backward_weight(&mut c, &dyv, &xv, &grad).unwrap();
         }
         let labels = c.dispatch_labels().iter().map(|s| s.to_string()).collect();
@@ -822,7 +824,9 @@ fn the_parallel_bias_gradient_matches_f64() {
         for accumulate in [false, true, false] {
             let dst = e.upload(&vec![2.0f32; cols + 3]).unwrap();
             let mut c = e.commands("test");
-            linear::col_sum(&mut c, &v, &TensorView::vector(&dst, 3, cols), accumulate).unwrap();
+            let out = TensorView::vector(&dst, 3, cols);
+            let out = if accumulate { GradOut::accumulate(out) } else { GradOut::write(out) };
+            linear::col_sum(&mut c, &v, &out).unwrap();
             c.submit().unwrap();
             let out = e.read_f32(&dst, 0, cols + 3).unwrap();
             assert!(out[..3] == [2.0; 3], "rows {rows} cols {cols}: wrote before the output");
@@ -879,9 +883,15 @@ fn fused_epilogues_equal_the_separate_passes_on_every_variant() {
             linear::backward_input_act(&mut c, &dyv, &layer, &dz.view(), &grad).unwrap();
             let grad = linear::ActGrad { slope, gate: &gv, res: Some(&resv) };
             linear::backward_input_act(&mut c, &dyv, &layer, &dh.view(), &grad).unwrap();
-            linear::backward_input(&mut c, &dyv, &layer, &dx.view(), false).unwrap();
-            activation::leaky_relu_backward(&mut c, slope, &gt.view(), &dx.view(), &dxa.view(), false)
-                .unwrap();
+            linear::backward_input(&mut c, &dyv, &layer, &GradOut::write(dx.view())).unwrap();
+            activation::leaky_relu_backward(
+                &mut c,
+                slope,
+                &gt.view(),
+                &dx.view(),
+                &GradOut::write(dxa.view()),
+            )
+            .unwrap();
             c.submit().unwrap();
             let what = format!("{kernel:?} splits {splits:?}");
             let host = |t: &Tensor| t.to_host(&e).unwrap();

@@ -2,6 +2,7 @@
 //! against f64 on ragged batches, bitwise equal to the gather-add and the element-wise pass.
 use super::common::*;
 use tgraph::ops::linear;
+use tgraph::GradOut;
 use tgraph::{BatchLayout, Linear, Tensor};
 
 /// Ragged batches (n = 2..8, and 8 then 2) the pair embedding is checked on.
@@ -105,9 +106,9 @@ fn pair_embed_backward_matches_the_naive_layer_in_f64() {
                 let df_added = Tensor::from_host(e, &df0_32, cams, d).unwrap();
                 let mut c = e.commands("test");
                 let (fv, dyv) = (ft.view(), tgraph::TensorView::row_major(&dyb, 0, m, h));
-                let (dff, dfa) = (df_fresh.view(), df_added.view());
-                pair_embed::backward(&mut c, &ix, &fv, &dyv, &p, Some((&dff, false))).unwrap();
-                pair_embed::backward(&mut c, &ix, &fv, &dyv, &p, Some((&dfa, true))).unwrap();
+                let (dff, dfa) = (GradOut::write(df_fresh.view()), GradOut::accumulate(df_added.view()));
+                pair_embed::backward(&mut c, &ix, &fv, &dyv, &p, Some(&dff)).unwrap();
+                pair_embed::backward(&mut c, &ix, &fv, &dyv, &p, Some(&dfa)).unwrap();
                 c.submit().unwrap();
                 let x0 = pg::gather(&rows, &f, d);
                 let (dw, db) = linear::cpu::backward_weight(&dy, &x0, m, 2 * d, h);

@@ -6,7 +6,7 @@ use super::layouts;
 use tgraph::gpu::KernelOverrides;
 use tgraph::ops::pair_gather::{self, cpu as pg, PairIndex, PairMode};
 use tgraph::BatchLayout;
-use tgraph::{Tensor, TensorView};
+use tgraph::{GradOut, Tensor, TensorView};
 
 #[test]
 fn pair_gather_and_scatter_match_cpu() {
@@ -26,8 +26,8 @@ fn pair_gather_and_scatter_match_cpu() {
             let out = Tensor::empty(e, rows.len(), 2 * d).unwrap();
             let df = Tensor::empty(e, cams, d).unwrap();
             let mut c = e.commands("test");
-            pair_gather::gather(&mut c, &ix, &ft.binding(), d, &out.binding()).unwrap();
-            pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &df.binding()).unwrap();
+            pair_gather::gather(&mut c, &ix, &ft.view(), &out.view()).unwrap();
+            pair_gather::gather_backward(&mut c, &ix, &dxt.view(), &GradOut::write(df.view())).unwrap();
             c.submit().unwrap();
             let what = format!("{mode:?} {:?}", layout.offsets());
             // A gather is exact.
@@ -57,8 +57,8 @@ fn pair_gather_and_scatter_match_cpu() {
                 let dxc = Tensor::from_host(e, &dx32[a * 2 * d..(a + n) * 2 * d], n, 2 * d).unwrap();
                 let dfc = Tensor::empty(e, cams, d).unwrap();
                 let mut c = e.commands("test");
-                pair_gather::gather(&mut c, &cix, &ft.binding(), d, &part.binding()).unwrap();
-                pair_gather::gather_backward(&mut c, &cix, &dxc.binding(), d, &dfc.binding()).unwrap();
+                pair_gather::gather(&mut c, &cix, &ft.view(), &part.view()).unwrap();
+                pair_gather::gather_backward(&mut c, &cix, &dxc.view(), &GradOut::write(dfc.view())).unwrap();
                 c.submit().unwrap();
                 got.extend(part.to_host(e).unwrap());
                 for (s, v) in dsum.iter_mut().zip(dfc.to_host(e).unwrap()) {
@@ -87,8 +87,8 @@ fn pair_gather_and_scatter_match_cpu() {
                 let dab = Tensor::empty(e, cams, 2 * h).unwrap();
                 let mut c = e.commands("test");
                 let bv = TensorView::vector(biast.buffer(), 2, h);
-                pair_gather::gather_add(&mut c, &ix, &abt.binding(), &bv, &emb.binding()).unwrap();
-                pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &dab.binding()).unwrap();
+                pair_gather::gather_add(&mut c, &ix, &abt.view(), &bv, &emb.view()).unwrap();
+                pair_gather::gather_add_backward(&mut c, &ix, &det.view(), &dab.view()).unwrap();
                 c.submit().unwrap();
                 let mut want = vec![0.0; rows.len() * h];
                 let mut want_dab = vec![0.0; cams * 2 * h];
@@ -138,13 +138,14 @@ fn pair_kernels_on_vec4_and_scalar_loads_agree_bitwise() {
                 let outs = [(n, 2 * d), (cams, d), (n, h), (n, h), (cams, 2 * h), (half, h)]
                     .map(|(rr, cc)| Tensor::empty(e, rr, cc).unwrap());
                 let mut c = e.commands("test");
-                pair_gather::gather(&mut c, &ix, &ft.binding(), d, &outs[0].binding()).unwrap();
-                pair_gather::gather_backward(&mut c, &ix, &dxt.binding(), d, &outs[1].binding()).unwrap();
-                let (ab, b) = (abt.binding(), TensorView::vector(biast.buffer(), bias_off, h));
-                pair_gather::gather_add(&mut c, &ix, &ab, &b, &outs[2].binding()).unwrap();
-                pair_gather::gather_add_act(&mut c, &ix, &ab, &b, &outs[3].binding(), Some(0.01)).unwrap();
-                pair_gather::gather_add_backward(&mut c, &ix, &det.binding(), h, &outs[4].binding()).unwrap();
-                pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, &b, &outs[5].binding()).unwrap();
+                pair_gather::gather(&mut c, &ix, &ft.view(), &outs[0].view()).unwrap();
+                pair_gather::gather_backward(&mut c, &ix, &dxt.view(), &GradOut::write(outs[1].view()))
+                    .unwrap();
+                let (ab, b) = (abt.view(), TensorView::vector(biast.buffer(), bias_off, h));
+                pair_gather::gather_add(&mut c, &ix, &ab, &b, &outs[2].view()).unwrap();
+                pair_gather::gather_add_act(&mut c, &ix, &ab, &b, &outs[3].view(), Some(0.01)).unwrap();
+                pair_gather::gather_add_backward(&mut c, &ix, &det.view(), &outs[4].view()).unwrap();
+                pair_gather::gather_add(&mut c, &ix.chunk(0, half), &ab, &b, &outs[5].view()).unwrap();
                 let labels: Vec<String> = c.dispatch_labels().iter().map(|l| l.to_string()).collect();
                 c.submit().unwrap();
                 (outs.map(|o| o.to_host(e).unwrap()), labels)

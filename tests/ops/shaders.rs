@@ -132,24 +132,23 @@ fn dispatches_that_would_overrun_a_binding_are_refused() {
     let m = Tensor::from_host(e, &vec![1.0; rows], rows, 1).unwrap();
     let s = Tensor::from_host(e, &[1.0, 1.0], 2, 1).unwrap();
     let w = e.upload(&vec![0.5f32; 3 * k + 3]).unwrap();
-    let short = Tensor::empty(e, rows - 1, k).unwrap();
+    // A view of the right shape over a buffer of exactly one row fewer.
+    let short = e.upload_kept(&vec![0.0f32; (rows - 1) * k]).unwrap();
+    let short = TensorView::row_major(&short, 0, rows, k);
     let part = Tensor::empty(e, decode_loss::partials_len(rows, k), 1).unwrap();
-    let lr = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: 3,
-        sequences: 2,
-        rows,
-        row_start: 0,
-        scale: s.binding(),
+    let lr = l1_loss::LossRows::of_pairs(&ix);
+    let inputs = decode_loss::DecodeInputs {
+        h: h.view(),
+        target: t.view(),
+        mask: m.view(),
+        scale: s.view(),
+        z_offset: 0.0,
     };
-    let inputs =
-        decode_loss::DecodeInputs { h: h.binding(), target: t.binding(), mask: m.binding(), z_offset: 0.0 };
     let wt = DecodeAt::dense(k, 0.01).weight(&w, k);
-    let err = decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &short.exact_binding(), &part.binding())
-        .unwrap_err();
+    let err = decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &short, &part.view()).unwrap_err();
     assert!(err.to_string().contains("decode_loss"), "{err}");
     assert!(err.to_string().contains("binding 7 covers"), "{err}");
-    decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &h.binding(), &part.binding()).unwrap();
+    decode_loss::forward(&mut c, &lr, &inputs, &wt, 1.0, &h.view(), &part.view()).unwrap();
     assert_eq!(c.num_dispatches(), 3, "a refused dispatch is not recorded");
 }
 

@@ -7,8 +7,9 @@ use crate::clock::now_ms;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::gpu::{Commands, Engine};
 use tgraph::ops::{activation, linear, pair_gather, peak};
+use tgraph::GradOut;
 use tgraph::{
     linear_tensors, BatchLayout, Features, HeadConfig, PairIndex, ParamSet, Repr, Result, StepOptions,
     TGraphHead, Tensor, TensorView,
@@ -107,7 +108,13 @@ async fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
         loop {
             let probe = peak::FmaProbe { len, iters, x: 0.999, y: 0.001 };
             let (ms, _) = time(engine, reps, &dst, &|c| {
-                peak::fma_form(c, form, &probe, &Binding::whole(&src), &Binding::whole(&dst))
+                peak::fma_form(
+                    c,
+                    form,
+                    &probe,
+                    &TensorView::vector(&src, 0, 4),
+                    &TensorView::vector(&dst, 0, 4 * len),
+                )
             })
             .await?;
             if ms >= 20.0 || iters >= 1 << 16 {
@@ -127,7 +134,8 @@ async fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let src = engine.upload(&vec![1.0f32; (bytes / 4) as usize])?;
     let dst = engine.storage(bytes)?;
     let (ms, _) = time(engine, reps, &dst, &|c| {
-        peak::copy(c, (bytes / 16) as usize, &Binding::whole(&src), &Binding::whole(&dst))
+        let elements = (bytes / 4) as usize;
+        peak::copy(c, &TensorView::vector(&src, 0, elements), &TensorView::vector(&dst, 0, elements))
     })
     .await?;
     Ok(2.0 * bytes as f64 / (ms * 1e-3) / 1e9)
@@ -159,7 +167,7 @@ async fn layer_rows(
     let done = y.buffer().clone();
     let passes: [(&str, Record); 3] = [
         ("forward", &|c| linear::forward(c, &xv, &lp.values, &y.view(), &linear::Epilogue::None)),
-        ("dX", &|c| linear::backward_input(c, &dyv, &lp.values, &dx.view(), false)),
+        ("dX", &|c| linear::backward_input(c, &dyv, &lp.values, &GradOut::write(dx.view()))),
         ("dW", &|c| linear::backward_weight(c, &dyv, &xv, &lp.grads)),
     ];
     for (pass, record) in passes {
@@ -226,28 +234,28 @@ async fn memory_rows(engine: &Engine, reps: usize, peak_gbps: f64, rows: &mut Ve
     let row = |name: &str, shape: String, bytes: usize| (name.to_string(), shape, bytes as f64);
     let specs: [(RowName, &Buffer, Record); 7] = [
         (row("pair_gather pair-t", format!("{r}x{}", 2 * d), 2 * r * 2 * d * 4), rows2d.buffer(), &|cm| {
-            pair_gather::gather(cm, &ix, &f.binding(), d, &rows2d.binding())
+            pair_gather::gather(cm, &ix, &f.view(), &rows2d.view())
         }),
         (row("pair_scatter pair-t", format!("{c}x{d}"), 2 * r * 2 * d * 4), df.buffer(), &|cm| {
-            pair_gather::gather_backward(cm, &ix, &rows2d.binding(), d, &df.binding())
+            pair_gather::gather_backward(cm, &ix, &rows2d.view(), &GradOut::write(df.view()))
         }),
         (row("pair_gather_add pair-t", format!("{r}x{h1}"), 3 * r * h1 * 4), emb.buffer(), &|cm| {
             pair_gather::gather_add(
                 cm,
                 &ix,
-                &ab.binding(),
+                &ab.view(),
                 &TensorView::vector(bias.buffer(), 0, h1),
-                &emb.binding(),
+                &emb.view(),
             )
         }),
         (row("pair_scatter_split pair-t", format!("{c}x{}", 2 * h1), 2 * r * h1 * 4), dab.buffer(), &|cm| {
-            pair_gather::gather_add_backward(cm, &ix, &emb.binding(), h1, &dab.binding())
+            pair_gather::gather_add_backward(cm, &ix, &emb.view(), &dab.view())
         }),
         (row("leaky_relu pair-t", format!("{r}x{h1}"), 2 * len * 4), y.buffer(), &|cm| {
             activation::leaky_relu(cm, 0.01, &emb.view(), &y.view())
         }),
         (row("leaky_relu backward pair-t", format!("{r}x{h1}"), 3 * len * 4), y.buffer(), &|cm| {
-            activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &y.view(), false)
+            activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &GradOut::write(y.view()))
         }),
         // Reads θ, g, m, v (and g again for the finite check); writes θ, m, v.
         (row("adamw (all parameters)", format!("{}", cfg.num_params()), 8 * n * 4), y.buffer(), &|cm| {

@@ -15,7 +15,7 @@ use tgraph::HeadConfig;
 use tgraph::Result;
 use tgraph::{linear_tensors, norm_tensors, ParamSet};
 use tgraph::{BatchLayout, Repr};
-use tgraph::{Tensor, TensorView};
+use tgraph::{GradOut, Tensor, TensorView};
 
 fn rand_tensor(engine: &Engine, rows: usize, cols: usize, seed: u64) -> Result<Tensor> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -136,7 +136,7 @@ impl<'a> Ctx<'a> {
             linear::forward(c, &xv, &lp.values, &y.view(), &linear::Epilogue::None)
         })?;
         self.compute(&format!("{name} dX"), shape.clone(), flops, &|c| {
-            linear::backward_input(c, &dyv, &lp.values, &dx.view(), false)
+            linear::backward_input(c, &dyv, &lp.values, &GradOut::write(dx.view()))
         })?;
         self.compute(&format!("{name} dW"), shape, flops, &|c| {
             linear::backward_weight(c, &dyv, &xv, &lp.grads)
@@ -256,29 +256,23 @@ pub(super) fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) ->
     let rows2d = Tensor::empty(e, r, 2 * D)?;
     let df = Tensor::empty(e, c, D)?;
     ctx.memory(&format!("pair_gather {tag}"), format!("{r}x{}", 2 * D), (2 * r * 2 * D * 4) as f64, &|cm| {
-        pair_gather::gather(cm, &ix, &f.binding(), D, &rows2d.binding())
+        pair_gather::gather(cm, &ix, &f.view(), &rows2d.view())
     })?;
     ctx.memory(&format!("pair_scatter {tag}"), format!("{c}x{D}"), (2 * r * 2 * D * 4) as f64, &|cm| {
-        pair_gather::gather_backward(cm, &ix, &rows2d.binding(), D, &df.binding())
+        pair_gather::gather_backward(cm, &ix, &rows2d.view(), &GradOut::write(df.view()))
     })?;
     let ab = rand_tensor(e, c, 2 * H1, 8)?;
     let bias = rand_tensor(e, H1, 1, 9)?;
     let emb = Tensor::empty(e, r, H1)?;
     let dab = Tensor::empty(e, c, 2 * H1)?;
     ctx.memory(&format!("pair_gather_add {tag}"), format!("{r}x{H1}"), (3 * r * H1 * 4) as f64, &|cm| {
-        pair_gather::gather_add(
-            cm,
-            &ix,
-            &ab.binding(),
-            &TensorView::vector(bias.buffer(), 0, H1),
-            &emb.binding(),
-        )
+        pair_gather::gather_add(cm, &ix, &ab.view(), &TensorView::vector(bias.buffer(), 0, H1), &emb.view())
     })?;
     ctx.memory(
         &format!("pair_scatter_split {tag}"),
         format!("{c}x{}", 2 * H1),
         (2 * r * H1 * 4) as f64,
-        &|cm| pair_gather::gather_add_backward(cm, &ix, &emb.binding(), H1, &dab.binding()),
+        &|cm| pair_gather::gather_add_backward(cm, &ix, &emb.view(), &dab.view()),
     )?;
     let len = r * H1;
     let y = Tensor::empty(e, r, H1)?;
@@ -286,18 +280,18 @@ pub(super) fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) ->
         activation::leaky_relu(cm, 0.01, &emb.view(), &y.view())
     })?;
     ctx.memory(&format!("leaky_relu backward {tag}"), format!("{r}x{H1}"), (3 * len * 4) as f64, &|cm| {
-        activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &y.view(), false)
+        activation::leaky_relu_backward(cm, 0.01, &emb.view(), &emb.view(), &GradOut::write(y.view()))
     })?;
     let pred = rand_tensor(e, r, 3, 10)?;
     let target = rand_tensor(e, r, 3, 11)?;
-    let (mask, rows) = loss_rows(e, layout, &ix, repr)?;
+    let (mask, scale, rows) = loss_rows(e, layout, &ix, repr)?;
     let grad = Tensor::empty(e, r, 3)?;
-    let partial = Tensor::empty(e, layout.num_sequences(), 1)?;
     let loss = Tensor::empty(e, 1, 1)?;
     let inputs = l1_loss::LossInputs {
-        pred: pred.binding(),
-        target: target.binding(),
-        mask: mask.binding(),
+        pred: pred.view(),
+        target: target.view(),
+        mask: mask.view(),
+        scale: scale.view(),
         z_offset: 1.0,
     };
     ctx.memory(
@@ -305,34 +299,26 @@ pub(super) fn memory_kernels(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr) ->
         format!("{r}x3"),
         (r * 4 * (3 + 3 + 1 + 3) * 2) as f64,
         &|cm| {
-            l1_loss::forward(cm, &rows, &inputs, &partial.binding(), &loss.binding())?;
-            l1_loss::backward(cm, &rows, &inputs, 1.0, &grad.binding(), &partial.binding())
+            l1_loss::forward(cm, &rows, &inputs, &loss.view())?;
+            l1_loss::backward(cm, &rows, &inputs, 1.0, &GradOut::write(grad.view()))
         },
     )
 }
 
-/// The loss rows of every pair of `layout` (mean reduction, the head's k scaling) and an
-/// all-ones mask: what the l1_loss and decode + loss rows time.
+/// The loss rows of every pair of `layout`, an all-ones mask and the per-sequence scales
+/// (mean reduction, the head's k scaling): what the l1_loss and decode + loss rows time.
 fn loss_rows(
     e: &Engine,
     layout: &BatchLayout,
     ix: &PairIndex,
     repr: Repr,
-) -> Result<(Tensor, l1_loss::LossRows)> {
+) -> Result<(Tensor, Tensor, l1_loss::LossRows)> {
     let r = ix.rows;
     let mask = Tensor::from_host(e, &vec![1.0; r], r, 1)?;
     let scale: Vec<f32> =
         tgraph::tgraph_scales(layout, repr, tgraph::Reduction::Mean).iter().map(|&v| v as f32).collect();
     let scale = Tensor::from_host(e, &scale, scale.len(), 1)?;
-    let rows = l1_loss::LossRows {
-        offs: ix.offsets_binding(),
-        row_base: layout.num_sequences() + 1,
-        sequences: layout.num_sequences(),
-        rows: r,
-        row_start: 0,
-        scale: scale.binding(),
-    };
-    Ok((mask, rows))
+    Ok((mask, scale, l1_loss::LossRows::of_pairs(ix)))
 }
 
 /// The fused decode + loss (forward, dL/dh, dW and db: three dispatches) at the official
@@ -346,7 +332,7 @@ pub(super) fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr
     let r = ix.rows;
     let h = rand_tensor(e, r, h2, 13)?;
     let target = rand_tensor(e, r, 3, 14)?;
-    let (mask, rows) = loss_rows(e, layout, &ix, repr)?;
+    let (mask, scale, rows) = loss_rows(e, layout, &ix, repr)?;
     let mut params = ParamSet::zeros(e, &linear_tensors(&[("decode.1", h2, 3)]))?;
     params.init_linear_uniform(&mut rand_chacha::ChaCha8Rng::seed_from_u64(15))?;
     let p = params.linear("decode.1")?;
@@ -354,15 +340,16 @@ pub(super) fn decode_loss_kernel(ctx: &mut Ctx, layout: &BatchLayout, repr: Repr
     let dh = Tensor::empty(e, r, h2)?;
     let part = Tensor::empty(e, decode_loss::partials_len(r, h2), 1)?;
     let inputs = decode_loss::DecodeInputs {
-        h: h.binding(),
-        target: target.binding(),
-        mask: mask.binding(),
+        h: h.view(),
+        target: target.view(),
+        mask: mask.view(),
+        scale: scale.view(),
         z_offset: repr.z_offset(),
     };
     let bytes = (2 * r * h2 * 4) as f64;
     let name = format!("decode.1 + l1_loss fused {}", repr.as_str());
     ctx.memory(&name, format!("{r}x{h2}->3"), bytes, &|cm| {
-        decode_loss::forward(cm, &rows, &inputs, &wt, 1.0, &dh.binding(), &part.binding())?;
+        decode_loss::forward(cm, &rows, &inputs, &wt, 1.0, &dh.view(), &part.view())?;
         decode_loss::backward(cm, r, &part.view(), &p.grads)
     })
 }
@@ -384,8 +371,8 @@ pub(super) fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result
         layer_norm::forward(c, &p.values, 1e-5, &x.view(), &stats.view(), &y.view())
     })?;
     ctx.memory("layer_norm backward", shape, (3 * rows * d * 4) as f64, &|c| {
-        let dxv = dx.view();
-        layer_norm::backward(c, &p, 1e-5, &x.view(), &stats.view(), &dy.view(), Some((&dxv, false)))
+        let dxv = GradOut::write(dx.view());
+        layer_norm::backward(c, &p, 1e-5, &x.view(), &stats.view(), &dy.view(), Some(&dxv))
     })?;
     let ix = SeqIndex::new(e, layout)?;
     let qkv = rand_tensor(e, rows, 3 * d, 14)?;
@@ -399,8 +386,8 @@ pub(super) fn transformer_kernels(ctx: &mut Ctx, layout: &BatchLayout) -> Result
         attention::forward(c, &ix, heads, &qkv.view(), &probs.view(), &y.view())
     })?;
     ctx.compute("attention dX", shape, 4.0 * flops, &|c| {
-        let (dyv, dsv, dqv) = (dy.view(), ds.view(), dqkv.view());
-        let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv, accumulate: false };
+        let (dyv, dsv, dqv) = (dy.view(), ds.view(), GradOut::write(dqkv.view()));
+        let g = attention::AttentionGrads { dy: &dyv, ds: &dsv, dqkv: &dqv };
         attention::backward(c, &ix, heads, &qkv.view(), &probs.view(), &g)
     })
 }

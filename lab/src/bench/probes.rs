@@ -2,8 +2,9 @@
 //! throughput and copy bandwidth, how the probes are sized, and the rows above them.
 use super::timing::time_kernel;
 use super::{KernelResult, StepResult};
-use tgraph::gpu::{Binding, Engine};
+use tgraph::gpu::Engine;
 use tgraph::Result;
+use tgraph::TensorView;
 
 /// FMA probe invocations per dispatch: 2 Mi (32 768 workgroups of 64, one grid row, so
 /// every invocation counted is one that runs), fewer only where the adapter's grid limit is
@@ -56,7 +57,13 @@ pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::F
         // x < 1 and y small keep the chains finite and away from denormals.
         let ms = time_kernel(engine, reps, &|c| {
             let probe = tgraph::ops::peak::FmaProbe { len, iters, x: 0.999, y: 0.001 };
-            tgraph::ops::peak::fma_form(c, form, &probe, &Binding::whole(&src), &Binding::whole(&dst))
+            tgraph::ops::peak::fma_form(
+                c,
+                form,
+                &probe,
+                &TensorView::vector(&src, 0, 4),
+                &TensorView::vector(&dst, 0, 4 * len),
+            )
         })?
         .ms;
         // Long enough to swamp launch overheads, bounded so slow adapters finish.
@@ -93,7 +100,7 @@ pub struct CopyProbeSize {
 /// [`copy_probe_size`]'s buffers, one dispatch each, in one submission.
 pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let CopyProbeSize { chunk, buffers } = copy_probe_size(engine.max_binding());
-    let n4 = (chunk / 16) as usize;
+    let elements = (chunk / 4) as usize;
     let ones = vec![1.0f32; (chunk / 4) as usize];
     let mut pairs = Vec::with_capacity(buffers);
     for _ in 0..buffers {
@@ -102,7 +109,11 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     drop(ones);
     let ms = time_kernel(engine, reps, &|c| {
         for (src, dst) in &pairs {
-            tgraph::ops::peak::copy(c, n4, &Binding::whole(src), &Binding::whole(dst))?;
+            tgraph::ops::peak::copy(
+                c,
+                &TensorView::vector(src, 0, elements),
+                &TensorView::vector(dst, 0, elements),
+            )?;
         }
         Ok(())
     })?

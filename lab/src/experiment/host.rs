@@ -28,15 +28,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
 use tgraph::geometry::pose::Pose;
-use tgraph::gpu::GpuBuffer;
-use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::gpu::{Commands, Engine};
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::ops::attention::SeqIndex;
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
 use tgraph::LayoutCache;
 use tgraph::{linear_tensors, norm_tensors, ParamSet};
 use tgraph::{BatchLayout, Error, Result, Tensor};
-use tgraph::{LossSpec, Tape, Var};
+use tgraph::{LossRows, LossSpec, Tape, Var};
 
 /// Sizes of the transformer host.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -126,7 +125,8 @@ struct Entry {
     pairs: Arc<PairIndex>,
     anchor: Arc<PairIndex>,
     /// `3 · row_off[0..=B]` of the pair index (3 loss rows per rotation).
-    rot_offs: Arc<GpuBuffer>,
+    /// Three loss rows (a rotation's rows) per pair row.
+    rot_rows: LossRows,
     rot_scale: Tensor,
     trans_scale: Tensor,
     ones_rot: Tensor,
@@ -233,7 +233,6 @@ impl TransformerHost {
             let anchor = Arc::new(PairIndex::new(&engine, layout, PairMode::Anchor)?);
             let b = layout.num_sequences();
             let n = layout.num_cameras();
-            let rot_offs: Vec<u32> = pairs.row_offsets.iter().map(|&r| (3 * r) as u32).collect();
             let mut first = vec![0.0f32; n];
             for s in 0..b {
                 first[layout.cameras(s).start] = 1.0;
@@ -241,7 +240,7 @@ impl TransformerHost {
             // Mean reduction over every element of a loss in the batch.
             Ok(Entry {
                 seq: Arc::new(SeqIndex::new(&engine, layout)?),
-                rot_offs: engine.upload_kept(&rot_offs)?,
+                rot_rows: LossRows::new(&engine, layout, PairMode::RelativeT, 3)?,
                 rot_scale: Tensor::from_host_kept(&engine, &vec![1.0 / (9.0 * pairs.rows as f32); b], b, 1)?,
                 trans_scale: Tensor::from_host_kept(&engine, &vec![1.0 / (3.0 * n as f32); b], b, 1)?,
                 ones_rot: Tensor::from_host_kept(&engine, &vec![1.0; 3 * pairs.rows], 3 * pairs.rows, 1)?,
@@ -338,21 +337,12 @@ impl TransformerHost {
         let (rows, arows) = (e.pairs.rows, e.anchor.rows);
         self.params.zero_grads(cmds);
         let fwd = self.record_forward(tape, cmds, batch)?;
-        let spec = |target: Tensor, mask: &Tensor, scale: &Tensor, offs: Binding, row_base: usize| LossSpec {
-            target,
-            mask: mask.clone(),
-            scale: scale.clone(),
-            offs,
-            row_base,
-            sequences: b,
-            row_start: 0,
-            z_offset: 0.0,
-            weight: 1.0,
+        let spec = |rows: &LossRows, target: Tensor, mask: &Tensor, scale: &Tensor| {
+            LossSpec::new(rows, target, mask.clone(), scale.clone())
         };
         let rot3 = tape.reshape(fwd.rotation, 3 * rows, 3)?;
         let rot_t = Tensor::from_host(&self.engine, &targets.rotation, 3 * rows, 3)?;
-        let rotation =
-            tape.l1_loss(cmds, rot3, spec(rot_t, &e.ones_rot, &e.rot_scale, Binding::whole(&e.rot_offs), 0))?;
+        let rotation = tape.l1_loss(cmds, rot3, spec(&e.rot_rows, rot_t, &e.ones_rot, &e.rot_scale)?)?;
         // Anchor rows are cameras 1..n of each sequence, in order: the targets without camera 0.
         let mut anchor_t = Vec::with_capacity(3 * arows);
         for s in 0..b {
@@ -360,17 +350,16 @@ impl TransformerHost {
             anchor_t.extend_from_slice(&targets.translation[3 * (c.start + 1)..3 * c.end]);
         }
         let at = Tensor::from_host(&self.engine, &anchor_t, arows, 3)?;
-        // The anchor index's buffer starts with [cam_off[0..=B], row_off[0..=B]].
         let la = tape.l1_loss(
             cmds,
             fwd.translation,
-            spec(at, &e.ones_anchor, &e.trans_scale, e.anchor.offsets_binding(), b + 1),
+            spec(&LossRows::of_pairs(&e.anchor), at, &e.ones_anchor, &e.trans_scale)?,
         )?;
         let t0 = Tensor::from_host(&self.engine, &targets.translation, n, 3)?;
         let l0 = tape.l1_loss(
             cmds,
             fwd.translation0,
-            spec(t0, &e.first, &e.trans_scale, e.anchor.offsets_binding(), 0),
+            spec(&LossRows::per_camera(&e.anchor), t0, &e.first, &e.trans_scale)?,
         )?;
         Ok((fwd, OriLoss { rotation, translation: la, translation0: Some(l0) }))
     }
@@ -388,9 +377,9 @@ impl TransformerHost {
         let mut cmds = self.engine.commands("transformer predict");
         let mut tape = Tape::new(&self.engine);
         let fwd = self.record_forward(&mut tape, &mut cmds, batch)?;
-        let rid = cmds.readback(&tape.value(fwd.rotation).exact_binding())?;
-        let tid = cmds.readback(&tape.value(fwd.translation).exact_binding())?;
-        let t0id = cmds.readback(&tape.value(fwd.translation0).exact_binding())?;
+        let rid = tape.value(fwd.rotation).readback(&mut cmds)?;
+        let tid = tape.value(fwd.translation).readback(&mut cmds)?;
+        let t0id = tape.value(fwd.translation0).readback(&mut cmds)?;
         let done = cmds.submit()?;
         let (rot, trans, trans0) = (done.read_f32(rid)?, done.read_f32(tid)?, done.read_f32(t0id)?);
         let v3 = |v: &[f32], i: usize| DVec3::new(v[3 * i] as f64, v[3 * i + 1] as f64, v[3 * i + 2] as f64);

@@ -19,15 +19,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;
 use tgraph::geometry::pose::{mat3_from_rows, Pose};
-use tgraph::gpu::GpuBuffer;
-use tgraph::gpu::{Binding, Commands, Engine};
+use tgraph::gpu::{Commands, Engine};
 use tgraph::ops::adamw::AdamWConfig;
 use tgraph::ops::pair_gather::{PairIndex, PairMode};
 use tgraph::BatchLayout;
 use tgraph::LayoutCache;
 use tgraph::{linear_tensors, ParamSet};
 use tgraph::{Error, Result, Tensor};
-use tgraph::{LossSpec, Tape, Var};
+use tgraph::{LossRows, LossSpec, Tape, Var};
 
 /// Sizes of the baseline.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -130,8 +129,8 @@ impl PoseTargets {
 /// of the two losses.
 struct LayoutEntry {
     ix: Arc<PairIndex>,
-    /// `[row_off[0..=B]]` of the rotation loss (3 loss rows per anchor row).
-    rot_offs: Arc<GpuBuffer>,
+    /// Three loss rows (a rotation's rows) per anchor row.
+    rot_rows: LossRows,
     rot_scale: Tensor,
     trans_scale: Tensor,
     ones_rot: Tensor,
@@ -216,7 +215,6 @@ impl Baseline {
         self.layouts.get_or_build(layout, |layout| {
             let ix = Arc::new(PairIndex::new(&engine, layout, PairMode::Anchor)?);
             let b = layout.num_sequences();
-            let rot_offs: Vec<u32> = ix.row_offsets.iter().map(|&r| (3 * r) as u32).collect();
             // Mean reduction: every element of a loss weighs 1 / (elements of the batch), so
             // L_rot is the mean |·| over the 9 rotation numbers and L_trans over the 3
             // translation numbers (sequences of one batch share n, so this is also per sequence).
@@ -224,7 +222,7 @@ impl Baseline {
             let rot_scale = vec![1.0 / (9.0 * rows); b];
             let trans_scale = vec![1.0 / (3.0 * rows); b];
             Ok(LayoutEntry {
-                rot_offs: engine.upload_kept(&rot_offs)?,
+                rot_rows: LossRows::new(&engine, layout, PairMode::Anchor, 3)?,
                 rot_scale: Tensor::from_host_kept(&engine, &rot_scale, b, 1)?,
                 trans_scale: Tensor::from_host_kept(&engine, &trans_scale, b, 1)?,
                 ones_rot: Tensor::from_host_kept(&engine, &vec![1.0; 3 * ix.rows], 3 * ix.rows, 1)?,
@@ -287,31 +285,19 @@ impl Baseline {
         self.encoder.zero_grads(cmds);
         self.pose.zero_grads(cmds);
         let fwd = self.record_forward(tape, cmds, x, layout)?;
-        let b = layout.num_sequences();
         let rot3 = tape.reshape(fwd.rotation, 3 * rows, 3)?;
-        let rot_spec = LossSpec {
-            target: Tensor::from_host(&self.engine, &targets.rotation, 3 * rows, 3)?,
-            mask: entry.ones_rot.clone(),
-            scale: entry.rot_scale.clone(),
-            offs: Binding::whole(&entry.rot_offs),
-            row_base: 0,
-            sequences: b,
-            row_start: 0,
-            z_offset: 0.0,
-            weight: 1.0,
-        };
-        let trans_spec = LossSpec {
-            target: Tensor::from_host(&self.engine, &targets.translation, rows, 3)?,
-            mask: entry.ones_trans.clone(),
-            scale: entry.trans_scale.clone(),
-            // The anchor index's own buffer starts with [cam_off[0..=B], row_off[0..=B]].
-            offs: entry.ix.offsets_binding(),
-            row_base: b + 1,
-            sequences: b,
-            row_start: 0,
-            z_offset: 0.0,
-            weight: 1.0,
-        };
+        let rot_spec = LossSpec::new(
+            &entry.rot_rows,
+            Tensor::from_host(&self.engine, &targets.rotation, 3 * rows, 3)?,
+            entry.ones_rot.clone(),
+            entry.rot_scale.clone(),
+        )?;
+        let trans_spec = LossSpec::new(
+            &LossRows::of_pairs(&entry.ix),
+            Tensor::from_host(&self.engine, &targets.translation, rows, 3)?,
+            entry.ones_trans.clone(),
+            entry.trans_scale.clone(),
+        )?;
         let rotation = tape.l1_loss(cmds, rot3, rot_spec)?;
         let translation = tape.l1_loss(cmds, fwd.translation, trans_spec)?;
         Ok((fwd, OriLoss { rotation, translation, translation0: None }))
@@ -335,8 +321,8 @@ impl Baseline {
         let mut tape = Tape::new(&self.engine);
         let x = tape.input(Tensor::from_host(&self.engine, observations, n, self.cfg.input_dim)?, false);
         let fwd = self.record_forward(&mut tape, &mut cmds, x, layout)?;
-        let rid = cmds.readback(&tape.value(fwd.rotation).binding())?;
-        let tid = cmds.readback(&tape.value(fwd.translation).binding())?;
+        let rid = tape.value(fwd.rotation).readback(&mut cmds)?;
+        let tid = tape.value(fwd.translation).readback(&mut cmds)?;
         let done = cmds.submit()?;
         let (rot, trans) = (done.read_f32(rid)?, done.read_f32(tid)?);
         let mut poses = Vec::with_capacity(n);

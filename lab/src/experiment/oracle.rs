@@ -92,7 +92,7 @@ pub fn oracle_ratio(
         tape.backward(&mut cmds)?;
         head.update(&mut cmds)?;
         let read = step % t.log_every == 0 || step + 1 == t.steps;
-        let id = if read { Some(cmds.readback(&tape.value(loss).exact_binding())?) } else { None };
+        let id = if read { Some(tape.value(loss).readback(&mut cmds)?) } else { None };
         let done = cmds.submit()?;
         if let Some(id) = id {
             let l = done.read_f32(id)?.first().copied().unwrap_or(f32::NAN) as f64;

@@ -255,14 +255,14 @@ impl Trainer {
         }
         let ids = if read {
             let mut parts = vec![
-                cmds.readback(&tape.value(ori.rotation).exact_binding())?,
-                cmds.readback(&tape.value(ori.translation).exact_binding())?,
+                tape.value(ori.rotation).readback(&mut cmds)?,
+                tape.value(ori.translation).readback(&mut cmds)?,
             ];
             if let Some(t0) = ori.translation0 {
-                parts.push(cmds.readback(&tape.value(t0).exact_binding())?);
+                parts.push(tape.value(t0).readback(&mut cmds)?);
             }
             let g = match tg_loss {
-                Some(v) => Some(cmds.readback(&tape.value(v).exact_binding())?),
+                Some(v) => Some(tape.value(v).readback(&mut cmds)?),
                 None => None,
             };
             Some((parts, g))

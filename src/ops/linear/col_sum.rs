@@ -6,13 +6,15 @@ use super::reach::{reach_col_partial, reach_col_sum};
 use super::{cs, layout_error, rs, whole};
 use crate::error::Result;
 use crate::gpu::{Commands, LinearPath};
+use crate::grad_out::GradOut;
 use crate::ops::u32_of;
 use crate::tensor::TensorView;
 use bytemuck::Zeroable;
 
 /// `dst[n] (+)= Σ_m src[m, n]` for a row-major view `src` `[rows, cols]` into a contiguous
-/// `dst` `[1, cols]`.
-pub fn col_sum(cmds: &mut Commands, src: &TensorView, dst: &TensorView, accumulate: bool) -> Result<()> {
+/// `dst` `[1, cols]`, written or added as `dst`'s mode says.
+pub fn col_sum(cmds: &mut Commands, src: &TensorView, dst: &GradOut) -> Result<()> {
+    let (accumulate, dst) = (dst.accumulates(), &dst.view);
     let (rows, cols) = (src.rows(), src.cols());
     if cs(src) != 1 && cols > 1 {
         return Err(layout_error(format!(

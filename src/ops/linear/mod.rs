@@ -37,6 +37,7 @@ pub mod cpu;
 use crate::error::{Error, Result};
 use crate::gpu::pool::GpuBuffer;
 use crate::gpu::{Binding, Commands};
+use crate::grad_out::GradOut;
 use crate::tensor::{Linear, TensorView};
 use plan::Plan;
 use product::Product;
@@ -106,14 +107,8 @@ pub fn forward(
 }
 
 /// `dX (+)= dY W` for `dy: [rows, out]`, `dx: [rows, inp]`.
-pub fn backward_input(
-    cmds: &mut Commands,
-    dy: &TensorView,
-    layer: &Linear,
-    dx: &TensorView,
-    accumulate: bool,
-) -> Result<()> {
-    gemm(cmds, dy, &layer.weight, dx, None, accumulate)
+pub fn backward_input(cmds: &mut Commands, dy: &TensorView, layer: &Linear, dx: &GradOut) -> Result<()> {
+    gemm(cmds, dy, &layer.weight, &dx.view, None, dx.accumulates())
 }
 
 /// `dZ = (dY W) ⊙ lrelu'(gate) (+ res)` for a layer whose input `act.gate` is a leaky ReLU's
@@ -136,7 +131,7 @@ pub fn backward_input_act(
 pub fn backward_weight(cmds: &mut Commands, dy: &TensorView, x: &TensorView, grad: &Linear) -> Result<()> {
     gemm(cmds, &dy.t(), x, &grad.weight, None, true)?;
     if let Some(db) = &grad.bias {
-        col_sum(cmds, dy, db, true)?;
+        col_sum(cmds, dy, &GradOut::accumulate(db.clone()))?;
     }
     Ok(())
 }
