@@ -7,6 +7,7 @@
 mod linear_cpu;
 #[path = "shaders/peak.rs"]
 mod peak;
+#[allow(dead_code)] // what only the crate reads of the table
 #[path = "shaders/prelude.rs"]
 mod prelude;
 
@@ -53,6 +54,8 @@ fn main() {
     std::fs::write(out.join("gemm_flags.rs"), prelude::rust_constants())
         .expect("writing generated constants");
     std::fs::write(out.join("prelude.wgsl"), prelude::wgsl_prelude()).expect("writing a generated shader");
+    std::fs::write(out.join("linear_epilogue.wgsl"), prelude::wgsl_epilogue())
+        .expect("writing a generated shader");
     println!("cargo:rerun-if-changed=shaders/linear_cpu.rs");
     println!("cargo:rerun-if-changed=shaders/prelude.rs");
     println!("cargo:rerun-if-changed=shaders/peak.rs");

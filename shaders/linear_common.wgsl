@@ -33,42 +33,25 @@ struct Gemm {
 @group(0) @binding(0) var<uniform> p: Gemm;
 // Bindings 1 and 2 (A and B) are declared by shaders/linear_ab.wgsl (f32 elements) or
 // shaders/linear_ab_vec4.wgsl (vec4 elements, for the tiled kernels' vec4 loads).
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
+// Binding 3, the side binding: the bias; or, with RESIDUAL, the residual, with GATE the gate,
+// each read at C's index (a product with a residual reads its bias through B's binding).
+@group(0) @binding(3) var<storage, read> side: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read_write> aux: array<f32>;
 
-// The bias element at i: through the bias binding, or with a residual there (RESIDUAL)
+// The bias element at i: through the side binding, or with a residual there (RESIDUAL)
 // through the B binding.
 fn bias_at(i: u32) -> f32 {
     if ((p.flags & RESIDUAL) != 0u) {
         return b_at(i);
     }
-    return bias[i];
+    return side[i];
 }
 
-// The epilogue of one output element at C index idx (before any accumulation into C).
-fn epilogue(v: f32, idx: u32) -> f32 {
-    var r = v;
-    if ((p.flags & RESIDUAL) != 0u) {
-        r = r + bias[idx];
-    }
-    if ((p.flags & ACT) != 0u) {
-        r = lrelu(r, p.slope);
-    }
-    if ((p.flags & GATE) != 0u) {
-        r = r * dlrelu(bias[idx], p.slope);
-    }
-    if ((p.flags & ADD_AUX) != 0u) {
-        r = r + aux[idx];
-    }
-    return r;
-}
+// The epilogue's operands at C index idx, each by its name (shaders/prelude.rs's Operand).
+fn residual_at(idx: u32) -> f32 { return side[idx]; }
+fn gate_at(idx: u32) -> f32 { return side[idx]; }
+fn added_grad_at(idx: u32) -> f32 { return aux[idx]; }
 
-// Stores one complete output element at C index idx, and with DUAL its leaky ReLU in aux.
-fn store(v: f32, idx: u32) {
-    c[idx] = v;
-    if ((p.flags & DUAL) != 0u) {
-        aux[idx] = lrelu(v, p.slope);
-    }
-}
-
+// `epilogue(v, idx)` and `store(v, idx)` follow, generated from shaders/prelude.rs's
+// EPILOGUE_STEPS (build.rs: $OUT_DIR/linear_epilogue.wgsl).

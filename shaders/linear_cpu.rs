@@ -22,19 +22,16 @@
 //!   reduction steps, B = X (rows).
 //!
 //! Parameters (binding 0): m, k, n, flags (the bits of the WGSL prelude, shaders/prelude.rs,
-//! which src/ops/linear/families.rs prepends to the module: ACCUMULATE into C; BIAS, the forward only, without
-//! it a plain product; ACT, leaky ReLU of the result: the forward only; GATE, the result
-//! times lrelu'(gate), the gate read through the bias binding at C's index: dX only, never
-//! with ACCUMULATE; RESIDUAL, the residual read through the bias binding at C's index, added
-//! to the result before the leaky ReLU, the bias then read through the B binding (the
-//! weights' buffer): the forward only, never with ACCUMULATE; DUAL, besides C the leaky ReLU
-//! of the result written to `aux` at C's index: the forward only, never with ACCUMULATE, ACT
-//! or RESIDUAL; ADD_AUX, `aux` at C's index added to the result after the derivative: dX
-//! only, never with ACCUMULATE), lda, ldb, ldc, then the element offsets of A, B, C and the
-//! bias, and the leaky ReLU's slope. The epilogues (all but ACCUMULATE and BIAS) apply once,
+//! which src/ops/linear/families.rs prepends to the module: ACCUMULATE into C; BIAS, the
+//! forward only, without it a plain product, read through the side binding or, with a
+//! residual there, through B's; and the epilogue's steps, written from shaders/prelude.rs's
+//! EPILOGUE_STEPS into the kernel that may carry each: RESIDUAL and ACT, and the DUAL store,
+//! into the forward, GATE and ADD_AUX into dX), lda, ldb, ldc, then the element offsets of A,
+//! B, C and the bias, and the leaky ReLU's slope. The epilogues (all but ACCUMULATE and BIAS) apply once,
 //! at the last reduction block, to the complete sum (C holds the partial sums of the earlier
 //! blocks, so `aux` is never C).
 
+use crate::prelude::{render, Applies, EpilogueStep, DUAL_STORE, EPILOGUE_STEPS};
 use std::fmt::Write;
 
 /// Which lane-sharing primitive the target has.
@@ -67,7 +64,7 @@ struct Params {
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> side: array<vec4<f32>>;   // the bias, residual or gate
 @group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> aux: array<vec4<f32>>;
 
@@ -76,9 +73,10 @@ struct Params {
 fn ld_a(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), a[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_b(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(base + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_c(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), c[(base + min(o, lim - 4u)) >> 2u], o < lim); }
-fn ld_g(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(base + min(o, lim - 4u)) >> 2u], o < lim); }
-fn ld_x(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), aux[(base + min(o, lim - 4u)) >> 2u], o < lim); }
-fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), bias[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_residual_at(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), side[(base + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_gate_at(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), side[(base + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_added_grad_at(base: u32, o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), aux[(base + min(o, lim - 4u)) >> 2u], o < lim); }
+fn ld_bias(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), side[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 fn ld_bias_b(o: u32, lim: u32) -> vec4<f32> { return select(vec4<f32>(0.0), b[(p.bias_off + min(o, lim - 4u)) >> 2u], o < lim); }
 ",
     );
@@ -97,7 +95,6 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     };
     let packed_a = op == "dw";
     let with_bias = op == "fwd";
-    let with_gate = op == "dx";
     let mut s = String::new();
     let w = &mut s;
     let lane = match mode {
@@ -111,13 +108,18 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     writeln!(w, "  let acc_c = (p.flags & ACCUMULATE) != 0u;").unwrap();
     if with_bias {
         writeln!(w, "  let add_bias = (p.flags & BIAS) != 0u;").unwrap();
-        writeln!(w, "  let act = (p.flags & ACT) != 0u;").unwrap();
         writeln!(w, "  let resid = (p.flags & RESIDUAL) != 0u;").unwrap();
         writeln!(w, "  let dual = (p.flags & DUAL) != 0u;").unwrap();
     }
-    if with_gate {
-        writeln!(w, "  let gate = (p.flags & GATE) != 0u;").unwrap();
-        writeln!(w, "  let add_aux = (p.flags & ADD_AUX) != 0u;").unwrap();
+    // The epilogue's steps this kernel applies, in order (shaders/prelude.rs).
+    let applies = match op {
+        "fwd" => Some(Applies::Forward),
+        "dx" => Some(Applies::InputGrad),
+        _ => None,
+    };
+    let steps: Vec<&EpilogueStep> = EPILOGUE_STEPS.iter().filter(|s| Some(s.applies) == applies).collect();
+    for step in &steps {
+        writeln!(w, "  let on_{} = (p.flags & {}) != 0u;", step.flag.to_lowercase(), step.flag).unwrap();
     }
     writeln!(w, "  for (var r0 = 0u; r0 < RD; r0 += {rb}u) {{").unwrap();
     // B panel, loaded once per block: bval[(r, col)] names the scalar.
@@ -239,29 +241,11 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
     writeln!(w, "      let last = r0 + {rb}u >= RD;").unwrap();
     for rr in 0..RR {
         for q in 0..C / 4 {
-            if with_bias {
-                writeln!(
-                    w,
-                    "      if (resid && last) {{ acc{rr}_{q} = acc{rr}_{q} + ld_g(cb{rr}, jl + {}u, J); }}",
-                    4 * q
-                )
-                .unwrap();
-                writeln!(w, "      if (act && last) {{ acc{rr}_{q} = lrelu4(acc{rr}_{q}, p.slope); }}")
-                    .unwrap();
-            }
-            if with_gate {
-                writeln!(
-                    w,
-                    "      if (gate && last) {{ acc{rr}_{q} = acc{rr}_{q} * dlrelu4(ld_g(cb{rr}, jl + {}u, J), p.slope); }}",
-                    4 * q
-                )
-                .unwrap();
-                writeln!(
-                    w,
-                    "      if (add_aux && last) {{ acc{rr}_{q} = acc{rr}_{q} + ld_x(cb{rr}, jl + {}u, J); }}",
-                    4 * q
-                )
-                .unwrap();
+            let acc = format!("acc{rr}_{q}");
+            for step in &steps {
+                let x = format!("ld_{}(cb{rr}, jl + {}u, J)", step.operand.wgsl_name(), 4 * q);
+                let v = render(step, &acc, &x, true);
+                writeln!(w, "      if (on_{} && last) {{ {acc} = {v}; }}", step.flag.to_lowercase()).unwrap();
             }
         }
     }
@@ -278,8 +262,9 @@ pub fn kernel(op: &str, rb: usize, mode: Mode) -> String {
             if with_bias {
                 writeln!(
                     w,
-                    "        if (dual && last && jl + {o}u < J) {{ aux[(cb{rr} + jl + {o}u) >> 2u] = lrelu4(acc{rr}_{q}, p.slope); }}",
-                    o = 4 * q
+                    "        if (dual && last && jl + {o}u < J) {{ aux[(cb{rr} + jl + {o}u) >> 2u] = {v}; }}",
+                    o = 4 * q,
+                    v = render(&DUAL_STORE, &format!("acc{rr}_{q}"), "", true)
                 )
                 .unwrap();
             }

@@ -87,11 +87,11 @@ pub(super) fn record(cmds: &mut Commands, op: CpuOp, p: &Product) -> Result<()> 
         bias_off: u32_of("offset", p.bias.map(|x| x.offset).unwrap_or(0))?,
         slope: p.epi.slope(),
     };
-    let (bias_buf, aux_buf) = (p.bias_slot(b), p.aux_slot());
+    let (side_buf, aux_buf) = (p.side_slot(b), p.aux_slot());
     cmds.dispatch(
         kernel,
         &params,
-        &[whole(&a_buf), whole(&b.buffer), whole(bias_buf), whole(&c.buffer), whole(aux_buf)],
+        &[whole(&a_buf), whole(&b.buffer), whole(side_buf), whole(&c.buffer), whole(aux_buf)],
         &reach_cpu(&params, op, rb),
         [n.div_ceil(64) as u32, 1, 1],
     )

@@ -1,13 +1,54 @@
 //! What a dense layer applies to each complete output element before storing it, and the
-//! rules that say which product may carry which epilogue: its flag bits, which operands it
-//! reads or writes at C's indices, which CPU-tuned kernel applies it, and what it cannot be
-//! combined with. The kernels apply the steps in the order of shaders/linear_common.wgsl's
-//! `epilogue` (residual add, activation, derivative, added gradient; the dual store last).
+//! rules that say which product may carry which epilogue. The steps themselves — their flag,
+//! the operand each reads at C's indices, the product that may carry it, their WGSL and their
+//! order — are one table, `EPILOGUE_STEPS` in shaders/prelude.rs, which build.rs turns into
+//! the kernels' WGSL and which this file reads for the CPU path's legality, the accumulation
+//! rule and the reach of the side and aux bindings.
 use super::families::{ACT, ADD_AUX, DUAL, GATE, RESIDUAL};
 use super::{cs, layout_error, rs};
 use crate::error::Result;
 use crate::tensor::TensorView;
 use std::sync::Arc;
+
+/// The table build.rs generates the kernels' epilogues from (its generators are unused here).
+#[allow(dead_code)]
+#[path = "../../../shaders/prelude.rs"]
+mod table;
+pub(super) use table::{Applies as StepApplies, EpilogueStep, DUAL_STORE, EPILOGUE_STEPS, GEMM_FLAGS};
+
+/// The bit of flag `name` in the kernels' `flags` (its index in the table of flags).
+fn bit(name: &str) -> u32 {
+    GEMM_FLAGS.iter().position(|(n, _)| *n == name).map_or(0, |k| 1 << k)
+}
+
+/// The epilogue steps whose flags are set in `flags`, in the kernels' order, the dual store
+/// last.
+pub(super) fn steps_of(flags: u32) -> impl Iterator<Item = &'static EpilogueStep> {
+    EPILOGUE_STEPS.iter().chain(std::iter::once(&DUAL_STORE)).filter(move |s| flags & bit(s.flag) != 0)
+}
+
+/// The product that may carry the epilogue steps of `flags` (each epilogue's steps belong to
+/// one product, which a unit test checks).
+fn applies_of(flags: u32) -> Applies {
+    let mut applies = Applies::Anywhere;
+    for step in steps_of(flags) {
+        applies = match step.applies {
+            StepApplies::Forward => Applies::Forward,
+            StepApplies::InputGrad => Applies::InputGrad,
+        };
+    }
+    applies
+}
+
+/// Whether the steps of `flags` read an operand at C's indices through the side binding.
+pub(super) fn reads_side(flags: u32) -> bool {
+    steps_of(flags).any(|s| s.operand.in_side_binding())
+}
+
+/// Whether the steps of `flags` read or write the aux binding at C's indices.
+pub(super) fn uses_aux(flags: u32) -> bool {
+    steps_of(flags).any(|s| s.operand.in_aux_binding() || std::ptr::eq(s, &DUAL_STORE))
+}
 
 /// What the kernel applies to each complete output element before storing it.
 #[derive(Clone, Copy, Debug)]
@@ -104,24 +145,31 @@ impl Epilogue<'_> {
         }
     }
 
-    /// Where the CPU-tuned kernels apply it.
+    /// Where the CPU-tuned kernels apply it: where its steps (the table's) may be carried.
     pub(super) fn applies(&self) -> Applies {
+        applies_of(self.flag())
+    }
+
+    /// The residual, read through the side binding at C's indices.
+    pub(super) fn residual(&self) -> Option<&TensorView> {
         match self {
-            Epilogue::None => Applies::Anywhere,
-            Epilogue::LeakyRelu(_) | Epilogue::ResidualLeakyRelu { .. } | Epilogue::DualLeakyRelu { .. } => {
-                Applies::Forward
-            }
-            Epilogue::LeakyReluGrad { .. } => Applies::InputGrad,
+            Epilogue::ResidualLeakyRelu { res, .. } => Some(res),
+            _ => None,
         }
     }
 
-    /// The view read through the bias binding at C's indices: the residual or the gate.
-    pub(super) fn side(&self) -> Option<&TensorView> {
+    /// The gate, read through the side binding at C's indices.
+    pub(super) fn gate(&self) -> Option<&TensorView> {
         match self {
-            Epilogue::ResidualLeakyRelu { res, .. } => Some(res),
             Epilogue::LeakyReluGrad { gate, .. } => Some(gate),
             _ => None,
         }
+    }
+
+    /// The view read through the side binding at C's indices (the residual or the gate), where
+    /// one of its steps reads there.
+    pub(super) fn side(&self) -> Option<&TensorView> {
+        self.residual().or(self.gate())
     }
 
     /// What the aux binding holds: the second output or the added gradient (else C again,
@@ -150,7 +198,9 @@ impl Epilogue<'_> {
         for x in [self.side(), self.aux()].into_iter().flatten() {
             x.expect_shape("epilogue operand (C's shape)", m, n)?;
         }
-        if let Epilogue::ResidualLeakyRelu { res, .. } = self {
+        // Every step acts on the complete sum, which an accumulating product never holds.
+        let accumulate = accumulate && steps_of(self.flag()).next().is_some();
+        if let Some(res) = self.residual() {
             let bias_in_b = bias.is_none_or(|x| Arc::ptr_eq(&x.buffer, &b.buffer));
             if accumulate || !bias_in_b || !laid_out_like(res, c) {
                 return Err(layout_error(
@@ -159,7 +209,7 @@ impl Epilogue<'_> {
                 ));
             }
         }
-        if let Epilogue::LeakyReluGrad { gate, .. } = self {
+        if let Some(gate) = self.gate() {
             if accumulate || bias.is_some() || !laid_out_like(gate, c) {
                 return Err(layout_error(
                     "a fused activation derivative needs a fresh output without a bias, and a gate \
@@ -176,5 +226,37 @@ impl Epilogue<'_> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table names flags that exist, each step once, and every epilogue's steps are carried
+    /// by one product (the CPU path's legality reads that).
+    #[test]
+    fn the_epilogue_table_names_real_flags_and_one_product_per_epilogue() {
+        let mut seen = 0;
+        for step in EPILOGUE_STEPS.iter().chain(std::iter::once(&DUAL_STORE)) {
+            let b = bit(step.flag);
+            assert!(b != 0, "{} is not a flag", step.flag);
+            assert!(seen & b == 0, "{} appears twice", step.flag);
+            seen |= b;
+        }
+        // The flags of each epilogue (`Epilogue::flag`) and the product that carries it.
+        let cases = [
+            (0, Applies::Anywhere),
+            (ACT, Applies::Forward),
+            (RESIDUAL | ACT, Applies::Forward),
+            (DUAL, Applies::Forward),
+            (GATE, Applies::InputGrad),
+            (GATE | ADD_AUX, Applies::InputGrad),
+        ];
+        for (flags, want) in cases {
+            assert_eq!(applies_of(flags), want, "flags {flags:#b}");
+            let steps: Vec<_> = steps_of(flags).map(|s| s.applies).collect();
+            assert!(steps.windows(2).all(|w| w[0] == w[1]), "flags {flags:#b}: steps for two products");
+        }
     }
 }

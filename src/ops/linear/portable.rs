@@ -142,12 +142,12 @@ fn split(engine: &crate::gpu::Engine, p: &Product) -> Option<Split> {
 
 /// Records product `p` on `kernels` (the bias slot's unused fallback is A here).
 pub(super) fn record(cmds: &mut Commands, p: &Product, params: GemmParams, kernels: Kernels) -> Result<()> {
-    let (bias_buf, aux_buf) = (p.bias_slot(p.a), p.aux_slot());
+    let (side_buf, aux_buf) = (p.side_slot(p.a), p.aux_slot());
     let c = &p.c.buffer;
     match kernels {
         Kernels::Tiled { kernel, ab: [a, b], grid, split: None } => {
             let reach = reach_tiled(&params, grid);
-            cmds.dispatch(kernel, &params, &[a, b, whole(bias_buf), whole(c), whole(aux_buf)], &reach, grid)
+            cmds.dispatch(kernel, &params, &[a, b, whole(side_buf), whole(c), whole(aux_buf)], &reach, grid)
         }
         Kernels::Tiled { kernel, ab: [a, b], grid, split: Some(s) } => {
             // Raw slice sums into a scratch buffer, then `split_sum` adds them in order with
@@ -161,9 +161,9 @@ pub(super) fn record(cmds: &mut Commands, p: &Product, params: GemmParams, kerne
                 ..params
             };
             let groups = [grid[0], grid[1], s.splits as u32];
-            let bind = [a, b, whole(bias_buf), whole(&scratch), whole(&scratch)];
+            let bind = [a, b, whole(side_buf), whole(&scratch), whole(&scratch)];
             cmds.dispatch(kernel, &partial, &bind, &reach_tiled(&partial, groups), groups)?;
-            split_sum(cmds, &scratch, s.splits, params, [&p.b.buffer, bias_buf, c, aux_buf])
+            split_sum(cmds, &scratch, s.splits, params, [&p.b.buffer, side_buf, c, aux_buf])
         }
         Kernels::Skinny | Kernels::Strided => {
             let (kernel, groups, reach) = if matches!(kernels, Kernels::Skinny) {
@@ -173,7 +173,7 @@ pub(super) fn record(cmds: &mut Commands, p: &Product, params: GemmParams, kerne
                 let groups = [p.n.div_ceil(TILE) as u32, p.m.div_ceil(TILE) as u32, 1];
                 (GEMM, groups, reach_gemm(&params, groups))
             };
-            let bind = [whole(&p.a.buffer), whole(&p.b.buffer), whole(bias_buf), whole(c), whole(aux_buf)];
+            let bind = [whole(&p.a.buffer), whole(&p.b.buffer), whole(side_buf), whole(c), whole(aux_buf)];
             cmds.dispatch(kernel, &params, &bind, &reach, groups)
         }
     }

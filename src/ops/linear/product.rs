@@ -1,7 +1,7 @@
 //! One product `C (+)= A·B (+ bias)` and its epilogue, validated: the shapes agree, C is
 //! row-major, the bias contiguous, the epilogue's operands fit (epilogue.rs). What every
 //! kernel path reads of it: its flag bits, the portable kernels' parameters, the buffers of
-//! the bias and aux slots.
+//! the side and aux slots.
 use super::epilogue::Epilogue;
 use super::families::{GemmParams, ACCUMULATE, BIAS};
 use super::{cs, layout_error, rs};
@@ -79,15 +79,14 @@ impl<'a> Product<'a> {
         })
     }
 
-    /// The buffer bound at the kernels' bias slot: the residual (which the residual epilogue
-    /// reads there), else the bias, else the gate (the derivative epilogue's), else `unused`,
-    /// bound only to fill the slot (read-only aliasing is allowed).
-    pub(super) fn bias_slot(&self, unused: &'a TensorView) -> &'a Arc<GpuBuffer> {
-        match (self.bias, self.epi) {
-            (_, Epilogue::ResidualLeakyRelu { res, .. }) => &res.buffer,
-            (Some(x), _) => &x.buffer,
-            (None, Epilogue::LeakyReluGrad { gate, .. }) => &gate.buffer,
-            (None, _) => &unused.buffer,
+    /// The buffer bound at the kernels' side slot (binding 3): the residual or the gate where
+    /// an epilogue step reads one there (a residual's bias then comes through B), else the
+    /// bias, else `unused`, bound only to fill the slot (read-only aliasing is allowed).
+    pub(super) fn side_slot(&self, unused: &'a TensorView) -> &'a Arc<GpuBuffer> {
+        match (self.epi.side(), self.bias) {
+            (Some(operand), _) => &operand.buffer,
+            (None, Some(bias)) => &bias.buffer,
+            (None, None) => &unused.buffer,
         }
     }
 

@@ -3,7 +3,8 @@
 //! dispatch's reach against its bindings before recording it, so a kernel on an adapter
 //! without robust buffer access never reads or writes past a view. Each function mirrors its
 //! shader's indexing.
-use super::families::{CpuOp, CpuParams, GemmParams, ADD_AUX, BIAS, DUAL, GATE, RESIDUAL, TILED};
+use super::epilogue::{reads_side, steps_of, uses_aux, EpilogueStep, StepApplies};
+use super::families::{CpuOp, CpuParams, GemmParams, BIAS, TILED};
 use crate::gpu::invocations;
 use crate::ops::f32_reach;
 
@@ -26,27 +27,32 @@ pub(super) fn reach_cpu(p: &CpuParams, op: CpuOp, rb: usize) -> [u64; 5] {
         _ => p.b_off as u64 + (k - 1) * p.ldb as u64 + n - 1,
     };
     let c = rows.map(|i| p.c_off as u64 + i * p.ldc as u64 + n - 1);
-    let residual = op == CpuOp::Fwd && p.flags & RESIDUAL != 0;
-    if residual && p.flags & BIAS != 0 {
-        // The bias, through B.
+    // The epilogue steps this kernel applies (the table's: the forward's or dX's).
+    let applied = |s: &EpilogueStep| match op {
+        CpuOp::Fwd => s.applies == StepApplies::Forward,
+        CpuOp::Dx => s.applies == StepApplies::InputGrad,
+        CpuOp::Dw => false,
+    };
+    let side_at_c = steps_of(p.flags).any(|s| applied(s) && s.operand.in_side_binding());
+    let with_bias = op == CpuOp::Fwd && p.flags & BIAS != 0;
+    if side_at_c && with_bias {
+        // The bias, through B (the side binding holds the residual).
         b = b.max(p.bias_off as u64 + n - 1);
     }
-    let bias = if residual {
+    let side = if side_at_c {
         f32_reach(c)
-    } else if op == CpuOp::Fwd && p.flags & BIAS != 0 {
+    } else if with_bias {
         f32_reach(Some(p.bias_off as u64 + n - 1))
-    } else if op == CpuOp::Dx && p.flags & GATE != 0 {
-        f32_reach(c)
     } else {
         0
     };
     let c = f32_reach(c);
-    [f32_reach(a), f32_reach(Some(b)), bias, c, aux_reach(p.flags, c)]
+    [f32_reach(a), f32_reach(Some(b)), side, c, aux_reach(p.flags, c)]
 }
 
-/// The aux binding's reach: C's own (`c`) where an epilogue uses it.
+/// The aux binding's reach: C's own (`c`) where an epilogue step uses it.
 fn aux_reach(flags: u32, c: u64) -> u64 {
-    if flags & (DUAL | ADD_AUX) != 0 {
+    if uses_aux(flags) {
         c
     } else {
         0
@@ -65,7 +71,7 @@ pub(super) fn reach_gemm(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let n = (p.n as u64).min(32 * groups[0] as u64);
     let k = p.k as u64;
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
-    let bias = bias_reach(p, n, c);
+    let bias = side_reach(p, n, c);
     let b = f32_reach(last(p.b_off, k, p.b_rs, n, p.b_cs)).max(bias_in_b(p, n));
     [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias, c, aux_reach(p.flags, c)]
 }
@@ -84,7 +90,7 @@ pub(super) fn reach_tiled(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
         return [a, b, 0, f32_reach(last(p.c_off, rows, p.c_rs, n, 1)), 0];
     }
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
-    [a, b.max(bias_in_b(p, n)), bias_reach(p, n, c), c, aux_reach(p.flags, c)]
+    [a, b.max(bias_in_b(p, n)), side_reach(p, n, c), c, aux_reach(p.flags, c)]
 }
 
 /// `split_sum`: elements `e` below `min(m·n, invocations)` of C, each reading slices
@@ -98,7 +104,7 @@ pub(super) fn reach_split_sum(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let a = f32_reach(Some(p.a_off as u64 + (p.splits as u64 - 1) * m * n + e - 1));
     let rows = e.div_ceil(n);
     let c = f32_reach(last(p.c_off, rows, p.c_rs, if rows > 1 { n } else { e }, 1));
-    [a, bias_in_b(p, n), bias_reach(p, n, c), c, aux_reach(p.flags, c)]
+    [a, bias_in_b(p, n), side_reach(p, n, c), c, aux_reach(p.flags, c)]
 }
 
 /// `col_partial`: columns below `min(n, 64·groups.x)` of rows below m, chunk sums written
@@ -117,27 +123,26 @@ pub(super) fn reach_skinny(p: &GemmParams, groups: [u32; 3]) -> [u64; 5] {
     let b = if m == 0 { None } else { last(p.b_off, k, p.b_rs, n.min(4), p.b_cs) };
     let c = f32_reach(last(p.c_off, m, p.c_rs, n, 1));
     let b = if m == 0 { 0 } else { f32_reach(b).max(bias_in_b(p, n)) };
-    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, bias_reach(p, n, c), c, aux_reach(p.flags, c)]
+    [f32_reach(last(p.a_off, m, p.a_rs, k, p.a_cs)), b, side_reach(p, n, c), c, aux_reach(p.flags, c)]
 }
 
-/// With a residual in the bias binding, the bias's `n` elements are read through B.
+/// With an operand in the side binding (the residual), the bias's `n` elements are read
+/// through B.
 fn bias_in_b(p: &GemmParams, n: u64) -> u64 {
-    if p.flags & RESIDUAL != 0 && p.flags & BIAS != 0 {
+    if reads_side(p.flags) && p.flags & BIAS != 0 {
         f32_reach(last(p.bias_off, 1, 0, n, 1))
     } else {
         0
     }
 }
 
-/// The bias binding's reach: the bias's `n` elements, or the gate read at C's indices
-/// (`c`, C's own reach).
-fn bias_reach(p: &GemmParams, n: u64, c: u64) -> u64 {
-    if p.flags & RESIDUAL != 0 {
+/// The side binding's reach: C's own (`c`) where an epilogue step reads its operand there
+/// (the residual or the gate), else the bias's `n` elements.
+fn side_reach(p: &GemmParams, n: u64, c: u64) -> u64 {
+    if reads_side(p.flags) {
         c
     } else if p.flags & BIAS != 0 {
         f32_reach(last(p.bias_off, 1, 0, n, 1))
-    } else if p.flags & GATE != 0 {
-        c
     } else {
         0
     }
