@@ -4,18 +4,17 @@
 # pipelines by the npm `webgpu` package's dawn.node, on a Mesa 25 lavapipe (Dawn refuses
 # Debian 12's Mesa 22.3). Nothing is run. What CI runs; from the repository root or anywhere:
 #
-#   scripts/check-dawn.sh          # Mesa in $TGRAPH_MESA25_DIR, default ~/.cache/tgraph/mesa25
+#   scripts/check-dawn.sh
 #
-# Needs node (20 or later) and npm on PATH, and what scripts/install-mesa25.sh needs on
-# Debian 12 (apt, root or sudo). Fails, never skips, when any of it is missing.
+# Needs node (20 or later) and npm on PATH, and a Mesa >= 24 lavapipe: the system's, or on
+# Debian 12 the one scripts/install-lavapipe.sh installs beside it (apt, root or sudo). Only
+# that lavapipe is visible to Dawn here (VK_ICD_FILENAMES). Fails, never skips, when any of it
+# is missing.
 set -euo pipefail
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$repo"
-mesa="${TGRAPH_MESA25_DIR:-$HOME/.cache/tgraph/mesa25}"
-
-scripts/install-mesa25.sh "$mesa"
-# shellcheck disable=SC1091
-. "$mesa/env.sh"
+VK_ICD_FILENAMES="$(scripts/install-lavapipe.sh --print-icd)"
+export VK_ICD_FILENAMES
 
 # web/package-lock.json's packages (webgpu pins Dawn), into web/node_modules (git-ignored).
 npm ci --prefix web --no-audit --no-fund --loglevel=error

@@ -8,7 +8,7 @@
 //!
 //! The Dawn check is ignored by default; `scripts/check-dawn.sh` runs it, as
 //! `cargo test --test dawn -- --ignored`, after `npm ci --prefix web` and with a Mesa ≥ 24
-//! lavapipe (`scripts/install-mesa25.sh`; Dawn refuses Debian 12's Mesa 22.3). It fails, never
+//! lavapipe (`scripts/install-lavapipe.sh --print-icd`; Dawn refuses Debian 12's Mesa 22.3). It fails, never
 //! skips, when node or the npm package is missing. The other test here needs neither.
 //! `TGRAPH_DAWN_KERNELS=PATH` keeps the list of kernels the script is given at PATH.
 use naga::valid::{Capabilities, ValidationFlags, Validator};

@@ -250,6 +250,8 @@ fn an_unknown_adapter_lists_the_available_ones() {
     let msg = err.to_string();
     assert!(matches!(err, Error::AdapterNotFound { .. }), "{msg}");
     assert!(msg.contains("no-such-adapter-anywhere") && msg.contains(&engine().adapter().name), "{msg}");
+    // With the drivers, which tell two lavapipes of one name apart.
+    assert!(msg.contains(&engine().adapter().driver_info), "{msg}");
 }
 
 #[test]

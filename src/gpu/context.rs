@@ -113,6 +113,19 @@ pub async fn list_adapters_async() -> Vec<AdapterReport> {
         .collect()
 }
 
+/// The index in [`list_adapters_async`]'s list of the adapter [`AdapterChoice::Best`] opens.
+pub async fn best_adapter_index_async() -> Option<usize> {
+    let inst = instance();
+    let adapters = all_adapters(&inst).await;
+    (0..adapters.len()).min_by_key(|&i| rank(&adapters[i].get_info()))
+}
+
+/// [`best_adapter_index_async`], waiting for it (native only).
+#[cfg(not(target_arch = "wasm32"))]
+pub fn best_adapter_index() -> Option<usize> {
+    block_on(best_adapter_index_async())
+}
+
 /// [`list_adapters_async`], waiting for it (native only).
 #[cfg(not(target_arch = "wasm32"))]
 pub fn list_adapters() -> Vec<AdapterReport> {
@@ -152,10 +165,22 @@ pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Insta
             .then_some(*k)
             .ok_or_else(|| Error::AdapterNotFound { requested: format!("#{k}"), available: labels.clone() })?
     } else if let Some(name) = wanted {
+        // The best of those whose label or driver (`Mesa 22.3`, say: two lavapipes share a
+        // name) contains it.
         let needle = name.to_lowercase();
-        match labels.iter().position(|l| l.to_lowercase().contains(&needle)) {
+        let matches = |i: usize| {
+            labels[i].to_lowercase().contains(&needle)
+                || adapters[i].get_info().driver_info.to_lowercase().contains(&needle)
+        };
+        match (0..adapters.len()).filter(|&i| matches(i)).min_by_key(|&i| rank(&adapters[i].get_info())) {
             Some(p) => p,
-            None => return Err(Error::AdapterNotFound { requested: name, available: labels }),
+            None => {
+                // With their drivers: two lavapipes share a label.
+                let available = (0..adapters.len())
+                    .map(|i| format!("{} [{}]", labels[i], adapters[i].get_info().driver_info))
+                    .collect();
+                return Err(Error::AdapterNotFound { requested: name, available });
+            }
         }
     } else {
         (0..adapters.len())
@@ -165,7 +190,10 @@ pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Insta
     Ok((inst, adapters.swap_remove(pos)))
 }
 
-fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+/// How good an adapter is for tgraph, lower first: its type, its backend, then the newer Mesa
+/// (a machine can have two lavapipes with one name: Debian 12's Mesa 22.3 and the Mesa 25
+/// scripts/install-lavapipe.sh adds beside it, which runs tgraph about twice as fast).
+fn rank(info: &wgpu::AdapterInfo) -> (u8, u8, std::cmp::Reverse<[u32; 3]>) {
     let ty = match info.device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
         wgpu::DeviceType::IntegratedGpu => 1,
@@ -181,16 +209,30 @@ fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
         wgpu::Backend::Gl => 3,
         _ => 4,
     };
-    (ty, backend)
+    (ty, backend, std::cmp::Reverse(mesa_version(&info.driver_info)))
+}
+
+/// The Mesa version in a driver string (`Mesa 25.0.7-2~bpo12+1 (LLVM 15.0.6)` → 25.0.7), or
+/// 0.0.0 for another driver.
+pub(crate) fn mesa_version(driver_info: &str) -> [u32; 3] {
+    let Some(rest) = driver_info.split("Mesa ").nth(1) else { return [0; 3] };
+    let digits: String = rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.').collect();
+    let mut v = [0u32; 3];
+    for (slot, part) in v.iter_mut().zip(digits.split('.')) {
+        *slot = part.parse().unwrap_or(0);
+    }
+    v
 }
 
 /// Which adapter to open.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub enum AdapterChoice {
-    /// The best adapter: discrete > integrated > virtual > CPU, Vulkan first.
+    /// The best adapter: discrete > integrated > virtual > CPU, Vulkan first, the newer Mesa
+    /// first among equals.
     #[default]
     Best,
-    /// The first adapter whose name or `name (backend)` label contains this (case-insensitive).
+    /// The best adapter whose name, `name (backend)` label or driver (`Mesa 22.3`) contains
+    /// this (case-insensitive).
     Named(String),
     /// The n-th adapter of [`list_adapters`].
     Index(usize),
@@ -1020,5 +1062,33 @@ pub fn finish_background_compiles() {
     let handles: Vec<_> = COMPILERS.lock().map(|mut c| c.drain(..).collect()).unwrap_or_default();
     for h in handles {
         let _ = h.join();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lavapipe(driver_info: &str) -> wgpu::AdapterInfo {
+        let mut info = wgpu::AdapterInfo::new(wgpu::DeviceType::Cpu, wgpu::Backend::Vulkan);
+        info.name = "llvmpipe (LLVM 15.0.6, 256 bits)".into();
+        info.driver = "llvmpipe".into();
+        info.driver_info = driver_info.into();
+        info
+    }
+
+    #[test]
+    fn the_newer_mesa_ranks_first_among_equal_adapters() {
+        assert_eq!(mesa_version("Mesa 25.0.7-2~bpo12+1 (LLVM 15.0.6)"), [25, 0, 7]);
+        assert_eq!(mesa_version("Mesa 22.3.6 (LLVM 15.0.6)"), [22, 3, 6]);
+        assert_eq!(mesa_version("4.5 (Core Profile) Mesa 22.3.6"), [22, 3, 6]);
+        assert_eq!(mesa_version("NVIDIA 550.54"), [0, 0, 0]);
+        let (old, new) =
+            (lavapipe("Mesa 22.3.6 (LLVM 15.0.6)"), lavapipe("Mesa 25.0.7-2~bpo12+1 (LLVM 15.0.6)"));
+        assert!(rank(&new) < rank(&old));
+        // The type and the backend still come first.
+        let mut gl = lavapipe("4.5 (Core Profile) Mesa 25.0.7");
+        gl.backend = wgpu::Backend::Gl;
+        assert!(rank(&old) < rank(&gl));
     }
 }

@@ -12,13 +12,14 @@ pub(crate) mod wait;
 
 pub(crate) use bind_groups::Binding;
 pub use commands::{Commands, DispatchTime, ReadbackId, Submitted};
-pub use context::{
-    finish_background_compiles, list_adapters_async, quiet_device_select_without_display,
-    select_adapter_async, AdapterChoice, AdapterReport, Engine, EngineOptions, KernelOverrides, KernelTier,
-    Kernels, LimitsRequest, LinearPath, PortableGemm, ENGINE_VARS, LAVAPIPE_HINT,
-};
 #[cfg(not(target_arch = "wasm32"))]
-pub use context::{list_adapters, select_adapter};
+pub use context::{best_adapter_index, list_adapters, select_adapter};
+pub use context::{
+    best_adapter_index_async, finish_background_compiles, list_adapters_async,
+    quiet_device_select_without_display, select_adapter_async, AdapterChoice, AdapterReport, Engine,
+    EngineOptions, KernelOverrides, KernelTier, Kernels, LimitsRequest, LinearPath, PortableGemm,
+    ENGINE_VARS, LAVAPIPE_HINT,
+};
 pub(crate) use kernels::ParamsLayout;
 pub use pool::GpuBuffer;
 #[cfg(not(target_arch = "wasm32"))]

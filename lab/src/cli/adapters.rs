@@ -1,5 +1,5 @@
 //! `tgraph adapters`: every adapter wgpu can see, with the limits that matter to tgraph.
-use tgraph::gpu::{list_adapters, LAVAPIPE_HINT};
+use tgraph::gpu::{best_adapter_index, list_adapters, LAVAPIPE_HINT};
 use tgraph::ops::linear::PortableGemm;
 
 #[derive(clap::Args)]
@@ -35,6 +35,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("    shader f16          {}", if a.shader_f16 { "yes" } else { "no" });
         let dense = PortableGemm::for_limits(a.max_invocations_per_workgroup, a.max_workgroup_memory);
         println!("    portable GEMM       {}", dense.describe());
+    }
+    // What the commands open without --adapter or WGPU_ADAPTER_NAME.
+    if let Some(k) = best_adapter_index().filter(|&k| k < list.len()) {
+        let a = &list[k];
+        println!("best: #{k} {} ({}), {} {}", a.name, a.backend, a.driver, a.driver_info);
     }
     Ok(())
 }

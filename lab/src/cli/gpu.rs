@@ -4,8 +4,8 @@ use tgraph::Engine;
 
 #[derive(clap::Args, Clone, Debug, Default)]
 pub struct GpuOpts {
-    /// Adapter to run on: a substring of its name or of "name (backend)", e.g. "vulkan" or
-    /// "llvmpipe" [default: WGPU_ADAPTER_NAME, else the best adapter].
+    /// Adapter to run on: a substring of its name, of "name (backend)" or of its driver, e.g.
+    /// "vulkan", "llvmpipe" or "Mesa 22.3" [default: WGPU_ADAPTER_NAME, else the best adapter].
     #[arg(long)]
     pub adapter: Option<String>,
     #[command(flatten)]
