@@ -72,6 +72,17 @@ fn shape_err(what: &str, expected: String, got: &[usize]) -> PyErr {
     err(tgraph::Error::shape(what, expected, format!("{got:?}")))
 }
 
+/// The tensor of parameter `s` in a map of host tensors by name.
+fn named(
+    values: &std::collections::HashMap<String, Vec<f32>>,
+    s: &tgraph::ParamSpec,
+) -> tgraph::Result<Vec<f32>> {
+    values
+        .get(&s.name)
+        .cloned()
+        .ok_or_else(|| tgraph::Error::Checkpoint(format!("no parameter named {:?}", s.name)))
+}
+
 /// A contiguous copy of an array's data (the copy lets the GIL go while the engine reads it).
 fn host<T: numpy::Element + Copy>(what: &str, a: &PyReadonlyArrayDyn<'_, T>) -> PyResult<Vec<T>> {
     match a.as_slice() {
@@ -227,6 +238,27 @@ impl Head {
     }
 
     /// Features `[N, D]` as a host copy, checked against D.
+    /// Every parameter's tensor from a dict of float32 arrays under the parameter names, each
+    /// of its exact shape.
+    fn named_host(
+        &self,
+        values: &Bound<'_, PyDict>,
+    ) -> PyResult<std::collections::HashMap<String, Vec<f32>>> {
+        let specs = self.param_specs()?;
+        let mut out = std::collections::HashMap::new();
+        for (name, shape) in &specs {
+            let item = values
+                .get_item(name)?
+                .ok_or_else(|| err(tgraph::Error::Checkpoint(format!("no parameter named {name:?}"))))?;
+            let a: PyReadonlyArrayDyn<'_, f32> = item.extract()?;
+            if a.shape() != shape.as_slice() {
+                return Err(shape_err(name, format!("{shape:?}"), a.shape()));
+            }
+            out.insert(name.clone(), host(name, &a)?);
+        }
+        Ok(out)
+    }
+
     fn features(&self, f: &PyReadonlyArrayDyn<'_, f32>, d: usize) -> PyResult<Vec<f32>> {
         let s = f.shape();
         if s.len() != 2 || s[1] != d {
@@ -272,6 +304,12 @@ impl Head {
         Ok(Head { inner: Mutex::new(head), adapter })
     }
 
+    /// The adapter's type: `DiscreteGpu`, `IntegratedGpu`, `VirtualGpu`, `Cpu` or `Other`.
+    #[getter]
+    fn device_type(&self) -> PyResult<String> {
+        Ok(self.lock()?.engine().adapter().device_type.clone())
+    }
+
     /// `name (backend)` of the adapter the head runs on.
     #[getter]
     fn adapter(&self) -> String {
@@ -302,25 +340,58 @@ impl Head {
     /// Replaces the parameter values (the AdamW state stays); every name must be present
     /// with its exact shape. Nothing changes on error.
     fn set_params(&self, py: Python<'_>, values: &Bound<'_, PyDict>) -> PyResult<()> {
-        let specs = self.param_specs()?;
-        let mut host_values = std::collections::HashMap::new();
-        for (name, shape) in &specs {
-            let item = values
-                .get_item(name)?
-                .ok_or_else(|| err(tgraph::Error::Checkpoint(format!("no parameter named {name:?}"))))?;
-            let a: PyReadonlyArrayDyn<'_, f32> = item.extract()?;
-            if a.shape() != shape.as_slice() {
-                return Err(shape_err(name, format!("{shape:?}"), a.shape()));
-            }
-            host_values.insert(name.clone(), host(name, &a)?);
-        }
-        let get = |s: &tgraph::ParamSpec| -> tgraph::Result<Vec<f32>> {
-            host_values
-                .get(&s.name)
-                .cloned()
-                .ok_or_else(|| tgraph::Error::Checkpoint(format!("no parameter named {:?}", s.name)))
-        };
+        let host_values = self.named_host(values)?;
+        let get = |s: &tgraph::ParamSpec| named(&host_values, s);
         py.detach(|| self.lock().map(|mut h| h.params_mut().set_values(&get)))?.map_err(err)
+    }
+
+    /// The engine optimizer's state: `(steps applied, exp_avg, exp_avg_sq)`, the moments as
+    /// dicts of float32 arrays under the parameter names (one GPU read).
+    fn optimizer_state<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<(u64, Bound<'py, PyDict>, Bound<'py, PyDict>)> {
+        let (step, (m, v)) = py
+            .detach(|| -> tgraph::Result<_> {
+                let h = self.lock().map_err(|e| tgraph::Error::Poisoned(e.to_string()))?;
+                Ok((h.params().optimizer_state()?.0, h.params().moments()?))
+            })
+            .map_err(err)?;
+        let dict = |tensors: Vec<tgraph::NamedTensor>| -> PyResult<Bound<'py, PyDict>> {
+            let d = PyDict::new(py);
+            for (name, shape, data) in tensors {
+                d.set_item(name, PyArray1::from_vec(py, data).reshape(shape)?)?;
+            }
+            Ok(d)
+        };
+        Ok((step, dict(m)?, dict(v)?))
+    }
+
+    /// Restores the engine optimizer's state (as [`Head::optimizer_state`] gives it): the
+    /// next step is step `step + 1` with these moments. Nothing changes on error.
+    fn set_optimizer_state(
+        &self,
+        py: Python<'_>,
+        step: u64,
+        exp_avg: &Bound<'_, PyDict>,
+        exp_avg_sq: &Bound<'_, PyDict>,
+    ) -> PyResult<()> {
+        let (m, v) = (self.named_host(exp_avg)?, self.named_host(exp_avg_sq)?);
+        if let Some((name, k)) = v.iter().find_map(|(n, x)| x.iter().position(|e| *e < 0.0).map(|k| (n, k))) {
+            return Err(err(tgraph::Error::Checkpoint(format!("exp_avg_sq {name}[{k}] is negative"))));
+        }
+        py.detach(|| -> tgraph::Result<()> {
+            let mut h = self.lock().map_err(|e| tgraph::Error::Poisoned(e.to_string()))?;
+            let values: std::collections::HashMap<String, Vec<f32>> =
+                h.params().values()?.into_iter().map(|(n, _, d)| (n, d)).collect();
+            let (gv, gm, gs) = (
+                |s: &tgraph::ParamSpec| named(&values, s),
+                |s: &tgraph::ParamSpec| named(&m, s),
+                |s: &tgraph::ParamSpec| named(&v, s),
+            );
+            h.params_mut().load(&gv, Some((&gm, &gs, step)))
+        })
+        .map_err(err)
     }
 
     /// Forward, loss and backward on the engine without an update:
@@ -367,7 +438,9 @@ impl Head {
         let opts = StepOptions {
             read_loss: true,
             feature_grad: if want_grad { FeatureGrad::Host } else { FeatureGrad::None },
-            check_finite: false,
+            // A step whose gradients are not finite is refused on the GPU (nothing changes)
+            // and raised, naming where the first non-finite value appeared.
+            check_finite: true,
         };
         let out = py.detach(|| -> PyResult<_> {
             let layout = layout_from(&offsets)?;

@@ -74,7 +74,7 @@ def reference_loss(head_ref: "ref.TGraphHead", features: torch.Tensor, offsets, 
 def reference_like(head) -> "ref.TGraphHead":
     """The PyTorch reference module with the parameters of a tgraph head."""
     r = ref.TGraphHead(head.feature_dim, head.hidden1, head.hidden2, head.negative_slope)
-    r.load_state_dict(head.state_dict(), strict=True)
+    r.load_state_dict(head.official_state(), strict=True)
     return r
 
 

@@ -12,13 +12,20 @@ from conftest import REPO
 
 
 def test_wheel_installs_in_a_fresh_venv(tmp_path):
-    maturin = shutil.which("maturin") or os.path.join(os.path.dirname(sys.executable), "maturin")
-    assert os.path.exists(maturin), "maturin is not installed next to this Python"
-    wheels = tmp_path / "wheels"
-    profile = os.environ.get("TGRAPH_WHEEL_PROFILE", "dev")
-    subprocess.run([maturin, "build", "--profile", profile, "-q", "-o", str(wheels),
-                    "-m", os.path.join(REPO, "python", "Cargo.toml")], check=True)
-    (wheel,) = glob.glob(str(wheels / "tgraph-*.whl"))
+    # CI hands over the wheel it built (TGRAPH_WHEEL) and runs this suite with no Rust
+    # toolchain on PATH, as a user installing the wheel has none; otherwise build one here.
+    wheel = os.environ.get("TGRAPH_WHEEL")
+    if wheel:
+        assert shutil.which("cargo") is None and shutil.which("rustc") is None, \
+            "TGRAPH_WHEEL is set: the wheel's suite must run without a Rust toolchain on PATH"
+    else:
+        maturin = shutil.which("maturin") or os.path.join(os.path.dirname(sys.executable), "maturin")
+        assert os.path.exists(maturin), "maturin is not installed next to this Python"
+        wheels = tmp_path / "wheels"
+        profile = os.environ.get("TGRAPH_WHEEL_PROFILE", "dev")
+        subprocess.run([maturin, "build", "--profile", profile, "-q", "-o", str(wheels),
+                        "-m", os.path.join(REPO, "python", "Cargo.toml")], check=True)
+        (wheel,) = glob.glob(str(wheels / "tgraph-*.whl"))
     assert "abi3" in os.path.basename(wheel), wheel
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)

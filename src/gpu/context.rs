@@ -26,6 +26,10 @@ pub struct AdapterReport {
     pub driver: String,
     /// The driver's version text.
     pub driver_info: String,
+    /// The PCI bus id (`domain:bus:device.function`) where the driver reports one (empty
+    /// otherwise: CPU adapters, some backends): what ties it to the same GPU seen by CUDA
+    /// (`nvidia-smi --query-gpu=pci.bus_id`, `torch.cuda.get_device_properties(i).pci_bus_id`).
+    pub pci_bus_id: String,
     /// Largest storage binding, in bytes.
     pub max_storage_binding: u64,
     /// Largest buffer, in bytes.
@@ -52,6 +56,7 @@ impl AdapterReport {
             device_type: format!("{:?}", info.device_type),
             driver: info.driver.clone(),
             driver_info: info.driver_info.clone(),
+            pci_bus_id: info.device_pci_bus_id.clone(),
             max_storage_binding: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
             max_workgroup_memory: limits.max_compute_workgroup_storage_size,

@@ -26,6 +26,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("#{k} {} ({})", a.name, a.backend);
         println!("    type               {}", a.device_type);
         println!("    driver             {} {}", a.driver, a.driver_info);
+        if !a.pci_bus_id.is_empty() {
+            println!("    PCI bus id         {}", a.pci_bus_id);
+        }
         println!("    max storage binding {}", mib(a.max_storage_binding));
         println!("    max buffer          {}", mib(a.max_buffer_size));
         println!("    workgroup memory    {} KiB", a.max_workgroup_memory / 1024);
