@@ -314,3 +314,25 @@ proptest! {
         }
     }
 }
+
+/// An engine names the adapter it runs on by index, so another engine (other kernels, a cold
+/// start) opens that one again even where two adapters share a name (two lavapipes).
+#[test]
+fn same_adapter_reopens_the_engine_s_own_adapter() {
+    quiet_display_probe();
+    let list = tgraph::gpu::list_adapters();
+    for (k, a) in list.iter().enumerate().filter(|(_, a)| a.backend == "Vulkan") {
+        let opts = tgraph::gpu::EngineOptions {
+            adapter: tgraph::gpu::AdapterChoice::Index(k),
+            ..Default::default()
+        };
+        let e = Engine::with_options(opts).unwrap();
+        assert_eq!(e.same_adapter(), tgraph::gpu::AdapterChoice::Index(k), "{}", a.label());
+        let again = Engine::with_options(tgraph::gpu::EngineOptions {
+            adapter: e.same_adapter(),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(again.adapter().driver_info, a.driver_info, "#{k}");
+    }
+}

@@ -151,6 +151,12 @@ pub fn select_adapter(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::A
 
 /// [`select_adapter`] as a future (the form that also runs in a browser).
 pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter)> {
+    let (instance, adapter, _) = select_adapter_indexed(choice).await?;
+    Ok((instance, adapter))
+}
+
+/// [`select_adapter_async`], with the adapter's position in the list.
+async fn select_adapter_indexed(choice: &AdapterChoice) -> Result<(wgpu::Instance, wgpu::Adapter, usize)> {
     let inst = instance();
     let mut adapters = all_adapters(&inst).await;
     if adapters.is_empty() {
@@ -192,7 +198,7 @@ pub async fn select_adapter_async(choice: &AdapterChoice) -> Result<(wgpu::Insta
             .min_by_key(|&i| rank(&adapters[i].get_info()))
             .ok_or_else(|| Error::NoAdapter { hint: LAVAPIPE_HINT.to_string() })?
     };
-    Ok((inst, adapters.swap_remove(pos)))
+    Ok((inst, adapters.swap_remove(pos), pos))
 }
 
 /// How good an adapter is for tgraph, lower first: its type, its backend, then the newer Mesa
@@ -472,6 +478,8 @@ impl LinearPath {
 }
 
 pub(crate) struct Inner {
+    /// The adapter's position in [`list_adapters`]' list (None for a host's device).
+    pub index: Option<usize>,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub report: AdapterReport,
@@ -520,6 +528,8 @@ struct Opened {
     limits: wgpu::Limits,
     uncaptured: Arc<Mutex<Option<String>>>,
     lost: Arc<Mutex<Option<String>>>,
+    /// Its position in [`list_adapters`]' list, where the engine chose it.
+    index: Option<usize>,
 }
 
 // The blocking constructors: native only, each a wrapper over its future.
@@ -548,11 +558,11 @@ impl Engine {
     /// [`Engine::with_options`] as a future: the form that also runs in a browser, where the
     /// adapter and the device arrive only after the page's code has yielded.
     pub async fn with_options_async(opts: EngineOptions) -> Result<Engine> {
-        let (_instance, adapter) = select_adapter_async(&opts.adapter).await?;
-        Self::open(&adapter, &opts).await
+        let (_instance, adapter, index) = select_adapter_indexed(&opts.adapter).await?;
+        Self::open(&adapter, &opts, index).await
     }
 
-    async fn open(adapter: &wgpu::Adapter, opts: &EngineOptions) -> Result<Engine> {
+    async fn open(adapter: &wgpu::Adapter, opts: &EngineOptions, index: usize) -> Result<Engine> {
         let info = adapter.get_info();
         let wanted = wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS
@@ -594,7 +604,10 @@ impl Engine {
                 }
             }
         });
-        Self::assemble(Opened { device, queue, info, features, limits, uncaptured, lost }, opts)
+        Self::assemble(
+            Opened { device, queue, info, features, limits, uncaptured, lost, index: Some(index) },
+            opts,
+        )
     }
 
     /// Wraps a device the host already owns, so that tgraph shares its buffers.
@@ -612,13 +625,13 @@ impl Engine {
         let limits = device.limits();
         let (uncaptured, lost) = (Arc::new(Mutex::new(None)), Arc::new(Mutex::new(None)));
         Self::assemble(
-            Opened { device, queue, info, features, limits, uncaptured, lost },
+            Opened { device, queue, info, features, limits, uncaptured, lost, index: None },
             &EngineOptions::default(),
         )
     }
 
     fn assemble(opened: Opened, opts: &EngineOptions) -> Result<Engine> {
-        let Opened { device, queue, info, features, limits, uncaptured, lost } = opened;
+        let Opened { device, queue, info, features, limits, uncaptured, lost, index } = opened;
         let report = AdapterReport::new(&info, &limits, features);
         let mut max_binding = (limits.max_storage_buffer_binding_size).min(limits.max_buffer_size);
         if let Some(cap) = opts.max_binding_override {
@@ -637,6 +650,7 @@ impl Engine {
         Ok(Engine {
             overrides: opts.overrides,
             inner: Arc::new(Inner {
+                index,
                 device,
                 queue,
                 report,
@@ -678,6 +692,15 @@ impl Engine {
     /// What the adapter is and offers.
     pub fn adapter(&self) -> &AdapterReport {
         &self.inner.report
+    }
+    /// The choice that opens this engine's adapter again (another engine on it, with other
+    /// kernels, say): its index in the list, or its label for a host's device. Two adapters
+    /// can share a label (two lavapipes), an index cannot.
+    pub fn same_adapter(&self) -> AdapterChoice {
+        match self.inner.index {
+            Some(k) => AdapterChoice::Index(k),
+            None => AdapterChoice::Named(self.inner.report.label()),
+        }
     }
     /// The device's limits (as requested).
     pub fn limits(&self) -> &wgpu::Limits {

@@ -5,7 +5,7 @@ use super::probes::peak_gflops;
 use super::timing::{time_kernel, KernelTime, Timing};
 use super::{KernelResult, D, H1};
 use rand::{Rng, SeedableRng};
-use tgraph::gpu::{AdapterChoice, Commands, Engine, EngineOptions, LinearPath};
+use tgraph::gpu::{Commands, Engine, EngineOptions, LinearPath};
 use tgraph::ops::attention::{self, SeqIndex};
 use tgraph::ops::layer_norm;
 use tgraph::ops::linear;
@@ -167,7 +167,7 @@ pub fn other_linear_engines(engine: &Engine) -> Result<Vec<Engine>> {
         LinearPath::CpuSubgroup | LinearPath::CpuNoSubgroup => LinearPath::Portable,
     };
     let opts = EngineOptions {
-        adapter: AdapterChoice::Named(a.label()),
+        adapter: engine.same_adapter(),
         linear: Some(other),
         max_binding_override: Some(engine.max_binding()),
         ..Default::default()

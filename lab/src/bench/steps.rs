@@ -6,7 +6,7 @@ use super::timing::{fastest, median};
 use super::{BenchError, ExperimentStepResult, PyTorchPeak, PyTorchStep, StepResult, D};
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
-use tgraph::gpu::{AdapterChoice, Engine, EngineOptions};
+use tgraph::gpu::{Engine, EngineOptions};
 use tgraph::Result;
 use tgraph::{BatchLayout, Repr};
 use tgraph::{Features, HeadConfig, StepOptions, TGraphHead};
@@ -271,13 +271,12 @@ pub(super) fn bench_steps(
 
 /// A fresh engine on the same adapter, a new head and its first official pair-t step.
 pub(super) fn cold_start(engine: &Engine) -> Result<f64> {
-    let name = engine.adapter().label();
     let layout = BatchLayout::uniform(22, 8)?;
     let StepInputs { features: f, targets: t, mask: m } = step_inputs(&layout, Repr::PairT);
     let t0 = Instant::now();
     // The same kernels as the engine being benchmarked.
     let fresh = Engine::with_options(EngineOptions {
-        adapter: AdapterChoice::Named(name),
+        adapter: engine.same_adapter(),
         linear: Some(engine.linear_path()),
         tier: Some(engine.kernel_tier()),
         ..Default::default()

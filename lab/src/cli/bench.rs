@@ -241,8 +241,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (0..adapters.len()).collect()
     } else {
         let needle = args.adapter.to_lowercase();
-        let v: Vec<usize> =
-            (0..adapters.len()).filter(|&k| adapters[k].label().to_lowercase().contains(&needle)).collect();
+        let v: Vec<usize> = (0..adapters.len())
+            .filter(|&k| {
+                adapters[k].label().to_lowercase().contains(&needle)
+                    || adapters[k].driver_info.to_lowercase().contains(&needle)
+            })
+            .collect();
         anyhow::ensure!(
             !v.is_empty(),
             "no adapter matches {:?}; available: {}",
