@@ -48,8 +48,10 @@ pub fn peak_gflops(engine: &Engine, reps: usize) -> Result<f64> {
 /// [`peak_gflops`] for one way of writing the multiply-adds.
 pub fn peak_gflops_form(engine: &Engine, reps: usize, form: tgraph::ops::peak::FmaForm) -> Result<f64> {
     let len = fma_probe_invocations(engine);
-    let src = engine.upload(&[0.5f32; 4])?;
-    let dst = engine.storage((16 * len) as u64)?;
+    // Kept, not pooled: the probes run between the step rounds, and buffers taken from the
+    // pool there would hand the steps other buffers, so other bind groups, each round.
+    let src = engine.upload_kept(&[0.5f32; 4])?;
+    let dst = engine.storage_kept((16 * len) as u64)?;
     // The invocations the grid really runs (grid_1d folds a long grid into rows).
     let ran = tgraph::gpu::invocations(tgraph::gpu::grid_1d(len, 64), 64) as f64;
     let mut iters = 1u32;
@@ -104,7 +106,8 @@ pub fn peak_gbps(engine: &Engine, reps: usize) -> Result<f64> {
     let ones = vec![1.0f32; (chunk / 4) as usize];
     let mut pairs = Vec::with_capacity(buffers);
     for _ in 0..buffers {
-        pairs.push((engine.upload(&ones)?, engine.storage(chunk)?));
+        // Kept, not pooled, as the FMA probe's.
+        pairs.push((engine.upload_kept(&ones)?, engine.storage_kept(chunk)?));
     }
     drop(ones);
     let ms = time_kernel(engine, reps, &|c| {

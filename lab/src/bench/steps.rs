@@ -160,7 +160,7 @@ pub(super) fn bench_steps(
         let inputs = step_inputs(&layout, repr);
         let mut head = TGraphHead::new(engine, cfg)?;
         head.set_fused(fused);
-        let features = engine.upload(&inputs.features)?;
+        let features = engine.upload_kept(&inputs.features)?;
         for _ in 0..2 {
             head.step(&layout, Features::device(features.raw()), &inputs.targets, &inputs.mask, &opts)?;
             engine.finish_background_compiles();
