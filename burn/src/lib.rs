@@ -88,7 +88,12 @@ impl SharedDevice {
         let info = adapter.get_info();
         let desc = wgpu::DeviceDescriptor {
             label: Some("tgraph-burn"),
-            required_features: adapter.features().difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+            // Not MAPPABLE_PRIMARY_BUFFERS, nor the experimental features, which wgpu refuses
+            // unless a device opts into them (Mesa 25's lavapipe offers mesh shaders and ray
+            // queries).
+            required_features: adapter.features().difference(
+                wgpu::Features::MAPPABLE_PRIMARY_BUFFERS | wgpu::Features::all_experimental_mask(),
+            ),
             required_limits: adapter.limits(),
             memory_hints: wgpu::MemoryHints::MemoryUsage,
             ..Default::default()
