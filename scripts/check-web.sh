@@ -31,6 +31,12 @@ scripts/build-web.sh
 CARGO_TARGET_DIR="$target/wasm" cargo build -q -p tgraph --target wasm32-unknown-unknown --release
 echo "check-web.sh: wasm builds $((SECONDS - start)) s"
 
+# Chromium's WebGPU as before the Mesa 25 lavapipe beside the system's: the loader does not
+# show it to the browser (VK_LOADER_DRIVERS_DISABLE, by its manifest's name), so Dawn, which
+# refuses Mesa 22.3, runs on its SwiftShader fallback (docs/web.md). On Mesa 25's lavapipe
+# the fixtures took over ten minutes, compiling the CPU-tuned kernels in llvmpipe.
+export VK_LOADER_DRIVERS_DISABLE='tgraph_mesa25_*'
+
 # 3. The fixtures on Chromium's WebGPU, both kernel paths.
 start=$SECONDS
 node web/tests/conformance.mjs
