@@ -55,7 +55,7 @@ def _float32_host(name: str, x: Any) -> np.ndarray:
 def _mask_host(mask: Any) -> np.ndarray:
     """The mask as a contiguous float32 host copy: bool, integer (0/1) or float values."""
     if isinstance(mask, torch.Tensor):
-        if not (mask.is_floating_point() or mask.dtype == torch.bool or not mask.is_complex()):
+        if mask.is_complex():
             raise TypeError(f"mask must be a bool, integer or float tensor, got {mask.dtype}")
         return mask.detach().to("cpu", torch.float32).contiguous().numpy()
     a = np.asarray(mask)
@@ -288,8 +288,9 @@ class TGraphHead(nn.Module):
         if device is not None:
             self.to(torch.device("cuda", device) if isinstance(device, int) else device)
 
-    def _apply_adamw(self) -> None:
-        a = self._adamw
+    def _apply_adamw(self, a: Optional[Dict[str, Any]] = None) -> None:
+        """Hands AdamW settings (default: this head's) to the engine, which validates them."""
+        a = self._adamw if a is None else a
         self._engine.set_adamw(a["lr"], a["betas"][0], a["betas"][1], a["eps"], a["weight_decay"])
 
     # -- copies --------------------------------------------------------------------------------
@@ -377,8 +378,7 @@ class TGraphHead(nn.Module):
             new["eps"] = float(eps)
         if weight_decay is not None:
             new["weight_decay"] = float(weight_decay)
-        a = new
-        self._engine.set_adamw(a["lr"], a["betas"][0], a["betas"][1], a["eps"], a["weight_decay"])
+        self._apply_adamw(new)  # first: settings the engine refuses leave the head's as they were
         self._adamw = new
 
     @property
